@@ -1,0 +1,51 @@
+# colloc: the two commands a new user needs are `make demo` and `make test`.
+PY ?= python3
+VENV ?= .venv
+VPY := $(VENV)/bin/python
+MAVPROXY_VENV ?= .venv-mavproxy
+
+.PHONY: setup demo test test-fast lint ctest ctest-asan ctest-aarch64 mavlink-c bench mavproxy-venv clean
+
+$(VPY):
+	$(PY) -m venv $(VENV)
+	$(VPY) -m pip install -q --upgrade pip
+
+setup: $(VPY)
+	$(VPY) -m pip install -q -e '.[test]'
+
+demo: setup
+	$(VENV)/bin/colloc demo
+
+# A venv of its own: MAVProxy pulls opencv-python, which clobbers the headless build.
+mavproxy-venv: $(MAVPROXY_VENV)/bin/mavproxy.py
+$(MAVPROXY_VENV)/bin/mavproxy.py:
+	$(PY) -m venv $(MAVPROXY_VENV)
+	$(MAVPROXY_VENV)/bin/python -m pip install -q MAVProxy
+
+test: setup mavproxy-venv
+	$(VPY) -m ruff check colloc tests bench
+	COLLOC_MAVPROXY=$(abspath $(MAVPROXY_VENV))/bin/mavproxy.py $(VPY) -m pytest -q
+
+test-fast: setup
+	$(VPY) -m pytest -q -x -m "not slow"
+
+lint: setup
+	$(VPY) -m ruff check colloc tests bench
+
+ctest:
+	$(MAKE) -C native test
+
+ctest-asan:
+	$(MAKE) -C native asan
+
+ctest-aarch64:
+	$(MAKE) -C native aarch64
+
+mavlink-c: setup
+	$(VPY) -m colloc.mavlink.dialect --c-out build/mavlink-c
+
+bench: setup
+	$(VPY) -m pytest bench --benchmark-only -q
+
+clean:
+	rm -rf build native/tests/build .pytest_cache .benchmarks colloc/tracker/_colloc_pf*.so

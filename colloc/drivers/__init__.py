@@ -1,0 +1,1 @@
+"""Hardware drivers (servo, lidar, camera) behind small interfaces the simulator also implements."""

@@ -1,0 +1,1 @@
+"""Fusion: the paper's estimators (eq. 1-12), pose calibration, joint swarm solve, tracking."""

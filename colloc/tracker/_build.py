@@ -1,0 +1,35 @@
+"""CFFI build of the C kernel (API mode, out of line). The cdef is read from native/colloc_pf.h."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from cffi import FFI
+
+ROOT = Path(__file__).resolve().parents[2]
+NATIVE = ROOT / "native"
+HEADER = NATIVE / "colloc_pf.h"
+
+
+def read_cdef(header: Path = HEADER) -> str:
+    text = header.read_text()
+    match = re.search(r"/\* CDEF-BEGIN \*/(.*?)/\* CDEF-END \*/", text, re.S)
+    if match is None:
+        raise RuntimeError(f"{header}: CDEF-BEGIN/CDEF-END markers not found")
+    return re.sub(r"/\*.*?\*/", "", match.group(1), flags=re.S)
+
+
+ffibuilder = FFI()
+ffibuilder.cdef(read_cdef())
+ffibuilder.set_source(
+    "colloc.tracker._colloc_pf",
+    '#include "colloc_pf.h"',
+    # setuptools wants paths relative to the project root
+    sources=["native/colloc_pf.c"],
+    include_dirs=["native"],
+    extra_compile_args=["-O3", "-std=c11", "-ffp-contract=off", "-fno-math-errno"],
+)
+
+if __name__ == "__main__":
+    ffibuilder.compile(verbose=True)
