@@ -1,9 +1,32 @@
-/* colloc colour-pair particle filter kernel. Specification: docs/tracker-kernel.md. */
+/* colloc colour-pair particle filter kernel. Specification: docs/tracker-kernel.md.
+ *
+ * Portable C11. Float arithmetic follows the spec's operation order and must be built with
+ * -ffp-contract=off so that no FMA changes the rounding (parity with NumPy and Warp).
+ * Per target the frame runs as: predict (state -> scratch, vectorisable), weight + prefix sum
+ * (scratch -> cum, scalar early-exit pixel tests), resample + estimate (scratch -> state,
+ * one merge walk, no division per particle).
+ */
 #include "colloc_pf.h"
 
+#include <math.h>
 #include <stddef.h>
 
 #include "colloc_rng.h"
+
+const float colloc_pf_pattern[8] = {0.0f, 0.25f, 0.0f, 0.75f, -0.25f, 0.5f, 0.25f, 0.5f};
+const float colloc_pf_max_scale_px = 65536.0f;
+
+#define INIT_FRAME 0xffffffffU
+#define RESAMPLE_G 0xffffffffU
+
+/* The predict loop is the hot vectorisable part; on x86-64 GCC builds an AVX2 clone next to
+ * the baseline one and picks at load time. Results are identical: no FMA, same operations. */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && !defined(COLLOC_NO_CLONES) \
+    && !defined(__SANITIZE_ADDRESS__)
+#define COLLOC_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define COLLOC_CLONES
+#endif
 
 colloc_status colloc_rng_fill(uint32_t seed, uint32_t frame, uint32_t g0, uint32_t count,
                               uint32_t k, uint32_t *out)
@@ -14,6 +37,307 @@ colloc_status colloc_rng_fill(uint32_t seed, uint32_t frame, uint32_t g0, uint32
     const uint32_t fkey = colloc_frame_key(seed, frame);
     for (uint32_t i = 0; i < count; ++i) {
         out[i] = colloc_draw(colloc_particle_key(fkey, g0 + i), k);
+    }
+    return COLLOC_OK;
+}
+
+colloc_status colloc_pf_check_params(const colloc_pf_params *p, uint32_t particles)
+{
+    if (p == NULL) {
+        return COLLOC_ERR_NULL;
+    }
+    if (particles == 0) {
+        return COLLOC_ERR_SIZE;
+    }
+    /* written as !(ok) so that NaN fails too */
+    if (!(p->scale_min_px > 0.0f && p->scale_min_px < p->scale_max_px
+          && p->scale_max_px <= colloc_pf_max_scale_px)) {
+        return COLLOC_ERR_PARAM;
+    }
+    if (!(p->sigma_pos_px >= 0.0f && p->sigma_pos_lost_px >= 0.0f && p->sigma_vel_px >= 0.0f
+          && p->sigma_scale_rel >= 0.0f && p->spread_threshold_px >= 0.0f)) {
+        return COLLOC_ERR_PARAM;
+    }
+    if (!(p->sigma_pos_px <= 1e6f && p->sigma_pos_lost_px <= 1e6f && p->sigma_vel_px <= 1e6f
+          && p->sigma_scale_rel <= 1e3f && p->velocity_damping >= -1e3f
+          && p->velocity_damping <= 1e3f)) {
+        return COLLOC_ERR_PARAM;
+    }
+    if (!(p->reseed_fraction >= 0.0f && p->reseed_fraction <= 1.0f)) {
+        return COLLOC_ERR_PARAM;
+    }
+    if (!(p->min_hit_fraction >= 0.0f && p->min_hit_fraction <= 1.0f)) {
+        return COLLOC_ERR_PARAM;
+    }
+    if (p->weight_lo == 0 || p->weight_lo > p->weight_hi) {
+        return COLLOC_ERR_PARAM;
+    }
+    /* the cumulative weights must stay exact in uint32 with headroom: N * W_HI < 2^31 */
+    if ((uint64_t)particles * p->weight_hi >= (1ULL << 31)) {
+        return COLLOC_ERR_PARAM;
+    }
+    return COLLOC_OK;
+}
+
+static colloc_status check_sizes(uint32_t targets, uint32_t particles, uint32_t width,
+                                 uint32_t height)
+{
+    if (targets == 0 || particles == 0 || width == 0 || height == 0) {
+        return COLLOC_ERR_SIZE;
+    }
+    if (width > COLLOC_MAX_IMAGE_SIDE || height > COLLOC_MAX_IMAGE_SIDE) {
+        return COLLOC_ERR_SIZE;
+    }
+    /* global particle index g = t * N + i must not reach the resampling keys near 2^32 */
+    if ((uint64_t)targets * particles >= (1ULL << 31)) {
+        return COLLOC_ERR_SIZE;
+    }
+    return COLLOC_OK;
+}
+
+colloc_status colloc_pf_init(const colloc_pf_params *params, uint32_t seed, uint32_t targets,
+                             uint32_t particles, uint32_t width, uint32_t height,
+                             float *state, uint8_t *lost)
+{
+    if (params == NULL || state == NULL || lost == NULL) {
+        return COLLOC_ERR_NULL;
+    }
+    colloc_status st = check_sizes(targets, particles, width, height);
+    if (st != COLLOC_OK) {
+        return st;
+    }
+    st = colloc_pf_check_params(params, particles);
+    if (st != COLLOC_OK) {
+        return st;
+    }
+    const uint32_t fkey = colloc_frame_key(seed, INIT_FRAME);
+    const float w = (float)width, h = (float)height;
+    const float s_min = params->scale_min_px, s_range = params->scale_max_px - params->scale_min_px;
+    const size_t n = particles;
+    for (uint32_t t = 0; t < targets; ++t) {
+        float *x = state + (size_t)t * 5 * n;
+        float *y = x + n, *vx = y + n, *vy = vx + n, *s = vy + n;
+        const uint32_t g0 = t * particles;
+        for (uint32_t i = 0; i < particles; ++i) {
+            const uint32_t key = colloc_particle_key(fkey, g0 + i);
+            x[i] = colloc_uniform(colloc_draw(key, 6)) * w;
+            y[i] = colloc_uniform(colloc_draw(key, 7)) * h;
+            vx[i] = 0.0f;
+            vy[i] = 0.0f;
+            s[i] = s_min + colloc_uniform(colloc_draw(key, 8)) * s_range;
+        }
+        lost[t] = 1;
+    }
+    return COLLOC_OK;
+}
+
+static inline float clampf(float v, float lo, float hi)
+{
+    v = v < lo ? lo : v;
+    return v > hi ? hi : v;
+}
+
+/* Step 1, predict: in = state of one target, out = scratch (both SoA, 5 rows of n). */
+COLLOC_CLONES
+static void predict(const colloc_pf_params *p, uint32_t fkey, uint32_t g0, uint32_t n,
+                    int is_lost, float w, float h, const float *restrict in, float *restrict out)
+{
+    const float *x = in, *y = in + n, *vx = in + 2 * (size_t)n, *vy = in + 3 * (size_t)n;
+    const float *s = in + 4 * (size_t)n;
+    float *ox = out, *oy = out + n, *ovx = out + 2 * (size_t)n, *ovy = out + 3 * (size_t)n;
+    float *os = out + 4 * (size_t)n;
+    const float sig = is_lost ? p->sigma_pos_lost_px : p->sigma_pos_px;
+    const float sv = p->sigma_vel_px, damp = p->velocity_damping, srel = p->sigma_scale_rel;
+    const float s_min = p->scale_min_px, s_max = p->scale_max_px, s_range = s_max - s_min;
+    const float xmax = w - 1.0f, ymax = h - 1.0f, frac = p->reseed_fraction;
+    if (!is_lost) {
+        for (uint32_t i = 0; i < n; ++i) {
+            const uint32_t key = colloc_particle_key(fkey, g0 + i);
+            const float xi = x[i] + vx[i] + sig * colloc_normal(colloc_draw(key, 0));
+            const float yi = y[i] + vy[i] + sig * colloc_normal(colloc_draw(key, 1));
+            ovx[i] = damp * vx[i] + sv * colloc_normal(colloc_draw(key, 2));
+            ovy[i] = damp * vy[i] + sv * colloc_normal(colloc_draw(key, 3));
+            os[i] = clampf(s[i] * (1.0f + srel * colloc_normal(colloc_draw(key, 4))), s_min, s_max);
+            ox[i] = clampf(xi, 0.0f, xmax);
+            oy[i] = clampf(yi, 0.0f, ymax);
+        }
+        return;
+    }
+    for (uint32_t i = 0; i < n; ++i) {
+        const uint32_t key = colloc_particle_key(fkey, g0 + i);
+        float xi = x[i] + vx[i] + sig * colloc_normal(colloc_draw(key, 0));
+        float yi = y[i] + vy[i] + sig * colloc_normal(colloc_draw(key, 1));
+        float vxi = damp * vx[i] + sv * colloc_normal(colloc_draw(key, 2));
+        float vyi = damp * vy[i] + sv * colloc_normal(colloc_draw(key, 3));
+        float si = clampf(s[i] * (1.0f + srel * colloc_normal(colloc_draw(key, 4))), s_min, s_max);
+        /* branch-free reseed so the loop stays a vector loop */
+        const int re = colloc_uniform(colloc_draw(key, 5)) < frac;
+        const float rx = colloc_uniform(colloc_draw(key, 6)) * w;
+        const float ry = colloc_uniform(colloc_draw(key, 7)) * h;
+        const float rs = s_min + colloc_uniform(colloc_draw(key, 8)) * s_range;
+        xi = re ? rx : xi;
+        yi = re ? ry : yi;
+        vxi = re ? 0.0f : vxi;
+        vyi = re ? 0.0f : vyi;
+        si = re ? rs : si;
+        ox[i] = clampf(xi, 0.0f, xmax);
+        oy[i] = clampf(yi, 0.0f, ymax);
+        ovx[i] = vxi;
+        ovy[i] = vyi;
+        os[i] = si;
+    }
+}
+
+/* floor() to int for |v| < 2^31, exact: truncate, then step down for negative non-integers. */
+static inline int32_t floor_i(float v)
+{
+    const int32_t i = (int32_t)v;
+    return i - (v < (float)i);
+}
+
+/* Does pixel (floor(fx), floor(fy)) carry a bit of mask? Outside the image: no. */
+static inline int has_bit(const colloc_image *img, const uint16_t *lut, float fx, float fy,
+                          uint16_t mask)
+{
+    const int32_t ix = floor_i(fx), iy = floor_i(fy);
+    if ((uint32_t)ix >= img->width || (uint32_t)iy >= img->height) {
+        return 0;
+    }
+    const uint8_t *px = img->pixels + (size_t)iy * img->row_stride + 3 * (size_t)ix;
+    const uint32_t idx = ((uint32_t)(px[0] >> 3) << 10) | ((uint32_t)(px[1] >> 3) << 5)
+                         | (uint32_t)(px[2] >> 3);
+    return (lut[idx] & mask) != 0;
+}
+
+/* Step 2, weight and prefix sum: cum[i] = sum of weights up to i; returns the hit count. */
+static uint32_t weigh(const colloc_pf_params *p, const colloc_image *img, const uint16_t *lut,
+                      uint16_t top, uint16_t bottom, uint32_t n, const float *restrict sc,
+                      uint32_t *restrict cum)
+{
+    const float *x = sc, *y = sc + n, *s = sc + 4 * (size_t)n;
+    const float *pat = colloc_pf_pattern;
+    const uint32_t whi = p->weight_hi, wlo = p->weight_lo;
+    uint32_t acc = 0, hits = 0;
+    for (uint32_t i = 0; i < n; ++i) {
+        const float xi = x[i], yi = y[i], si = s[i];
+        int hit = 1;
+        /* all 2P tests must pass; stop at the first failure (most particles fail early) */
+        for (int k = 0; k < COLLOC_PATTERN_POINTS && hit; ++k) {
+            const float fx = xi + pat[2 * k] * si;
+            const float dy = pat[2 * k + 1] * si;
+            hit = has_bit(img, lut, fx, yi - dy, top) && has_bit(img, lut, fx, yi + dy, bottom);
+        }
+        hits += (uint32_t)hit;
+        acc += hit ? whi : wlo;
+        cum[i] = acc;
+    }
+    return hits;
+}
+
+/* Step 3 + 4: systematic resampling by a merge walk (pos_i is increasing, so the search index
+ * only moves forward), gathering scratch -> state and accumulating the estimate's sums. */
+static void resample_estimate(const colloc_pf_params *p, uint32_t fkey, uint32_t t, uint32_t n,
+                              const uint32_t *restrict cum, const float *restrict sc,
+                              float *restrict st, uint32_t hits, double *det)
+{
+    const uint64_t total = cum[n - 1];
+    const uint32_t hkey = colloc_draw(colloc_particle_key(fkey, RESAMPLE_G - t), 0);
+    const uint64_t r = ((uint64_t)hkey * total) >> 32;
+    /* pos_i = (i * total + r) / N, carried as quotient + remainder: no division per particle */
+    const uint64_t q_step = total / n, r_step = total % n;
+    uint64_t pos = r / n, rem = r % n;
+    const float *x = sc, *y = sc + n, *vx = sc + 2 * (size_t)n, *vy = sc + 3 * (size_t)n;
+    const float *s = sc + 4 * (size_t)n;
+    float *ox = st, *oy = st + n, *ovx = st + 2 * (size_t)n, *ovy = st + 3 * (size_t)n;
+    float *os = st + 4 * (size_t)n;
+    uint32_t j = 0;
+    while (cum[j] <= pos) {
+        ++j;
+    }
+    /* sums shifted by the first sample keep the single-pass covariance well conditioned */
+    const double x0 = x[j], y0 = y[j];
+    double sx = 0.0, sy = 0.0, sxx = 0.0, sxy = 0.0, syy = 0.0, ss = 0.0;
+    for (uint32_t i = 0; i < n; ++i) {
+        while (cum[j] <= pos) {
+            ++j;
+        }
+        const float xj = x[j], yj = y[j], sj = s[j];
+        ox[i] = xj;
+        oy[i] = yj;
+        ovx[i] = vx[j];
+        ovy[i] = vy[j];
+        os[i] = sj;
+        const double dx = (double)xj - x0, dy = (double)yj - y0;
+        sx += dx;
+        sy += dy;
+        sxx += dx * dx;
+        sxy += dx * dy;
+        syy += dy * dy;
+        ss += sj;
+        pos += q_step;
+        rem += r_step;
+        if (rem >= n) {
+            rem -= n;
+            ++pos;
+        }
+    }
+    const double inv = 1.0 / (double)n;
+    const double mx = sx * inv, my = sy * inv;
+    double cxx = sxx * inv - mx * mx, cyy = syy * inv - my * my;
+    const double cxy = sxy * inv - mx * my;
+    cxx = cxx < 0.0 ? 0.0 : cxx;
+    cyy = cyy < 0.0 ? 0.0 : cyy;
+    const double half_tr = 0.5 * (cxx + cyy);
+    double lam = half_tr + sqrt(0.25 * (cxx - cyy) * (cxx - cyy) + cxy * cxy);
+    lam = lam < 0.0 ? 0.0 : lam;
+    const double spread = sqrt(lam);
+    const double hit_fraction = (double)hits * inv;
+    const int detected = spread <= (double)p->spread_threshold_px
+                         && hit_fraction >= (double)p->min_hit_fraction;
+    det[0] = x0 + mx;
+    det[1] = y0 + my;
+    det[2] = spread;
+    det[3] = ss * inv;
+    det[4] = hit_fraction;
+    det[5] = detected ? 1.0 : 0.0;
+    det[6] = cxx;
+    det[7] = cxy;
+    det[8] = cyy;
+}
+
+colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint32_t frame,
+                             uint32_t targets, uint32_t particles, const colloc_image *image,
+                             const uint16_t *lut, const uint16_t *top_mask,
+                             const uint16_t *bottom_mask, float *state, float *scratch,
+                             uint32_t *cum, uint8_t *lost, double *det)
+{
+    if (params == NULL || image == NULL || image->pixels == NULL || lut == NULL
+        || top_mask == NULL || bottom_mask == NULL || state == NULL || scratch == NULL
+        || cum == NULL || lost == NULL || det == NULL) {
+        return COLLOC_ERR_NULL;
+    }
+    colloc_status st = check_sizes(targets, particles, image->width, image->height);
+    if (st != COLLOC_OK) {
+        return st;
+    }
+    if (image->row_stride < 3 * (size_t)image->width) {
+        return COLLOC_ERR_SIZE;
+    }
+    st = colloc_pf_check_params(params, particles);
+    if (st != COLLOC_OK) {
+        return st;
+    }
+    const uint32_t fkey = colloc_frame_key(seed, frame);
+    const float w = (float)image->width, h = (float)image->height;
+    const size_t n = particles;
+    for (uint32_t t = 0; t < targets; ++t) {
+        float *tstate = state + (size_t)t * 5 * n;
+        predict(params, fkey, t * particles, particles, lost[t] != 0, w, h, tstate, scratch);
+        const uint32_t hits = weigh(params, image, lut, top_mask[t], bottom_mask[t], particles,
+                                    scratch, cum);
+        double *d = det + (size_t)t * COLLOC_DET_FIELDS;
+        resample_estimate(params, fkey, t, particles, cum, scratch, tstate, hits, d);
+        lost[t] = d[5] == 0.0;
     }
     return COLLOC_OK;
 }

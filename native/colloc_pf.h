@@ -6,6 +6,7 @@
 #ifndef COLLOC_PF_H
 #define COLLOC_PF_H
 
+#include <stddef.h>
 #include <stdint.h>
 
 #ifdef __cplusplus
@@ -20,9 +21,67 @@ typedef enum {
     COLLOC_ERR_PARAM = 3       /* a parameter is out of range */
 } colloc_status;
 
+/* Shared constants (colloc/tracker/params.py holds the same; a test checks they agree). */
+enum {
+    COLLOC_LUT_SIZE = 32768,   /* index (b >> 3) << 10 | (g >> 3) << 5 | (r >> 3) */
+    COLLOC_N_DRAWS = 9,        /* n_x n_y n_vx n_vy n_s u_reseed u_x u_y u_s */
+    COLLOC_STATE_ROWS = 5,     /* x y vx vy s */
+    COLLOC_DET_FIELDS = 9,     /* u v spread_px scale_px hit_fraction detected cxx cxy cyy */
+    COLLOC_PATTERN_POINTS = 4,
+    COLLOC_MAX_IMAGE_SIDE = 1048576
+};
+
+/* The test-pixel pattern (px, py) pairs, in units of the scale s. */
+extern const float colloc_pf_pattern[8];
+/* Guards that keep the float -> int pixel arithmetic exact and in range. */
+extern const float colloc_pf_max_scale_px;
+
+/* Tunables, float32 as every backend uses them (PFParams cast to float32). */
+typedef struct {
+    float sigma_pos_px;
+    float sigma_pos_lost_px;
+    float sigma_vel_px;
+    float velocity_damping;
+    float sigma_scale_rel;
+    float scale_min_px;
+    float scale_max_px;
+    float reseed_fraction;
+    float spread_threshold_px;
+    float min_hit_fraction;
+    uint32_t weight_hi;
+    uint32_t weight_lo;
+} colloc_pf_params;
+
+/* A BGR8 image: 3 bytes per pixel, rows row_stride bytes apart (row_stride >= 3 * width). */
+typedef struct {
+    const uint8_t *pixels;
+    uint32_t width;
+    uint32_t height;
+    size_t row_stride;
+} colloc_image;
+
 /* Fill out[0..count) with draw(particle_key(frame_key(seed, frame), g0 + i), k). */
 colloc_status colloc_rng_fill(uint32_t seed, uint32_t frame, uint32_t g0, uint32_t count,
                               uint32_t k, uint32_t *out);
+
+/* Check params for the given particle count (also done by init and step). */
+colloc_status colloc_pf_check_params(const colloc_pf_params *params, uint32_t particles);
+
+/* Spread T x N particles uniformly over a width x height image.
+ * state: T * 5 * N floats (SoA per target: x[N] y[N] vx[N] vy[N] s[N]); lost: T bytes, set 1. */
+colloc_status colloc_pf_init(const colloc_pf_params *params, uint32_t seed, uint32_t targets,
+                             uint32_t particles, uint32_t width, uint32_t height,
+                             float *state, uint8_t *lost);
+
+/* One frame for every target: predict, weight, systematic resampling, estimate.
+ * lut: COLLOC_LUT_SIZE colour masks; top_mask/bottom_mask: T masks (the pair's colour bits).
+ * state (T * 5 * N) and lost (T) are updated in place; scratch: 5 * N floats; cum: N uint32;
+ * det: T * COLLOC_DET_FIELDS doubles out. All buffers are the caller's; nothing is allocated. */
+colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint32_t frame,
+                             uint32_t targets, uint32_t particles, const colloc_image *image,
+                             const uint16_t *lut, const uint16_t *top_mask,
+                             const uint16_t *bottom_mask, float *state, float *scratch,
+                             uint32_t *cum, uint8_t *lost, double *det);
 /* CDEF-END */
 
 #ifdef __cplusplus

@@ -164,7 +164,9 @@ class NumpyBackend:
         spread = np.sqrt(largest_eigenvalue(cxx, cxy, cyy))
         scale = self._state[:, 4].astype(np.float64).mean(axis=1)
         hit_fraction = hit.sum(axis=1) / self.particles
-        detected = (spread <= p.spread_threshold_px) & (hit_fraction >= p.min_hit_fraction)
+        # thresholds compared at float32 precision, as the C and Warp kernels hold them
+        detected = ((spread <= float(F32(p.spread_threshold_px)))
+                    & (hit_fraction >= float(F32(p.min_hit_fraction))))
         self._lost[:] = ~detected
         return np.stack([u, v, spread, scale, hit_fraction, detected.astype(np.float64),
                          cxx, cxy, cyy], axis=1)

@@ -1,0 +1,139 @@
+"""The C backend: native/colloc_pf.c through CFFI, on NumPy buffers owned here."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from colloc.tracker.params import LUT_SIZE, PFParams
+
+try:
+    from colloc.tracker._colloc_pf import ffi, lib
+except ImportError as exc:  # pragma: no cover - only without a build
+    raise ImportError(
+        "the C tracker kernel is not built; run `pip install -e .` (needs a C compiler and cffi)"
+    ) from exc
+
+_STATUS = {0: "OK", 1: "a required pointer is NULL", 2: "a count or image dimension is zero or "
+           "too large", 3: "a parameter is out of range"}
+
+
+class NativeError(RuntimeError):
+    """The C kernel returned a non-OK status (a bug above it: inputs are checked before)."""
+
+    def __init__(self, func: str, status: int):
+        super().__init__(f"{func}: status {status} ({_STATUS.get(status, 'unknown')})")
+        self.status = status
+
+
+def check(func: str, status: int) -> None:
+    if status != lib.COLLOC_OK:
+        raise NativeError(func, int(status))
+
+
+def c_params(params: PFParams):
+    """PFParams -> a colloc_pf_params struct (float fields rounded to float32, as in C)."""
+    cp = ffi.new("colloc_pf_params *")
+    for name in ("sigma_pos_px", "sigma_pos_lost_px", "sigma_vel_px", "velocity_damping",
+                 "sigma_scale_rel", "spread_threshold_px", "min_hit_fraction",
+                 "reseed_fraction"):
+        setattr(cp, name, float(getattr(params, name)))
+    cp.scale_min_px = float(params.scale_min_px)
+    cp.scale_max_px = float(params.scale_max_px)
+    cp.weight_hi = int(params.weight_hi)
+    cp.weight_lo = int(params.weight_lo)
+    return cp
+
+
+def _ptr(ctype: str, arr: np.ndarray):
+    return ffi.cast(ctype, ffi.from_buffer(arr))
+
+
+class NativeBackend:
+    """T targets x N particles in C, one thread; the interface of the NumPy reference."""
+
+    name = "c"
+
+    def __init__(self, targets: int, particles: int, seed: int = 0,
+                 params: PFParams | None = None, device=None):
+        if device not in (None, "cpu"):
+            raise ValueError(f"the C backend runs on the CPU only, not device={device!r}")
+        if int(targets) < 1 or int(particles) < 1:
+            raise ValueError("need targets >= 1 and particles >= 1")
+        self.targets, self.particles = int(targets), int(particles)
+        self.seed = int(seed) & 0xFFFFFFFF
+        self.params = params if params is not None else PFParams()
+        self.params.validate(self.particles)
+        self._cp = c_params(self.params)
+        check("colloc_pf_check_params", lib.colloc_pf_check_params(self._cp, self.particles))
+        t, n = self.targets, self.particles
+        # every per-frame buffer is allocated once, here
+        self._state = np.zeros((t, 5, n), dtype=np.float32)
+        self._scratch = np.zeros((5, n), dtype=np.float32)
+        self._cum = np.zeros(n, dtype=np.uint32)
+        self._lost = np.ones(t, dtype=np.uint8)
+        self._det = np.zeros((t, 9), dtype=np.float64)
+        self._image = ffi.new("colloc_image *")
+        self._p_state = _ptr("float *", self._state)
+        self._p_scratch = _ptr("float *", self._scratch)
+        self._p_cum = _ptr("uint32_t *", self._cum)
+        self._p_lost = _ptr("uint8_t *", self._lost)
+        self._p_det = _ptr("double *", self._det)
+        self.width = 0
+        self.height = 0
+
+    @property
+    def state(self) -> np.ndarray:
+        """(T, 5, N) float32 copy; rows x, y, vx, vy, s."""
+        return self._state.copy()
+
+    def set_state(self, arr) -> None:
+        arr = np.asarray(arr)
+        if arr.shape != self._state.shape:
+            raise ValueError(f"state must have shape {self._state.shape}, got {arr.shape}")
+        self._state[...] = arr.astype(np.float32, copy=False)
+
+    @property
+    def lost(self) -> np.ndarray:
+        """(T,) uint8 copy: 1 where the target was not detected on the last frame."""
+        return self._lost.copy()
+
+    def set_lost(self, arr) -> None:
+        arr = np.asarray(arr)
+        if arr.shape != self._lost.shape:
+            raise ValueError(f"lost must have shape {self._lost.shape}, got {arr.shape}")
+        self._lost[...] = (arr != 0)
+
+    def init(self, width: int, height: int) -> None:
+        if int(width) < 1 or int(height) < 1:
+            raise ValueError(f"image size must be positive, got {width}x{height}")
+        check("colloc_pf_init", lib.colloc_pf_init(
+            self._cp, self.seed, self.targets, self.particles, int(width), int(height),
+            self._p_state, self._p_lost))
+        self.width, self.height = int(width), int(height)
+
+    def step(self, frame_bgr, lut, top_mask, bottom_mask, frame_index: int) -> np.ndarray:
+        """One frame for every target; returns a (T, 9) float64 copy (params.DET_FIELDS)."""
+        if self.width == 0:
+            raise RuntimeError("call init(width, height) before step()")
+        frame = frame_bgr
+        if (not isinstance(frame, np.ndarray) or frame.dtype != np.uint8
+                or frame.shape != (self.height, self.width, 3)):
+            raise ValueError(f"frame must be a ({self.height}, {self.width}, 3) uint8 array")
+        if frame.strides[1:] != (3, 1) or frame.strides[0] < 3 * self.width:
+            raise ValueError("frame pixels must be contiguous within a row (strides (*, 3, 1))")
+        if not (isinstance(lut, np.ndarray) and lut.shape == (LUT_SIZE,)
+                and lut.dtype == np.uint16 and lut.flags.c_contiguous):
+            raise ValueError(f"lut must be a contiguous ({LUT_SIZE},) uint16 array")
+        top = np.ascontiguousarray(top_mask, dtype=np.uint16).reshape(self.targets)
+        bottom = np.ascontiguousarray(bottom_mask, dtype=np.uint16).reshape(self.targets)
+        img = self._image
+        # a row-strided view is passed by address (from_buffer wants a contiguous buffer);
+        # `frame` stays referenced for the duration of the call
+        img.pixels = ffi.cast("const uint8_t *", frame.ctypes.data)
+        img.width, img.height, img.row_stride = self.width, self.height, frame.strides[0]
+        check("colloc_pf_step", lib.colloc_pf_step(
+            self._cp, self.seed, int(frame_index) & 0xFFFFFFFF, self.targets, self.particles,
+            img, _ptr("const uint16_t *", lut), _ptr("const uint16_t *", top),
+            _ptr("const uint16_t *", bottom), self._p_state, self._p_scratch, self._p_cum,
+            self._p_lost, self._p_det))
+        return self._det.copy()
