@@ -1,4 +1,37 @@
-from setuptools import setup
+import sys
+from pathlib import Path
 
-# Metadata lives in pyproject.toml; setup.py exists for the CFFI build of the C tracker kernel.
-setup(cffi_modules=["colloc/tracker/_build.py:ffibuilder"])
+from setuptools import setup
+from setuptools.command.build_py import build_py
+
+ROOT = Path(__file__).resolve().parent
+
+
+def _generate_dialect() -> None:
+    """Generate colloc/mavlink/generated/colloc.py from colloc.xml with pymavlink's mavgen."""
+    sys.path.insert(0, str(ROOT))
+    try:
+        from colloc.mavlink import dialect
+    except ImportError as exc:  # pymavlink absent in an isolated build env: load() does it later
+        print(f"colloc: MAVLink dialect not generated at build time ({exc})", file=sys.stderr)
+        return
+    finally:
+        sys.path.pop(0)
+    dialect.generate_python(ROOT / "colloc" / "mavlink" / "generated")
+
+
+class BuildPyWithDialect(build_py):
+    def run(self):
+        _generate_dialect()
+        super().run()
+
+
+# The generated package must exist before setuptools discovers packages.
+_generate_dialect()
+
+# Metadata lives in pyproject.toml; setup.py exists for the CFFI build of the C tracker kernel
+# and the MAVLink dialect generation.
+setup(
+    cffi_modules=["colloc/tracker/_build.py:ffibuilder"],
+    cmdclass={"build_py": BuildPyWithDialect},
+)

@@ -1,0 +1,86 @@
+"""The swarm key: 32 secret bytes shared by every unit, kept in a key file.
+
+Key file format: 64 hex characters (optionally followed by a newline), or exactly 32 raw bytes.
+``python -m colloc.mavlink.keys generate PATH`` writes a fresh key with mode 0600.
+"""
+
+from __future__ import annotations
+
+import argparse
+import binascii
+import os
+import secrets
+import sys
+from pathlib import Path
+
+from colloc.errors import ConfigError
+
+KEY_LEN = 32
+
+
+def key_from_passphrase(passphrase: str) -> bytes:
+    """sha256 of a passphrase, as MAVProxy's ``signing setup`` and QGroundControl do."""
+    import hashlib
+
+    return hashlib.sha256(passphrase.encode("utf-8")).digest()
+
+
+def parse_key(data: bytes, source: str = "key") -> bytes:
+    """Decode key-file contents (64 hex chars or 32 raw bytes) into 32 bytes."""
+    text = data.strip()
+    if len(text) == 2 * KEY_LEN:
+        try:
+            return binascii.unhexlify(text)
+        except (binascii.Error, ValueError) as exc:
+            raise ConfigError(f"{source}: not a hex key ({exc})") from None
+    if len(data) == KEY_LEN:
+        return bytes(data)
+    raise ConfigError(
+        f"{source}: a swarm key is {KEY_LEN} bytes (64 hex characters), got {len(text)} characters"
+    )
+
+
+def load_key(path: str | os.PathLike) -> bytes:
+    """Read a 32-byte swarm key from ``path``."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"cannot read key file {path}: {exc}") from None
+    return parse_key(data, str(path))
+
+
+def generate_key(path: str | os.PathLike, overwrite: bool = False) -> bytes:
+    """Write a new random key to ``path`` (hex, mode 0600) and return it."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise ConfigError(f"{path} exists; refusing to overwrite a swarm key")
+    key = secrets.token_bytes(KEY_LEN)
+    flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC
+    fd = os.open(path, flags, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(key.hex() + "\n")
+    return key
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m colloc.mavlink.keys")
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    gen = sub.add_parser("generate", help="write a new swarm key file (mode 0600)")
+    gen.add_argument("path")
+    gen.add_argument("--force", action="store_true", help="overwrite an existing file")
+    show = sub.add_parser("fingerprint", help="print a key file's sha256 fingerprint (not the key)")
+    show.add_argument("path")
+    args = parser.parse_args(argv)
+    if args.cmd == "generate":
+        generate_key(args.path, overwrite=args.force)
+        print(f"wrote {args.path}")
+    else:
+        import hashlib
+
+        print(hashlib.sha256(load_key(args.path)).hexdigest()[:16])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
