@@ -1,0 +1,322 @@
+"""Scenario files: a small TOML description of a simulated world, its sensors and its evaluation.
+
+``load("paper-stationary")`` reads ``colloc/sim/scenarios/paper-stationary.toml``; ``load(path)``
+reads any file. Every error is a ConfigError naming the key and the file. Layout::
+
+    name = "swarm"
+    duration_s = 120.0
+    [area]      x_m = [xmin, xmax], y_m = [ymin, ymax]   # walls: the lidar's background
+    [camera]    width_px, height_px, hfov_deg, fps, height_m, background = ["astronaut", ...]
+    [landmark]  radius_m = 0.053, height_m = 0.2, base_m = 0.25
+    [lidar]     divergence_rad, full_return_width_m, max_range_m, samples
+    [servo]     max_speed_rad_s, counts_per_rev
+    [[unit]]    id, top, bottom, sensor (1|2), anchor, passive, trajectory = {kind = ..., ...}
+    [[fault]]   kind, unit, rate | t_s = [start, end]
+    [evaluation] kind = "stationary" | "track" | "intercal" | "swarm", ...
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from colloc.errors import ConfigError
+
+SCENARIO_DIR = Path(__file__).with_name("scenarios")
+TRAJECTORY_KINDS = ("static", "zigzag", "waypoints", "scripted", "stations")
+FAULT_KINDS = ("lidar_bus_error", "lidar_no_signal", "servo_timeout", "camera_freeze",
+               "unit_absent")
+EVALUATION_KINDS = ("stationary", "track", "intercal", "swarm")
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    width_px: int = 640
+    height_px: int = 480
+    hfov_deg: float = 62.2
+    fps: float = 30.0
+    height_m: float = 0.20  # optical centre above the ground
+    background: tuple[str, ...] = ("astronaut", "coffee", "chelsea", "rocket")
+    noise_sigma: float = 3.0  # pixel noise, grey levels
+    lighting_amplitude: float = 0.15  # relative brightness swing over lighting_period_s
+    lighting_period_s: float = 40.0
+
+
+@dataclass(frozen=True)
+class LandmarkSpec:
+    radius_m: float = 0.053
+    height_m: float = 0.20
+    base_m: float = 0.25  # bottom of the lower colour above the ground
+    body_radius_m: float = 0.10  # the unit's dark body below the landmark (occludes too)
+
+
+@dataclass(frozen=True)
+class LidarSpec:
+    divergence_rad: float = 0.008
+    # Width of the cylinder that returns a usable echo: 8 mrad x 8.3 m, the paper's onset of
+    # background leakage (grazing edges of the cylinder reflect away from the receiver).
+    full_return_width_m: float = 0.0664
+    max_range_m: float = 40.0
+    height_m: float = 0.30  # beam height: through the landmark
+    samples: int = 10  # readings averaged per observation (eq. 1-2)
+
+
+@dataclass(frozen=True)
+class ServoSpec:
+    max_speed_rad_s: float = 3.0  # XL430 no-load ~ 57 rpm at 11.1 V
+    counts_per_rev: int = 4096
+
+
+@dataclass(frozen=True)
+class UnitSpec:
+    id: int
+    top: str
+    bottom: str
+    trajectory: dict
+    sensor: int = 1  # which PAPER_RANGE / PAPER_BEARING table its sensors follow
+    anchor: bool = False  # pose known to fusion
+    passive: bool = False  # a landmark only (no camera, lidar or servo)
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    kind: str
+    unit: int
+    rate: float = 0.0
+    t_s: tuple[float, float] = (0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    path: Path
+    duration_s: float
+    area_x_m: tuple[float, float]
+    area_y_m: tuple[float, float]
+    camera: CameraSpec
+    landmark: LandmarkSpec
+    lidar: LidarSpec
+    servo: ServoSpec
+    units: tuple[UnitSpec, ...]
+    faults: tuple[FaultSpec, ...] = ()
+    evaluation: dict = field(default_factory=dict)
+    description: str = ""
+
+    def unit(self, unit_id: int) -> UnitSpec:
+        for u in self.units:
+            if u.id == unit_id:
+                return u
+        raise ConfigError(f"{self.path}: no [[unit]] with id = {unit_id}")
+
+
+def available() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def _resolve(name_or_path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return p
+    cand = SCENARIO_DIR / f"{name_or_path}.toml"
+    if not cand.exists():
+        raise ConfigError(
+            f"unknown scenario {name_or_path!r}: not a file, and not one of {available()}")
+    return cand
+
+
+class _Reader:
+    """Typed access into a TOML table that names the key and the file on every error."""
+
+    def __init__(self, path: Path, table: dict, prefix: str = ""):
+        self.path, self.table, self.prefix = path, table, prefix
+
+    def err(self, key: str, msg: str) -> ConfigError:
+        return ConfigError(f"{self.path}: key '{self.prefix}{key}': {msg}")
+
+    def get(self, key, kind, default=..., check=None):
+        if key not in self.table:
+            if default is ...:
+                raise self.err(key, "missing")
+            return default
+        value = self.table[key]
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if kind is tuple:
+            if not isinstance(value, list):
+                raise self.err(key, f"expected an array, got {type(value).__name__}")
+            value = tuple(value)
+        elif not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise self.err(key, f"expected {kind.__name__}, got {value!r}")
+        if check is not None:
+            problem = check(value)
+            if problem:
+                raise self.err(key, problem)
+        return value
+
+    def sub(self, key, prefix=None) -> _Reader:
+        table = self.get(key, dict, {})
+        return _Reader(self.path, table, prefix if prefix is not None else f"{self.prefix}{key}.")
+
+    def unknown(self, allowed):
+        extra = sorted(set(self.table) - set(allowed))
+        if extra:
+            raise self.err(extra[0], f"unknown key (allowed: {sorted(allowed)})")
+
+
+def _positive(v):
+    return None if v > 0 else "must be > 0"
+
+
+def _span(v):
+    if len(v) != 2 or not all(isinstance(a, (int, float)) for a in v) or not v[0] < v[1]:
+        return "must be [low, high] with low < high"
+    return None
+
+
+def _dataclass_from(reader: _Reader, cls, kinds: dict):
+    kwargs = {}
+    for key, kind in kinds.items():
+        default = getattr(cls, key)
+        checker = _positive if kind in (int, float) else None
+        kwargs[key] = reader.get(key, kind, default, checker)
+    reader.unknown(kinds)
+    return cls(**kwargs)
+
+
+def _check_trajectory(r: _Reader) -> dict:
+    kind = r.get("kind", str, check=lambda k: None if k in TRAJECTORY_KINDS
+                 else f"must be one of {TRAJECTORY_KINDS}")
+    t = dict(r.table)
+
+    def pose3(v):
+        return None if len(v) == 3 else "must be [x_m, y_m, phi_rad]"
+
+    if kind == "static":
+        r.get("pose", tuple, check=pose3)
+        r.unknown({"kind", "pose"})
+    elif kind == "zigzag":
+        r.get("start", tuple, check=lambda v: None if len(v) == 2 else "must be [x_m, y_m]")
+        r.get("end", tuple, check=lambda v: None if len(v) == 2 else "must be [x_m, y_m]")
+        r.get("legs", int, 4, _positive)
+        r.get("speed_mps", float, 0.1, _positive)
+        r.unknown({"kind", "start", "end", "legs", "speed_mps"})
+    elif kind == "waypoints":
+        r.get("speed_mps", float, 0.2, _positive)
+        r.get("turn_rate_rad_s", float, 1.0, _positive)
+        r.get("pause_s", float, 0.0)
+        r.get("margin_m", float, 0.5)
+        r.get("start", tuple, None, pose3)
+        r.unknown({"kind", "speed_mps", "turn_rate_rad_s", "pause_s", "margin_m", "start"})
+    elif kind == "scripted":
+        keys = r.get("keyframes", tuple, check=lambda v: None if len(v) >= 1 and all(
+            isinstance(k, list) and len(k) == 4 for k in v) else
+            "must be a non-empty array of [t_s, x_m, y_m, phi_rad]")
+        if any(b[0] <= a[0] for a, b in zip(keys, keys[1:], strict=False)):
+            raise r.err("keyframes", "times must be strictly increasing")
+        r.unknown({"kind", "keyframes"})
+    elif kind == "stations":
+        pts = r.get("positions", tuple, check=lambda v: None if len(v) >= 1 and all(
+            isinstance(p, list) and len(p) in (2, 3) for p in v) else
+            "must be a non-empty array of [x_m, y_m] or [x_m, y_m, phi_rad]")
+        r.get("dwell_s", float, 2.0, _positive)
+        t["positions"] = pts
+        r.unknown({"kind", "positions", "dwell_s"})
+    return t
+
+
+def _stations_grid(r: _Reader) -> dict:
+    """Expand ``grid = {x_m = [lo, hi, n], y_m = [lo, hi, n]}`` into explicit positions."""
+    table = dict(r.table)
+    if "grid" in table:
+        g = r.sub("grid")
+        xs, ys = (g.get(k, tuple, check=lambda v: None if len(v) == 3 and v[2] >= 1
+                        else "must be [low, high, count]") for k in ("x_m", "y_m"))
+        g.unknown({"x_m", "y_m"})
+        import numpy as np
+
+        table["positions"] = [[float(x), float(y)] for y in np.linspace(*ys[:2], int(ys[2]))
+                              for x in np.linspace(*xs[:2], int(xs[2]))]
+        del table["grid"]
+    return table
+
+
+def _parse_unit(path, raw, index) -> UnitSpec:
+    r = _Reader(path, raw, f"unit[{index}].")
+    uid = r.get("id", int, check=lambda v: None if v >= 0 else "must be >= 0")
+    top, bottom = r.get("top", str), r.get("bottom", str)
+    if top == bottom:
+        raise r.err("bottom", "must differ from top (the pair identifies the unit)")
+    traj_r = r.sub("trajectory")
+    traj_r = _Reader(path, _stations_grid(traj_r), traj_r.prefix)
+    traj = _check_trajectory(traj_r)
+    r.unknown({"id", "top", "bottom", "trajectory", "sensor", "anchor", "passive"})
+    return UnitSpec(id=uid, top=top, bottom=bottom, trajectory=traj,
+                    sensor=r.get("sensor", int, 1, lambda v: None if v in (1, 2)
+                                 else "must be 1 or 2 (PAPER tables)"),
+                    anchor=r.get("anchor", bool, False), passive=r.get("passive", bool, False))
+
+
+def _parse_fault(path, raw, index, unit_ids) -> FaultSpec:
+    r = _Reader(path, raw, f"fault[{index}].")
+    kind = r.get("kind", str, check=lambda k: None if k in FAULT_KINDS
+                 else f"must be one of {FAULT_KINDS}")
+    unit = r.get("unit", int, check=lambda u: None if u in unit_ids else "no such unit id")
+    rate = r.get("rate", float, 0.0, lambda v: None if 0 <= v <= 1 else "must be in [0, 1]")
+    t_s = r.get("t_s", tuple, (0.0, 0.0), lambda v: None if len(v) == 2 and v[0] <= v[1]
+                else "must be [start_s, end_s]")
+    r.unknown({"kind", "unit", "rate", "t_s"})
+    return FaultSpec(kind=kind, unit=unit, rate=rate, t_s=(float(t_s[0]), float(t_s[1])))
+
+
+def parse(data: dict, path: Path) -> Scenario:
+    """Build a Scenario from a parsed TOML dict (``path`` names it in errors)."""
+    r = _Reader(path, data)
+    r.unknown({"name", "description", "duration_s", "area", "camera", "landmark", "lidar",
+               "servo", "unit", "fault", "evaluation"})
+    area = r.sub("area")
+    ax, ay = area.get("x_m", tuple, check=_span), area.get("y_m", tuple, check=_span)
+    area.unknown({"x_m", "y_m"})
+    camera = _dataclass_from(r.sub("camera"), CameraSpec, {
+        "width_px": int, "height_px": int, "hfov_deg": float, "fps": float, "height_m": float,
+        "background": tuple, "noise_sigma": float, "lighting_amplitude": float,
+        "lighting_period_s": float})
+    landmark = _dataclass_from(r.sub("landmark"), LandmarkSpec, {
+        "radius_m": float, "height_m": float, "base_m": float, "body_radius_m": float})
+    lidar = _dataclass_from(r.sub("lidar"), LidarSpec, {
+        "divergence_rad": float, "full_return_width_m": float, "max_range_m": float,
+        "height_m": float, "samples": int})
+    servo = _dataclass_from(r.sub("servo"), ServoSpec, {
+        "max_speed_rad_s": float, "counts_per_rev": int})
+    raw_units = r.get("unit", list, check=lambda v: None if v else "need at least one [[unit]]")
+    units = tuple(_parse_unit(path, u, i) for i, u in enumerate(raw_units))
+    ids = [u.id for u in units]
+    if len(set(ids)) != len(ids):
+        raise r.err("unit", f"unit ids must be unique, got {ids}")
+    pairs = [(u.top, u.bottom) for u in units]
+    if len(set(pairs)) != len(pairs):
+        raise r.err("unit", "colour pairs (top, bottom) must be unique")
+    faults = tuple(_parse_fault(path, f, i, set(ids))
+                   for i, f in enumerate(r.get("fault", list, [])))
+    ev = r.sub("evaluation")
+    ev_kind = ev.get("kind", str, "swarm", lambda k: None if k in EVALUATION_KINDS
+                     else f"must be one of {EVALUATION_KINDS}")
+    evaluation = dict(ev.table, kind=ev_kind)
+    return Scenario(
+        name=r.get("name", str, path.stem), path=path,
+        duration_s=r.get("duration_s", float, 60.0, _positive),
+        area_x_m=(float(ax[0]), float(ax[1])), area_y_m=(float(ay[0]), float(ay[1])),
+        camera=camera, landmark=landmark, lidar=lidar, servo=servo, units=units,
+        faults=faults, evaluation=evaluation, description=r.get("description", str, ""))
+
+
+def load(name_or_path) -> Scenario:
+    """Load a scenario by name (``colloc/sim/scenarios/NAME.toml``) or path."""
+    path = _resolve(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read scenario: {exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    return parse(data, path)

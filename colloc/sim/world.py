@@ -1,0 +1,233 @@
+"""The simulated world: units' poses as a pure function of (seed, time).
+
+No integration state: ``World(scenario, seed).pose(unit_id, t_s)`` is the same in every process
+that builds the world from the same scenario and seed, whatever it asked before, so several
+``colloc-unit --sim`` processes can each simulate their own sensors of one shared world.
+Random waypoints are drawn from a generator keyed on (seed, unit id, waypoint index); their
+prefix times are memoised, which is a cache of a pure function, not state.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from colloc.errors import ConfigError
+from colloc.sim.scenario import Scenario, UnitSpec
+from colloc.types import Pose2, wrap_angle
+
+
+def _lerp_angle(a, b, f):
+    return wrap_angle(a + f * wrap_angle(b - a))
+
+
+class _Polyline:
+    """Drive along waypoints at a fixed speed, turning in place at each corner."""
+
+    def __init__(self, points, speed_mps, turn_rate_rad_s, pause_s, initial_phi=None):
+        self.points = [np.asarray(p, dtype=float) for p in points]
+        self.speed, self.turn, self.pause = speed_mps, turn_rate_rad_s, pause_s
+        self.initial_phi = initial_phi
+        self.segments = []  # (t_start, kind, payload)
+        self.t_end = 0.0
+        self._extended_to = 0
+
+    def _heading(self, i):
+        d = self.points[i + 1] - self.points[i]
+        return math.atan2(d[1], d[0])
+
+    def extend(self, upto_index):
+        """Add segments for legs up to ``upto_index`` (points must exist)."""
+        while self._extended_to < min(upto_index, len(self.points) - 1):
+            i = self._extended_to
+            prev = (self.initial_phi if i == 0 else self._heading(i - 1))
+            new = self._heading(i)
+            if prev is None:
+                prev = new
+            dphi = wrap_angle(new - prev)
+            if self.pause > 0 and i > 0:
+                self.segments.append((self.t_end, "hold", (self.points[i], prev)))
+                self.t_end += self.pause
+            if abs(dphi) > 1e-9:
+                self.segments.append((self.t_end, "turn", (self.points[i], prev, dphi)))
+                self.t_end += abs(dphi) / self.turn
+            length = float(np.linalg.norm(self.points[i + 1] - self.points[i]))
+            self.segments.append((self.t_end, "drive", (self.points[i], self.points[i + 1], new)))
+            self.t_end += length / self.speed
+            self._extended_to += 1
+
+    def pose(self, t_s) -> Pose2:
+        starts = [s[0] for s in self.segments]
+        k = max(0, int(np.searchsorted(starts, t_s, side="right")) - 1)
+        t0, kind, p = self.segments[k]
+        dt = max(0.0, t_s - t0)
+        if kind == "hold":
+            return Pose2(float(p[0][0]), float(p[0][1]), float(p[1]))
+        if kind == "turn":
+            point, prev, dphi = p
+            f = min(1.0, dt * self.turn / abs(dphi))
+            return Pose2(float(point[0]), float(point[1]), wrap_angle(prev + f * dphi))
+        a, b, phi = p
+        length = float(np.linalg.norm(b - a))
+        f = min(1.0, dt * self.speed / length) if length > 0 else 1.0
+        xy = a + f * (b - a)
+        return Pose2(float(xy[0]), float(xy[1]), float(phi))
+
+
+class _Trajectory:
+    def __init__(self, spec: UnitSpec, scenario: Scenario, seed: int):
+        self.spec, t = spec, spec.trajectory
+        self.kind = t["kind"]
+        if self.kind == "static":
+            self.fixed = Pose2(*(float(v) for v in t["pose"]))
+        elif self.kind == "zigzag":
+            (x0, y0), (x1, y1), legs = t["start"], t["end"], int(t["legs"])
+            # advance along the longer side of the box, swing across the shorter one
+            if abs(x1 - x0) >= abs(y1 - y0):
+                pts = [(x0 + (x1 - x0) * i / legs, y0 if i % 2 == 0 else y1)
+                       for i in range(legs + 1)]
+            else:
+                pts = [(x0 if i % 2 == 0 else x1, y0 + (y1 - y0) * i / legs)
+                       for i in range(legs + 1)]
+            # ping-pong so the path goes on for as long as the scenario runs
+            self.poly = _Polyline(pts + pts[-2::-1], t["speed_mps"], 0.5, 0.0)
+            self.poly.extend(len(self.poly.points))
+            self.period = self.poly.t_end
+        elif self.kind == "waypoints":
+            self.seed, self.uid = seed, spec.id
+            m = float(t.get("margin_m", 0.5))
+            self.box = (scenario.area_x_m[0] + m, scenario.area_x_m[1] - m,
+                        scenario.area_y_m[0] + m, scenario.area_y_m[1] - m)
+            if self.box[0] >= self.box[1] or self.box[2] >= self.box[3]:
+                raise ConfigError(f"{scenario.path}: unit {spec.id}: margin_m leaves no area")
+            start = t.get("start")
+            first = (np.array(start[:2], float) if start is not None else self._waypoint(0))
+            self.poly = _Polyline([first], t["speed_mps"], t.get("turn_rate_rad_s", 1.0),
+                                  t.get("pause_s", 0.0),
+                                  None if start is None else float(start[2]))
+        elif self.kind == "scripted":
+            k = np.asarray(t["keyframes"], dtype=float)
+            self.kt, self.kxy, self.kphi = k[:, 0], k[:, 1:3], k[:, 3]
+        elif self.kind == "stations":
+            self.positions = [tuple(float(v) for v in p) for p in t["positions"]]
+            self.dwell = float(t["dwell_s"])
+
+    def _waypoint(self, index):
+        rng = np.random.default_rng([self.seed, self.uid, index])
+        x0, x1, y0, y1 = self.box
+        return np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+
+    def pose(self, t_s: float) -> Pose2:
+        t_s = max(0.0, float(t_s))
+        if self.kind == "static":
+            return self.fixed
+        if self.kind == "zigzag":
+            return self.poly.pose(math.fmod(t_s, self.period))
+        if self.kind == "waypoints":
+            while self.poly.t_end <= t_s:
+                self.poly.points.append(self._waypoint(len(self.poly.points)))
+                self.poly.extend(len(self.poly.points))
+            return self.poly.pose(t_s)
+        if self.kind == "scripted":
+            if t_s >= self.kt[-1]:
+                return Pose2(float(self.kxy[-1, 0]), float(self.kxy[-1, 1]), float(self.kphi[-1]))
+            i = max(0, int(np.searchsorted(self.kt, t_s, side="right")) - 1)
+            f = (t_s - self.kt[i]) / (self.kt[i + 1] - self.kt[i])
+            xy = self.kxy[i] + f * (self.kxy[i + 1] - self.kxy[i])
+            return Pose2(float(xy[0]), float(xy[1]), _lerp_angle(self.kphi[i], self.kphi[i + 1], f))
+        i = min(int(t_s // self.dwell), len(self.positions) - 1)
+        p = self.positions[i]
+        return Pose2(p[0], p[1], p[2] if len(p) == 3 else 0.0)
+
+
+@dataclass(frozen=True)
+class BeamHit:
+    unit_id: int
+    surface_m: float  # along the beam axis to the landmark surface (or to its closest point)
+    centre_m: float  # to the landmark axis
+    lateral_m: float  # signed distance of the landmark axis from the beam axis
+
+
+class World:
+    """Units of a scenario with their trajectories, walls, and presence (``unit_absent`` faults).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    seed : int
+        Keys every random trajectory; the same (scenario, seed) is the same world everywhere.
+    """
+
+    def __init__(self, scenario: Scenario, seed: int = 0):
+        self.scenario, self.seed = scenario, int(seed)
+        self.units = {u.id: u for u in scenario.units}
+        self._traj = {u.id: _Trajectory(u, scenario, self.seed) for u in scenario.units}
+        self._absent = [(f.unit, f.t_s) for f in scenario.faults if f.kind == "unit_absent"]
+
+    @property
+    def unit_ids(self) -> list[int]:
+        return sorted(self.units)
+
+    def pose(self, unit_id: int, t_s: float) -> Pose2:
+        """True pose of ``unit_id`` at sim time ``t_s`` (seconds)."""
+        try:
+            return self._traj[unit_id].pose(t_s)
+        except KeyError:
+            raise ConfigError(f"{self.scenario.path}: no unit {unit_id} in the world") from None
+
+    def poses(self, t_s: float) -> dict[int, Pose2]:
+        return {uid: self.pose(uid, t_s) for uid in self.unit_ids}
+
+    def present(self, unit_id: int, t_s: float) -> bool:
+        return not any(u == unit_id and a <= t_s < b for u, (a, b) in self._absent)
+
+    def station_count(self, unit_id: int) -> int:
+        traj = self._traj[unit_id]
+        return len(traj.positions) if traj.kind == "stations" else 1
+
+    def wall_distance(self, x_m: float, y_m: float, angle_rad: float) -> float:
+        """Distance from (x, y) along ``angle_rad`` to the area's walls (inf if outside)."""
+        (x0, x1), (y0, y1) = self.scenario.area_x_m, self.scenario.area_y_m
+        c, s = math.cos(angle_rad), math.sin(angle_rad)
+        best = math.inf
+        for lo, hi, p, d in ((x0, x1, x_m, c), (y0, y1, y_m, s)):
+            if abs(d) > 1e-12:
+                for wall in (lo, hi):
+                    t = (wall - p) / d
+                    if t > 0:
+                        q = (x_m + t * c, y_m + t * s)
+                        if x0 - 1e-9 <= q[0] <= x1 + 1e-9 and y0 - 1e-9 <= q[1] <= y1 + 1e-9:
+                            best = min(best, t)
+        return best
+
+    def beam_hits(self, observer_id: int, angle_rad: float, t_s: float,
+                  reach_m: float) -> list[BeamHit]:
+        """Landmarks whose axis lies ahead of the observer within ``reach_m`` of the beam axis
+        (laterally), nearest first. ``angle_rad`` is the beam's world angle."""
+        me = self.pose(observer_id, t_s)
+        c, s = math.cos(angle_rad), math.sin(angle_rad)
+        radius = self.scenario.landmark.radius_m
+        hits = []
+        for uid in self.unit_ids:
+            if uid == observer_id or not self.present(uid, t_s):
+                continue
+            p = self.pose(uid, t_s)
+            dx, dy = p.x_m - me.x_m, p.y_m - me.y_m
+            along, lateral = dx * c + dy * s, -dx * s + dy * c
+            if along <= radius or abs(lateral) > reach_m + radius:
+                continue
+            inside = radius * radius - lateral * lateral
+            if inside > 0:
+                surface = along - math.sqrt(inside)
+            else:  # the axis misses: the closest point of the cylinder
+                surface = math.hypot(along, lateral) - radius
+            hits.append(BeamHit(uid, surface, math.hypot(dx, dy), lateral))
+        return sorted(hits, key=lambda h: h.surface_m)
+
+    def truth(self, observer_id: int, target_id: int, t_s: float) -> tuple[float, float]:
+        """True (range_m centre to centre, bearing_rad relative to the observer's heading)."""
+        a, b = self.pose(observer_id, t_s), self.pose(target_id, t_s)
+        dx, dy = b.x_m - a.x_m, b.y_m - a.y_m
+        return math.hypot(dx, dy), wrap_angle(math.atan2(dy, dx) - a.phi_rad)
