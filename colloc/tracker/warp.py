@@ -139,7 +139,7 @@ def _kernels() -> types.SimpleNamespace:
                    bits_img: wp.array2d(dtype=wp.uint16), use_bits_img: int,
                    ix: int, iy: int, width: int, height: int):
         # A pixel outside the image carries no colour bit.
-        bits = 0
+        bits = int(0)  # noqa: UP018 (Warp: a dynamic, mutable variable)
         if ix >= 0 and ix < width and iy >= 0 and iy < height:
             if use_bits_img != 0:
                 bits = wp.int32(bits_img[iy, ix])
@@ -207,7 +207,7 @@ def _kernels() -> types.SimpleNamespace:
 
         top = wp.int32(top_mask[t])
         bottom = wp.int32(bottom_mask[t])
-        ok = 1
+        ok = int(1)  # noqa: UP018
         for k in range(4):
             p = pattern[k]
             ix = int(wp.floor(x + p[0] * s))
@@ -247,7 +247,7 @@ def _kernels() -> types.SimpleNamespace:
                           total: wp.uint32, r: wp.uint64, i: int, n: int):
         # pos_i = (i*total + R) / N; the smallest j with cum[j] > pos_i (pos_i < total).
         pos = (wp.uint64(i) * wp.uint64(total) + r) / wp.uint64(n)
-        lo = 0
+        lo = int(0)  # noqa: UP018
         hi = n - 1
         while lo < hi:
             mid = (lo + hi) >> 1
