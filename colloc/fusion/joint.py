@@ -1,0 +1,533 @@
+"""Joint swarm estimator: every unit's (x, y, phi) from all mutual observations in a window.
+
+Beyond the paper's pairwise eq. 6-10, this solves the whole graph at once by weighted least
+squares (Levenberg-Marquardt on Gauss-Newton normal equations), so that every observation
+constrains every pose it touches, and gives marginal covariances from the inverse
+information. ``crlb`` returns the Cramer-Rao bound (inverse Fisher information) for a geometry,
+for validating the solver.
+
+Measurement model for an observation of target j by observer i (units m, rad)::
+
+    range   = |p_j - p_i|                                  + n_r,  n_r ~ N(0, var_range)
+    bearing = wrap(atan2(y_j - y_i, x_j - x_i) - phi_i)    + n_b,  n_b ~ N(0, var_bearing)
+
+The frame is fixed by anchors (units of known pose, as priors with their covariance or held
+fixed); with no anchors, the lowest unit id is held fixed at its initial pose (or the origin,
+heading 0) and reported as ``JointSolution.gauge_unit``: every other pose and covariance is then
+relative to that unit. The units are assumed static over the window; choose the window so.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+import scipy.sparse.linalg
+
+from colloc.errors import EstimationError
+from colloc.fusion.joint_init import initial_poses
+from colloc.types import Observation, Pose2, PoseEstimate, wrap_angle
+
+# variance reported for a heading no observation constrains (uniform on the circle)
+UNOBSERVED_HEADING_VAR_RAD2 = np.pi**2 / 3.0
+_LOSSES = ("l2", "huber", "cauchy")
+_DENSE_MAX_PARAMS = 1500
+
+
+@dataclass(frozen=True)
+class JointSolution:
+    """Result of ``solve_swarm``.
+
+    poses: unit id -> (3,) array (x_m, y_m, phi_rad); covs: unit id -> (3, 3) marginal
+    covariance (zeros for the gauge unit; the given covariance for anchors held fixed).
+    heading_observed: False for a unit that observes nobody (its heading is then unconstrained:
+    phi = 0, var UNOBSERVED_HEADING_VAR_RAD2). weights: per-observation robust weight (1 = inlier
+    in the L2 sense), in input order.
+    """
+
+    poses: dict[int, np.ndarray]
+    covs: dict[int, np.ndarray]
+    iterations: int
+    cost: float
+    converged: bool = True
+    gauge_unit: int | None = None
+    heading_observed: dict[int, bool] = field(default_factory=dict)
+    weights: np.ndarray = field(default_factory=lambda: np.ones(0))
+
+    def estimate(self, unit_id: int, t_us: int = 0) -> PoseEstimate:
+        """The solution for one unit as a PoseEstimate."""
+        p = self.poses[unit_id]
+        return PoseEstimate(unit_id, t_us, Pose2(*map(float, p)), self.covs[unit_id].copy())
+
+
+@dataclass
+class _Problem:
+    ids: list[int]
+    oi: np.ndarray  # (M,) observer index into ids
+    oj: np.ndarray  # (M,) target index
+    range_m: np.ndarray
+    bearing_rad: np.ndarray
+    w_r: np.ndarray  # 1 / sigma_range
+    w_b: np.ndarray
+    col: np.ndarray  # (N, 3) parameter index, -1 where held fixed
+    prior_k: list[int]  # unit index of each prior anchor
+    prior_mean: np.ndarray  # (A, 3)
+    prior_info: np.ndarray  # (A, 3, 3)
+    n_params: int = 0
+    cols5: np.ndarray = field(default=None)  # (M, 5) columns touched by each observation
+    flat: np.ndarray = field(default=None)  # flattened (row*n + col) of valid 5x5 entries
+    mask: np.ndarray = field(default=None)  # (M, 5, 5) bool
+
+
+def _check_anchor(uid: int, est: PoseEstimate) -> tuple[np.ndarray, np.ndarray]:
+    if not isinstance(est, PoseEstimate):
+        raise EstimationError(f"anchor {uid} must be a PoseEstimate, got {type(est).__name__}")
+    mean = est.pose.as_array()
+    cov = np.asarray(est.cov, dtype=float)
+    if cov.shape != (3, 3):
+        raise EstimationError(f"anchor {uid} covariance must be 3x3, got {cov.shape}")
+    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+        raise EstimationError(f"anchor {uid} holds a non-finite value")
+    if np.any(np.abs(cov - cov.T) > 1e-9 * (1.0 + np.abs(cov))):
+        raise EstimationError(f"anchor {uid} covariance must be symmetric")
+    if np.linalg.eigvalsh(cov)[0] < -1e-12:
+        raise EstimationError(f"anchor {uid} covariance must be positive semi-definite")
+    return mean, cov
+
+
+def _obs_arrays(observations: Sequence[Observation]):
+    if len(observations) == 0:
+        raise EstimationError("no observations to solve from")
+    try:
+        rows = [
+            (o.observer_id, o.target_id, o.range_m, o.bearing_rad, o.var_range_m2,
+             o.var_bearing_rad2)
+            for o in observations
+        ]
+    except AttributeError as exc:
+        raise EstimationError(f"observations must be Observation objects: {exc}") from exc
+    ids = np.array([r[:2] for r in rows], dtype=np.int64)
+    vals = np.array([r[2:] for r in rows], dtype=float)
+    return ids[:, 0], ids[:, 1], vals[:, 0], vals[:, 1], vals[:, 2], vals[:, 3]
+
+
+def _build(obs_i, obs_j, range_m, bearing_rad, var_r, var_b, anchors, anchor_mode, unit_ids,
+           gauge_pose):
+    """Validate and index one problem; returns (_Problem, fixed poses, gauge id)."""
+    if anchor_mode not in ("prior", "fixed"):
+        raise EstimationError(f"anchor_mode must be 'prior' or 'fixed', got {anchor_mode!r}")
+    arrays = (range_m, bearing_rad, var_r, var_b)
+    if not all(np.all(np.isfinite(a)) for a in arrays):
+        raise EstimationError("observations hold a non-finite value")
+    if np.any(range_m < 0.0):
+        raise EstimationError("observation ranges must be >= 0")
+    if np.any(var_r <= 0.0) or np.any(var_b <= 0.0):
+        raise EstimationError("observation variances must be > 0")
+    if np.any(obs_i == obs_j):
+        raise EstimationError("a unit cannot observe itself")
+    anchors = dict(anchors or {})
+    seen = set(np.unique(np.concatenate([obs_i, obs_j])).tolist()) | set(anchors)
+    if unit_ids is not None:
+        known = {int(u) for u in unit_ids}
+        unknown = sorted(seen - known)
+        if unknown:
+            raise EstimationError(f"unknown unit id(s) {unknown}: not in unit_ids")
+    ids = sorted(int(u) for u in seen)
+    index = {u: k for k, u in enumerate(ids)}
+    n = len(ids)
+    col = np.full((n, 3), -1, dtype=np.int64)
+    fixed = {}
+    prior_k, prior_mean, prior_info = [], [], []
+    for uid, est in anchors.items():
+        mean, cov = _check_anchor(uid, est)
+        if anchor_mode == "prior" and np.linalg.eigvalsh(cov)[0] > 0.0:
+            prior_k.append(index[uid])
+            prior_mean.append(mean)
+            prior_info.append(np.linalg.inv(cov))
+        else:
+            fixed[index[uid]] = (mean, cov)
+    gauge = None
+    if not anchors:
+        gauge = ids[0]
+        fixed[0] = (np.asarray(gauge_pose(gauge), dtype=float), np.zeros((3, 3)))
+    k = 0
+    for u in range(n):
+        if u not in fixed:
+            col[u] = (k, k + 1, k + 2)
+            k += 3
+    ida = np.asarray(ids)
+    oi, oj = np.searchsorted(ida, obs_i), np.searchsorted(ida, obs_j)
+    prob = _Problem(
+        ids, oi, oj, range_m, bearing_rad, 1.0 / np.sqrt(var_r), 1.0 / np.sqrt(var_b), col,
+        prior_k, np.array(prior_mean).reshape(-1, 3), np.array(prior_info).reshape(-1, 3, 3),
+    )
+    prob.n_params = k
+    return prob, fixed, gauge
+
+
+def _structure(prob: _Problem) -> None:
+    """Precompute where each observation's 5x5 block lands (the pattern never changes)."""
+    c = prob.col
+    prob.cols5 = np.column_stack(
+        [c[prob.oi, 0], c[prob.oi, 1], c[prob.oi, 2], c[prob.oj, 0], c[prob.oj, 1]]
+    )
+    valid = prob.cols5 >= 0
+    prob.mask = valid[:, :, None] & valid[:, None, :]
+    flat = prob.cols5[:, :, None] * prob.n_params + prob.cols5[:, None, :]
+    prob.flat = flat[prob.mask]
+
+
+def _residuals(prob: _Problem, poses: np.ndarray, jacobian: bool):
+    """Whitened residuals (pred - meas) / sigma, shape (M,) each; Jacobians (M, 5) each."""
+    pi, pj = poses[prob.oi], poses[prob.oj]
+    dx, dy = pj[:, 0] - pi[:, 0], pj[:, 1] - pi[:, 1]
+    q = np.maximum(dx * dx + dy * dy, 1e-18)  # coincident guesses: keep the Jacobian finite
+    rh = np.sqrt(q)
+    e_r = (rh - prob.range_m) * prob.w_r
+    e_b = wrap_angle(np.arctan2(dy, dx) - pi[:, 2] - prob.bearing_rad) * prob.w_b
+    if not jacobian:
+        return e_r, e_b
+    # d range / d (x_i, y_i, phi_i, x_j, y_j)
+    ur, vr = dx / rh * prob.w_r, dy / rh * prob.w_r
+    j_r = np.column_stack([-ur, -vr, np.zeros_like(ur), ur, vr])
+    # d bearing / d (x_i, y_i, phi_i, x_j, y_j)
+    ub, vb = dx / q * prob.w_b, dy / q * prob.w_b
+    j_b = np.column_stack([vb, -ub, -prob.w_b, -vb, ub])
+    return e_r, e_b, j_r, j_b
+
+
+def _robust(s: np.ndarray, loss: str, c: float):
+    """rho(s) and the IRLS weight rho'(s) for squared whitened norms s, shape (M,)."""
+    if loss == "l2":
+        return s, np.ones_like(s)
+    if loss == "huber":
+        root = np.sqrt(s)
+        inl = root <= c
+        rho = np.where(inl, s, 2.0 * c * root - c * c)
+        return rho, np.where(inl, 1.0, c / np.maximum(root, 1e-300))
+    rho = c * c * np.log1p(s / (c * c))
+    return rho, 1.0 / (1.0 + s / (c * c))
+
+
+def _prior_terms(prob: _Problem, poses: np.ndarray):
+    if not prob.prior_k:
+        return np.zeros((0, 3)), 0.0
+    d = poses[prob.prior_k] - prob.prior_mean
+    d[:, 2] = wrap_angle(d[:, 2])
+    return d, float(np.einsum("ai,aij,aj->", d, prob.prior_info, d))
+
+
+def _cost(prob, poses, loss, c):
+    e_r, e_b = _residuals(prob, poses, jacobian=False)
+    rho, _ = _robust(e_r * e_r + e_b * e_b, loss, c)
+    return 0.5 * (float(rho.sum()) + _prior_terms(prob, poses)[1])
+
+
+def _normal_equations(prob, poses, loss, c, sparse: bool):
+    e_r, e_b, j_r, j_b = _residuals(prob, poses, jacobian=True)
+    rho, w = _robust(e_r * e_r + e_b * e_b, loss, c)
+    n = prob.n_params
+    outer = j_r[:, :, None] * j_r[:, None, :] + j_b[:, :, None] * j_b[:, None, :]
+    blocks = w[:, None, None] * outer
+    vals = blocks[prob.mask]
+    gvec = w[:, None] * (j_r * e_r[:, None] + j_b * e_b[:, None])
+    gmask = prob.cols5 >= 0
+    g = np.bincount(prob.cols5[gmask], weights=gvec[gmask], minlength=n)
+    d, prior_cost = _prior_terms(prob, poses)
+    if sparse:
+        rows, cols = np.divmod(prob.flat, n)
+        pr, pc, pv = [rows], [cols], [vals]
+    else:
+        h = np.bincount(prob.flat, weights=vals, minlength=n * n).reshape(n, n)
+    for a, k in enumerate(prob.prior_k):
+        cc = prob.col[k]
+        g[cc] += prob.prior_info[a] @ d[a]
+        if sparse:
+            pr.append(np.repeat(cc, 3))
+            pc.append(np.tile(cc, 3))
+            pv.append(prob.prior_info[a].ravel())
+        else:
+            h[np.ix_(cc, cc)] += prob.prior_info[a]
+    if sparse:
+        h = scipy.sparse.coo_matrix(
+            (np.concatenate(pv), (np.concatenate(pr), np.concatenate(pc))), shape=(n, n)
+        ).tocsc()
+    return h, g, 0.5 * (float(rho.sum()) + prior_cost), w
+
+
+def _apply(prob, poses, delta):
+    out = poses.copy()
+    free = prob.col >= 0
+    out[free] += delta[prob.col[free]]
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out
+
+
+def _solve_step(h, g, lam, sparse):
+    if sparse:
+        diag = h.diagonal()
+        a = (h + scipy.sparse.diags(lam * np.maximum(diag, 1e-12))).tocsc()
+        try:
+            return -scipy.sparse.linalg.splu(a).solve(g)
+        except RuntimeError as exc:
+            raise EstimationError(f"normal equations are singular: {exc}") from exc
+    a = h + np.diag(lam * np.maximum(np.diag(h), 1e-12))
+    try:
+        return -scipy.linalg.cho_solve(scipy.linalg.cho_factor(a, check_finite=False), g)
+    except np.linalg.LinAlgError as exc:
+        raise EstimationError("normal equations are not positive definite") from exc
+
+
+def _marginals(prob, h, sparse) -> np.ndarray:
+    """(N, 3, 3) blocks of H^-1 per unit over its free columns (zeros where held fixed)."""
+    n = prob.n_params
+    cc = np.where(prob.col >= 0, prob.col, n)  # index n is a zero pad row/column
+    if sparse:
+        try:
+            lu = scipy.sparse.linalg.splu(h.tocsc())
+        except RuntimeError as exc:
+            raise EstimationError(f"the information matrix is singular: {exc}") from exc
+        out = np.zeros((len(prob.ids), 3, 3))
+        per = 200  # units per batch of right-hand sides
+        for s in range(0, len(prob.ids), per):
+            sub = cc[s : s + per]
+            want = np.unique(sub[sub < n])
+            if want.size == 0:
+                continue
+            e = np.zeros((n, want.size))
+            e[want, np.arange(want.size)] = 1.0
+            x = np.zeros((n + 1, want.size + 1))
+            x[:n, : want.size] = lu.solve(e)
+            pos = np.full(n + 1, want.size)
+            pos[want] = np.arange(want.size)
+            out[s : s + per] = x[sub[:, :, None], pos[sub][:, None, :]]
+        return out
+    try:
+        cf = scipy.linalg.cho_factor(h, check_finite=False)
+    except np.linalg.LinAlgError as exc:
+        raise EstimationError(
+            "the geometry does not determine every pose (information matrix singular)"
+        ) from exc
+    inv = np.zeros((n + 1, n + 1))
+    inv[:n, :n] = scipy.linalg.cho_solve(cf, np.eye(n), check_finite=False)
+    return inv[cc[:, :, None], cc[:, None, :]]
+
+
+def _conditioned(prob, blocks: np.ndarray) -> None:
+    free = prob.col >= 0
+    diag = np.diagonal(blocks, axis1=1, axis2=2)
+    if not np.all(np.isfinite(blocks)) or np.any(diag[free] <= 0.0):
+        raise EstimationError(
+            "the geometry does not determine every pose (information matrix singular)"
+        )
+
+
+def _levenberg_marquardt(prob, poses, loss, c, sparse, max_iterations, tol):
+    """Damped Gauss-Newton from ``poses``; returns (poses, H, cost, weights, iters, converged)."""
+    lam, it, converged = 1e-6, 0, False
+    h, g, cost, w = _normal_equations(prob, poses, loss, c, sparse)
+    while it < max_iterations:
+        it += 1
+        delta = _solve_step(h, g, lam, sparse)
+        trial = _apply(prob, poses, delta)
+        new_cost = _cost(prob, trial, loss, c)
+        if new_cost <= cost:
+            small = np.max(np.abs(delta)) < 1e-9 or (cost - new_cost) <= tol * max(cost, 1e-30)
+            poses = trial
+            lam = max(lam * 0.1, 1e-12)
+            h, g, cost, w = _normal_equations(prob, poses, loss, c, sparse)
+            if small:
+                converged = True
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e10:
+                converged = True  # no descent direction left: at a minimum to precision
+                break
+    return poses, h, cost, w, it, converged
+
+
+def solve_swarm(
+    observations: Sequence[Observation],
+    anchors: Mapping[int, PoseEstimate] | None = None,
+    initial: Mapping[int, Pose2] | None = None,
+    *,
+    anchor_mode: str = "prior",
+    loss: str = "l2",
+    loss_scale: float = 3.0,
+    unit_ids: Sequence[int] | None = None,
+    max_iterations: int = 50,
+    tol: float = 1e-10,
+    solver: str = "auto",
+) -> JointSolution:
+    """Every unit's pose from all mutual observations in a window (weighted least squares).
+
+    Parameters
+    ----------
+    observations : sequence of Observation, length M
+        Range/bearing between unit pairs; several of one pair are all used.
+    anchors : mapping unit id -> PoseEstimate, optional
+        Units of known pose. ``anchor_mode="prior"`` weighs each as a prior with its 3x3
+        covariance (a singular covariance means fixed); ``"fixed"`` holds them all fixed.
+        Without anchors the lowest unit id is held fixed (``gauge_unit``).
+    initial : mapping unit id -> Pose2, optional
+        Starting guesses; units without one are initialised from the anchors outward
+        (eq. 6 positions, eq. 10 headings), so none is needed.
+    loss : {"l2", "huber", "cauchy"}
+        Robust loss on each observation's whitened norm; ``loss_scale`` is its knee in sigmas.
+        Huber/Cauchy down-weight gross outliers (barcode mis-reads).
+    unit_ids : sequence of int, optional
+        The ids allowed; an observation or anchor naming another raises EstimationError.
+    solver : {"auto", "dense", "sparse"}
+        Normal-equation solver; "auto" picks dense up to 1500 parameters.
+
+    Returns
+    -------
+    JointSolution
+        Poses (x_m, y_m, phi_rad) and 3x3 marginal covariances (m^2, m rad, rad^2).
+
+    Raises
+    ------
+    EstimationError
+        Bad input (non-finite, negative range, non-positive variance, unknown id) or a
+        geometry that does not determine every pose.
+    """
+    if loss not in _LOSSES:
+        raise EstimationError(f"loss must be one of {_LOSSES}, got {loss!r}")
+    if not (np.isfinite(loss_scale) and loss_scale > 0.0):
+        raise EstimationError(f"loss_scale must be > 0, got {loss_scale}")
+    if solver not in ("auto", "dense", "sparse"):
+        raise EstimationError(f"solver must be 'auto', 'dense' or 'sparse', got {solver!r}")
+    initial = dict(initial or {})
+    obs_i, obs_j, r, b, vr, vb = _obs_arrays(observations)
+
+    def gauge_pose(uid):
+        return initial[uid].as_array() if uid in initial else np.zeros(3)
+
+    prob, fixed, gauge = _build(obs_i, obs_j, r, b, vr, vb, anchors, anchor_mode, unit_ids,
+                                gauge_pose)
+    known = {prob.ids[k]: m for k, (m, _) in fixed.items()}
+    known.update({prob.ids[k]: prob.prior_mean[a] for a, k in enumerate(prob.prior_k)})
+    guesses, observed = initial_poses(
+        prob.ids, obs_i, obs_j, r, b, known, {u: p.as_array() for u, p in initial.items()}
+    )
+    poses = np.array([guesses[u] for u in prob.ids], dtype=float)
+    # a heading no observation constrains is held at 0 and reported as unobserved
+    for k, u in enumerate(prob.ids):
+        if not observed[u] and prob.col[k, 2] >= 0:
+            prob.col[k, 2] = -1
+            poses[k, 2] = 0.0
+    free = np.sort(prob.col[prob.col >= 0])
+    remap = np.full(max(prob.n_params, 1), -1)
+    remap[free] = np.arange(free.size)
+    prob.col = np.where(prob.col >= 0, remap[np.maximum(prob.col, 0)], -1)
+    prob.n_params = int(free.size)
+    if prob.n_params == 0:
+        raise EstimationError("nothing to estimate: every unit is fixed")
+    _structure(prob)
+    sparse = solver == "sparse" or (solver == "auto" and prob.n_params > _DENSE_MAX_PARAMS)
+
+    # robust losses are not convex: graduate from L2 through wide knees down to loss_scale,
+    # so that a gross outlier in the initial guess does not pick the basin
+    stages = [("l2", 1.0)]
+    if loss != "l2":
+        stages += [(loss, loss_scale * 16.0), (loss, loss_scale * 4.0), (loss, loss_scale)]
+    it, converged = 0, False
+    for stage_loss, scale in stages:
+        poses, h, cost, w, used, converged = _levenberg_marquardt(
+            prob, poses, stage_loss, scale, sparse, max_iterations, tol)
+        it += used
+    blocks = _marginals(prob, h, sparse)
+    _conditioned(prob, blocks)
+    poses_out, covs_out, head_out = {}, {}, {}
+    for k, u in enumerate(prob.ids):
+        cov = fixed[k][1].copy() if k in fixed else blocks[k].copy()
+        if not observed[u]:
+            cov[2, :] = cov[:, 2] = 0.0
+            cov[2, 2] = UNOBSERVED_HEADING_VAR_RAD2
+        poses_out[u] = poses[k].copy()
+        covs_out[u] = 0.5 * (cov + cov.T)
+        head_out[u] = bool(observed[u])
+    return JointSolution(poses_out, covs_out, it, float(cost), converged, gauge, head_out,
+                         w.copy())
+
+
+def crlb(
+    poses: Mapping[int, Pose2 | Sequence[float]],
+    pairs: Sequence[tuple[int, int]],
+    noise: tuple,
+    anchors: Mapping[int, PoseEstimate] | None = None,
+    *,
+    anchor_mode: str = "prior",
+) -> dict[int, np.ndarray]:
+    """Cramer-Rao bound of the joint problem: marginal blocks of the inverse Fisher information.
+
+    Parameters
+    ----------
+    poses : mapping unit id -> Pose2 or (3,) (x_m, y_m, phi_rad)
+        True poses of every unit in ``pairs`` (and of the anchors).
+    pairs : sequence of (observer_id, target_id), length M
+        One entry per observation (repeat a pair to count it several times).
+    noise : (var_range_m2, var_bearing_rad2)
+        Scalars or arrays of shape (M,).
+    anchors : mapping unit id -> PoseEstimate, optional
+        As in ``solve_swarm`` (only the covariances matter here); none means the lowest id is
+        the gauge, held fixed.
+
+    Returns
+    -------
+    dict unit id -> (3, 3) ndarray
+        Lower bound on each unit's pose covariance (zeros for units held fixed). A unit whose
+        heading nothing constrains gets UNOBSERVED_HEADING_VAR_RAD2 there.
+    """
+    pr = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    if pr.shape[0] == 0:
+        raise EstimationError("no observation pairs")
+    truth = {}
+    for u, p in poses.items():
+        a = p.as_array() if isinstance(p, Pose2) else np.asarray(p, dtype=float)
+        if a.shape != (3,) or not np.all(np.isfinite(a)):
+            raise EstimationError(f"pose of unit {u} must be 3 finite numbers")
+        truth[int(u)] = a
+    ids_needed = set(pr.ravel().tolist()) | set(anchors or {})
+    missing = sorted(ids_needed - set(truth))
+    if missing:
+        raise EstimationError(f"unknown unit id(s) {missing}: no true pose given")
+    m = pr.shape[0]
+    try:
+        var_r = np.broadcast_to(np.asarray(noise[0], dtype=float), (m,)).copy()
+        var_b = np.broadcast_to(np.asarray(noise[1], dtype=float), (m,)).copy()
+    except (ValueError, IndexError, TypeError) as exc:
+        raise EstimationError(f"noise must be (var_range_m2, var_bearing_rad2): {exc}") from exc
+    d = np.array([truth[j][:2] - truth[i][:2] for i, j in pr])
+    r = np.hypot(d[:, 0], d[:, 1])
+    b = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - np.array([truth[i][2] for i in pr[:, 0]]))
+    prob, fixed, _ = _build(pr[:, 0], pr[:, 1], r, np.atleast_1d(b), var_r, var_b, anchors,
+                            anchor_mode, None, lambda u: truth[u])
+    observed = {u: (k in fixed) or (u in (anchors or {})) or bool(np.any(prob.oi == k))
+                for k, u in enumerate(prob.ids)}
+    for k, u in enumerate(prob.ids):
+        if not observed[u] and prob.col[k, 2] >= 0:
+            prob.col[k, 2] = -1
+    free = np.sort(prob.col[prob.col >= 0])
+    remap = np.full(max(prob.n_params, 1), -1)
+    remap[free] = np.arange(free.size)
+    prob.col = np.where(prob.col >= 0, remap[np.maximum(prob.col, 0)], -1)
+    prob.n_params = int(free.size)
+    _structure(prob)
+    p_true = np.array([truth[u] for u in prob.ids])
+    sparse = prob.n_params > _DENSE_MAX_PARAMS
+    h, _, _, _ = _normal_equations(prob, p_true, "l2", 1.0, sparse)
+    blocks = _marginals(prob, h, sparse)
+    _conditioned(prob, blocks)
+    out = {}
+    for k, u in enumerate(prob.ids):
+        cov = fixed[k][1].copy() if k in fixed else blocks[k].copy()
+        if not observed[u]:
+            cov[2, :] = cov[:, 2] = 0.0
+            cov[2, 2] = UNOBSERVED_HEADING_VAR_RAD2
+        out[u] = 0.5 * (cov + cov.T)
+    return out

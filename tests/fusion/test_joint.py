@@ -1,0 +1,196 @@
+"""Joint swarm solve and CRLB: exact recovery, gauge, anchors, robust loss, Monte Carlo, errors."""
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from colloc.errors import EstimationError
+from colloc.fusion import montecarlo as mc
+from colloc.fusion.joint import UNOBSERVED_HEADING_VAR_RAD2, crlb, solve_swarm
+from colloc.types import Observation, Pose2, PoseEstimate
+
+VR, VB = 0.03**2, 0.01**2
+
+
+def _swarm(seed, n, side=8.0):
+    rng = np.random.default_rng(seed)
+    p = mc.random_poses(rng, n, side_m=side, min_sep_m=1.0)
+    return rng, {k + 1: p[k] for k in range(n)}
+
+
+def _exact(poses, pairs):
+    # noise-free observations: a tiny variance keeps the weights meaningful
+    obs = mc.observe(np.random.default_rng(0), poses, pairs, 1e-18, 1e-18)
+    return [Observation(o.observer_id, o.target_id, 0, o.range_m, o.bearing_rad, VR, VB)
+            for o in obs]
+
+
+def _fixed(uid, pose):
+    return PoseEstimate(uid, 0, Pose2(*map(float, pose)), np.zeros((3, 3)))
+
+
+def test_noise_free_recovers_truth_without_initial_guess():
+    _, poses = _swarm(1, 8)
+    obs = _exact(poses, mc.all_pairs(poses))
+    sol = solve_swarm(obs, {1: _fixed(1, poses[1]), 2: _fixed(2, poses[2])})
+    assert sol.converged and sol.gauge_unit is None
+    for u, p in poses.items():
+        np.testing.assert_allclose(mc.pose_error(sol.poses[u], p), 0.0, atol=1e-7)
+    np.testing.assert_allclose(sol.covs[1], 0.0)
+    assert sol.cost < 1e-8
+
+
+def test_sparse_observation_graph_and_resection():
+    # a chain: 1 -> 2 -> 3 -> 4 plus back-bearings; unit 5 is seen by nobody but sees 3 and 4
+    _, poses = _swarm(2, 5)
+    pairs = [(1, 2), (2, 1), (2, 3), (3, 2), (3, 4), (4, 3), (5, 3), (5, 4)]
+    sol = solve_swarm(_exact(poses, pairs), {1: _fixed(1, poses[1])})
+    for u, p in poses.items():
+        np.testing.assert_allclose(mc.pose_error(sol.poses[u], p), 0.0, atol=1e-6)
+
+
+def test_gauge_fixes_the_lowest_id_and_keeps_relative_geometry():
+    _, poses = _swarm(3, 6)
+    sol = solve_swarm(_exact(poses, mc.all_pairs(poses)))
+    assert sol.gauge_unit == 1
+    np.testing.assert_allclose(sol.poses[1], 0.0)
+    np.testing.assert_allclose(sol.covs[1], 0.0)
+    # every pose relative to unit 1 matches the truth relative to unit 1
+    t1 = poses[1]
+    rot = np.array([[np.cos(t1[2]), np.sin(t1[2])], [-np.sin(t1[2]), np.cos(t1[2])]])
+    for u, p in poses.items():
+        rel = rot @ (p[:2] - t1[:2])
+        np.testing.assert_allclose(sol.poses[u][:2], rel, atol=1e-6)
+        assert mc.pose_error(sol.poses[u], [0, 0, p[2] - t1[2]])[2] == pytest.approx(0, abs=1e-6)
+
+
+def test_unit_that_observes_nobody_has_unobserved_heading():
+    _, poses = _swarm(4, 4)
+    pairs = [p for p in mc.all_pairs(poses) if p[0] != 4]
+    sol = solve_swarm(_exact(poses, pairs), {1: _fixed(1, poses[1])})
+    assert sol.heading_observed == {1: True, 2: True, 3: True, 4: False}
+    assert sol.covs[4][2, 2] == UNOBSERVED_HEADING_VAR_RAD2
+    np.testing.assert_allclose(sol.poses[4][:2], poses[4][:2], atol=1e-6)
+    assert np.all(np.isfinite(sol.covs[4]))
+
+
+def test_dense_and_sparse_solvers_agree():
+    rng, poses = _swarm(5, 12)
+    obs = mc.observe(rng, poses, mc.all_pairs(poses), VR, VB)
+    anchors = {1: PoseEstimate(1, 0, Pose2(*poses[1]), np.diag([1e-4, 1e-4, 1e-5]))}
+    a = solve_swarm(obs, anchors, solver="dense")
+    b = solve_swarm(obs, anchors, solver="sparse")
+    for u in poses:
+        np.testing.assert_allclose(a.poses[u], b.poses[u], atol=1e-9)
+        np.testing.assert_allclose(a.covs[u], b.covs[u], rtol=1e-6, atol=1e-14)
+
+
+def test_covariance_equals_crlb_at_the_truth():
+    _, poses = _swarm(6, 6)
+    pairs = mc.all_pairs(poses)
+    anchors = {1: PoseEstimate(1, 0, Pose2(*poses[1]), np.diag([4e-4, 4e-4, 1e-4]))}
+    sol = solve_swarm(_exact(poses, pairs), anchors)
+    bound = crlb(poses, pairs, (VR, VB), anchors)
+    for u in poses:
+        np.testing.assert_allclose(sol.covs[u], bound[u], rtol=1e-6, atol=1e-14)
+
+
+def test_monte_carlo_nees_and_rmse_within_10pct_of_crlb():
+    rng, poses = _swarm(7, 6)
+    pairs = mc.all_pairs(poses)
+    a_cov = np.diag([0.02**2, 0.02**2, 0.01**2])
+    bound = crlb(poses, pairs, (VR, VB), {1: PoseEstimate(1, 0, Pose2(0, 0, 0), a_cov),
+                                          2: PoseEstimate(2, 0, Pose2(0, 0, 0), a_cov)})
+    trials = 500
+    nees, sq = 0.0, {u: 0.0 for u in poses}
+    for _ in range(trials):
+        anchors = {u: mc.noisy_anchor(rng, u, poses[u], a_cov) for u in (1, 2)}
+        sol = solve_swarm(mc.observe(rng, poses, pairs, VR, VB), anchors)
+        for u, p in poses.items():
+            e = mc.pose_error(sol.poses[u], p)
+            nees += e @ np.linalg.solve(sol.covs[u], e)
+            sq[u] += e[:2] @ e[:2]
+    dof = 3 * len(poses) * trials
+    lo, hi = chi2.ppf([0.025, 0.975], dof)
+    # units' errors are correlated, so the band is a guide: allow its width once more
+    assert lo - (hi - lo) / 2 <= nees <= hi + (hi - lo) / 2
+    for u in poses:
+        ratio = np.sqrt(sq[u] / trials) / np.sqrt(np.trace(bound[u][:2, :2]))
+        assert 0.9 <= ratio <= 1.1, (u, ratio)
+
+
+def test_robust_loss_rejects_gross_outliers():
+    rng, poses = _swarm(8, 7)
+    obs = mc.observe(rng, poses, mc.all_pairs(poses), VR, VB)
+    # three barcode mis-reads: the measurement is attributed to the wrong target
+    for k in (3, 10, 20):
+        o = obs[k]
+        obs[k] = Observation(o.observer_id, o.target_id, 0, o.range_m + 2.5,
+                             o.bearing_rad + 0.6, VR, VB)
+    anchors = {1: _fixed(1, poses[1])}
+
+    def worst(sol):
+        return max(np.hypot(*(sol.poses[u][:2] - poses[u][:2])) for u in poses)
+
+    l2 = solve_swarm(obs, anchors)
+    for loss in ("huber", "cauchy"):
+        rob = solve_swarm(obs, anchors, loss=loss)
+        assert worst(rob) < 0.5 * worst(l2)
+        assert worst(rob) < 0.1
+        assert np.all(rob.weights[[3, 10, 20]] < 0.2)
+        assert np.median(rob.weights) > 0.7  # inliers keep (nearly) full weight
+
+
+def test_initial_guess_is_used_and_converges():
+    rng, poses = _swarm(9, 5)
+    obs = mc.observe(rng, poses, mc.all_pairs(poses), VR, VB)
+    anchors = {1: _fixed(1, poses[1])}
+    ref = solve_swarm(obs, anchors)
+    guess = {u: Pose2(p[0] + 0.3, p[1] - 0.2, p[2] + 0.2) for u, p in poses.items() if u != 1}
+    sol = solve_swarm(obs, anchors, initial=guess)
+    for u in poses:
+        np.testing.assert_allclose(sol.poses[u], ref.poses[u], atol=1e-6)
+
+
+def _corrupt(obs, field, value):
+    o = obs[0]
+    object.__setattr__(o, field, value)  # bypass Observation's own checks to test ours
+    return obs
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [("range_m", np.nan), ("range_m", -1.0), ("bearing_rad", np.inf),
+     ("var_range_m2", 0.0), ("var_bearing_rad2", -1.0), ("target_id", 1)],
+)
+def test_bad_observations_raise(field, value):
+    _, poses = _swarm(10, 3)
+    obs = _corrupt(_exact(poses, mc.all_pairs(poses)), field, value)
+    with pytest.raises(EstimationError):
+        solve_swarm(obs)
+
+
+def test_bad_calls_raise():
+    _, poses = _swarm(11, 4)
+    obs = _exact(poses, mc.all_pairs(poses))
+    with pytest.raises(EstimationError, match="unknown unit"):
+        solve_swarm(obs, unit_ids=[1, 2, 3])
+    with pytest.raises(EstimationError):
+        solve_swarm([])
+    with pytest.raises(EstimationError):
+        solve_swarm(obs, {1: PoseEstimate(1, 0, Pose2(0, 0, 0), np.eye(2))})
+    with pytest.raises(EstimationError):
+        solve_swarm(obs, {1: PoseEstimate(1, 0, Pose2(np.nan, 0, 0), np.eye(3))})
+    with pytest.raises(EstimationError):
+        solve_swarm(obs, loss="tukey")
+    with pytest.raises(EstimationError):
+        solve_swarm(obs, anchor_mode="soft")
+    # two disconnected pairs: the second cannot be placed
+    far = _exact({1: poses[1], 2: poses[2], 3: poses[3], 4: poses[4]},
+                 [(1, 2), (2, 1), (3, 4), (4, 3)])
+    with pytest.raises(EstimationError, match="not connected"):
+        solve_swarm(far)
+    with pytest.raises(EstimationError, match="unknown unit"):
+        crlb({1: poses[1]}, [(1, 2)], (VR, VB))
+    with pytest.raises(EstimationError):
+        crlb(poses, [], (VR, VB))
