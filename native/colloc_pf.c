@@ -12,6 +12,7 @@
 #include <stddef.h>
 
 #include "colloc_rng.h"
+#include "colloc_weigh.h"
 
 const float colloc_pf_pattern[8] = {0.0f, 0.25f, 0.0f, 0.75f, -0.25f, 0.5f, 0.25f, 0.5f};
 const float colloc_pf_max_scale_px = 65536.0f;
@@ -23,10 +24,20 @@ const float colloc_pf_max_scale_px = 65536.0f;
  * the baseline one and picks at load time. Results are identical: no FMA, same operations. */
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && !defined(COLLOC_NO_CLONES) \
     && !defined(__SANITIZE_ADDRESS__)
-#define COLLOC_CLONES __attribute__((target_clones("avx2", "default")))
+#define COLLOC_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
 #else
 #define COLLOC_CLONES
 #endif
+
+static int use_simd = 1;
+
+int colloc_pf_simd(int enable)
+{
+    if (enable >= 0) {
+        use_simd = enable != 0;
+    }
+    return use_simd && colloc_weigh_simd_available();
+}
 
 colloc_status colloc_rng_fill(uint32_t seed, uint32_t frame, uint32_t g0, uint32_t count,
                               uint32_t k, uint32_t *out)
@@ -171,15 +182,15 @@ static void predict(const colloc_pf_params *p, uint32_t fkey, uint32_t g0, uint3
         float vyi = damp * vy[i] + sv * colloc_normal(colloc_draw(key, 3));
         float si = clampf(s[i] * (1.0f + srel * colloc_normal(colloc_draw(key, 4))), s_min, s_max);
         /* branch-free reseed so the loop stays a vector loop */
-        const int re = colloc_uniform(colloc_draw(key, 5)) < frac;
+        const float u5 = colloc_uniform(colloc_draw(key, 5));
         const float rx = colloc_uniform(colloc_draw(key, 6)) * w;
         const float ry = colloc_uniform(colloc_draw(key, 7)) * h;
         const float rs = s_min + colloc_uniform(colloc_draw(key, 8)) * s_range;
-        xi = re ? rx : xi;
-        yi = re ? ry : yi;
-        vxi = re ? 0.0f : vxi;
-        vyi = re ? 0.0f : vyi;
-        si = re ? rs : si;
+        xi = u5 < frac ? rx : xi;
+        yi = u5 < frac ? ry : yi;
+        vxi = u5 < frac ? 0.0f : vxi;
+        vyi = u5 < frac ? 0.0f : vyi;
+        si = u5 < frac ? rs : si;
         ox[i] = clampf(xi, 0.0f, xmax);
         oy[i] = clampf(yi, 0.0f, ymax);
         ovx[i] = vxi;
@@ -188,50 +199,15 @@ static void predict(const colloc_pf_params *p, uint32_t fkey, uint32_t g0, uint3
     }
 }
 
-/* floor() to int for |v| < 2^31, exact: truncate, then step down for negative non-integers. */
-static inline int32_t floor_i(float v)
+/* In place: hit flags (0/1) -> prefix sum of the weights (exact: N * W_HI < 2^31). */
+static void cumulate(const colloc_pf_params *p, uint32_t n, uint32_t *cum)
 {
-    const int32_t i = (int32_t)v;
-    return i - (v < (float)i);
-}
-
-/* Does pixel (floor(fx), floor(fy)) carry a bit of mask? Outside the image: no. */
-static inline int has_bit(const colloc_image *img, const uint16_t *lut, float fx, float fy,
-                          uint16_t mask)
-{
-    const int32_t ix = floor_i(fx), iy = floor_i(fy);
-    if ((uint32_t)ix >= img->width || (uint32_t)iy >= img->height) {
-        return 0;
-    }
-    const uint8_t *px = img->pixels + (size_t)iy * img->row_stride + 3 * (size_t)ix;
-    const uint32_t idx = ((uint32_t)(px[0] >> 3) << 10) | ((uint32_t)(px[1] >> 3) << 5)
-                         | (uint32_t)(px[2] >> 3);
-    return (lut[idx] & mask) != 0;
-}
-
-/* Step 2, weight and prefix sum: cum[i] = sum of weights up to i; returns the hit count. */
-static uint32_t weigh(const colloc_pf_params *p, const colloc_image *img, const uint16_t *lut,
-                      uint16_t top, uint16_t bottom, uint32_t n, const float *restrict sc,
-                      uint32_t *restrict cum)
-{
-    const float *x = sc, *y = sc + n, *s = sc + 4 * (size_t)n;
-    const float *pat = colloc_pf_pattern;
-    const uint32_t whi = p->weight_hi, wlo = p->weight_lo;
-    uint32_t acc = 0, hits = 0;
+    const uint32_t dw = p->weight_hi - p->weight_lo, wlo = p->weight_lo;
+    uint32_t acc = 0;
     for (uint32_t i = 0; i < n; ++i) {
-        const float xi = x[i], yi = y[i], si = s[i];
-        int hit = 1;
-        /* all 2P tests must pass; stop at the first failure (most particles fail early) */
-        for (int k = 0; k < COLLOC_PATTERN_POINTS && hit; ++k) {
-            const float fx = xi + pat[2 * k] * si;
-            const float dy = pat[2 * k + 1] * si;
-            hit = has_bit(img, lut, fx, yi - dy, top) && has_bit(img, lut, fx, yi + dy, bottom);
-        }
-        hits += (uint32_t)hit;
-        acc += hit ? whi : wlo;
+        acc += wlo + dw * cum[i]; /* branch-free: hits are random, a branch mispredicts */
         cum[i] = acc;
     }
-    return hits;
 }
 
 /* Step 3 + 4: systematic resampling by a merge walk (pos_i is increasing, so the search index
@@ -320,7 +296,10 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
     if (st != COLLOC_OK) {
         return st;
     }
-    if (image->row_stride < 3 * (size_t)image->width) {
+    /* pixel offsets are computed in uint32 (vector lanes): the image must span < 4 GiB */
+    if (image->row_stride < 3 * (size_t)image->width
+        || (uint64_t)(image->height - 1) * image->row_stride + 3ULL * image->width
+               > 0xffffffffULL) {
         return COLLOC_ERR_SIZE;
     }
     st = colloc_pf_check_params(params, particles);
@@ -333,8 +312,9 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
     for (uint32_t t = 0; t < targets; ++t) {
         float *tstate = state + (size_t)t * 5 * n;
         predict(params, fkey, t * particles, particles, lost[t] != 0, w, h, tstate, scratch);
-        const uint32_t hits = weigh(params, image, lut, top_mask[t], bottom_mask[t], particles,
-                                    scratch, cum);
+        const uint32_t hits = colloc_weigh(image, lut, top_mask[t], bottom_mask[t], particles,
+                                           scratch, scratch + n, scratch + 4 * n, cum, use_simd);
+        cumulate(params, particles, cum);
         double *d = det + (size_t)t * COLLOC_DET_FIELDS;
         resample_estimate(params, fkey, t, particles, cum, scratch, tstate, hits, d);
         lost[t] = d[5] == 0.0;

@@ -1,0 +1,76 @@
+/* Quick timing of colloc_pf_step on a synthetic 640x480 frame (not a test; `make bench`).
+ * Prints ns per particle per frame for a tracked target and for an absent (lost) one. */
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+
+#include "colloc_pf.h"
+
+static double now_s(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+static double run(uint32_t n, int present, int frames)
+{
+    const uint32_t w = 640, h = 480;
+    uint8_t *img = malloc((size_t)w * h * 3);
+    uint16_t *lut = calloc(COLLOC_LUT_SIZE, sizeof *lut);
+    float *state = malloc(sizeof(float) * 5 * n), *scratch = malloc(sizeof(float) * 5 * n);
+    uint32_t *cum = malloc(sizeof(uint32_t) * n);
+    uint8_t lost = 1;
+    double det[COLLOC_DET_FIELDS];
+    for (size_t i = 0; i < (size_t)w * h * 3; ++i) {
+        img[i] = (uint8_t)((i * 2654435761u) >> 24); /* busy background */
+    }
+    lut[(0u << 10) | (31u << 5) | 0u] = 1; /* pure green: top */
+    lut[(0u << 10) | (0u << 5) | 31u] = 2; /* pure red: bottom */
+    if (present) {
+        for (uint32_t y = 160; y < 320; ++y) {
+            for (uint32_t x = 300; x < 330; ++x) {
+                uint8_t *p = img + ((size_t)y * w + x) * 3;
+                p[0] = 0;
+                p[1] = y < 240 ? 255 : 0;
+                p[2] = y < 240 ? 0 : 255;
+            }
+        }
+    }
+    colloc_pf_params prm = {2.0f, 12.0f, 1.0f, 0.8f, 0.05f, 3.0f, 120.0f, 0.1f, 20.0f, 0.02f,
+                            256, 1};
+    const colloc_image im = {img, w, h, (size_t)w * 3};
+    const uint16_t top = 1, bottom = 2;
+    colloc_pf_init(&prm, 1, 1, n, w, h, state, &lost);
+    for (int f = 0; f < 20; ++f) {
+        colloc_pf_step(&prm, 1, (uint32_t)f, 1, n, &im, lut, &top, &bottom, state, scratch, cum,
+                       &lost, det);
+    }
+    double best = 1e30;
+    for (int f = 0; f < frames; ++f) {
+        const double t0 = now_s();
+        colloc_pf_step(&prm, 1, (uint32_t)(f + 20), 1, n, &im, lut, &top, &bottom, state,
+                       scratch, cum, &lost, det);
+        const double dt = now_s() - t0;
+        best = dt < best ? dt : best;
+    }
+    printf("N=%6u %-7s lost=%d hit=%.3f spread=%6.1f  %.2f ns/particle (best of %d)\n", n,
+           present ? "present" : "absent", lost, det[4], det[2], best / n * 1e9, frames);
+    free(img);
+    free(lut);
+    free(state);
+    free(scratch);
+    free(cum);
+    return best;
+}
+
+int main(void)
+{
+    run(4096, 1, 400);
+    run(4096, 0, 400);
+    run(65536, 1, 100);
+    run(65536, 0, 100);
+    return 0;
+}
