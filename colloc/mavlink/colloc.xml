@@ -70,6 +70,7 @@
     <message id="42742" name="COLLOC_FUSED_POSE">
       <description>A fusion node's estimate of one unit's planar pose in the colloc world frame (x east, y north, phi CCW from +x), at full precision: what replay compares bit for bit.</description>
       <field type="uint64_t" name="t_us" units="us">Time the estimate is predicted to.</field>
+      <field type="uint64_t" name="t_request_us" units="us">Time the estimate was asked for.</field>
       <field type="double" name="x_m" units="m">East.</field>
       <field type="double" name="y_m" units="m">North.</field>
       <field type="double" name="phi_rad" units="rad">Heading, CCW from east.</field>

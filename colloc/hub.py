@@ -1,0 +1,220 @@
+"""``colloc-hub [--config swarm.toml]``: listen to every unit, fuse, stream each robot's pose.
+
+One thread, one loop: poll the observation bus (waiting at most until the next pose deadline),
+feed the fusion engine, send what the pose streamers have due, refresh the status lines. Every
+frame received and sent goes to the tlog, and so does every estimate the engine gives out
+(COLLOC_FUSED_POSE, full precision), so ``colloc replay`` can re-run fusion and check the
+outputs bit for bit. The engine config goes beside the tlog as ``<tlog>.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections import deque
+from pathlib import Path
+
+from colloc.errors import ConfigError
+from colloc.mavlink import dialect, swarm
+from colloc.mavlink.bus import ObservationListener, pack
+from colloc.mavlink.keys import load_key
+from colloc.mavlink.pose_out import PoseStreamer
+from colloc.mavlink.tlog import TlogWriter
+from colloc.types import PoseEstimate
+
+HUB_SYSTEM_ID = 245  # records of the hub's own estimates in the tlog
+HUB_COMPONENT_ID = 191
+NO_ESTIMATE = 2  # COLLOC_FUSED_POSE.valid when the engine had no estimate yet
+
+
+def fused_pose_message(mav, uid: int, t_us: int, est: PoseEstimate | None):
+    if est is None:
+        nan = math.nan
+        return mav.colloc_fused_pose_encode(t_us, t_us, nan, nan, nan, [nan] * 6, nan, nan, uid,
+                                            0, NO_ESTIMATE)
+    c = est.cov
+    tri = [float(c[0][0]), float(c[0][1]), float(c[0][2]), float(c[1][1]), float(c[1][2]),
+           float(c[2][2])]
+    return mav.colloc_fused_pose_encode(
+        int(est.t_us), t_us, float(est.pose.x_m), float(est.pose.y_m), float(est.pose.phi_rad), tri,
+        float(est.vel_mps[0]), float(est.vel_mps[1]), uid, int(est.reset_counter) % 256,
+        1 if est.valid else 0,
+    )
+
+
+class _Rate:
+    """Events per second over a sliding window."""
+
+    def __init__(self, window_s: float = 5.0):
+        self.window_s = window_s
+        self._t: deque = deque()
+
+    def add(self, now: float, n: int = 1) -> None:
+        for _ in range(n):
+            self._t.append(now)
+
+    def rate(self, now: float) -> float:
+        while self._t and self._t[0] < now - self.window_s:
+            self._t.popleft()
+        return len(self._t) / self.window_s
+
+
+class Hub:
+    """The hub's state: listener, engine, one PoseStreamer per robot with an autopilot link."""
+
+    def __init__(self, cfg: swarm.SwarmConfig, *, engine=None, key: bytes | None = None,
+                 clock_us=None, out=sys.stdout, tlog_path: str | None = None):
+        if engine is None:
+            from colloc.fusion.engine import FusionEngine
+
+            engine = FusionEngine(cfg.unit_ids, cfg.anchors, **cfg.fusion)
+        self.cfg = cfg
+        self.engine = engine
+        self.clock_us = clock_us or (lambda: time.time_ns() // 1000)
+        self._out = out
+        tlog_path = tlog_path or cfg.tlog
+        self.tlog = TlogWriter(tlog_path) if tlog_path else None
+        if tlog_path:
+            Path(tlog_path + ".json").write_text(json.dumps(swarm.to_record(cfg), indent=1))
+        self.listener = ObservationListener(cfg.listen, key, tlog=self.tlog)
+        self._mav = dialect.load().MAVLink(None, srcSystem=HUB_SYSTEM_ID,
+                                           srcComponent=HUB_COMPONENT_ID)
+        self.streamers: dict[int, PoseStreamer] = {}
+        for u in cfg.units:
+            if u.autopilot:
+                self.streamers[u.unit_id] = PoseStreamer(
+                    u.autopilot, u.unit_id, rate_hz=u.rate_hz, messages=u.messages,
+                    key=key if u.sign_autopilot else None, mount_offset_m=u.mount_offset_m,
+                    z_m=u.z_m, source=self._source(u.unit_id), clock_us=self.clock_us,
+                    tlog=self.tlog,
+                )
+        self.last_fix_us: dict[int, int] = {}
+        self.last_est: dict[int, PoseEstimate | None] = {}
+        self._obs_rate = {uid: _Rate() for uid in cfg.unit_ids}
+        self.observations = 0
+        self.rejected = 0
+        self._next_status = time.monotonic()
+        self._status_lines = 0
+
+    def _source(self, uid: int):
+        return lambda t_us: self.estimate(uid, t_us)
+
+    def estimate(self, uid: int, t_us: int) -> PoseEstimate | None:
+        """The engine's estimate, recorded in the tlog (replay makes the same call)."""
+        est = self.engine.estimate(uid, t_us)
+        if self.tlog is not None:
+            self.tlog.write(pack(self._mav, fused_pose_message(self._mav, uid, t_us, est)))
+        self.last_est[uid] = est
+        return est
+
+    def step(self, max_wait_s: float = 0.05) -> int:
+        """One turn of the loop; returns the number of observations fused."""
+        deadlines = [d for s in self.streamers.values() if (d := s.next_deadline()) is not None]
+        now = time.monotonic()
+        wait = max(0.0, min([max_wait_s, *(d - now for d in deadlines)]))
+        fused = 0
+        for obs in self.listener.poll(wait):
+            self.observations += 1
+            now = time.monotonic()
+            if obs.observer_id in self._obs_rate:
+                self._obs_rate[obs.observer_id].add(now)
+            if self.engine.add_observation(obs):
+                fused += 1
+                for uid in (obs.observer_id, obs.target_id):
+                    self.last_fix_us[uid] = max(self.last_fix_us.get(uid, 0), obs.t_capture_us)
+            else:
+                self.rejected += 1
+        now = time.monotonic()
+        for streamer in self.streamers.values():
+            streamer.run_pending(now)
+        if self.cfg.status_period_s > 0 and now >= self._next_status:
+            self._next_status = now + self.cfg.status_period_s
+            self.print_status(now)
+        return fused
+
+    def status_lines(self, now: float) -> list[str]:
+        t_us = self.clock_us()
+        lines = []
+        for uid in self.cfg.unit_ids:
+            fix = self.last_fix_us.get(uid)
+            age = "   never" if fix is None else f"{(t_us - fix) * 1e-6:7.2f}s"
+            est = self.last_est.get(uid)
+            if uid in self.cfg.anchors:
+                sigma = "  anchor"
+            elif est is None:
+                sigma = "       -"
+            else:
+                var = 0.5 * (float(est.cov[0][0]) + float(est.cov[1][1]))
+                sigma = f"{math.sqrt(max(var, 0.0)):7.3f}m" + ("" if est.valid else " LOST")
+            s = self.streamers.get(uid)
+            out = "-" if s is None else str(sum(s.sent[m] for m in s.messages))
+            lines.append(f"unit {uid:3d}  last fix {age}  sigma {sigma}  "
+                         f"obs {self._obs_rate[uid].rate(now):6.1f}/s  poses sent {out}")
+        c = self.listener.counters
+        lines.append(f"bus: accepted {c['accepted']} unsigned {c['unsigned']} bad_sig "
+                     f"{c['bad_signature']} replayed {c['replayed']} malformed {c['malformed']}"
+                     f"  fusion rejected {self.rejected}")
+        return lines
+
+    def print_status(self, now: float) -> None:
+        if self._out is None:
+            return
+        for uid in self.cfg.unit_ids:
+            if uid not in self.cfg.anchors and uid not in self.streamers:
+                self.estimate(uid, self.clock_us())  # streamed units refresh on their own
+        lines = self.status_lines(now)
+        tty = getattr(self._out, "isatty", lambda: False)()
+        if tty and self._status_lines:
+            self._out.write(f"\x1b[{self._status_lines}F\x1b[J")  # redraw in place
+        self._out.write("\n".join(lines) + "\n")
+        self._out.flush()
+        self._status_lines = len(lines)
+
+    def run(self, duration_s: float | None = None) -> None:
+        end = None if duration_s is None else time.monotonic() + duration_s
+        while end is None or time.monotonic() < end:
+            self.step()
+
+    def close(self) -> None:
+        for s in self.streamers.values():
+            s.close()
+        self.listener.close()
+        if self.tlog is not None:
+            self.tlog.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="colloc-hub", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", help="swarm.toml (default: listen on the broadcast port, "
+                                         "fuse, no pose out)")
+    parser.add_argument("--listen", help="override [swarm] listen (udpin:HOST:PORT)")
+    parser.add_argument("--tlog", help="override [swarm] tlog")
+    parser.add_argument("--key-file", help="override [swarm] key_file")
+    parser.add_argument("--duration", type=float, help="stop after this many seconds")
+    parser.add_argument("--quiet", action="store_true", help="no status lines")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    cfg = swarm.load(args.config) if args.config else swarm.SwarmConfig(units=[])
+    if args.listen:
+        cfg.listen = args.listen
+    if args.key_file:
+        cfg.key_file = args.key_file
+    if not cfg.unit_ids:
+        raise ConfigError("no units: give a swarm.toml with [[unit]] / [[anchor]] tables")
+    key = load_key(cfg.key_file) if cfg.key_file else None
+    if key is None:
+        print("colloc-hub: no key_file: accepting UNSIGNED observations", file=sys.stderr)
+    hub = Hub(cfg, key=key, out=None if args.quiet else sys.stdout, tlog_path=args.tlog)
+    try:
+        hub.run(args.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        hub.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

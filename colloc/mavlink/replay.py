@@ -1,0 +1,126 @@
+"""``colloc replay LOG [--json]``: re-run fusion on a hub's tlog and check it reproduces itself.
+
+The tlog holds, in processing order, every accepted observation frame and a COLLOC_FUSED_POSE
+record of every estimate the hub's engine gave out. Replay builds a fresh engine from the
+config saved beside the log (``LOG.json``, or ``--config swarm.toml``), feeds it the same
+observations in the same order, asks it for the same estimates at the same times, and compares
+each field bit for bit (as IEEE-754 doubles; NaN equals NaN of the same bits).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import struct
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from colloc.errors import ConfigError, PacketError
+from colloc.mavlink import codec, dialect, swarm
+from colloc.mavlink.bus import pack
+from colloc.mavlink.tlog import read_tlog
+
+
+def _bits(x: float) -> bytes:
+    return struct.pack("<d", x)
+
+
+@dataclass
+class ReplayResult:
+    observations: int = 0
+    rejected: int = 0
+    outputs: int = 0
+    mismatches: int = 0
+    first_mismatch: dict | None = None
+    other_frames: int = 0
+    engine_counters: dict = field(default_factory=dict)
+
+    @property
+    def identical(self) -> bool:
+        return self.mismatches == 0 and self.outputs > 0
+
+
+_FIELDS = ("t_us", "x_m", "y_m", "phi_rad", "cov", "vel_x_mps", "vel_y_mps", "unit_id",
+           "reset_counter", "valid")
+
+
+def _fields(msg) -> tuple:
+    return tuple(tuple(v) if isinstance(v, list) else v for v in
+                 (getattr(msg, name) for name in _FIELDS))
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, tuple | list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) or isinstance(b, float):
+        return _bits(float(a)) == _bits(float(b))
+    return a == b
+
+
+def load_record(log: Path, config: str | None) -> dict:
+    if config is not None:
+        cfg = swarm.load(config)
+        return swarm.to_record(cfg)
+    side = Path(str(log) + ".json")
+    if not side.is_file():
+        raise ConfigError(f"{side} not found: pass --config swarm.toml (the hub's config)")
+    return json.loads(side.read_text())
+
+
+def replay(log: str | Path, record: dict, engine_factory=None) -> ReplayResult:
+    """Re-run fusion over ``log`` with the engine described by ``record``."""
+    from colloc.hub import HUB_COMPONENT_ID, HUB_SYSTEM_ID, fused_pose_message
+
+    if engine_factory is None:
+        from colloc.fusion.engine import FusionEngine as engine_factory
+    engine = engine_factory(record["unit_ids"], swarm.anchors_from_record(record),
+                            **record.get("fusion", {}))
+    mod = dialect.load()
+    encoder = mod.MAVLink(None, srcSystem=HUB_SYSTEM_ID, srcComponent=HUB_COMPONENT_ID)
+    res = ReplayResult()
+    for _t, frame in read_tlog(log):
+        msg = codec.decode(frame)
+        mid = msg.get_msgId()
+        sysid = msg.get_srcSystem()
+        if mid == mod.MAVLINK_MSG_ID_COLLOC_OBSERVATION:
+            obs = codec.observation_from_message(msg, sysid)
+            res.observations += 1
+            if not engine.add_observation(obs):
+                res.rejected += 1
+        elif mid == mod.MAVLINK_MSG_ID_COLLOC_FUSED_POSE and sysid == HUB_SYSTEM_ID:
+            recorded = _fields(msg)
+            est = engine.estimate(msg.unit_id, msg.t_request_us)
+            # through the same encoder and decoder as the hub's record: doubles stay exact
+            again = _fields(codec.decode(pack(encoder, fused_pose_message(
+                encoder, msg.unit_id, msg.t_request_us, est))))
+            res.outputs += 1
+            if not _same(recorded, again):
+                res.mismatches += 1
+                if res.first_mismatch is None:
+                    res.first_mismatch = {"recorded": repr(recorded), "replayed": repr(again)}
+        else:
+            res.other_frames += 1
+    res.engine_counters = dict(getattr(engine, "counters", {}))
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="colloc replay", description=__doc__.split("\n\n")[0])
+    parser.add_argument("log", help="a hub tlog")
+    parser.add_argument("--config", help="swarm.toml, if LOG.json is missing")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    args = parser.parse_args(argv)
+    log = Path(args.log)
+    try:
+        result = replay(log, load_record(log, args.config))
+    except PacketError as exc:
+        raise ConfigError(f"{log}: {exc}") from None
+    if args.json:
+        print(json.dumps({**asdict(result), "identical": result.identical}))
+    else:
+        print(f"{log}: {result.observations} observations ({result.rejected} rejected), "
+              f"{result.outputs} outputs re-computed, {result.mismatches} mismatches"
+              + (" -> bit-identical" if result.identical else ""))
+        if result.first_mismatch:
+            print(f"first mismatch: {result.first_mismatch}")
+    return 0 if result.identical else 1
