@@ -54,9 +54,10 @@ class LandmarkSpec:
 @dataclass(frozen=True)
 class LidarSpec:
     divergence_rad: float = 0.008
-    # Width of the cylinder that returns a usable echo: 8 mrad x 8.3 m, the paper's onset of
-    # background leakage (grazing edges of the cylinder reflect away from the receiver).
-    full_return_width_m: float = 0.0664
+    # Width of the cylinder (106 mm) that returns a usable echo: its grazing edges reflect away
+    # from the receiver. 75 mm puts the onset of background leakage at 8.3 m (the paper's)
+    # for a beam aimed within half an encoder count (0.77 mrad), 9.4 m for a perfect aim.
+    full_return_width_m: float = 0.075
     max_range_m: float = 40.0
     height_m: float = 0.30  # beam height: through the landmark
     samples: int = 10  # readings averaged per observation (eq. 1-2)

@@ -94,7 +94,9 @@ class SimServo:
         self._lost_reply()
         now = self.clock.now_s()
         self._a0, self._t0 = self.true_angle(now), now
-        self._goal = float(np.clip(wrap_angle(angle_rad), -math.pi, math.pi))
+        # Goal Position is an integer count, as on the XL430
+        goal = round(float(np.clip(wrap_angle(angle_rad), -math.pi, math.pi)) / self.step_rad)
+        self._goal = goal * self.step_rad
 
     def present_angle(self) -> tuple[float, int]:
         self._lost_reply()

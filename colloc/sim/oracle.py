@@ -1,0 +1,112 @@
+"""A fast measurement step for the simulator: the unit's aim-and-measure cycle with detection
+taken from the world's truth instead of camera + tracker.
+
+It drives the same simulated servo and lidar as the full unit loop (speed limit, encoder
+quantisation, beam divergence and background leak, injected faults), and stands in for the
+tracker's pixel offset with the bearing characterisation table (Fig. 6): the bearing is
+``encoder angle + (true offset of the target from the shaft) + N(0, sigma_theta)``. Used where
+thousands of measurements are needed (paper-stationary's 90 positions x trials, the swarm);
+``colloc sim --measure unit`` runs colloc.unit.UnitController on rendered frames instead.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from colloc.errors import BusError, DeviceTimeout, MeasurementError
+from colloc.sim.rig import SimRig
+from colloc.sim.world import World
+from colloc.types import Observation, wrap_angle
+
+
+class OracleUnit:
+    """One unit cycling over its targets: aim (servo), then ``samples`` lidar readings and
+    bearing samples, emitted as one Observation (eq. 1-2 mean and variance)."""
+
+    def __init__(self, world: World, rig: SimRig, targets, clock, samples: int = 10,
+                 max_range_m: float = 12.0, aim_tol_rad: float = 0.0016,
+                 rng: np.random.Generator | None = None):
+        self.world, self.rig, self.clock = world, rig, clock
+        self.unit_id = rig.unit_id
+        self.targets = [t for t in targets if t != rig.unit_id]
+        self.samples, self.max_range_m, self.aim_tol = int(samples), max_range_m, aim_tol_rad
+        self.rng = rng if rng is not None else np.random.default_rng(rig.unit_id)
+        self.radius = world.scenario.landmark.radius_m
+        self._k = 0
+        self.counters = {"observations": 0, "occluded": 0, "out_of_range": 0, "absent": 0,
+                         "lidar_errors": 0, "servo_timeouts": 0, "unmeasured": 0}
+
+    @property
+    def target(self) -> int:
+        return self.targets[self._k % len(self.targets)]
+
+    def _next(self):
+        self._k += 1
+
+    def visible(self, target_id: int, t_s: float) -> bool | str:
+        """True, or the reason it cannot be measured now."""
+        if not self.world.present(target_id, t_s):
+            return "absent"
+        rng_m, brg = self.world.truth(self.unit_id, target_id, t_s)
+        if rng_m > self.max_range_m:
+            return "out_of_range"
+        me = self.world.pose(self.unit_id, t_s)
+        hits = self.world.beam_hits(self.unit_id, me.phi_rad + brg, t_s, reach_m=0.0)
+        if hits and hits[0].unit_id != target_id:
+            return "occluded"
+        return True
+
+    def step(self) -> list[Observation]:
+        """One frame period of work; returns the observation completed in it, if any."""
+        if not self.targets:
+            return []
+        t = self.clock.now_s()
+        for _ in range(len(self.targets)):  # skip targets that cannot be measured now
+            why = self.visible(self.target, t)
+            if why is True:
+                break
+            self.counters[why] += 1
+            self._next()
+        else:
+            return []
+        _, brg = self.world.truth(self.unit_id, self.target, t)
+        try:
+            if abs(wrap_angle(self.rig.servo.true_angle() - brg)) > self.aim_tol:
+                self.rig.servo.set_goal_angle(brg)  # track: keep turning onto the target
+                return []
+            if self.rig.servo.is_moving():
+                return []
+            enc, _ = self.rig.servo.present_angle()
+        except DeviceTimeout:
+            self.counters["servo_timeouts"] += 1
+            return []
+        obs = self.measure(self.target, enc)
+        self._next()
+        return [] if obs is None else [obs]
+
+    def measure(self, target_id: int, encoder_rad: float) -> Observation | None:
+        """Sample lidar and bearing now, with the servo at ``encoder_rad`` (as read)."""
+        t = self.clock.now_s()
+        ranges = []
+        for _ in range(self.samples):
+            try:
+                ranges.append(self.rig.lidar.read().range_m)
+            except (BusError, MeasurementError, DeviceTimeout):
+                self.counters["lidar_errors"] += 1
+        if not ranges:
+            self.counters["unmeasured"] += 1
+            return None
+        rng_m, brg = self.world.truth(self.unit_id, target_id, t)
+        offset = wrap_angle(brg - self.rig.servo.true_angle(t))  # what the pixels would show
+        r_mean = float(np.mean(ranges))
+        sb = float(self.rig.bearing_table.sigma_at(r_mean))
+        bearings = encoder_rad + offset + sb * self.rng.standard_normal(self.samples)
+        b_mean = wrap_angle(math.atan2(np.sin(bearings).mean(), np.cos(bearings).mean()))
+        sr = float(self.rig.range_table.sigma_at(r_mean))
+        self.counters["observations"] += 1
+        return Observation(
+            observer_id=self.unit_id, target_id=target_id, t_capture_us=self.clock.now_us(),
+            range_m=r_mean + self.radius, bearing_rad=b_mean,
+            var_range_m2=sr * sr / len(ranges), var_bearing_rad2=sb * sb / self.samples)
