@@ -12,18 +12,27 @@ photograph (skimage astronaut) with a green-over-red cylinder drawn on it. Colum
 """
 
 import argparse
+import os
 import statistics
 import sys
 import time
 
-import cv2
 import numpy as np
 
 DEFAULT_PARTICLES = (1024, 4096, 65536, 1048576, 4194304, 8000000)
 
 
 def scene(width: int = 640, height: int = 480):
-    """(frame_bgr, lut, top_mask, bottom_mask): photograph + cylinder, and a green/red LUT."""
+    """(frame_bgr, lut, top_mask, bottom_mask): photograph + cylinder, and a green/red LUT.
+
+    On a machine without OpenCV/scikit-image (a bare GPU box) the same arrays are read from the
+    ``.npz`` named by ``$COLLOC_SCENE_NPZ`` (written here with ``--save-scene``).
+    """
+    path = os.environ.get("COLLOC_SCENE_NPZ")
+    if path:
+        z = np.load(path)
+        return z["frame"], z["lut"], int(z["top"]), int(z["bottom"])
+    import cv2
     from skimage import data
 
     frame = cv2.resize(cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR), (width, height))
@@ -148,7 +157,12 @@ def main(argv=None) -> int:
                         help="largest T*N run on the CPU backends (C, Warp cpu)")
     parser.add_argument("--min-time", type=float, default=0.5, help="seconds timed per row")
     parser.add_argument("--no-c", action="store_true", help="leave out the C backend")
+    parser.add_argument("--save-scene", metavar="NPZ", help="write the scene arrays and exit")
     args = parser.parse_args(argv)
+    if args.save_scene:
+        frame, lut, top, bottom = scene()
+        np.savez_compressed(args.save_scene, frame=frame, lut=lut, top=top, bottom=bottom)
+        return 0
 
     import warp as wp
 

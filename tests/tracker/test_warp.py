@@ -1,6 +1,7 @@
 """Warp backend vs the spec's NumPy RNG, the NumPy reference and the C backend, on every device."""
 
-import cv2
+import os
+
 import numpy as np
 import pytest
 
@@ -31,8 +32,17 @@ def _native_backend():
 
 @pytest.fixture(scope="module")
 def scene():
-    """A real photograph with a green-over-red cylinder, and a LUT with green=1, red=2."""
-    from skimage import data
+    """A real photograph with a green-over-red cylinder, and a LUT with green=1, red=2.
+
+    A bare GPU machine without OpenCV/scikit-image reads the same arrays from the ``.npz``
+    named by ``$COLLOC_TEST_SCENE_NPZ`` (see docs/gpu.md).
+    """
+    path = os.environ.get("COLLOC_TEST_SCENE_NPZ")
+    if path:
+        z = np.load(path)
+        return z["frame"], z["lut"], z["top"], z["bottom"]
+    cv2 = pytest.importorskip("cv2")
+    data = pytest.importorskip("skimage.data")
 
     frame = cv2.resize(cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR), (640, 480))
     frame[200:240, 386:414] = (40, 200, 40)
