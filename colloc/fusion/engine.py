@@ -1,0 +1,462 @@
+"""FusionEngine: the one stateful fusion node (hub, each unit, simulator, replay).
+
+Observations (range/bearing between two units, stamped at capture) go in; every non-anchor
+unit's pose (x, y, phi) with a 3x3 covariance, predicted to any time, comes out.
+
+- Anchors are units of known pose: static (given at construction) or moving (``set_anchor``
+  with a time history, interpolated at each observation's capture time).
+- Each estimated unit has a ``track.Track`` (EKF over x, y, phi, vx, vy). An observation of
+  it by a known unit updates its position (eq. 3-7 in EKF form, the observer's covariance
+  folded into the measurement noise); its own observation of a known unit updates position
+  and heading (the EKF form of eq. 10: the bearing it measures fixes its heading). Between two
+  estimated units the measurement is split: each side is updated with twice the measurement
+  covariance (so the pair uses its information once) plus the other side's covariance.
+- Out-of-order input: with ``reorder_lag_s`` > 0 inputs wait in a time-ordered buffer until
+  they are that much older than the newest input seen; anything that still arrives older than
+  a track's filter time is rejected and counted (``rejected_out_of_order``). No retrodiction.
+- Bad input never reaches a filter: NaN/inf, negative range, non-positive variance, unknown or
+  equal unit ids are counted rejections. Outliers are gated (``gated``).
+- ``motion="odometry"``: each unit's wheel odometry (``add_odometry``) drives its prediction
+  (unicycle); the default ``motion="cv"`` is a constant-velocity model with no inputs.
+- Deterministic: plain float arithmetic in a fixed order; the same inputs in the same order
+  give bit-identical outputs.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from bisect import bisect_right
+from collections.abc import Iterable, Mapping
+
+import numpy as np
+
+from colloc.errors import ConfigError
+from colloc.fusion import track as tk
+from colloc.types import Pose2, PoseEstimate
+
+DEFAULTS = {
+    "motion": "cv",  # "cv" | "odometry"
+    "gate": tk.CHI2_2DOF_999,  # squared Mahalanobis distance, 2 dof
+    "loss_s": 10.0,  # no accepted update this long -> re-initialise on the next fix
+    "jump_count": 4,  # consecutive agreeing gated-out fixes -> re-initialise there
+    "max_coast_s": 5.0,  # an estimate this long after the last accepted update is invalid
+    "max_pos_std_m": 0.25,  # ... and one whose position std (major axis) exceeds this
+    "reorder_lag_s": 0.0,  # hold inputs this long to put them in time order (0: no buffer)
+    "anchor_hold_s": 1.0,  # a moving anchor's pose is used this far beyond its history
+    "q_acc": 0.05,  # cv model: white acceleration density, m^2/s^3
+    "q_phi": 0.01,  # cv model: heading random walk, rad^2/s
+    "init_speed_var": 0.25,  # velocity variance at (re)initialisation, m^2/s^2
+    "odo_k_v": 0.1,  # odometry speed error, fraction of |v|
+    "odo_v0_mps": 0.01,  # ... plus this floor
+    "odo_k_w": 0.1,  # odometry yaw-rate error, fraction of |omega|
+    "odo_w0_radps": 0.01,  # ... plus this floor
+    "odo_hold_s": 1.0,  # an odometry sample older than this is not trusted
+}
+
+_COUNTERS = (
+    "accepted", "initialised", "heading_initialised", "gated", "resets", "uninitialised",
+    "rejected_nonfinite", "rejected_negative_range", "rejected_variance",
+    "rejected_unknown_unit", "rejected_self", "rejected_out_of_order", "rejected_anchor_pair",
+    "rejected_anchor_stale", "odometry", "rejected_odometry",
+)
+
+
+class _AnchorHistory:
+    """Time history of a known unit's pose; linear interpolation (heading on the wrapped
+    difference), held ``hold_us`` beyond either end; a single sample is held forever."""
+
+    __slots__ = ("t", "x", "y", "phi", "cov")
+
+    def __init__(self):
+        self.t: list[int] = []
+        self.x: list[float] = []
+        self.y: list[float] = []
+        self.phi: list[float] = []
+        self.cov: list[tuple] = []
+
+    def add(self, t_us, x, y, phi, cov3) -> bool:
+        if self.t and t_us < self.t[-1]:
+            return False
+        self.t.append(t_us)
+        self.x.append(x)
+        self.y.append(y)
+        self.phi.append(phi)
+        self.cov.append(cov3)
+        return True
+
+    def at(self, t_us: int, hold_us: int):
+        t = self.t
+        n = len(t)
+        if n == 1:
+            return self.x[0], self.y[0], self.phi[0], self.cov[0]
+        i = bisect_right(t, t_us)
+        if i == 0:
+            return (self.x[0], self.y[0], self.phi[0], self.cov[0]) if t[0] - t_us <= hold_us \
+                else None
+        if i == n:
+            j = n - 1
+            return (self.x[j], self.y[j], self.phi[j], self.cov[j]) if t_us - t[j] <= hold_us \
+                else None
+        a, b = i - 1, i
+        f = (t_us - t[a]) / (t[b] - t[a])
+        phi = tk.wrap(self.phi[a] + f * tk.wrap(self.phi[b] - self.phi[a]))
+        cov = self.cov[a] if f < 0.5 else self.cov[b]
+        return self.x[a] + f * (self.x[b] - self.x[a]), self.y[a] + f * (self.y[b] - self.y[a]), \
+            phi, cov
+
+
+def _cov3(est: PoseEstimate) -> tuple:
+    c = np.asarray(est.cov, dtype=float)
+    if c.shape != (3, 3) or not np.all(np.isfinite(c)) or np.any(np.diag(c) < 0.0):
+        raise ConfigError(f"anchor {est.unit_id}: cov must be a finite 3x3 with diag >= 0")
+    return tuple(tuple(float(v) for v in row) for row in c)
+
+
+def _finite(*vals) -> bool:
+    return all(math.isfinite(v) for v in vals)
+
+
+class FusionEngine:
+    """Fuses range/bearing observations of units into tracked pose estimates.
+
+    Parameters
+    ----------
+    unit_ids : iterable of int
+        Every unit that may appear in an observation (anchors included).
+    anchors : mapping unit id -> PoseEstimate
+        Units of known, fixed pose. Moving anchors: ``set_anchor`` over time.
+    **config
+        Overrides of ``DEFAULTS`` (unknown keys raise ConfigError).
+    """
+
+    def __init__(self, unit_ids: Iterable[int], anchors: Mapping[int, PoseEstimate] = {},
+                 **config):
+        unknown = set(config) - set(DEFAULTS)
+        if unknown:
+            raise ConfigError(f"FusionEngine: unknown option(s) {sorted(unknown)}")
+        cfg = {**DEFAULTS, **config}
+        if cfg["motion"] not in ("cv", "odometry"):
+            raise ConfigError(f"FusionEngine: motion must be 'cv' or 'odometry', "
+                              f"got {cfg['motion']!r}")
+        for key, val in cfg.items():
+            if key != "motion" and not (isinstance(val, int | float) and math.isfinite(val)
+                                        and val >= 0):
+                raise ConfigError(f"FusionEngine: {key} must be a finite number >= 0")
+        self.config = cfg
+        self.unit_ids = tuple(sorted(int(u) for u in unit_ids))
+        self._units = frozenset(self.unit_ids)
+        self.counters: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
+        self._gate = float(cfg["gate"])
+        self._max_coast_us = int(cfg["max_coast_s"] * 1e6)
+        self._max_var = float(cfg["max_pos_std_m"]) ** 2
+        self._lag_us = int(cfg["reorder_lag_s"] * 1e6)
+        self._hold_us = int(cfg["anchor_hold_s"] * 1e6)
+        self._anchors: dict[int, _AnchorHistory] = {}
+        for uid, est in anchors.items():
+            self.set_anchor(est if est.unit_id == uid else _relabel(est, uid))
+        self._odo: dict[int, tk.OdometryLog] = {}
+        self._tracks: dict[int, tk.Track] = {}
+        for uid in self.unit_ids:
+            odo = None
+            if cfg["motion"] == "odometry":
+                odo = tk.OdometryLog(cfg["odo_k_v"], cfg["odo_v0_mps"], cfg["odo_k_w"],
+                                     cfg["odo_w0_radps"], hold_s=cfg["odo_hold_s"])
+                self._odo[uid] = odo
+            self._tracks[uid] = tk.Track(cfg["q_acc"], cfg["q_phi"], self._gate, cfg["loss_s"],
+                                         int(cfg["jump_count"]), cfg["init_speed_var"], odo)
+        self._heap: list = []
+        self._seq = 0
+        self._newest_us: int | None = None
+
+    # --- inputs -------------------------------------------------------------------------------
+    def set_anchor(self, est: PoseEstimate) -> bool:
+        """Add a known pose of a unit at ``est.t_us`` (its history is interpolated). Returns
+        False (counted) for a sample older than the last one of that anchor."""
+        uid = int(est.unit_id)
+        if uid not in self._units:
+            raise ConfigError(f"anchor {uid} is not one of the engine's units {self.unit_ids}")
+        p = est.pose
+        if not _finite(p.x_m, p.y_m, p.phi_rad):
+            raise ConfigError(f"anchor {uid}: non-finite pose")
+        hist = self._anchors.setdefault(uid, _AnchorHistory())
+        if not hist.add(int(est.t_us), float(p.x_m), float(p.y_m), tk.wrap(float(p.phi_rad)),
+                        _cov3(est)):
+            self.counters["rejected_out_of_order"] += 1
+            return False
+        return True
+
+    def add_observation(self, obs) -> bool:
+        """Fuse (or buffer) one Observation. False = rejected; the reason is counted.
+
+        With a reorder buffer, True means "valid and buffered"; its fate is counted later."""
+        c = self.counters
+        try:
+            o, t = int(obs.observer_id), int(obs.target_id)
+            t_us = int(obs.t_capture_us)
+            rng, brg = float(obs.range_m), float(obs.bearing_rad)
+            vr, vb = float(obs.var_range_m2), float(obs.var_bearing_rad2)
+        except (AttributeError, TypeError, ValueError, OverflowError):
+            c["rejected_nonfinite"] += 1
+            return False
+        if not _finite(rng, brg, vr, vb):
+            c["rejected_nonfinite"] += 1
+            return False
+        if rng < 0.0:
+            c["rejected_negative_range"] += 1
+            return False
+        if not (vr > 0.0 and vb > 0.0):
+            c["rejected_variance"] += 1
+            return False
+        if o not in self._units or t not in self._units:
+            c["rejected_unknown_unit"] += 1
+            return False
+        if o == t:
+            c["rejected_self"] += 1
+            return False
+        item = (o, t, rng, brg, vr, vb)
+        if self._lag_us == 0:
+            return self._fuse(t_us, item)
+        self._push(t_us, 0, item)
+        return True
+
+    def add_odometry(self, unit_id: int, t_us: int, v_mps: float, omega_radps: float) -> bool:
+        """Wheel odometry of an estimated unit (motion="odometry" only): forward speed and yaw
+        rate, held until the next sample. False (counted) if unusable."""
+        uid, t_us = int(unit_id), int(t_us)
+        v, w = float(v_mps), float(omega_radps)
+        if uid not in self._odo or not _finite(v, w):
+            self.counters["rejected_odometry"] += 1
+            return False
+        if self._lag_us == 0:
+            return self._odometry(t_us, (uid, v, w))
+        self._push(t_us, 1, (uid, v, w))
+        return True
+
+    def flush(self) -> None:
+        """Process every buffered input now (end of a log, or a shutdown)."""
+        while self._heap:
+            self._dispatch(heapq.heappop(self._heap))
+
+    def _push(self, t_us: int, kind: int, item) -> None:
+        heapq.heappush(self._heap, (t_us, self._seq, kind, item))
+        self._seq += 1
+        if self._newest_us is None or t_us > self._newest_us:
+            self._newest_us = t_us
+        horizon = self._newest_us - self._lag_us
+        while self._heap and self._heap[0][0] <= horizon:
+            self._dispatch(heapq.heappop(self._heap))
+
+    def _dispatch(self, entry) -> None:
+        t_us, _, kind, item = entry
+        if kind == 0:
+            self._fuse(t_us, item)
+        else:
+            self._odometry(t_us, item)
+
+    def _odometry(self, t_us: int, item) -> bool:
+        uid, v, w = item
+        log = self._odo[uid]
+        t_trk = self._tracks[uid].t_us
+        if (log.t and t_us < log.t[-1]) or (t_trk is not None and t_trk > t_us):
+            self.counters["rejected_out_of_order"] += 1
+            return False
+        log.append(t_us, v, w)
+        self.counters["odometry"] += 1
+        return True
+
+    # --- fusion -------------------------------------------------------------------------------
+    def _anchor_at(self, uid: int, t_us: int):
+        return self._anchors[uid].at(t_us, self._hold_us)
+
+    def _fuse(self, t_us: int, item) -> bool:
+        o, t, rng, brg, vr, vb = item
+        c = self.counters
+        o_known, t_known = o in self._anchors, t in self._anchors
+        if o_known and t_known:
+            c["rejected_anchor_pair"] += 1
+            return False
+        if o_known:
+            a = self._anchor_at(o, t_us)
+            if a is None:
+                c["rejected_anchor_stale"] += 1
+                return False
+            return self._target_update(self._tracks[t], t_us, a, rng, brg, vr, vb, 1.0)
+        if t_known:
+            a = self._anchor_at(t, t_us)
+            if a is None:
+                c["rejected_anchor_stale"] += 1
+                return False
+            return self._observer_update(self._tracks[o], t_us, a, rng, brg, vr, vb, 1.0)
+        return self._mutual_update(t_us, self._tracks[o], self._tracks[t], rng, brg, vr, vb)
+
+    def _resets(self, trk: tk.Track, before: int) -> None:
+        self.counters["resets"] += trk.reset_counter - before
+
+    def _target_update(self, trk: tk.Track, t_us, obs_pose, rng, brg, vr, vb, split) -> bool:
+        """The observer's pose (x, y, phi, cov3) is given; update the target's track."""
+        c = self.counters
+        if trk.t_us is not None and t_us < trk.t_us:
+            c["rejected_out_of_order"] += 1
+            return False
+        ox, oy, ophi, oc = obs_pose
+        # eq. 3: the fix this observation implies, and eq. 5-7's first-order covariance
+        ang = ophi + brg
+        ca, sa = math.cos(ang), math.sin(ang)
+        fx, fy = ox + rng * ca, oy + rng * sa
+        vperp = rng * rng * (vb + oc[2][2])
+        before = trk.reset_counter
+        if trk.t_us is None or trk.lost(t_us):
+            cxx = vr * ca * ca + vperp * sa * sa + oc[0][0]
+            cyy = vr * sa * sa + vperp * ca * ca + oc[1][1]
+            cxy = (vr - vperp) * ca * sa + oc[0][1]
+            trk.initialise(t_us, fx, fy, ((cxx, cxy), (cxy, cyy)))
+            self._resets(trk, before)
+            c["initialised"] += 1
+            return True
+        trk.advance(t_us)
+        s = trk.s
+        r, direction, h_obs, h_tgt = tk.rb_jacobian(ox, oy, s[0], s[1])
+        if r < 1e-6:
+            c["gated"] += 1
+            return False
+        # measurement noise: the sensor's plus the observer's pose uncertainty mapped through h
+        r00, r01, r11 = _fold3(h_obs, oc, vr * split, vb * split)
+        h = ((h_tgt[0][0], h_tgt[0][1], 0.0), (h_tgt[1][0], h_tgt[1][1], 0.0))
+        nu1 = tk.wrap(brg - (direction - ophi))
+        fix = (fx, fy, vr + vperp + oc[0][0] + oc[1][1])
+        ok = trk.fuse(t_us, rng - r, nu1, h, r00, r01, r11, fix)
+        self._resets(trk, before)
+        if ok:
+            c["accepted"] += 1
+        else:
+            c["gated"] += 1
+        return ok
+
+    def _observer_update(self, trk: tk.Track, t_us, tgt_pose, rng, brg, vr, vb, split) -> bool:
+        """The target's position is given (x, y, _, cov3); update the observer's track,
+        position and heading (the unit's own bearing to a known unit fixes its heading)."""
+        c = self.counters
+        if trk.t_us is None or trk.lost(t_us):
+            c["uninitialised"] += 1  # one range/bearing cannot place an unseen unit
+            return False
+        if t_us < trk.t_us:
+            c["rejected_out_of_order"] += 1
+            return False
+        tx, ty, _, tc = tgt_pose
+        trk.advance(t_us)
+        s, P = trk.s, trk.P
+        r, direction, h_obs, h_tgt = tk.rb_jacobian(s[0], s[1], tx, ty)
+        if r < 1e-6:
+            c["gated"] += 1
+            return False
+        if not trk.heading_known:
+            # eq. 10 in position form: heading = direction to the known unit - measured bearing
+            pos_var = max(P[0][0], P[1][1]) + max(tc[0][0], tc[1][1])
+            trk.set_heading(direction - brg, vb * split + pos_var / (r * r))
+            c["heading_initialised"] += 1
+            return True
+        r00, r01, r11 = _fold2(h_tgt, tc, vr * split, vb * split)
+        before = trk.reset_counter
+        ok = trk.fuse(t_us, rng - r, tk.wrap(brg - (direction - s[2])), h_obs, r00, r01, r11)
+        self._resets(trk, before)
+        if ok:
+            c["accepted"] += 1
+        else:
+            c["gated"] += 1
+        return ok
+
+    def _mutual_update(self, t_us, to: tk.Track, tt: tk.Track, rng, brg, vr, vb) -> bool:
+        c = self.counters
+        o_ok = to.t_us is not None and not to.lost(t_us)
+        t_ok = tt.t_us is not None and not tt.lost(t_us)
+        if not o_ok or not to.heading_known:
+            c["uninitialised"] += 1
+            return False
+        if (t_ok and t_us < tt.t_us) or t_us < to.t_us:
+            c["rejected_out_of_order"] += 1
+            return False
+        so, po = to.predicted(t_us)
+        obs_pose = (so[0], so[1], so[2], tuple(tuple(po[i][:3]) for i in range(3)))
+        if not t_ok:
+            return self._target_update(tt, t_us, obs_pose, rng, brg, vr, vb, 1.0)
+        st, pt = tt.predicted(t_us)
+        tgt_pose = (st[0], st[1], st[2], tuple(tuple(pt[i][:3]) for i in range(3)))
+        # split the measurement between the two tracks (R doubled for each): used once in all
+        n_acc = c["accepted"]
+        if not self._target_update(tt, t_us, obs_pose, rng, brg, vr, vb, 2.0):
+            return False
+        c["accepted"] = n_acc  # count the pair once
+        return self._observer_update(to, t_us, tgt_pose, rng, brg, vr, vb, 2.0)
+
+    # --- outputs ------------------------------------------------------------------------------
+    def estimate(self, unit_id: int, t_us: int) -> PoseEstimate | None:
+        """The unit's pose predicted to ``t_us`` (anchors: their known pose), or None before
+        its first fix. ``valid`` is False once the estimate has coasted more than
+        ``max_coast_s`` or its position std exceeds ``max_pos_std_m``. A time before the
+        filter's own time returns the filter's state, stamped with that time (no smoothing)."""
+        uid, t_us = int(unit_id), int(t_us)
+        if uid not in self._units:
+            raise ConfigError(f"unknown unit {uid}")
+        if uid in self._anchors:
+            a = self._anchor_at(uid, t_us)
+            if a is None:
+                hist = self._anchors[uid]
+                a, valid = hist.at(hist.t[-1], 0), False
+            else:
+                valid = True
+            x, y, phi, cov = a
+            return PoseEstimate(uid, t_us, Pose2(x, y, phi), np.array(cov), (0.0, 0.0), 0, valid)
+        trk = self._tracks[uid]
+        if trk.t_us is None:
+            return None
+        t_out = max(t_us, trk.t_us)
+        s, P = trk.predicted(t_out)
+        a, b, d = P[0][0], P[0][1], P[1][1]
+        major = 0.5 * (a + d) + math.sqrt(0.25 * (a - d) ** 2 + b * b)
+        valid = (t_out - trk.t_update_us <= self._max_coast_us) and major <= self._max_var
+        if not _finite(*s):
+            valid = False  # never happens with finite inputs; kept so a NaN can never pass
+        cov = np.array([P[0][:3], P[1][:3], P[2][:3]])
+        return PoseEstimate(uid, t_out, Pose2(s[0], s[1], s[2]), cov, (s[3], s[4]),
+                            trk.reset_counter, bool(valid))
+
+    def estimates(self, t_us: int) -> dict[int, PoseEstimate]:
+        """Every unit's estimate at ``t_us`` (units without a fix yet are left out)."""
+        out = {}
+        for uid in self.unit_ids:
+            est = self.estimate(uid, t_us)
+            if est is not None:
+                out[uid] = est
+        return out
+
+    def heading_known(self, unit_id: int) -> bool:
+        """Whether an estimated unit's heading has been observed (anchors: True)."""
+        uid = int(unit_id)
+        return uid in self._anchors or self._tracks[uid].heading_known
+
+
+def _relabel(est: PoseEstimate, uid: int) -> PoseEstimate:
+    return PoseEstimate(uid, est.t_us, est.pose, est.cov, est.vel_mps, est.reset_counter,
+                        est.valid)
+
+
+def _fold3(h, cov3, vr, vb):
+    """R = diag(vr, vb) + h cov3 h^T for h 2x3 (observer pose uncertainty)."""
+    h0, h1 = h
+    a = [sum(cov3[i][j] * h0[j] for j in range(3)) for i in range(3)]
+    b = [sum(cov3[i][j] * h1[j] for j in range(3)) for i in range(3)]
+    r00 = vr + h0[0] * a[0] + h0[1] * a[1] + h0[2] * a[2]
+    r01 = h1[0] * a[0] + h1[1] * a[1] + h1[2] * a[2]
+    r11 = vb + h1[0] * b[0] + h1[1] * b[1] + h1[2] * b[2]
+    return r00, r01, r11
+
+
+def _fold2(h, cov3, vr, vb):
+    """R = diag(vr, vb) + h cov_xy h^T for h 2x2 (target position uncertainty)."""
+    (h00, h01), (h10, h11) = h
+    c00, c01, c11 = cov3[0][0], cov3[0][1], cov3[1][1]
+    r00 = vr + h00 * (c00 * h00 + c01 * h01) + h01 * (c01 * h00 + c11 * h01)
+    r01 = h10 * (c00 * h00 + c01 * h01) + h11 * (c01 * h00 + c11 * h01)
+    r11 = vb + h10 * (c00 * h10 + c01 * h11) + h11 * (c01 * h10 + c11 * h11)
+    return r00, r01, r11

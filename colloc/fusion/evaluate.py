@@ -1,0 +1,378 @@
+"""``colloc eval mrclam DIR [--json] [--plots OUTDIR]``: fusion on real MRCLAM data.
+
+Noise model: characterised the paper's way (IV.C: measurements of targets at known positions)
+from the robots' own measurements of the *fixed landmarks* (Landmark_Groundtruth.dat, observer
+pose from Vicon), robust statistics (median / MAD) per range bin. The robot-to-robot measurements
+that are scored are not used for it, so nothing is fitted to the scored data.
+
+Modes, each scored against Vicon ground truth of the observed robot:
+- individual: each robot-to-robot measurement on its own (eq. 3-7), observer pose from truth.
+- collaborative: measurements of one robot by >= 2 different robots within ``--window`` s,
+  fused with eq. 8-9; scored at the cluster's mean time.
+- filtered: one FusionEngine per robot with every other robot as a (moving) anchor from truth;
+  the robot's own wheel odometry drives the prediction (``--motion``); scored on a fixed grid.
+- anchored: robots 1 and 2 known (truth), all others estimated from the robot-to-robot
+  observations alone (plus their own odometry with ``--motion odometry``); positions and
+  headings scored on the grid.
+
+Coverage (filtered, anchored): on a fixed output grid (``--grid-hz``, from the first to the last
+ground-truth sample of each estimated robot, gaps > 0.5 s of truth excluded), the share of grid
+times at which the engine gives an estimate marked valid. Errors are taken at those times only.
+Individual/collaborative coverage: the share of grid times within ``--window`` s of a scored
+estimate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from colloc.errors import ConfigError
+from colloc.fusion import mrclam
+from colloc.fusion.combine import information_fusion
+from colloc.fusion.engine import FusionEngine
+from colloc.fusion.gaussian import polar_to_position
+from colloc.fusion.noise import NoiseTable
+from colloc.types import Observation, Pose2, PoseEstimate, wrap_angle
+
+VICON_VAR = 1e-4  # Vicon ~1 cm: variance given to ground-truth anchor poses (m^2, rad^2)
+
+
+def characterise_noise(ds: mrclam.Dataset, bins: int = 6) -> tuple[NoiseTable, NoiseTable]:
+    """Range and bearing noise tables from measurements of the fixed landmarks.
+
+    Residual = measured - true (observer from ground truth), binned by true range at equal-count
+    quantiles; sigma = 1.4826 MAD (robust to mis-read barcodes), bias = median."""
+    rng_true, res_r, res_b = [], [], []
+    for rid in ds.robots:
+        m = ds.measurements[rid]
+        sel = np.array([t in ds.landmarks for t in m.target], dtype=bool)
+        if not sel.any():
+            continue
+        oxy, ophi, inside = ds.groundtruth[rid].at(m.t_us[sel])
+        lm = np.array([ds.landmarks[t] for t in m.target[sel]])
+        d = lm - oxy
+        true_r = np.hypot(d[:, 0], d[:, 1])
+        rng_true.append(true_r[inside])
+        res_r.append((m.range_m[sel] - true_r)[inside])
+        res_b.append(wrap_angle(m.bearing_rad[sel] - (np.arctan2(d[:, 1], d[:, 0]) - ophi))[inside])
+    if not rng_true or sum(len(a) for a in rng_true) < 10 * bins:
+        raise ConfigError(f"{ds.path}: too few landmark measurements to characterise the noise")
+    r, er, eb = (np.concatenate(a) for a in (rng_true, res_r, res_b))
+    edges = np.quantile(r, np.linspace(0.0, 1.0, bins + 1))
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        s = (r >= lo) & (r <= hi)
+        rows.append((float(np.median(r[s])), _mad(er[s]), float(np.median(er[s])),
+                     _mad(eb[s]), float(np.median(eb[s])), int(s.sum())))
+    d, sr, br, sb, bb, n = (np.array(c) for c in zip(*rows))
+    keep = np.concatenate([[True], np.diff(d) > 0])
+    tables = (NoiseTable("range", d[keep], sr[keep], br[keep], n[keep], "mrclam-landmarks"),
+              NoiseTable("bearing", d[keep], sb[keep], bb[keep], n[keep], "mrclam-landmarks"))
+    return tables
+
+
+def _mad(x: np.ndarray) -> float:
+    return max(1.4826 * float(np.median(np.abs(x - np.median(x)))), 1e-6)
+
+
+def robot_observations(ds: mrclam.Dataset, tables) -> list[Observation]:
+    """Every robot-to-robot measurement as an Observation (noise from the tables), time-sorted
+    (stable by observer)."""
+    rt, bt = tables
+    out = []
+    robots = set(ds.robots)
+    for rid in ds.robots:
+        m = ds.measurements[rid]
+        for t_us, tgt, r, b in zip(m.t_us.tolist(), m.target.tolist(), m.range_m.tolist(),
+                                   m.bearing_rad.tolist()):
+            if tgt in robots and tgt != rid and r >= 0.0:
+                out.append(Observation(rid, tgt, int(t_us), r, b, float(rt.sigma_at(r)) ** 2,
+                                       float(bt.sigma_at(r)) ** 2))
+    out.sort(key=lambda o: o.t_capture_us)
+    return out
+
+
+def _stats(err: np.ndarray, coverage: float) -> dict:
+    err = np.asarray(err, dtype=float)
+    if err.size == 0:
+        return {"count": 0, "median_m": None, "p95_m": None, "max_m": None,
+                "coverage": round(coverage, 4)}
+    return {"count": int(err.size), "median_m": round(float(np.median(err)), 4),
+            "p95_m": round(float(np.percentile(err, 95)), 4),
+            "max_m": round(float(err.max()), 4), "coverage": round(coverage, 4)}
+
+
+def _grid(ds: mrclam.Dataset, rid: int, hz: float) -> tuple[np.ndarray, np.ndarray]:
+    gt = ds.groundtruth[rid]
+    step = int(round(1e6 / hz))
+    t = np.arange(gt.t_us[0], gt.t_us[-1] + 1, step, dtype=np.int64)
+    _, _, inside = gt.at(t)
+    return t[inside], t
+
+
+def individual(ds, obs: list[Observation]):
+    """Eq. 3-7 per measurement. Returns (errors (N,), ranges (N,), times, target ids, xy)."""
+    errs, rngs, times, tgts, xys = [], [], [], [], []
+    for o in obs:
+        oxy, ophi, ok_o = ds.groundtruth[o.observer_id].at([o.t_capture_us])
+        txy, _, ok_t = ds.groundtruth[o.target_id].at([o.t_capture_us])
+        if not (ok_o[0] and ok_t[0]):
+            continue
+        xy, _ = polar_to_position(o.range_m, o.bearing_rad, o.var_range_m2, o.var_bearing_rad2,
+                                  oxy[0], ophi[0])
+        errs.append(float(np.hypot(*(xy - txy[0]))))
+        rngs.append(o.range_m)
+        times.append(o.t_capture_us)
+        tgts.append(o.target_id)
+        xys.append(xy)
+    return (np.array(errs), np.array(rngs), np.array(times, dtype=np.int64), np.array(tgts),
+            np.array(xys).reshape(-1, 2))
+
+
+def collaborative(ds, obs: list[Observation], window_s: float):
+    """Eq. 8-9 over clusters: per target, consecutive measurements within ``window_s`` of the
+    cluster's first one, kept when >= 2 different observers contribute."""
+    errs, rngs, times, tgts = [], [], [], []
+    win = int(window_s * 1e6)
+    by_target: dict[int, list[Observation]] = {}
+    for o in obs:
+        by_target.setdefault(o.target_id, []).append(o)
+    for tid, lst in by_target.items():
+        i = 0
+        while i < len(lst):
+            j = i
+            while j + 1 < len(lst) and lst[j + 1].t_capture_us - lst[i].t_capture_us <= win:
+                j += 1
+            cluster = lst[i:j + 1]
+            i = j + 1
+            if len({o.observer_id for o in cluster}) < 2:
+                continue
+            means, covs, ok = [], [], True
+            for o in cluster:
+                oxy, ophi, ins = ds.groundtruth[o.observer_id].at([o.t_capture_us])
+                ok &= bool(ins[0])
+                xy, cov = polar_to_position(o.range_m, o.bearing_rad, o.var_range_m2,
+                                            o.var_bearing_rad2, oxy[0], ophi[0])
+                means.append(xy)
+                covs.append(cov)
+            t_mean = int(np.mean([o.t_capture_us for o in cluster]))
+            txy, _, ins = ds.groundtruth[tid].at([t_mean])
+            if not (ok and ins[0]):
+                continue
+            mean, _ = information_fusion(np.array(means), np.array(covs))
+            errs.append(float(np.hypot(*(mean - txy[0]))))
+            rngs.append(float(np.mean([o.range_m for o in cluster])))
+            times.append(t_mean)
+            tgts.append(tid)
+    return np.array(errs), np.array(rngs), np.array(times, dtype=np.int64), np.array(tgts)
+
+
+def _point_coverage(ds, times, tgts, robots, hz, window_s) -> float:
+    """Share of grid times (of the given robots) within window_s of a scored estimate."""
+    total = hit = 0
+    for rid in robots:
+        grid, _ = _grid(ds, rid, hz)
+        total += len(grid)
+        t = np.sort(times[tgts == rid])
+        if t.size == 0:
+            continue
+        idx = np.clip(np.searchsorted(t, grid), 1, max(len(t) - 1, 1))
+        near = np.minimum(np.abs(grid - t[idx - 1]), np.abs(grid - t[np.minimum(idx, len(t) - 1)]))
+        hit += int(np.sum(near <= window_s * 1e6))
+    return hit / total if total else 0.0
+
+
+def _gt_pose(ds, rid: int, t_us: int) -> PoseEstimate:
+    xy, phi, _ = ds.groundtruth[rid].at([t_us])
+    return PoseEstimate(rid, int(t_us), Pose2(float(xy[0, 0]), float(xy[0, 1]), float(phi[0])),
+                        np.eye(3) * VICON_VAR)
+
+
+def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[int], motion: str,
+               hz: float):
+    """Replay observations (and odometry) through one FusionEngine in time order; query every
+    estimated robot on its grid. Anchor poses come from truth at each observation's time.
+
+    Returns {rid: (grid_t (M,), est_xy (M, 2), est_phi (M,), valid (M,) bool)} and counters."""
+    eng = FusionEngine(ds.robots, motion=motion)
+    keep = [o for o in obs if o.target_id in estimated or o.observer_id in estimated]
+    # events: (t_us, order, kind, payload); order puts inputs before queries at equal times
+    events = [(o.t_capture_us, 0, 0, o) for o in keep]
+    if motion == "odometry":
+        for rid in estimated:
+            od = ds.odometry.get(rid)
+            if od is None:
+                continue
+            events += [(t, 0, 1, (rid, v, w)) for t, v, w in
+                       zip(od.t_us.tolist(), od.v_mps.tolist(), od.omega_radps.tolist())]
+    grids = {}
+    for rid in estimated:
+        grid, _ = _grid(ds, rid, hz)
+        grids[rid] = grid
+        events += [(t, 1, 2, (rid, i)) for i, t in enumerate(grid.tolist())]
+    events.sort(key=lambda e: (e[0], e[1], e[2]))
+    out = {rid: (grids[rid], np.full((len(grids[rid]), 2), np.nan),
+                 np.full(len(grids[rid]), np.nan), np.zeros(len(grids[rid]), bool))
+           for rid in estimated}
+    for t_us, _, kind, payload in events:
+        if kind == 0:
+            for uid in (payload.observer_id, payload.target_id):
+                if uid in anchors:
+                    eng.set_anchor(_gt_pose(ds, uid, t_us))
+            eng.add_observation(payload)
+        elif kind == 1:
+            eng.add_odometry(payload[0], t_us, payload[1], payload[2])
+        else:
+            rid, i = payload
+            est = eng.estimate(rid, t_us)
+            if est is not None and est.valid:
+                out[rid][1][i] = (est.pose.x_m, est.pose.y_m)
+                # heading scored only once observed (before that its variance says "unknown")
+                out[rid][2][i] = est.pose.phi_rad if eng.heading_known(rid) else np.nan
+                out[rid][3][i] = True
+    return out, dict(eng.counters)
+
+
+def _score_tracks(ds, tracks: dict, with_heading: bool):
+    errs, herrs, valid_n, total_n = [], [], 0, 0
+    for rid, (grid, xy, phi, valid) in tracks.items():
+        total_n += len(grid)
+        valid_n += int(valid.sum())
+        if not valid.any():
+            continue
+        gxy, gphi, _ = ds.groundtruth[rid].at(grid[valid])
+        errs.append(np.hypot(*(xy[valid] - gxy).T))
+        known = np.isfinite(phi[valid])
+        herrs.append(np.abs(wrap_angle(phi[valid][known] - gphi[known])))
+    err = np.concatenate(errs) if errs else np.zeros(0)
+    s = _stats(err, valid_n / total_n if total_n else 0.0)
+    if with_heading:
+        h = np.concatenate(herrs) if herrs else np.zeros(0)
+        s["heading_median_rad"] = round(float(np.median(h)), 4) if h.size else None
+    return s
+
+
+def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float = 0.25,
+             anchors=(1, 2), robots=None):
+    """All four modes on one MRCLAM folder. Returns (summary dict, details for plots)."""
+    ds = mrclam.load(path, robots)
+    tables = characterise_noise(ds)
+    obs = robot_observations(ds, tables)
+    if not obs:
+        raise ConfigError(f"{path}: no robot-to-robot measurements")
+    ind = individual(ds, obs)
+    col = collaborative(ds, obs, window_s)
+    observed = sorted({o.target_id for o in obs})
+    summary = {
+        "individual": _stats(ind[0], _point_coverage(ds, ind[2], ind[3], observed, hz,
+                                                     window_s)),
+        "collaborative": _stats(col[0], _point_coverage(ds, col[2], col[3], observed, hz,
+                                                        window_s)),
+    }
+    filtered, counters_f = {}, {}
+    for rid in observed:
+        others = set(ds.robots) - {rid}
+        tr, cnt = run_engine(ds, obs, others, [rid], motion, hz)
+        filtered.update(tr)
+        for k, v in cnt.items():
+            counters_f[k] = counters_f.get(k, 0) + v
+    summary["filtered"] = _score_tracks(ds, filtered, False)
+    anchor_set = {a for a in anchors if a in ds.robots}
+    estimated = [r for r in ds.robots if r not in anchor_set]
+    anchored, counters_a = run_engine(ds, obs, anchor_set, estimated, motion, hz)
+    summary["anchored"] = _score_tracks(ds, anchored, True)
+    details = {"ds": ds, "tables": tables, "individual": ind, "collaborative": col,
+               "filtered": filtered, "anchored": anchored,
+               "counters": {"filtered": counters_f, "anchored": counters_a}}
+    return summary, details
+
+
+def _plots(details, outdir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    ds = details["ds"]
+    written = []
+    ind_e, ind_r = details["individual"][0], details["individual"][1]
+    col_e, col_r = details["collaborative"][0], details["collaborative"][1]
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    ax.scatter(ind_r, ind_e, s=4, alpha=0.4, label="individual (eq. 3-7)")
+    ax.scatter(col_r, col_e, s=6, alpha=0.6, color="tab:red", label="collaborative (eq. 8-9)")
+    ax.set_yscale("log")
+    ax.set_xlabel("range [m]")
+    ax.set_ylabel("position error [m]")
+    ax.set_title(f"{ds.path.name}: error vs range (cf. paper Figs. 8-9)")
+    ax.legend()
+    p = outdir / "error_vs_range.png"
+    fig.savefig(p, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    written.append(p)
+    for mode in ("filtered", "anchored"):
+        tracks = details[mode]
+        fig, ax = plt.subplots(figsize=(8, 6))
+        for k, (rid, (grid, xy, _, valid)) in enumerate(sorted(tracks.items())):
+            gxy, _, _ = ds.groundtruth[rid].at(grid)
+            colour = f"C{k}"
+            ax.plot(gxy[:, 0], gxy[:, 1], color=colour, lw=0.6, alpha=0.5)
+            ax.scatter(xy[valid, 0], xy[valid, 1], s=1.5, color=colour, label=f"robot {rid}")
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(f"{ds.path.name}: {mode} estimates (dots) vs truth (lines), cf. Fig. 10")
+        ax.legend(markerscale=6)
+        p = outdir / f"trajectories_{mode}.png"
+        fig.savefig(p, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        written.append(p)
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="colloc eval", description=__doc__.split("\n")[0])
+    parser.add_argument("dataset", choices=["mrclam"])
+    parser.add_argument("dir", type=Path)
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--plots", type=Path, metavar="OUTDIR", help="write PNG figures here")
+    parser.add_argument("--motion", choices=["odometry", "cv"], default="odometry",
+                        help="tracking motion model: the robot's wheel odometry or const. velocity")
+    parser.add_argument("--grid-hz", type=float, default=10.0)
+    parser.add_argument("--window", type=float, default=0.25, help="collaborative window, s")
+    parser.add_argument("--anchors", type=int, nargs="+", default=[1, 2])
+    args = parser.parse_args(argv)
+    if not (args.grid_hz > 0 and math.isfinite(args.grid_hz) and args.window > 0):
+        raise ConfigError("--grid-hz and --window must be > 0")
+    summary, details = evaluate(args.dir, args.motion, args.grid_hz, args.window,
+                                tuple(args.anchors))
+    if args.plots:
+        for p in _plots(details, args.plots):
+            print(f"wrote {p}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    print(f"{args.dir} (motion={args.motion}, grid {args.grid_hz:g} Hz)")
+    print(f"{'mode':<14}{'count':>7}{'median_m':>10}{'p95_m':>9}{'max_m':>9}{'coverage':>10}")
+    for mode, s in summary.items():
+        print(f"{mode:<14}{s['count']:>7}{_f(s['median_m']):>10}{_f(s['p95_m']):>9}"
+              f"{_f(s['max_m']):>9}{_f(s['coverage']):>10}"
+              + (f"   heading median {_f(s['heading_median_rad'])} rad"
+                 if "heading_median_rad" in s else ""))
+    for mode, cnt in details["counters"].items():
+        print(f"{mode} counters: " + ", ".join(f"{k}={v}" for k, v in cnt.items() if v))
+    return 0
+
+
+def _f(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
