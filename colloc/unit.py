@@ -1,0 +1,562 @@
+"""The unit runtime: search, track, aim and measure (paper section IV.B), and ``colloc-unit``.
+
+One ``UnitController.step()`` handles one camera frame: the tracker (one batched Tracker over
+every peer's colour pair) finds the landmarks; the scheduler's current target is tracked by
+turning the servo so it is centred; once centred within tolerance the lidar measures it, and an
+``Observation`` goes out stamped at the frame's capture time, bearing = encoder angle at capture
++ pixel offset through the intrinsics, range = lidar surface reading + landmark radius, variances
+from the characterisation tables. While the target is not in view the servo sweeps its range.
+Every fault (camera, servo, lidar, a vanished target) is caught, counted and recovered from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+from colloc.drivers.camera import EndOfStream, FrameMonitor
+from colloc.drivers.interfaces import FrameSource, PanServo, Rangefinder
+from colloc.errors import (
+    BusError,
+    CameraError,
+    CollocError,
+    DeviceTimeout,
+    MeasurementError,
+    PacketError,
+    ServoError,
+)
+from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE, NoiseTable
+from colloc.types import Observation, wrap_angle
+
+SERVO_LIMIT_RAD = math.pi  # position mode: one revolution, no wrap through the back
+SWEEP_LIMIT_RAD = math.pi - 0.01  # sweep ends, inside the limit (-pi wraps to +pi)
+_SERVO_ERRORS = (DeviceTimeout, ServoError, PacketError, BusError)
+_LIDAR_ERRORS = {BusError: "lidar_bus_errors", MeasurementError: "lidar_no_signal",
+                 DeviceTimeout: "lidar_timeouts"}
+
+
+def _monotonic_us() -> int:
+    return time.monotonic_ns() // 1000
+
+
+def _pinhole(intrinsics) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) in pixels from a tuple, or an object with fx.. or fx_px.. fields."""
+    if isinstance(intrinsics, Sequence):
+        fx, fy, cx, cy = (float(v) for v in intrinsics)
+    else:
+        get = (lambda n: getattr(intrinsics, n)) if hasattr(intrinsics, "fx") else \
+            (lambda n: getattr(intrinsics, n + "_px"))
+        fx, fy, cx, cy = (float(get(n)) for n in ("fx", "fy", "cx", "cy"))
+    if not (fx > 0 and fy > 0 and math.isfinite(cx) and math.isfinite(cy)):
+        raise ValueError(f"bad intrinsics fx={fx} fy={fy} cx={cx} cy={cy}")
+    return fx, fy, cx, cy
+
+
+@dataclass
+class TargetState:
+    """What the unit knows about one peer; ``status`` marks what could not be measured."""
+
+    target_id: int
+    pair: tuple[str, str]
+    status: str = "unseen"  # unseen | seen | measured | lost
+    last_seen_us: int | None = None
+    last_bearing_rad: float | None = None  # unit frame, where it was last seen
+    last_measured_us: int | None = None
+    last_range_m: float | None = None
+    observations: int = 0
+    failed_visits: int = 0
+    retry_after_us: int = 0
+
+
+class UnitController:
+    """One unit's measurement loop over injected devices (real drivers or the simulator's).
+
+    Parameters
+    ----------
+    unit_id : int
+        This unit's id (the observer of every observation).
+    tracker : object
+        ``step(image_bgr) -> list[Detection]``, one detection per entry of ``targets`` in order
+        (``detected``, ``u``, ``v`` pixels); ``colloc.tracker.Tracker`` built with those pairs.
+    servo, lidar, camera : PanServo, Rangefinder, FrameSource
+    targets : mapping of int to (str, str)
+        Peer unit id -> (top, bottom) colour pair, in the tracker's pair order.
+    intrinsics : (fx, fy, cx, cy) or object
+        Camera intrinsics in pixels.
+    range_table, bearing_table : NoiseTable
+        Characterisation tables (paper Figs. 5-6): sigma at distance, in m and rad.
+    clock : callable -> int
+        Microseconds on the clock the devices stamp with.
+    uncertainty : callable(target_id) -> float or None, optional
+        How uncertain the fused estimate of a target is (e.g. covariance trace, m^2); the
+        scheduler visits uncertain targets sooner.
+    """
+
+    def __init__(self, unit_id: int, tracker, servo: PanServo, lidar: Rangefinder,
+                 camera: FrameSource, targets: Mapping[int, tuple[str, str]], intrinsics,
+                 range_table: NoiseTable = PAPER_RANGE[1],
+                 bearing_table: NoiseTable = PAPER_BEARING[1],
+                 clock: Callable[[], int] = _monotonic_us, *, landmark_radius_m: float = 0.053,
+                 centre_tolerance_rad: float = 0.004, sweep_step_rad: float = 0.5,
+                 settle_frames: int = 2, measurements_per_visit: int = 3,
+                 max_attempts_per_visit: int = 30, visit_timeout_s: float = 15.0,
+                 retry_lost_after_s: float = 5.0, memory_s: float = 3.0, frozen_limit: int = 5,
+                 lidar_samples: int = 1, uncertainty: Callable[[int], float | None] | None = None,
+                 uncertainty_weight: float = 10.0,
+                 camera_factory: Callable[[], FrameSource] | None = None):
+        if not targets:
+            raise ValueError("a unit needs at least one target")
+        if unit_id in targets:
+            raise ValueError(f"unit {unit_id} cannot target itself")
+        if range_table.kind != "range" or bearing_table.kind != "bearing":
+            raise ValueError("need a range table and a bearing table")
+        if landmark_radius_m < 0 or centre_tolerance_rad <= 0 or lidar_samples < 1:
+            raise ValueError("landmark_radius_m >= 0, centre_tolerance_rad > 0, "
+                             "lidar_samples >= 1 required")
+        self.unit_id = unit_id
+        self.tracker, self.servo, self.lidar, self.camera = tracker, servo, lidar, camera
+        self.order = list(targets)
+        self.targets = {tid: TargetState(tid, tuple(pair)) for tid, pair in targets.items()}
+        self.fx, self.fy, self.cx, self.cy = _pinhole(intrinsics)
+        self.range_table, self.bearing_table = range_table, bearing_table
+        self.clock = clock
+        self.landmark_radius_m = landmark_radius_m
+        self.centre_tolerance_rad = centre_tolerance_rad
+        self.sweep_step_rad = sweep_step_rad
+        self.settle_frames = settle_frames
+        self.measurements_per_visit = measurements_per_visit
+        self.max_attempts_per_visit = max_attempts_per_visit
+        self.visit_timeout_us = int(visit_timeout_s * 1e6)
+        self.retry_lost_us = int(retry_lost_after_s * 1e6)
+        self.memory_us = int(memory_s * 1e6)
+        self.frozen_limit = frozen_limit
+        self.lidar_samples = lidar_samples
+        self.uncertainty = uncertainty
+        self.uncertainty_weight = uncertainty_weight
+        self.camera_factory = camera_factory
+        self.monitor = FrameMonitor()
+        self.counters: dict[str, int] = dict.fromkeys((
+            "frames", "frozen_frames", "camera_frozen", "camera_errors", "camera_reopened",
+            "servo_timeouts", "servo_errors", "lidar_bus_errors", "lidar_no_signal",
+            "lidar_timeouts", "measure_failures", "visits", "visits_failed", "targets_lost",
+            "observations"), 0)
+        self.latencies_us: deque[int] = deque(maxlen=100_000)
+        self.events: deque[tuple[int, int, str]] = deque(maxlen=1000)  # (t_us, target, why)
+        self.current: int | None = None
+        self._last_visited: int | None = None
+        self._angle_history: deque[tuple[int, float]] = deque(maxlen=16)
+        self._goal_rad: float | None = None
+        self._frozen_episode = False
+        self._reset_visit(0)
+
+    # -- devices, fault-tolerant ------------------------------------------------------------
+
+    def _servo_call(self, fn, *args):
+        try:
+            return True, fn(*args)
+        except DeviceTimeout:
+            self.counters["servo_timeouts"] += 1
+        except _SERVO_ERRORS:
+            self.counters["servo_errors"] += 1
+        return False, None
+
+    def _set_goal(self, angle_rad: float) -> None:
+        goal = max(-SERVO_LIMIT_RAD, min(SERVO_LIMIT_RAD, wrap_angle(angle_rad)))
+        ok, _ = self._servo_call(self.servo.set_goal_angle, goal)
+        if ok:
+            self._goal_rad = goal
+
+    def _angle_at(self, t_us: int) -> tuple[float | None, bool]:
+        """(encoder angle at ``t_us`` interpolated in the readings, fresh): fresh when read for
+        this frame; a stale angle only aims the servo, it never stamps a bearing."""
+        ok, reading = self._servo_call(self.servo.present_angle)
+        if ok:
+            self._angle_history.append((int(reading[1]), float(reading[0])))
+        history = self._angle_history
+        if not history:
+            return None, False
+        return self._interpolate(t_us), ok
+
+    def _interpolate(self, t_us: int) -> float:
+        history = self._angle_history
+        before = [h for h in history if h[0] <= t_us]
+        after = [h for h in history if h[0] >= t_us]
+        if not before:
+            return after[0][1]
+        if not after:
+            return before[-1][1]
+        (t0, a0), (t1, a1) = before[-1], after[0]
+        if t1 == t0:
+            return a1
+        return wrap_angle(a0 + wrap_angle(a1 - a0) * (t_us - t0) / (t1 - t0))
+
+    def _read_frame(self):
+        try:
+            return self.camera.read()
+        except EndOfStream:
+            raise
+        except CameraError as exc:
+            self.counters["camera_errors"] += 1
+            self.events.append((self.clock(), -1, f"camera: {exc}"))
+            if self.camera_factory is not None:
+                try:
+                    self.camera = self.camera_factory()
+                    self.counters["camera_reopened"] += 1
+                except CameraError:
+                    self.counters["camera_errors"] += 1
+            return None
+
+    # -- scheduling -------------------------------------------------------------------------
+
+    def _reset_visit(self, now_us: int) -> None:
+        self._visit_start_us = now_us
+        self._visit_measured = 0
+        self._visit_attempts = 0
+        self._used_memory = False
+        self._sweep_dir = 1.0
+        self._reached = {1.0: False, -1.0: False}
+        self._settled = 0
+
+    def _score(self, state: TargetState, now_us: int) -> float:
+        if state.last_measured_us is None:
+            staleness = 1e9  # never measured: first
+        else:
+            staleness = (now_us - state.last_measured_us) / 1e6
+        if self.uncertainty is not None:
+            u = self.uncertainty(state.target_id)
+            if u is not None and math.isfinite(u):
+                staleness *= 1.0 + self.uncertainty_weight * max(0.0, u)
+        if state.last_seen_us is not None and now_us - state.last_seen_us < self.memory_us:
+            staleness *= 2.0  # in view or nearly: cheap to measure
+        return staleness
+
+    def _choose(self, now_us: int) -> int:
+        ready = [s for s in self.targets.values() if s.retry_after_us <= now_us]
+        if not ready:
+            return min(self.targets.values(), key=lambda s: s.retry_after_us).target_id
+        if len(ready) > 1:  # cycle: never the same target twice in a row when others wait
+            ready = [s for s in ready if s.target_id != self._last_visited] or ready
+        best = max(ready, key=lambda s: (self._score(s, now_us), -self.order.index(s.target_id)))
+        return best.target_id
+
+    def _end_visit(self, now_us: int, success: bool, why: str = "") -> None:
+        state = self.targets[self.current]
+        self.counters["visits"] += 1
+        if not success:
+            self.counters["visits_failed"] += 1
+            state.failed_visits += 1
+            state.retry_after_us = now_us + self.retry_lost_us
+            if why == "not found":
+                self.counters["targets_lost"] += 1
+                state.status = "lost"
+            self.events.append((now_us, state.target_id, why))
+        self._last_visited = self.current
+        self.current = None
+        self._reset_visit(now_us)
+
+    # -- measuring --------------------------------------------------------------------------
+
+    def _measure(self, state: TargetState, bearing_rad: float, t_capture_us: int):
+        surface = []
+        for _ in range(self.lidar_samples):
+            try:
+                surface.append(self.lidar.read().range_m)
+            except tuple(_LIDAR_ERRORS) as exc:
+                key = next(v for k, v in _LIDAR_ERRORS.items() if isinstance(exc, k))
+                self.counters[key] += 1
+        if not surface:
+            self.counters["measure_failures"] += 1
+            return None
+        # eq. 1-2: the mean of N readings, variance sigma(mean)^2 / N; the table's bias removed
+        mean_m, var_m2 = self.range_table.mean_and_variance(surface)
+        mean_m -= float(self.range_table.bias_at(mean_m))
+        range_m = max(0.0, mean_m) + self.landmark_radius_m
+        var_bearing = float(self.bearing_table.sigma_at(range_m)) ** 2
+        obs = Observation(observer_id=self.unit_id, target_id=state.target_id,
+                          t_capture_us=int(t_capture_us), range_m=float(range_m),
+                          bearing_rad=float(wrap_angle(bearing_rad)),
+                          var_range_m2=float(var_m2), var_bearing_rad2=var_bearing)
+        state.last_measured_us, state.last_range_m = t_capture_us, range_m
+        state.observations += 1
+        state.status = "measured"
+        self.counters["observations"] += 1
+        return obs
+
+    def _tolerance(self, state: TargetState) -> float:
+        """Centring tolerance: tighter than the landmark's half-width so the beam hits it."""
+        if state.last_range_m:
+            half_width = math.atan2(self.landmark_radius_m, state.last_range_m)
+            return min(self.centre_tolerance_rad, 0.8 * half_width)
+        return self.centre_tolerance_rad
+
+    def _search(self, state: TargetState, angle: float | None, now_us: int) -> None:
+        """Go to where the target was last seen, else sweep end to end until both ends seen."""
+        if angle is None:
+            return
+        if (not self._used_memory and state.last_bearing_rad is not None
+                and state.last_seen_us is not None
+                and now_us - state.last_seen_us < self.memory_us):
+            self._used_memory = True
+            self._set_goal(state.last_bearing_rad)
+            self._settled = 0
+            return
+        ok, moving = self._servo_call(self.servo.is_moving)
+        if not ok or moving:
+            return
+        self._settled += 1
+        if self._settled <= self.settle_frames:
+            return  # give the tracker a few still frames to lock on
+        if abs(angle - self._sweep_dir * SWEEP_LIMIT_RAD) < 0.01:
+            self._reached[self._sweep_dir] = True
+            if all(self._reached.values()):
+                return  # both ends seen: step() ends the visit
+            self._sweep_dir = -self._sweep_dir
+        goal = angle + self._sweep_dir * self.sweep_step_rad
+        self._set_goal(max(-SWEEP_LIMIT_RAD, min(SWEEP_LIMIT_RAD, goal)))
+        self._settled = 0
+
+    def step(self) -> list[Observation]:
+        """Process one frame; returns the observations it produced (0 or 1)."""
+        frame = self._read_frame()
+        if frame is None:
+            return []
+        self.counters["frames"] += 1
+        if self.monitor.check(frame):
+            self.counters["frozen_frames"] += 1
+            if self.monitor.frozen_run >= self.frozen_limit and not self._frozen_episode:
+                self._frozen_episode = True
+                self.counters["camera_frozen"] += 1
+                self.events.append((frame.t_capture_us, -1, "camera frozen"))
+            return []  # a stale image says nothing about now
+        self._frozen_episode = False
+        detections = self.tracker.step(frame.image_bgr)
+        t_us = frame.t_capture_us
+        angle, fresh = self._angle_at(t_us)
+        offsets = {}
+        for tid, det in zip(self.order, detections, strict=True):
+            if not det.detected:
+                continue
+            # pixel right of centre = clockwise = negative angle
+            offsets[tid] = math.atan2(self.cx - float(det.u), self.fx)
+            if fresh:
+                state = self.targets[tid]
+                state.last_seen_us = t_us
+                state.last_bearing_rad = wrap_angle(angle + offsets[tid])
+                if state.status in ("unseen", "lost"):
+                    state.status = "seen"
+
+        if self.current is None:
+            self.current = self._choose(t_us)
+            self._reset_visit(t_us)
+        state = self.targets[self.current]
+        if t_us - self._visit_start_us > self.visit_timeout_us:
+            self._end_visit(t_us, False, "visit timed out")
+            return []
+        out: list[Observation] = []
+        if self.current in offsets:
+            alpha = offsets[self.current]
+            if angle is None:
+                return out
+            if abs(alpha) > self._tolerance(state):
+                self._set_goal(angle + alpha)
+                return out
+            if not fresh:
+                return out  # centred, but no encoder reading to stamp the bearing with
+            self._visit_attempts += 1
+            obs = self._measure(state, angle + alpha, t_us)
+            if obs is not None:
+                out.append(obs)
+                self.latencies_us.append(self.clock() - t_us)
+                self._visit_measured += 1
+                if self._visit_measured >= self.measurements_per_visit:
+                    self._end_visit(t_us, True)
+            elif self._visit_attempts >= self.max_attempts_per_visit:
+                self._end_visit(t_us, False, "lidar gave no valid range")
+            return out
+        self._search(state, angle, t_us)
+        if all(self._reached.values()):
+            self._end_visit(t_us, False, "not found")
+        return out
+
+    def target_status(self) -> dict[int, dict]:
+        """Per target: status, observation count, age of the last measurement."""
+        return {tid: {"status": s.status, "observations": s.observations,
+                      "failed_visits": s.failed_visits, "last_measured_us": s.last_measured_us}
+                for tid, s in self.targets.items()}
+
+
+# -- colloc-unit ------------------------------------------------------------------------------
+
+
+class OffsetServo:
+    """A PanServo whose encoder zero is ``zero_rad`` off the unit's heading."""
+
+    def __init__(self, servo: PanServo, zero_rad: float):
+        self.servo, self.zero_rad = servo, zero_rad
+
+    def set_goal_angle(self, angle_rad: float) -> None:
+        self.servo.set_goal_angle(wrap_angle(angle_rad + self.zero_rad))
+
+    def present_angle(self) -> tuple[float, int]:
+        angle, t_us = self.servo.present_angle()
+        return wrap_angle(angle - self.zero_rad), t_us
+
+    def is_moving(self) -> bool:
+        return self.servo.is_moving()
+
+
+def build_tracker(pairs: list[tuple[str, str]], particles: int, backend: str, seed: int):
+    from colloc.tracker import Tracker
+
+    return Tracker(pairs=pairs, particles=particles, backend=backend, seed=seed)
+
+
+def _hardware(config_path: str):
+    from colloc import unit_config
+    from colloc.drivers.camera import ImageFolderSource, VideoFileSource, open_device
+    from colloc.drivers.dynamixel import DynamixelPanServo
+    from colloc.drivers.lidar_lite import LidarLite
+    from colloc.mavlink.bus import ObservationPublisher
+    from colloc.mavlink.keys import load_key
+
+    cfg = unit_config.load(config_path)
+    range_table, bearing_table = unit_config.noise_tables(cfg)
+    cam = cfg.camera
+    device = cam.device
+    if isinstance(device, str) and not device.startswith("/dev/"):
+        from pathlib import Path
+
+        p = Path(device) if Path(device).is_absolute() else cfg.path.parent / device
+        camera = ImageFolderSource(p, fps=cam.fps) if p.is_dir() else VideoFileSource(p)
+    else:
+        camera = open_device(device, width=cam.width, height=cam.height, fps=cam.fps,
+                             lock_exposure=cam.lock_exposure, exposure=cam.exposure,
+                             lock_white_balance=cam.lock_white_balance,
+                             white_balance_k=cam.white_balance_k)
+    servo = OffsetServo(DynamixelPanServo.open(cfg.servo.port, baud=cfg.servo.baud,
+                                               servo_id=cfg.servo.id), cfg.servo.zero_offset_rad)
+    lidar = LidarLite.open(cfg.lidar.i2c_bus, cfg.lidar.address, bias_every=cfg.lidar.bias_every)
+    lidar.apply_preset(cfg.lidar.preset)
+    key = load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None
+    publisher = ObservationPublisher(list(cfg.mavlink.endpoints) or None, key,
+                                     cfg.mavlink.system_id or cfg.unit_id)
+    tracker = build_tracker(list(cfg.peers.values()), cfg.tracker.particles,
+                            cfg.tracker.backend, cfg.tracker.seed)
+    ctl = cfg.control
+    controller = UnitController(
+        cfg.unit_id, tracker, servo, lidar, camera, cfg.peers, cam.intrinsics, range_table,
+        bearing_table, landmark_radius_m=cfg.landmark_radius_m,
+        centre_tolerance_rad=ctl.centre_tolerance_rad, sweep_step_rad=ctl.sweep_step_rad,
+        measurements_per_visit=ctl.measurements_per_visit,
+        max_attempts_per_visit=ctl.max_attempts_per_visit, visit_timeout_s=ctl.visit_timeout_s,
+        retry_lost_after_s=ctl.retry_lost_after_s, memory_s=ctl.memory_s,
+        frozen_limit=ctl.frozen_limit, lidar_samples=cfg.lidar.samples)
+    return controller, publisher
+
+
+def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, stepped: bool = False,
+                   particles: int = 4096, backend: str = "c", tracker=None):
+    """A UnitController on the simulator's sensors for ``unit_id`` of a scenario.
+
+    Returns (controller, clock). ``stepped=False`` runs in real time (``colloc-unit --sim``).
+    """
+    import numpy as np
+
+    from colloc.errors import ConfigError
+    from colloc.sim import scenario as scenario_mod
+    from colloc.sim.render import Renderer
+    from colloc.sim.sensors import SimCamera, SimClock, SimLidar, SimServo
+    from colloc.sim.world import World
+
+    scn = scenario_mod.load(scenario_name)
+    spec = scn.unit(unit_id)
+    if spec.passive:
+        raise ConfigError(f"{scn.path}: unit {unit_id} is passive (a landmark only)")
+    world = World(scn, seed)
+    clock = SimClock(stepped=stepped)
+    faults = tuple(f for f in scn.faults if f.unit == unit_id)
+    rng = np.random.default_rng([seed, unit_id])
+    servo = SimServo(clock, scn.servo, faults=faults, rng=rng)
+    lidar = SimLidar(world, unit_id, servo, clock, PAPER_RANGE[spec.sensor], scn.lidar, rng=rng,
+                     faults=faults)
+    colours = {u.id: (u.top, u.bottom) for u in scn.units}
+    renderer = Renderer(scn.camera, scn.landmark, colours, seed)
+    camera = SimCamera(world, unit_id, servo, clock, renderer, fps=scn.camera.fps, rng=rng,
+                       faults=faults)
+    peers = {u.id: (u.top, u.bottom) for u in scn.units if u.id != unit_id}
+    if tracker is None:
+        tracker = build_tracker(list(peers.values()), particles, backend, seed)
+    controller = UnitController(unit_id, tracker, servo, lidar, camera, peers, renderer.k,
+                                PAPER_RANGE[spec.sensor], PAPER_BEARING[spec.sensor], clock,
+                                landmark_radius_m=scn.landmark.radius_m,
+                                lidar_samples=scn.lidar.samples)
+    return controller, clock
+
+
+def _summary(controller: UnitController) -> str:
+    faults = {k: v for k, v in controller.counters.items() if v}
+    return f"unit {controller.unit_id}: {faults}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``colloc-unit --config unit.toml`` or ``colloc-unit --sim SCENARIO --id K``."""
+    parser = argparse.ArgumentParser(prog="colloc-unit", description=__doc__.splitlines()[0])
+    mode = parser.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--config", help="unit.toml (real hardware)")
+    mode.add_argument("--sim", metavar="SCENARIO", help="simulate this unit's sensors")
+    parser.add_argument("--id", type=int, help="unit id in the scenario (with --sim)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--duration", type=float, default=0.0,
+                        help="stop after this many seconds (0 = until interrupted)")
+    parser.add_argument("--endpoint", action="append", default=[],
+                        help="MAVLink endpoint for observations (with --sim; repeatable)")
+    parser.add_argument("--key", help="swarm key file (with --sim; unsigned without)")
+    parser.add_argument("--particles", type=int, default=4096)
+    parser.add_argument("--backend", default="c", choices=("c", "numpy", "warp"))
+    parser.add_argument("--status-every", type=float, default=5.0,
+                        help="print counters every this many seconds")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        if args.config:
+            controller, publisher = _hardware(args.config)
+        else:
+            if args.id is None:
+                parser.error("--sim needs --id")
+            from colloc.mavlink.bus import ObservationPublisher
+            from colloc.mavlink.keys import load_key
+
+            controller, _ = build_sim_unit(args.sim, args.id, args.seed,
+                                           particles=args.particles, backend=args.backend)
+            key = load_key(args.key) if args.key else None
+            publisher = ObservationPublisher(args.endpoint or None, key, args.id)
+    except CollocError as exc:
+        print(f"colloc-unit: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    start = time.monotonic()
+    next_status = start + args.status_every
+    try:
+        while not args.duration or time.monotonic() - start < args.duration:
+            try:
+                for obs in controller.step():
+                    publisher.send(obs)
+            except EndOfStream:
+                break
+            if args.status_every and time.monotonic() >= next_status:
+                next_status += args.status_every
+                print(_summary(controller), flush=True)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        publisher.close()
+        controller.camera.close()
+    print(_summary(controller), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

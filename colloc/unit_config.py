@@ -1,0 +1,351 @@
+"""``unit.toml``: one sensor unit's configuration, loaded with tomllib and validated.
+
+Every error is a ``ConfigError`` naming the file and the key (``unit.toml: [camera.intrinsics]
+fx: must be > 0, got -1.0``). Unknown keys are errors too, so a typo never silently falls back
+to a default. Relative paths are relative to the file's folder. docs/unit.example.toml
+documents every key, its unit and its default.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from colloc.errors import ConfigError
+
+_MISSING = object()
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    device: int | str = 0  # index, /dev/videoN, a video file or an image folder
+    width: int = 640
+    height: int = 480
+    fps: float = 30.0
+    lock_exposure: bool = True
+    exposure: float | None = None
+    lock_white_balance: bool = True
+    white_balance_k: float | None = None
+    intrinsics: Intrinsics = field(default_factory=lambda: Intrinsics(530.0, 530.0, 320.0, 240.0))
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    port: str = "/dev/ttyUSB0"
+    baud: int = 57600
+    id: int = 1
+    zero_offset_rad: float = 0.0  # encoder angle at which the camera looks along the heading
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    i2c_bus: int = 1
+    address: int = 0x62
+    bias_every: int = 100
+    preset: str = "default"
+    samples: int = 1  # readings averaged per observation (eq. 1-2)
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    particles: int = 4096
+    backend: str = "c"
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class MountConfig:
+    """Where the unit's rotation axis sits on the robot (robot body frame, x forward)."""
+
+    x_m: float = 0.0
+    y_m: float = 0.0
+    z_m: float = 0.0
+    yaw_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    endpoints: tuple[str, ...] = ()  # empty = colloc.mavlink.bus default (broadcast)
+    key_file: Path | None = None
+    system_id: int | None = None  # None = the unit id
+    pose_out: str | None = None  # autopilot link for this robot's pose, e.g. udpout:...:14550
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    range_table: Path | None = None  # JSON noise table; None = PAPER_RANGE[paper_sensor]
+    bearing_table: Path | None = None
+    paper_sensor: int = 1
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    centre_tolerance_rad: float = 0.004
+    sweep_step_rad: float = 0.5
+    measurements_per_visit: int = 3
+    max_attempts_per_visit: int = 30
+    visit_timeout_s: float = 15.0
+    retry_lost_after_s: float = 5.0
+    memory_s: float = 3.0
+    frozen_limit: int = 5
+
+
+@dataclass(frozen=True)
+class UnitConfig:
+    path: Path
+    unit_id: int
+    pair: tuple[str, str]
+    peers: dict[int, tuple[str, str]]
+    landmark_radius_m: float = 0.053
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    mount: MountConfig = field(default_factory=MountConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+
+
+class _Table:
+    """A TOML table being read: typed getters whose errors name the file and the key."""
+
+    def __init__(self, path: Path, data: dict, name: str):
+        self.path, self.data, self.name = path, data, name
+        self.used: set[str] = set()
+
+    def error(self, key: str, message: str) -> ConfigError:
+        where = f"[{self.name}] {key}" if self.name else key
+        return ConfigError(f"{self.path}: {where}: {message}")
+
+    def get(self, key: str, kinds, default=_MISSING, check=None, why: str = ""):
+        self.used.add(key)
+        if key not in self.data:
+            if default is _MISSING:
+                raise self.error(key, "required key is missing")
+            return default
+        value = self.data[key]
+        kinds = kinds if isinstance(kinds, tuple) else (kinds,)
+        ok = isinstance(value, kinds) and not (isinstance(value, bool) and bool not in kinds)
+        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
+            value, ok = float(value), True
+        if not ok:
+            names = " or ".join(k.__name__ for k in kinds)
+            raise self.error(key, f"expected {names}, got {type(value).__name__} {value!r}")
+        if check is not None and not check(value):
+            raise self.error(key, f"{why}, got {value!r}")
+        return value
+
+    def path_value(self, key: str) -> Path | None:
+        value = self.get(key, str, None)
+        if value is None:
+            return None
+        p = Path(value).expanduser()
+        return p if p.is_absolute() else self.path.parent / p
+
+    def sub(self, key: str) -> _Table:
+        value = self.get(key, dict, {})
+        return _Table(self.path, value, f"{self.name}.{key}" if self.name else key)
+
+    def finish(self) -> None:
+        extra = sorted(set(self.data) - self.used)
+        if extra:
+            raise self.error(extra[0], "unknown key (typo?)")
+
+
+def _positive(v) -> bool:
+    return v > 0
+
+
+def _pair(table: _Table) -> tuple[str, str]:
+    top = table.get("top", str, check=bool, why="must be a colour name")
+    bottom = table.get("bottom", str, check=bool, why="must be a colour name")
+    if top == bottom:
+        raise table.error("bottom", f"must differ from top ({top!r})")
+    return top, bottom
+
+
+def _unit_id(v) -> bool:
+    return 1 <= v <= 254
+
+
+def load(path: str | Path) -> UnitConfig:
+    """Read and validate ``unit.toml``; raises ConfigError naming the key and the file."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    return from_dict(data, path)
+
+
+def from_dict(data: dict, path: str | Path = "<unit config>") -> UnitConfig:
+    path = Path(path)
+    root = _Table(path, data, "")
+
+    unit = root.sub("unit")
+    unit_id = unit.get("id", int, check=_unit_id, why="must be 1..254")
+    pair = _pair(unit)
+    radius = unit.get("landmark_radius_m", float, 0.053, _positive, "must be > 0")
+    unit.finish()
+
+    peers_table = root.sub("peers")
+    peers: dict[int, tuple[str, str]] = {}
+    for key in list(peers_table.data):
+        if not key.isdigit() or not _unit_id(int(key)):
+            raise peers_table.error(key, "peer keys are unit ids 1..254")
+        peer_id = int(key)
+        if peer_id == unit_id:
+            raise peers_table.error(key, "a unit cannot be its own peer")
+        entry = peers_table.sub(key)
+        peers[peer_id] = _pair(entry)
+        entry.finish()
+        if peers[peer_id] == pair:
+            raise peers_table.error(key, f"uses this unit's own colour pair {pair}")
+    if not peers:
+        raise root.error("peers", "at least one peer (id = {top, bottom}) is required")
+    if len(set(peers.values())) != len(peers):
+        raise root.error("peers", "two peers share a colour pair; they could not be told apart")
+
+    cam = root.sub("camera")
+    device = cam.get("device", (int, str), 0)
+    width = cam.get("width", int, 640, _positive, "must be > 0")
+    height = cam.get("height", int, 480, _positive, "must be > 0")
+    intr = cam.sub("intrinsics")
+    intrinsics = Intrinsics(
+        fx=intr.get("fx", float, check=_positive, why="must be > 0"),
+        fy=intr.get("fy", float, check=_positive, why="must be > 0"),
+        cx=intr.get("cx", float, width / 2.0, lambda v: 0 <= v <= width, f"must be 0..{width}"),
+        cy=intr.get("cy", float, height / 2.0, lambda v: 0 <= v <= height,
+                    f"must be 0..{height}"),
+    )
+    intr.finish()
+    camera = CameraConfig(
+        device=device, width=width, height=height,
+        fps=cam.get("fps", float, 30.0, _positive, "must be > 0"),
+        lock_exposure=cam.get("lock_exposure", bool, True),
+        exposure=cam.get("exposure", float, None),
+        lock_white_balance=cam.get("lock_white_balance", bool, True),
+        white_balance_k=cam.get("white_balance_k", float, None, _positive, "must be > 0"),
+        intrinsics=intrinsics,
+    )
+    cam.finish()
+
+    srv = root.sub("servo")
+    servo = ServoConfig(
+        port=srv.get("port", str, "/dev/ttyUSB0", bool, "must not be empty"),
+        baud=srv.get("baud", int, 57600, lambda v: v in (9600, 57600, 115200, 1000000, 2000000,
+                                                          3000000, 4000000, 4500000),
+                     "must be an XL430 baud rate (9600, 57600, 115200, 1M..4.5M)"),
+        id=srv.get("id", int, 1, lambda v: 0 <= v <= 252, "must be 0..252"),
+        zero_offset_rad=srv.get("zero_offset_rad", float, 0.0),
+    )
+    srv.finish()
+
+    lid = root.sub("lidar")
+    from colloc.drivers.lidar_lite import PRESETS
+
+    lidar = LidarConfig(
+        i2c_bus=lid.get("i2c_bus", int, 1, lambda v: v >= 0, "must be >= 0"),
+        address=lid.get("address", int, 0x62, lambda v: 0x08 <= v <= 0x77,
+                        "must be a 7-bit address 0x08..0x77"),
+        bias_every=lid.get("bias_every", int, 100, _positive, "must be >= 1"),
+        preset=lid.get("preset", str, "default", lambda v: v in PRESETS,
+                       f"must be one of {sorted(PRESETS)}"),
+        samples=lid.get("samples", int, 1, lambda v: 1 <= v <= 1000, "must be 1..1000"),
+    )
+    lid.finish()
+
+    trk = root.sub("tracker")
+    tracker = TrackerConfig(
+        particles=trk.get("particles", int, 4096, lambda v: 16 <= v <= 1 << 20,
+                          "must be 16..1048576"),
+        backend=trk.get("backend", str, "c", lambda v: v in ("c", "numpy", "warp"),
+                        "must be 'c', 'numpy' or 'warp'"),
+        seed=trk.get("seed", int, 0, lambda v: v >= 0, "must be >= 0"),
+    )
+    trk.finish()
+
+    mnt = root.sub("mount")
+    mount = MountConfig(**{k: mnt.get(k, float, 0.0) for k in ("x_m", "y_m", "z_m", "yaw_rad")})
+    mnt.finish()
+
+    mav = root.sub("mavlink")
+    endpoints = mav.get("endpoints", list, [])
+    for i, url in enumerate(endpoints):
+        if not isinstance(url, str) or ":" not in url:
+            raise mav.error(f"endpoints[{i}]", f"expected 'udpout:HOST:PORT'-like, got {url!r}")
+    mavlink = MavlinkConfig(
+        endpoints=tuple(endpoints),
+        key_file=mav.path_value("key_file"),
+        system_id=mav.get("system_id", int, None, lambda v: 1 <= v <= 255, "must be 1..255"),
+        pose_out=mav.get("pose_out", str, None, lambda v: ":" in v, "must be an endpoint URL"),
+    )
+    mav.finish()
+
+    nse = root.sub("noise")
+    noise = NoiseConfig(
+        range_table=nse.path_value("range_table"),
+        bearing_table=nse.path_value("bearing_table"),
+        paper_sensor=nse.get("paper_sensor", int, 1, lambda v: v in (1, 2), "must be 1 or 2"),
+    )
+    nse.finish()
+
+    ctl = root.sub("control")
+    control = ControlConfig(
+        centre_tolerance_rad=ctl.get("centre_tolerance_rad", float, 0.004, _positive,
+                                     "must be > 0"),
+        sweep_step_rad=ctl.get("sweep_step_rad", float, 0.5, lambda v: 0 < v <= 3.1416,
+                               "must be in (0, pi]"),
+        measurements_per_visit=ctl.get("measurements_per_visit", int, 3, _positive,
+                                       "must be >= 1"),
+        max_attempts_per_visit=ctl.get("max_attempts_per_visit", int, 30, _positive,
+                                       "must be >= 1"),
+        visit_timeout_s=ctl.get("visit_timeout_s", float, 15.0, _positive, "must be > 0"),
+        retry_lost_after_s=ctl.get("retry_lost_after_s", float, 5.0, lambda v: v >= 0,
+                                   "must be >= 0"),
+        memory_s=ctl.get("memory_s", float, 3.0, lambda v: v >= 0, "must be >= 0"),
+        frozen_limit=ctl.get("frozen_limit", int, 5, _positive, "must be >= 1"),
+    )
+    ctl.finish()
+    root.finish()
+
+    return UnitConfig(path=path, unit_id=unit_id, pair=pair, peers=peers,
+                      landmark_radius_m=radius, camera=camera, servo=servo, lidar=lidar,
+                      tracker=tracker, mount=mount, mavlink=mavlink, noise=noise,
+                      control=control)
+
+
+def noise_tables(config: UnitConfig):
+    """(range NoiseTable, bearing NoiseTable) named by the config, or the paper's defaults."""
+    from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE, NoiseTable
+
+    def one(p: Path | None, default, key: str):
+        if p is None:
+            return default
+        try:
+            table = NoiseTable.load(p)
+        except ValueError as exc:
+            raise ConfigError(f"{config.path}: [noise] {key}: {exc}") from exc
+        expected = "range" if key == "range_table" else "bearing"
+        if table.kind != expected:
+            raise ConfigError(f"{config.path}: [noise] {key}: {p} is a {table.kind!r} table, "
+                              f"expected {expected!r}")
+        return table
+
+    sensor = config.noise.paper_sensor
+    return (one(config.noise.range_table, PAPER_RANGE[sensor], "range_table"),
+            one(config.noise.bearing_table, PAPER_BEARING[sensor], "bearing_table"))

@@ -1,0 +1,256 @@
+"""UnitController: search -> track -> measure on the simulator's sensors, faults, scheduling."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from standin import Detection, StandinTracker
+
+from colloc.errors import CameraError, DeviceTimeout
+from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE
+from colloc.unit import OffsetServo, UnitController, build_sim_unit
+
+PAIRS = [("blue", "yellow"), ("magenta", "green")]
+TRUTH = {2: (math.hypot(3.0, 1.0), math.atan2(1.0, 3.0)),
+         3: (math.hypot(-1.0, 2.5), math.atan2(2.5, -1.0))}
+FRAME_US = 1e6 / 30
+
+
+def _run(controller, clock, frames: int):
+    out = []
+    for _ in range(frames):
+        out += controller.step()
+        clock.advance(1 / 30)
+    return out
+
+
+def test_search_track_measure_gives_range_and_bearing(scene):
+    controller, clock = build_sim_unit(str(scene()), 1, stepped=True,
+                                       tracker=StandinTracker(PAIRS))
+    obs = _run(controller, clock, 240)
+    assert {o.target_id for o in obs} == {2, 3}
+    for o in obs:
+        rng, brg = TRUTH[o.target_id]
+        assert o.observer_id == 1
+        assert o.range_m == pytest.approx(rng, abs=0.06)  # paper sensor 1 noise ~ 5-8 mm
+        assert o.bearing_rad == pytest.approx(brg, abs=0.006)
+        # stamped at the frame's capture time
+        k = round(o.t_capture_us / FRAME_US)
+        assert abs(o.t_capture_us - k * FRAME_US) <= 1
+        # eq. 1-2: 3 lidar samples, variance sigma^2 / 3
+        sigma = PAPER_RANGE[1].sigma_at(o.range_m - 0.053)
+        assert o.var_range_m2 == pytest.approx(sigma**2 / 3, rel=0.05)
+        assert o.var_bearing_rad2 == pytest.approx(PAPER_BEARING[1].sigma_at(o.range_m) ** 2)
+    # the scheduler cycles: visits alternate between the two targets
+    order = [o.target_id for o in obs]
+    switches = sum(a != b for a, b in zip(order, order[1:], strict=False))
+    assert switches >= 3
+    assert controller.counters["visits_failed"] == 0
+    assert controller.target_status()[2]["status"] == "measured"
+
+
+def test_landmark_radius_is_added_to_the_surface_range(scene):
+    results = {}
+    for radius in (0.0, 0.053):
+        controller, clock = build_sim_unit(str(scene()), 1, stepped=True,
+                                           tracker=StandinTracker(PAIRS))
+        controller.landmark_radius_m = radius
+        obs = _run(controller, clock, 60)
+        results[radius] = np.mean([o.range_m for o in obs if o.target_id == 2])
+    assert results[0.053] - results[0.0] == pytest.approx(0.053, abs=0.01)
+    assert results[0.0] == pytest.approx(TRUTH[2][0] - 0.053, abs=0.03)
+
+
+FAULTS = '''
+[[fault]]
+kind = "lidar_bus_error"
+unit = 1
+rate = 0.3
+[[fault]]
+kind = "lidar_no_signal"
+unit = 1
+rate = 0.2
+[[fault]]
+kind = "servo_timeout"
+unit = 1
+rate = 0.2
+[[fault]]
+kind = "camera_freeze"
+unit = 1
+t_s = [2.0, 3.0]
+'''
+
+
+def test_faults_keep_the_loop_alive_and_are_counted(scene):
+    controller, clock = build_sim_unit(str(scene(FAULTS)), 1, stepped=True,
+                                       tracker=StandinTracker(PAIRS))
+    obs = _run(controller, clock, 300)
+    c = controller.counters
+    assert c["frames"] == 300
+    assert c["lidar_bus_errors"] > 10 and c["lidar_no_signal"] > 5
+    assert c["servo_timeouts"] > 10
+    assert c["frozen_frames"] >= 25 and c["camera_frozen"] == 1
+    assert c["lidar_bus_errors"] == controller.lidar.counters["bus_errors"]
+    # it still measured both targets, correctly, and nothing while the camera was frozen
+    assert {o.target_id for o in obs} == {2, 3}
+    for o in obs:
+        assert o.range_m == pytest.approx(TRUTH[o.target_id][0], abs=0.06)
+        assert o.bearing_rad == pytest.approx(TRUTH[o.target_id][1], abs=0.008)
+    assert not [o for o in obs if 2.0e6 + 0.2e6 < o.t_capture_us < 3.0e6]
+
+
+ABSENT = '''
+[[fault]]
+kind = "unit_absent"
+unit = 3
+t_s = [0.0, 8.0]
+'''
+
+
+def test_a_vanished_target_is_marked_lost_then_recovered(scene):
+    controller, clock = build_sim_unit(str(scene(ABSENT)), 1, stepped=True,
+                                       tracker=StandinTracker(PAIRS))
+    controller.retry_lost_us = 1_000_000
+    early = _run(controller, clock, 240)  # 8 s: unit 3 is gone
+    assert {o.target_id for o in early} == {2}  # the other target is still measured
+    assert controller.counters["targets_lost"] >= 1
+    assert controller.targets[3].status == "lost"
+    assert any(why == "not found" and tid == 3 for _, tid, why in controller.events)
+    late = _run(controller, clock, 300)
+    assert 3 in {o.target_id for o in late}
+    assert controller.targets[3].status == "measured"
+
+
+class _Still:
+    """Minimal devices for scheduler/servo tests without rendering."""
+
+    def __init__(self):
+        self.goal = 0.0
+        self.fail = False
+
+    def set_goal_angle(self, a):
+        self.goal = a
+
+    def present_angle(self):
+        if self.fail:
+            raise DeviceTimeout("no reply")
+        return self.goal, 0
+
+    def is_moving(self):
+        return False
+
+
+class _BlankCamera:
+    def __init__(self, fail_after=None):
+        self.n = 0
+        self.fail_after = fail_after
+
+    def read(self):
+        from colloc.drivers.interfaces import Frame
+
+        self.n += 1
+        if self.fail_after is not None and self.n > self.fail_after:
+            raise CameraError("unplugged")
+        image = np.full((8, 8, 3), self.n % 256, np.uint8)
+        return Frame(image, self.n * 33_333, self.n)
+
+    def close(self):
+        pass
+
+
+class _NoTracker:
+    def __init__(self, k):
+        self.k = k
+
+    def step(self, image):
+        return [Detection(False, 0, 0, 0, 0, 0)] * self.k
+
+
+def _controller(targets, **kw):
+    return UnitController(1, _NoTracker(len(targets)), _Still(), None, _BlankCamera(),
+                          targets, (100.0, 100.0, 4.0, 4.0), clock=lambda: 0, **kw)
+
+
+def test_scheduler_prefers_never_measured_then_uncertain_then_stale():
+    uncertain = {2: 0.0, 3: 0.0, 4: 0.5}
+    ctl = _controller({2: ("a", "b"), 3: ("c", "d"), 4: ("e", "f")},
+                      uncertainty=uncertain.get)
+    for tid in (2, 3, 4):
+        ctl.targets[tid].last_measured_us = 0
+    ctl.targets[3].last_measured_us = None
+    assert ctl._choose(10_000_000) == 3  # never measured
+    ctl.targets[3].last_measured_us = 0
+    assert ctl._choose(10_000_000) == 4  # equally stale, most uncertain
+    uncertain[4] = 0.0
+    ctl.targets[2].last_measured_us = -5_000_000
+    assert ctl._choose(10_000_000) == 2  # least recently measured
+    ctl._last_visited = 2
+    assert ctl._choose(10_000_000) != 2  # cycle: not the same twice in a row
+    ctl.targets[3].retry_after_us = ctl.targets[4].retry_after_us = 20_000_000
+    assert ctl._choose(10_000_000) == 2  # only one is ready
+
+
+def test_no_target_in_view_sweeps_the_whole_range_then_gives_up():
+    ctl = _controller({2: ("a", "b")}, settle_frames=0, sweep_step_rad=0.5)
+    goals = []
+    for _ in range(40):
+        ctl.step()
+        goals.append(ctl.servo.goal)
+    assert max(goals) == pytest.approx(math.pi - 0.01)
+    assert min(goals) == pytest.approx(-(math.pi - 0.01))
+    assert ctl.counters["targets_lost"] >= 1
+    assert ctl.targets[2].status == "lost"
+
+
+def test_camera_and_servo_failures_are_counted_not_raised():
+    ctl = _controller({2: ("a", "b")})
+    ctl.camera = _BlankCamera(fail_after=3)
+    ctl.servo.fail = True
+    for _ in range(6):
+        assert ctl.step() == []
+    assert ctl.counters["camera_errors"] == 3
+    assert ctl.counters["servo_timeouts"] >= 3
+    reopened = []
+    ctl.camera_factory = lambda: reopened.append(1) or _BlankCamera()
+    ctl.step()
+    ctl.step()
+    assert reopened and ctl.counters["camera_reopened"] == 1
+    assert ctl.counters["frames"] == 4
+
+
+def test_encoder_angle_is_interpolated_to_the_capture_time():
+    ctl = _controller({2: ("a", "b")})
+    ctl._angle_history.extend([(0, 0.0), (100, 1.0)])
+    ctl.servo.fail = True
+    ctl._angle_history.append((200, 3.0))
+    assert ctl._angle_at(50) == (pytest.approx(0.5), False)  # not fresh: aim only
+    assert ctl._interpolate(150) == pytest.approx(2.0)
+    assert ctl._interpolate(500) == pytest.approx(3.0)
+    # across the +-pi seam the interpolation goes the short way
+    ctl._angle_history.clear()
+    ctl._angle_history.extend([(0, 3.1), (100, -3.1)])
+    assert abs(ctl._interpolate(50)) == pytest.approx(math.pi, abs=1e-6)
+    ctl.servo.fail = False
+    ctl.servo.goal = 0.7
+    ctl._angle_history.clear()
+    assert ctl._angle_at(0) == (pytest.approx(0.7), True)
+
+
+def test_offset_servo_shifts_the_encoder_zero():
+    raw = _Still()
+    servo = OffsetServo(raw, 0.5)
+    servo.set_goal_angle(0.25)
+    assert raw.goal == pytest.approx(0.75)
+    assert servo.present_angle()[0] == pytest.approx(0.25)
+
+
+def test_bad_construction():
+    with pytest.raises(ValueError, match="itself"):
+        _controller({1: ("a", "b")})
+    with pytest.raises(ValueError, match="target"):
+        _controller({})
+    with pytest.raises(ValueError, match="intrinsics"):
+        UnitController(1, _NoTracker(1), _Still(), None, _BlankCamera(), {2: ("a", "b")},
+                       (0.0, 1.0, 1.0, 1.0))
