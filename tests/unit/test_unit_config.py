@@ -1,0 +1,110 @@
+"""unit.toml loading: the shipped example loads; every error names the key and the file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from colloc.errors import ConfigError
+from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE
+from colloc.unit_config import load, noise_tables
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "docs" / "unit.example.toml"
+
+MINIMAL = """
+[unit]
+id = 4
+top = "green"
+bottom = "red"
+[peers]
+7 = { top = "blue", bottom = "yellow" }
+[camera.intrinsics]
+fx = 500
+fy = 500
+"""
+
+
+def _write(tmp_path, text, name="unit.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_example_config_loads_with_every_section():
+    cfg = load(EXAMPLE)
+    assert cfg.unit_id == 1 and cfg.pair == ("green", "red")
+    assert cfg.peers == {2: ("blue", "yellow"), 3: ("magenta", "green")}
+    assert cfg.camera.intrinsics.fx == 530.0
+    assert cfg.lidar.address == 0x62 and cfg.servo.baud == 57600
+    assert cfg.mavlink.key_file == EXAMPLE.parent / "swarm.key"  # relative to the file
+    assert cfg.control.sweep_step_rad == 0.5
+
+
+def test_minimal_config_takes_the_documented_defaults(tmp_path):
+    cfg = load(_write(tmp_path, MINIMAL))
+    assert cfg.landmark_radius_m == 0.053
+    assert cfg.camera.intrinsics.cx == 320.0 and cfg.camera.intrinsics.cy == 240.0
+    assert (cfg.tracker.particles, cfg.tracker.backend) == (4096, "c")
+    assert cfg.lidar.bias_every == 100 and cfg.mavlink.endpoints == ()
+    rng, brg = noise_tables(cfg)
+    assert rng is PAPER_RANGE[1] and brg is PAPER_BEARING[1]
+
+
+@pytest.mark.parametrize("edit, key", [
+    (("fx = 500", "fx = -1.0"), "[camera.intrinsics] fx"),
+    (("fx = 500", "fx = 'big'"), "[camera.intrinsics] fx"),
+    (("fy = 500\n", ""), "[camera.intrinsics] fy"),
+    (("id = 4", "id = 0"), "[unit] id"),
+    (('bottom = "red"', 'bottom = "green"'), "[unit] bottom"),
+    (("7 = {", "4 = {"), "[peers] 4"),
+    (("7 = {", "x = {"), "[peers] x"),
+    (('top = "blue", bottom = "yellow"', 'top = "green", bottom = "red"'), "[peers] 7"),
+    (("[camera.intrinsics]", "[camera]\nwdith = 5\n[camera.intrinsics]"), "[camera] wdith"),
+    (("[peers]", "[lidar]\naddress = 0x99\n[peers]"), "[lidar] address"),
+    (("[peers]", "[servo]\nbaud = 12345\n[peers]"), "[servo] baud"),
+    (("[peers]", "[tracker]\nbackend = 'gpu'\n[peers]"), "[tracker] backend"),
+    (("[peers]", "[mavlink]\nendpoints = ['nowhere']\n[peers]"), "[mavlink] endpoints[0]"),
+    (("[peers]", "[control]\nsweep_step_rad = 0\n[peers]"), "[control] sweep_step_rad"),
+    (("[peers]", "[unit_typo]\n[peers]"), "unit_typo"),
+])
+def test_errors_name_the_key_and_the_file(tmp_path, edit, key):
+    old, new = edit
+    assert old in MINIMAL
+    path = _write(tmp_path, MINIMAL.replace(old, new))
+    with pytest.raises(ConfigError) as err:
+        load(path)
+    message = str(err.value)
+    assert str(path) in message
+    assert key in message
+
+
+def test_no_peers_and_shared_pairs_are_errors(tmp_path):
+    no_peers = MINIMAL.replace('7 = { top = "blue", bottom = "yellow" }', "")
+    with pytest.raises(ConfigError, match="peers"):
+        load(_write(tmp_path, no_peers))
+    twins = MINIMAL.replace('[peers]', '[peers]\n8 = { top = "blue", bottom = "yellow" }')
+    with pytest.raises(ConfigError, match="share a colour pair"):
+        load(_write(tmp_path, twins))
+
+
+def test_unreadable_and_invalid_toml(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        load(tmp_path / "missing.toml")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load(_write(tmp_path, "[unit\nid = "))
+
+
+def test_noise_table_paths(tmp_path):
+    PAPER_RANGE[2].save(tmp_path / "range.json")
+    (tmp_path / "bad.json").write_text(json.dumps({"kind": "range"}))
+    cfg = load(_write(tmp_path, MINIMAL + '[noise]\nrange_table = "range.json"\n'))
+    rng, _ = noise_tables(cfg)
+    assert rng.sigma_at(5.0) == pytest.approx(PAPER_RANGE[2].sigma_at(5.0))
+    cfg = load(_write(tmp_path, MINIMAL + '[noise]\nbearing_table = "range.json"\n'))
+    with pytest.raises(ConfigError, match=r"\[noise\] bearing_table.*'range' table"):
+        noise_tables(cfg)
+    cfg = load(_write(tmp_path, MINIMAL + '[noise]\nrange_table = "bad.json"\n'))
+    with pytest.raises(ConfigError, match=r"\[noise\] range_table"):
+        noise_tables(cfg)
