@@ -86,6 +86,15 @@ class OracleUnit:
         self._next()
         return [] if obs is None else [obs]
 
+    def bearing_samples(self, target_id: int, encoder_rad: float, n: int) -> np.ndarray:
+        """``n`` per-frame bearings (rad): encoder + the target's true offset from the shaft (what
+        the pixels show) + the tracker's noise, N(0, sigma_theta(range)) from the table."""
+        t = self.clock.now_s()
+        rng_m, brg = self.world.truth(self.unit_id, target_id, t)
+        offset = wrap_angle(brg - self.rig.servo.true_angle(t))
+        sb = float(self.rig.bearing_table.sigma_at(rng_m))
+        return encoder_rad + offset + sb * self.rng.standard_normal(n)
+
     def measure(self, target_id: int, encoder_rad: float) -> Observation | None:
         """Sample lidar and bearing now, with the servo at ``encoder_rad`` (as read)."""
         t = self.clock.now_s()
@@ -98,11 +107,9 @@ class OracleUnit:
         if not ranges:
             self.counters["unmeasured"] += 1
             return None
-        rng_m, brg = self.world.truth(self.unit_id, target_id, t)
-        offset = wrap_angle(brg - self.rig.servo.true_angle(t))  # what the pixels would show
         r_mean = float(np.mean(ranges))
         sb = float(self.rig.bearing_table.sigma_at(r_mean))
-        bearings = encoder_rad + offset + sb * self.rng.standard_normal(self.samples)
+        bearings = self.bearing_samples(target_id, encoder_rad, self.samples)
         b_mean = wrap_angle(math.atan2(np.sin(bearings).mean(), np.cos(bearings).mean()))
         sr = float(self.rig.range_table.sigma_at(r_mean))
         self.counters["observations"] += 1
