@@ -93,6 +93,9 @@ class Dynamixel:
         wire = (tx_bytes + rx_bytes * replies) * 10.0 / self.baud
         return wire + replies * self.return_delay_s + self.latency_s
 
+    def _grace_s(self) -> float:
+        return 32 * 10.0 / self.baud + 0.005
+
     def _send(self, packet: bytes) -> None:
         self.port.reset_input_buffer()  # a late reply to an earlier try must not be taken
         self.port.write(packet)
@@ -102,12 +105,16 @@ class Dynamixel:
         parser = proto.PacketParser(status_only=True)
         pending = list(ids)
         got: dict[int, StatusPacket] = {}
-        corrupt = False
+        corrupt = 0
         while pending:
             try:
                 packet = parser.next_packet()
             except PacketError:
-                corrupt = True
+                corrupt += 1
+                if corrupt >= len(pending):
+                    # each servo answers once: after as many bad frames as missing replies,
+                    # wait only for what may still be in flight, then let the caller retry
+                    deadline = min(deadline, self.clock() + self._grace_s())
                 continue
             if packet is None:
                 if self.clock() >= deadline:
@@ -118,7 +125,7 @@ class Dynamixel:
             try:
                 status = proto.as_status(packet)
             except PacketError:
-                corrupt = True
+                corrupt += 1
                 continue
             if status.dxl_id not in pending:
                 self.counters["stray_packets"] += 1
@@ -333,8 +340,14 @@ class DynamixelPanServo:
     def open(cls, path: str, baud: int = DEFAULT_BAUD, dxl_id: int = 1, *,
              expect_model: int | None = ct.MODEL_NUMBER_XL430_W250,
              profile_velocity_rad_s: float | None = None, mode: OperatingMode | None = None,
-             bus_kwargs: Mapping | None = None, **kwargs) -> DynamixelPanServo:
-        """Open the port, check the model, optionally set mode and speed, and enable torque."""
+             bus_kwargs: Mapping | None = None, servo_id: int | None = None,
+             **kwargs) -> DynamixelPanServo:
+        """Open the port, check the model, optionally set mode and speed, and enable torque.
+
+        ``servo_id`` is an alias of ``dxl_id`` (the unit config calls the servo's ID ``id``).
+        """
+        if servo_id is not None:
+            dxl_id = servo_id
         bus = Dynamixel.open(path, baud, **dict(bus_kwargs or {}))
         try:
             servo = cls(bus, dxl_id, **kwargs)

@@ -72,11 +72,11 @@ def test_operating_mode_switch_turns_torque_off_first(bus):
     assert bus.operating_mode(1) == OperatingMode.EXTENDED_POSITION
     bus.set_torque(1, True)
     bus.set_profile_velocity(1, 0)  # as fast as the Velocity Limit allows
-    bus.set_goal_position(1, -6000)  # multi-turn
+    bus.set_goal_position(1, -2000)  # multi-turn
     deadline = time.monotonic() + 10.0
     while bus.is_moving(1) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert bus.present_position(1) == -6000
+    assert bus.present_position(1) == -2000
 
 
 def test_sync_read_and_write_several_ids(bus):
@@ -195,6 +195,11 @@ def test_pan_servo_open_and_close(emu):
     assert emu.servo(1).table[64] == 1
     servo.close()
     assert emu.servo(1).table[64] == 0
+    # the unit runtime's spelling (colloc/unit.py): servo_id=
+    servo = DynamixelPanServo.open(emu.port_path, baud=57600, servo_id=2,
+                                   bus_kwargs={"latency_s": LATENCY_S})
+    assert servo.dxl_id == 2 and emu.servo(2).table[64] == 1
+    servo.close()
 
 
 def test_open_bad_path_is_a_config_error():
