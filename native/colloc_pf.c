@@ -210,16 +210,15 @@ static void cumulate(const colloc_pf_params *p, uint32_t n, uint32_t *cum)
     }
 }
 
-/* Step 3 + 4: systematic resampling by a merge walk (pos_i is increasing, so the search index
- * only moves forward), gathering scratch -> state and accumulating the estimate's sums. */
-static void resample_estimate(const colloc_pf_params *p, uint32_t fkey, uint32_t t, uint32_t n,
-                              const uint32_t *restrict cum, const float *restrict sc,
-                              float *restrict st, uint32_t hits, double *det)
+/* Step 3, systematic resampling by a merge walk (pos_i increases, so the search index only
+ * moves forward), gathering scratch -> state. pos_i = (i * total + r) / N is carried as quotient
+ * and remainder: no division per particle. */
+static void resample(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t *restrict cum,
+                     const float *restrict sc, float *restrict st)
 {
     const uint64_t total = cum[n - 1];
     const uint32_t hkey = colloc_draw(colloc_particle_key(fkey, RESAMPLE_G - t), 0);
     const uint64_t r = ((uint64_t)hkey * total) >> 32;
-    /* pos_i = (i * total + r) / N, carried as quotient + remainder: no division per particle */
     const uint64_t q_step = total / n, r_step = total % n;
     uint64_t pos = r / n, rem = r % n;
     const float *x = sc, *y = sc + n, *vx = sc + 2 * (size_t)n, *vy = sc + 3 * (size_t)n;
@@ -227,29 +226,15 @@ static void resample_estimate(const colloc_pf_params *p, uint32_t fkey, uint32_t
     float *ox = st, *oy = st + n, *ovx = st + 2 * (size_t)n, *ovy = st + 3 * (size_t)n;
     float *os = st + 4 * (size_t)n;
     uint32_t j = 0;
-    while (cum[j] <= pos) {
-        ++j;
-    }
-    /* sums shifted by the first sample keep the single-pass covariance well conditioned */
-    const double x0 = x[j], y0 = y[j];
-    double sx = 0.0, sy = 0.0, sxx = 0.0, sxy = 0.0, syy = 0.0, ss = 0.0;
     for (uint32_t i = 0; i < n; ++i) {
         while (cum[j] <= pos) {
             ++j;
         }
-        const float xj = x[j], yj = y[j], sj = s[j];
-        ox[i] = xj;
-        oy[i] = yj;
+        ox[i] = x[j];
+        oy[i] = y[j];
         ovx[i] = vx[j];
         ovy[i] = vy[j];
-        os[i] = sj;
-        const double dx = (double)xj - x0, dy = (double)yj - y0;
-        sx += dx;
-        sy += dy;
-        sxx += dx * dx;
-        sxy += dx * dy;
-        syy += dy * dy;
-        ss += sj;
+        os[i] = s[j];
         pos += q_step;
         rem += r_step;
         if (rem >= n) {
@@ -257,10 +242,54 @@ static void resample_estimate(const colloc_pf_params *p, uint32_t fkey, uint32_t
             ++pos;
         }
     }
+}
+
+#define LANES 8
+
+/* Step 4, estimate on the resampled set. Sums in double, shifted by the first sample (keeps the
+ * one-pass covariance well conditioned), in LANES fixed partial sums so that the loop vectorises
+ * and the result does not depend on the instruction set. */
+COLLOC_CLONES
+static void estimate(const colloc_pf_params *p, uint32_t n, const float *restrict st,
+                     uint32_t hits, double *det)
+{
+    const float *x = st, *y = st + n, *s = st + 4 * (size_t)n;
+    const double x0 = x[0], y0 = y[0];
+    double sx[LANES] = {0}, sy[LANES] = {0}, sxx[LANES] = {0}, sxy[LANES] = {0};
+    double syy[LANES] = {0}, ss[LANES] = {0};
+    const uint32_t nb = n - n % LANES;
+    for (uint32_t i = 0; i < nb; i += LANES) {
+        for (int l = 0; l < LANES; ++l) {
+            const double dx = (double)x[i + l] - x0, dy = (double)y[i + l] - y0;
+            sx[l] += dx;
+            sy[l] += dy;
+            sxx[l] += dx * dx;
+            sxy[l] += dx * dy;
+            syy[l] += dy * dy;
+            ss[l] += (double)s[i + l];
+        }
+    }
+    for (uint32_t i = nb; i < n; ++i) {
+        const double dx = (double)x[i] - x0, dy = (double)y[i] - y0;
+        sx[0] += dx;
+        sy[0] += dy;
+        sxx[0] += dx * dx;
+        sxy[0] += dx * dy;
+        syy[0] += dy * dy;
+        ss[0] += (double)s[i];
+    }
+    for (int l = 1; l < LANES; ++l) {
+        sx[0] += sx[l];
+        sy[0] += sy[l];
+        sxx[0] += sxx[l];
+        sxy[0] += sxy[l];
+        syy[0] += syy[l];
+        ss[0] += ss[l];
+    }
     const double inv = 1.0 / (double)n;
-    const double mx = sx * inv, my = sy * inv;
-    double cxx = sxx * inv - mx * mx, cyy = syy * inv - my * my;
-    const double cxy = sxy * inv - mx * my;
+    const double mx = sx[0] * inv, my = sy[0] * inv;
+    double cxx = sxx[0] * inv - mx * mx, cyy = syy[0] * inv - my * my;
+    const double cxy = sxy[0] * inv - mx * my;
     cxx = cxx < 0.0 ? 0.0 : cxx;
     cyy = cyy < 0.0 ? 0.0 : cyy;
     const double half_tr = 0.5 * (cxx + cyy);
@@ -273,7 +302,7 @@ static void resample_estimate(const colloc_pf_params *p, uint32_t fkey, uint32_t
     det[0] = x0 + mx;
     det[1] = y0 + my;
     det[2] = spread;
-    det[3] = ss * inv;
+    det[3] = ss[0] * inv;
     det[4] = hit_fraction;
     det[5] = detected ? 1.0 : 0.0;
     det[6] = cxx;
@@ -316,7 +345,8 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
                                            scratch, scratch + n, scratch + 4 * n, cum, use_simd);
         cumulate(params, particles, cum);
         double *d = det + (size_t)t * COLLOC_DET_FIELDS;
-        resample_estimate(params, fkey, t, particles, cum, scratch, tstate, hits, d);
+        resample(fkey, t, particles, cum, scratch, tstate);
+        estimate(params, particles, tstate, hits, d);
         lost[t] = d[5] == 0.0;
     }
     return COLLOC_OK;

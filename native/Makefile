@@ -1,0 +1,45 @@
+# C kernel tests: host build, ASan/UBSan, and an aarch64 (Jetson) cross build run under qemu-user.
+CC ?= cc
+CROSS_CC ?= aarch64-linux-gnu-gcc
+QEMU ?= qemu-aarch64
+BUILD ?= build
+# same floating-point flags as the CFFI build (colloc/tracker/_build.py): parity needs them
+FPFLAGS = -ffp-contract=off -fno-math-errno -fno-trapping-math
+CFLAGS = -std=c11 -O2 -Wall -Wextra -Wpedantic -Werror $(FPFLAGS)
+SRC = colloc_pf.c colloc_weigh.c
+HDR = colloc_pf.h colloc_rng.h colloc_weigh.h
+TEST = tests/test_colloc_pf.c
+
+.PHONY: all test asan aarch64 bench clean
+all: test
+
+$(BUILD):
+	mkdir -p $(BUILD)
+
+$(BUILD)/test_host: $(SRC) $(HDR) $(TEST) | $(BUILD)
+	$(CC) $(CFLAGS) -I. $(SRC) $(TEST) -lm -o $@
+
+$(BUILD)/test_asan: $(SRC) $(HDR) $(TEST) | $(BUILD)
+	$(CC) $(CFLAGS) -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined \
+	    -fno-sanitize-recover=all -I. $(SRC) $(TEST) -lm -o $@
+
+$(BUILD)/test_aarch64: $(SRC) $(HDR) $(TEST) | $(BUILD)
+	$(CROSS_CC) $(CFLAGS) -static -I. $(SRC) $(TEST) -lm -o $@
+
+$(BUILD)/bench: $(SRC) $(HDR) tests/bench_colloc_pf.c | $(BUILD)
+	$(CC) $(CFLAGS) -O3 -I. $(SRC) tests/bench_colloc_pf.c -lm -o $@
+
+test: $(BUILD)/test_host
+	./$(BUILD)/test_host
+
+asan: $(BUILD)/test_asan
+	ASAN_OPTIONS=detect_leaks=1 UBSAN_OPTIONS=print_stacktrace=1 ./$(BUILD)/test_asan
+
+aarch64: $(BUILD)/test_aarch64
+	$(QEMU) ./$(BUILD)/test_aarch64
+
+bench: $(BUILD)/bench
+	./$(BUILD)/bench
+
+clean:
+	rm -rf $(BUILD)

@@ -1,0 +1,235 @@
+/* C tests of the colloc particle-filter kernel (no Python): `make -C native test|asan|aarch64`. */
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "colloc_pf.h"
+
+static int failures = 0;
+
+#define CHECK(cond)                                                                    \
+    do {                                                                               \
+        if (!(cond)) {                                                                 \
+            fprintf(stderr, "%s:%d: CHECK failed: %s\n", __FILE__, __LINE__, #cond);  \
+            ++failures;                                                                \
+        }                                                                              \
+    } while (0)
+
+enum { W = 160, H = 120, N = 2048 };
+
+static colloc_pf_params default_params(void)
+{
+    colloc_pf_params p = {2.0f, 12.0f, 1.0f, 0.8f, 0.05f, 3.0f, 40.0f, 0.1f, 10.0f, 0.02f, 256, 1};
+    return p;
+}
+
+typedef struct {
+    uint8_t *img;
+    uint16_t *lut;
+    float *state, *scratch;
+    uint32_t *cum;
+    uint8_t lost[2];
+    double det[2 * COLLOC_DET_FIELDS];
+} fixture;
+
+static uint32_t lut_index(uint8_t b, uint8_t g, uint8_t r)
+{
+    return ((uint32_t)(b >> 3) << 10) | ((uint32_t)(g >> 3) << 5) | (uint32_t)(r >> 3);
+}
+
+/* Noise background with a green-over-red block whose colour transition is at (80, 60). */
+static fixture make_fixture(int with_target)
+{
+    fixture f;
+    f.img = malloc((size_t)W * H * 3);
+    f.lut = calloc(COLLOC_LUT_SIZE, sizeof *f.lut);
+    f.state = malloc(sizeof(float) * 2 * 5 * N);
+    f.scratch = malloc(sizeof(float) * 5 * N);
+    f.cum = malloc(sizeof(uint32_t) * N);
+    uint32_t h = 12345u;
+    for (size_t i = 0; i < (size_t)W * H * 3; ++i) {
+        h = h * 1664525u + 1013904223u;
+        f.img[i] = (uint8_t)(h >> 24);
+    }
+    if (with_target) {
+        for (int y = 30; y < 90; ++y) {
+            for (int x = 70; x < 90; ++x) {
+                uint8_t *p = f.img + ((size_t)y * W + (size_t)x) * 3;
+                p[0] = 0;
+                p[1] = y < 60 ? 250 : 0;
+                p[2] = y < 60 ? 0 : 250;
+            }
+        }
+    }
+    f.lut[lut_index(0, 250, 0)] = 1; /* green */
+    f.lut[lut_index(0, 0, 250)] = 2; /* red */
+    return f;
+}
+
+static void free_fixture(fixture *f)
+{
+    free(f->img);
+    free(f->lut);
+    free(f->state);
+    free(f->scratch);
+    free(f->cum);
+}
+
+static colloc_status step(fixture *f, const colloc_pf_params *p, uint32_t frame, uint32_t t)
+{
+    static const uint16_t top[2] = {1, 2}, bottom[2] = {2, 1};
+    const colloc_image im = {f->img, W, H, (size_t)W * 3};
+    return colloc_pf_step(p, 7, frame, t, N, &im, f->lut, top, bottom, f->state, f->scratch,
+                          f->cum, f->lost, f->det);
+}
+
+static void test_status(void)
+{
+    fixture f = make_fixture(1);
+    colloc_pf_params p = default_params();
+    uint32_t out[4];
+    CHECK(colloc_rng_fill(1, 2, 3, 4, 0, NULL) == COLLOC_ERR_NULL);
+    CHECK(colloc_rng_fill(1, 2, 3, 4, 0, out) == COLLOC_OK);
+    CHECK(colloc_pf_init(NULL, 0, 1, N, W, H, f.state, f.lost) == COLLOC_ERR_NULL);
+    CHECK(colloc_pf_init(&p, 0, 0, N, W, H, f.state, f.lost) == COLLOC_ERR_SIZE);
+    CHECK(colloc_pf_init(&p, 0, 1, 0, W, H, f.state, f.lost) == COLLOC_ERR_SIZE);
+    CHECK(colloc_pf_init(&p, 0, 1, N, 0, H, f.state, f.lost) == COLLOC_ERR_SIZE);
+    CHECK(colloc_pf_init(&p, 0, 1, N, W, H, f.state, f.lost) == COLLOC_OK);
+    colloc_pf_params bad = p;
+    bad.scale_min_px = 50.0f; /* above scale_max_px */
+    CHECK(colloc_pf_check_params(&bad, N) == COLLOC_ERR_PARAM);
+    bad = p;
+    bad.sigma_pos_px = NAN;
+    CHECK(colloc_pf_check_params(&bad, N) == COLLOC_ERR_PARAM);
+    bad = p;
+    bad.weight_hi = 1u << 21; /* N * W_HI >= 2^31 */
+    CHECK(colloc_pf_check_params(&bad, N) == COLLOC_ERR_PARAM);
+    bad = p;
+    bad.weight_lo = 0;
+    CHECK(step(&f, &bad, 0, 1) == COLLOC_ERR_PARAM);
+    const colloc_image narrow = {f.img, W, H, (size_t)W * 3 - 1};
+    const uint16_t m = 1;
+    CHECK(colloc_pf_step(&p, 7, 0, 1, N, &narrow, f.lut, &m, &m, f.state, f.scratch, f.cum,
+                         f.lost, f.det) == COLLOC_ERR_SIZE);
+    CHECK(colloc_pf_step(&p, 7, 0, 1, N, &narrow, f.lut, &m, NULL, f.state, f.scratch, f.cum,
+                         f.lost, f.det) == COLLOC_ERR_NULL);
+    free_fixture(&f);
+}
+
+static void test_init_ranges(void)
+{
+    fixture f = make_fixture(1);
+    colloc_pf_params p = default_params();
+    CHECK(colloc_pf_init(&p, 3, 2, N, W, H, f.state, f.lost) == COLLOC_OK);
+    int ok = 1;
+    for (int t = 0; t < 2; ++t) {
+        const float *x = f.state + (size_t)t * 5 * N, *y = x + N, *vx = y + N, *s = x + 4 * N;
+        for (int i = 0; i < N; ++i) {
+            ok &= x[i] >= 0.0f && x[i] < W && y[i] >= 0.0f && y[i] < H && vx[i] == 0.0f;
+            ok &= s[i] >= p.scale_min_px && s[i] <= p.scale_max_px;
+        }
+        CHECK(f.lost[t] == 1);
+    }
+    CHECK(ok);
+    free_fixture(&f);
+}
+
+/* No noise, no reseeding and no colour anywhere: every weight is equal, so predict and the
+ * systematic resampling are both the identity and the state must come back bit for bit. */
+static void test_identity_on_equal_weights(void)
+{
+    fixture f = make_fixture(0);
+    memset(f.lut, 0, sizeof(uint16_t) * COLLOC_LUT_SIZE);
+    colloc_pf_params p = default_params();
+    p.sigma_pos_px = p.sigma_pos_lost_px = p.sigma_vel_px = p.sigma_scale_rel = 0.0f;
+    p.reseed_fraction = 0.0f;
+    CHECK(colloc_pf_init(&p, 5, 2, N, W, H, f.state, f.lost) == COLLOC_OK);
+    /* the first step clamps x > W - 1 and y > H - 1 from init; from then on nothing moves */
+    CHECK(step(&f, &p, 0, 2) == COLLOC_OK);
+    float *before = malloc(sizeof(float) * 2 * 5 * N);
+    memcpy(before, f.state, sizeof(float) * 2 * 5 * N);
+    for (uint32_t frame = 1; frame < 4; ++frame) {
+        CHECK(step(&f, &p, frame, 2) == COLLOC_OK);
+    }
+    CHECK(memcmp(before, f.state, sizeof(float) * 2 * 5 * N) == 0);
+    CHECK(f.det[4] == 0.0 && f.det[5] == 0.0); /* no hits, not detected */
+    free(before);
+    free_fixture(&f);
+}
+
+/* The filter finds the green-over-red transition and, for the swapped pair, finds nothing. */
+static void test_tracks_transition(void)
+{
+    fixture f = make_fixture(1);
+    colloc_pf_params p = default_params();
+    CHECK(colloc_pf_init(&p, 9, 2, N, W, H, f.state, f.lost) == COLLOC_OK);
+    for (uint32_t frame = 0; frame < 30; ++frame) {
+        CHECK(step(&f, &p, frame, 2) == COLLOC_OK);
+    }
+    const double *d = f.det;
+    CHECK(d[5] == 1.0);
+    CHECK(fabs(d[0] - 80.0) < 3.0 && fabs(d[1] - 60.0) < 3.0);
+    CHECK(d[2] >= 0.0 && d[2] <= p.spread_threshold_px);
+    CHECK(d[3] >= p.scale_min_px && d[3] <= p.scale_max_px);
+    CHECK(d[4] > 0.05 && d[4] <= 1.0);
+    CHECK(f.lost[0] == 0);
+    const double *d1 = f.det + COLLOC_DET_FIELDS; /* red over green: absent */
+    CHECK(d1[5] == 0.0 && f.lost[1] == 1);
+    free_fixture(&f);
+}
+
+/* The SIMD and the portable pixel tests give the same states, bit for bit. */
+static void test_simd_matches_scalar(void)
+{
+    fixture a = make_fixture(1), b = make_fixture(1);
+    colloc_pf_params p = default_params();
+    const int had = colloc_pf_simd(-1);
+    CHECK(colloc_pf_init(&p, 11, 2, N, W, H, a.state, a.lost) == COLLOC_OK);
+    CHECK(colloc_pf_init(&p, 11, 2, N, W, H, b.state, b.lost) == COLLOC_OK);
+    for (uint32_t frame = 0; frame < 12; ++frame) {
+        colloc_pf_simd(1);
+        CHECK(step(&a, &p, frame, 2) == COLLOC_OK);
+        colloc_pf_simd(0);
+        CHECK(step(&b, &p, frame, 2) == COLLOC_OK);
+    }
+    colloc_pf_simd(had);
+    CHECK(memcmp(a.state, b.state, sizeof(float) * 2 * 5 * N) == 0);
+    CHECK(memcmp(a.det, b.det, sizeof a.det) == 0);
+    printf("simd path %s\n", had ? "available (compared)" : "not available (scalar twice)");
+    free_fixture(&a);
+    free_fixture(&b);
+}
+
+/* Same seed, same result; another seed, another result. */
+static void test_determinism(void)
+{
+    fixture a = make_fixture(1), b = make_fixture(1);
+    colloc_pf_params p = default_params();
+    colloc_pf_init(&p, 1, 1, N, W, H, a.state, a.lost);
+    colloc_pf_init(&p, 1, 1, N, W, H, b.state, b.lost);
+    step(&a, &p, 0, 1);
+    step(&b, &p, 0, 1);
+    CHECK(memcmp(a.state, b.state, sizeof(float) * 5 * N) == 0);
+    colloc_pf_init(&p, 2, 1, N, W, H, b.state, b.lost);
+    step(&b, &p, 0, 1);
+    CHECK(memcmp(a.state, b.state, sizeof(float) * 5 * N) != 0);
+    free_fixture(&a);
+    free_fixture(&b);
+}
+
+int main(void)
+{
+    test_status();
+    test_init_ranges();
+    test_identity_on_equal_weights();
+    test_tracks_transition();
+    test_simd_matches_scalar();
+    test_determinism();
+    if (failures) {
+        fprintf(stderr, "%d check(s) failed\n", failures);
+        return 1;
+    }
+    printf("colloc_pf C tests: all passed\n");
+    return 0;
+}
