@@ -23,16 +23,22 @@ def all_pairs(ids) -> list[tuple[int, int]]:
     return [(i, j) for i in ids for j in ids if i != j]
 
 
-def observe(rng: np.random.Generator, poses: dict, pairs, var_range_m2: float,
-            var_bearing_rad2: float, t_capture_us: int = 0) -> list[Observation]:
-    """Noisy range/bearing Observations for ``pairs`` between true ``poses`` {id: (3,)}."""
+def observe(rng: np.random.Generator, poses: dict, pairs, var_range_m2,
+            var_bearing_rad2, t_capture_us: int = 0) -> list[Observation]:
+    """Noisy range/bearing Observations for ``pairs`` between true ``poses`` {id: (3,)}.
+
+    Each variance is a float or a function of the true range (m) -> variance, e.g.
+    ``lambda d: NoiseTable.sigma_at(d) ** 2``; the variance is reported with the observation.
+    """
     obs = []
-    sr, sb = np.sqrt(var_range_m2), np.sqrt(var_bearing_rad2)
     for i, j in pairs:
         d = poses[j][:2] - poses[i][:2]
-        r = max(float(np.hypot(*d)) + rng.normal(0.0, sr), 0.0)
-        b = wrap_angle(np.arctan2(d[1], d[0]) - poses[i][2] + rng.normal(0.0, sb))
-        obs.append(Observation(i, j, t_capture_us, r, b, var_range_m2, var_bearing_rad2))
+        true_r = float(np.hypot(*d))
+        vr = float(var_range_m2(true_r) if callable(var_range_m2) else var_range_m2)
+        vb = float(var_bearing_rad2(true_r) if callable(var_bearing_rad2) else var_bearing_rad2)
+        r = max(true_r + rng.normal(0.0, np.sqrt(vr)), 0.0)
+        b = wrap_angle(np.arctan2(d[1], d[0]) - poses[i][2] + rng.normal(0.0, np.sqrt(vb)))
+        obs.append(Observation(i, j, t_capture_us, r, b, vr, vb))
     return obs
 
 
