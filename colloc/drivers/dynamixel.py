@@ -6,6 +6,8 @@ the real pyserial one. Every transaction waits against a deadline computed from 
 the bytes on the wire (plus the servo's Return Delay Time and the adapter's USB latency), retries
 a bounded number of times, and then raises:
 
+- :class:`BusError` when the port itself fails (adapter unplugged),
+
 - :class:`DeviceTimeout` when no (complete) status packet came,
 - :class:`PacketError` when only corrupt packets came,
 - :class:`ServoError` when the servo answered with a non-zero error number, or with the hardware
@@ -15,6 +17,7 @@ a bounded number of times, and then raises:
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
@@ -23,8 +26,15 @@ from colloc.drivers import dxl_control_table as ct
 from colloc.drivers import dxl_protocol as proto
 from colloc.drivers.dxl_control_table import HardwareError, OperatingMode
 from colloc.drivers.dxl_protocol import ErrorCode, StatusPacket
-from colloc.errors import ConfigError, DeviceTimeout, PacketError, ServoError
+from colloc.errors import BusError, ConfigError, DeviceTimeout, PacketError, ServoError
 from colloc.types import wrap_angle
+
+try:  # pyserial's tcflush on a vanished tty raises termios.error, which is no OSError
+    import termios
+
+    _PORT_ERRORS: tuple[type[BaseException], ...] = (OSError, termios.error)
+except ImportError:  # not POSIX
+    _PORT_ERRORS = (OSError,)
 
 DEFAULT_BAUD = 57600
 # FTDI-based adapters (U2D2) deliver bytes every latency-timer tick (16 ms by default); the SDK
@@ -64,7 +74,8 @@ class Dynamixel:
         self.return_delay_s = float(return_delay_s)
         self.clock = clock
         self.counters = {"transactions": 0, "retries": 0, "timeouts": 0, "corrupt": 0,
-                         "stray_packets": 0, "servo_errors": 0}
+                         "stray_packets": 0, "servo_errors": 0, "bus_errors": 0}
+        self._lock = threading.Lock()  # one transaction on the wire at a time
 
     @classmethod
     def open(cls, path: str, baud: int = DEFAULT_BAUD, **kwargs) -> Dynamixel:
@@ -97,8 +108,20 @@ class Dynamixel:
         return 32 * 10.0 / self.baud + 0.005
 
     def _send(self, packet: bytes) -> None:
-        self.port.reset_input_buffer()  # a late reply to an earlier try must not be taken
-        self.port.write(packet)
+        try:
+            self.port.reset_input_buffer()  # a late reply to an earlier try must not be taken
+            self.port.write(packet)
+        except _PORT_ERRORS as exc:  # SerialException is an OSError (adapter unplugged)
+            self.counters["bus_errors"] += 1
+            raise BusError(f"serial write failed: {exc}") from exc
+
+    def _read_some(self) -> bytes:
+        try:
+            waiting = getattr(self.port, "in_waiting", 0) or 0
+            return self.port.read(max(1, min(waiting, 4096)))
+        except _PORT_ERRORS as exc:
+            self.counters["bus_errors"] += 1
+            raise BusError(f"serial read failed: {exc}") from exc
 
     def _receive(self, ids: list[int], deadline: float,
                  allow_alert: bool) -> dict[int, StatusPacket]:
@@ -119,8 +142,7 @@ class Dynamixel:
             if packet is None:
                 if self.clock() >= deadline:
                     break
-                waiting = getattr(self.port, "in_waiting", 0) or 0
-                parser.feed(self.port.read(max(1, min(waiting, 4096))))
+                parser.feed(self._read_some())
                 continue
             try:
                 status = proto.as_status(packet)
@@ -155,21 +177,22 @@ class Dynamixel:
     def transact(self, packet: bytes, ids: list[int], rx_params: int, *,
                  allow_alert: bool = False) -> dict[int, StatusPacket]:
         """Send ``packet`` and collect one status per id in ``ids`` (none: fire and forget)."""
-        self.counters["transactions"] += 1
-        if not ids:
-            self._send(packet)
-            return {}
-        budget = self.deadline_s(len(packet), _STATUS_OVERHEAD + rx_params, len(ids))
-        error: Exception | None = None
-        for attempt in range(self.retries + 1):
-            if attempt:
-                self.counters["retries"] += 1
-            self._send(packet)
-            try:
-                return self._receive(ids, self.clock() + budget, allow_alert)
-            except (DeviceTimeout, PacketError) as exc:
-                error = exc
-        raise error
+        with self._lock:
+            self.counters["transactions"] += 1
+            if not ids:
+                self._send(packet)
+                return {}
+            budget = self.deadline_s(len(packet), _STATUS_OVERHEAD + rx_params, len(ids))
+            error: Exception | None = None
+            for attempt in range(self.retries + 1):
+                if attempt:
+                    self.counters["retries"] += 1
+                try:
+                    self._send(packet)
+                    return self._receive(ids, self.clock() + budget, allow_alert)
+                except (DeviceTimeout, PacketError, BusError) as exc:
+                    error = exc
+            raise error
 
     # raw instructions -------------------------------------------------------------------------
     def ping(self, dxl_id: int) -> PingInfo:

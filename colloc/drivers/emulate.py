@@ -260,6 +260,7 @@ class XL430Emulator:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.port_path = ""
+        self.failure: BaseException | None = None  # a bug in the emulator, raised by stop()
 
     # life cycle -------------------------------------------------------------------------------
     def start(self) -> XL430Emulator:
@@ -280,6 +281,9 @@ class XL430Emulator:
             if fd >= 0:
                 os.close(fd)
         self._master = self._slave = -1
+        if self.failure is not None:
+            failure, self.failure = self.failure, None
+            raise RuntimeError("the XL430 emulator thread failed") from failure
 
     def __enter__(self) -> XL430Emulator:
         return self.start() if self._thread is None else self
@@ -310,6 +314,12 @@ class XL430Emulator:
 
     # the pty loop -----------------------------------------------------------------------------
     def _serve(self) -> None:
+        try:
+            self._serve_forever()
+        except Exception as exc:  # noqa: BLE001 - kept and re-raised by stop(), not swallowed
+            self.failure = exc
+
+    def _serve_forever(self) -> None:
         while not self._stop.is_set():
             ready, _, _ = select.select([self._master], [], [], 0.05)
             if not ready:

@@ -10,7 +10,7 @@ from colloc.drivers.dxl_protocol import ErrorCode
 from colloc.drivers.dynamixel import Dynamixel, DynamixelPanServo
 from colloc.drivers.emulate import XL430Emulator
 from colloc.drivers.interfaces import PanServo
-from colloc.errors import ConfigError, DeviceTimeout, PacketError, ServoError
+from colloc.errors import BusError, ConfigError, DeviceTimeout, PacketError, ServoError
 
 # generous latency: eight engineers share two cores, and a late reply must not fail a test
 LATENCY_S = 0.5
@@ -205,3 +205,16 @@ def test_pan_servo_open_and_close(emu):
 def test_open_bad_path_is_a_config_error():
     with pytest.raises(ConfigError):
         Dynamixel.open("/dev/does-not-exist-colloc")
+
+
+def test_vanished_port_is_a_bus_error():
+    emu = XL430Emulator([1]).start()
+    bus = Dynamixel.open(emu.port_path, 57600, latency_s=0.1, retries=1)
+    try:
+        assert bus.ping(1).model_number == 1060
+        emu.stop()  # the pty goes away under the open port, as an unplugged adapter does
+        with pytest.raises((BusError, DeviceTimeout)):
+            bus.ping(1)
+        assert bus.counters["bus_errors"] + bus.counters["timeouts"] >= 1
+    finally:
+        bus.close()

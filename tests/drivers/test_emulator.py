@@ -1,6 +1,7 @@
 """The XL430 emulator on its own: motion model on a fake clock, instruction semantics, CLI."""
 
 import os
+import random
 import select
 import signal
 import subprocess
@@ -160,3 +161,21 @@ def test_cli_prints_pty_path_and_serves_until_interrupted():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_random_instruction_packets_never_break_the_emulator():
+    rng = random.Random(7)
+    emu = XL430Emulator([1, 2], pace=False, reboot_time_s=0.0)
+    instructions = [int(i) for i in p.Instruction] + [0x00, 0x7F, 0xFF]
+    for _ in range(5000):
+        target = rng.choice([1, 2, 3, p.BROADCAST_ID])
+        inst = rng.choice(instructions)
+        if rng.random() < 0.5:
+            params = rng.randbytes(rng.randint(0, 12))
+        else:  # plausible address/length pairs hit the real table logic more often
+            addr = rng.choice([0, 7, 11, 64, 112, 116, 122, 132, 168, 224, 634, 660, 700])
+            params = addr.to_bytes(2, "little") + rng.randbytes(rng.randint(0, 8))
+        packet = p.parse_packet(p.build_packet(target, inst, params))
+        for delay_s, reply in emu.handle(packet):
+            status = p.parse_status(reply)
+            assert delay_s >= 0 and status.dxl_id in emu.servos
