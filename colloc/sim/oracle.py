@@ -26,7 +26,7 @@ class OracleUnit:
     bearing samples, emitted as one Observation (eq. 1-2 mean and variance)."""
 
     def __init__(self, world: World, rig: SimRig, targets, clock, samples: int = 10,
-                 max_range_m: float = 12.0, aim_tol_rad: float = 0.0016,
+                 max_range_m: float = 12.0, aim_tol_rad: float = 0.004,
                  rng: np.random.Generator | None = None):
         self.world, self.rig, self.clock = world, rig, clock
         self.unit_id = rig.unit_id
@@ -35,6 +35,7 @@ class OracleUnit:
         self.rng = rng if rng is not None else np.random.default_rng(rig.unit_id)
         self.radius = world.scenario.landmark.radius_m
         self._k = 0
+        self._last_brg: dict[int, float] = {}
         self.counters = {"observations": 0, "occluded": 0, "out_of_range": 0, "absent": 0,
                          "lidar_errors": 0, "servo_timeouts": 0, "unmeasured": 0}
 
@@ -72,11 +73,17 @@ class OracleUnit:
         else:
             return []
         _, brg = self.world.truth(self.unit_id, self.target, t)
+        last = self._last_brg.get(self.target)
+        self._last_brg[self.target] = brg
+        # A target still in the unit's frame is measured once the servo has settled on it
+        # (within an encoder count); one that moves across it, while tracking within aim_tol.
+        still = last is not None and abs(wrap_angle(brg - last)) < 0.5 * self.rig.servo.step_rad
+        tol = 1.05 * self.rig.servo.step_rad if still else self.aim_tol
         try:
-            if abs(wrap_angle(self.rig.servo.true_angle() - brg)) > self.aim_tol:
+            err = abs(wrap_angle(self.rig.servo.true_angle() - brg))
+            if err > 0.5 * self.rig.servo.step_rad:
                 self.rig.servo.set_goal_angle(brg)  # track: keep turning onto the target
-                return []
-            if self.rig.servo.is_moving():
+            if err > tol or (still and self.rig.servo.is_moving()):
                 return []
             enc, _ = self.rig.servo.present_angle()
         except DeviceTimeout:
@@ -97,7 +104,6 @@ class OracleUnit:
 
     def measure(self, target_id: int, encoder_rad: float) -> Observation | None:
         """Sample lidar and bearing now, with the servo at ``encoder_rad`` (as read)."""
-        t = self.clock.now_s()
         ranges = []
         for _ in range(self.samples):
             try:

@@ -180,6 +180,16 @@ class World:
     def poses(self, t_s: float) -> dict[int, Pose2]:
         return {uid: self.pose(uid, t_s) for uid in self.unit_ids}
 
+    def twist(self, unit_id: int, t_s: float, dt_s: float = 0.01) -> tuple[float, float]:
+        """True (forward speed m/s, yaw rate rad/s) at ``t_s``: what wheel odometry measures.
+        Central differences of the pure pose function."""
+        a = self.pose(unit_id, max(0.0, t_s - dt_s))
+        b = self.pose(unit_id, t_s + dt_s)
+        span = (t_s + dt_s) - max(0.0, t_s - dt_s)
+        heading = self.pose(unit_id, t_s).phi_rad
+        v = ((b.x_m - a.x_m) * math.cos(heading) + (b.y_m - a.y_m) * math.sin(heading)) / span
+        return v, wrap_angle(b.phi_rad - a.phi_rad) / span
+
     def present(self, unit_id: int, t_s: float) -> bool:
         return not any(u == unit_id and a <= t_s < b for u, (a, b) in self._absent)
 
