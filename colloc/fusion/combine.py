@@ -56,19 +56,22 @@ def information_fusion(means, covs) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _ci_objective(info: np.ndarray, criterion: str):
-    if criterion == "det":
-        # det(P) minimal <=> log det(sum w_i I_i) maximal (concave in w)
-        def f(w):
-            sign, logdet = np.linalg.slogdet(np.tensordot(w, info, axes=1))
-            return -logdet if sign > 0 else np.inf
-
-    elif criterion == "trace":
-
-        def f(w):
-            return float(np.trace(np.linalg.inv(np.tensordot(w, info, axes=1))))
-
-    else:
+    """f(w) and its gradient for weights w (K,) over information matrices info (K, d, d)."""
+    if criterion not in ("det", "trace"):
         raise EstimationError(f"criterion must be 'det' or 'trace', got {criterion!r}")
+
+    def f(w):
+        m = np.tensordot(w, info, axes=1)
+        sign, logdet = np.linalg.slogdet(m)
+        if sign <= 0:
+            return np.inf, np.zeros_like(w)
+        p = np.linalg.inv(m)
+        if criterion == "det":
+            # det(P) minimal <=> log det(sum w_i I_i) maximal (concave in w)
+            return -logdet, -np.einsum("ij,kji->k", p, info)
+        # d trace(P) / d w_k = -trace(P I_k P)
+        return float(np.trace(p)), -np.einsum("ij,kjl,li->k", p, info, p)
+
     return f
 
 
@@ -104,23 +107,23 @@ def covariance_intersection(
         w = np.ones(1)
     elif k == 2:
         res = minimize_scalar(
-            lambda a: f(np.array([a, 1.0 - a])), bounds=(0.0, 1.0), method="bounded",
+            lambda a: f(np.array([a, 1.0 - a]))[0], bounds=(0.0, 1.0), method="bounded",
             options={"xatol": 1e-10},
         )
         # the bounded search never evaluates the end points: compare them explicitly
-        cands = [(res.fun, res.x), (f(np.array([1.0, 0.0])), 1.0), (f(np.array([0.0, 1.0])), 0.0)]
+        cands = [(res.fun, res.x), (f(np.array([1.0, 0.0]))[0], 1.0),
+                 (f(np.array([0.0, 1.0]))[0], 0.0)]
         a = min(cands, key=lambda c: c[0])[1]
         w = np.array([a, 1.0 - a])
     else:
-        # softmax keeps w on the simplex without constraints
-        def g(z):
-            e = np.exp(z - z.max())
-            return f(e / e.sum())
-
-        res = minimize(g, np.zeros(k), method="Nelder-Mead",
-                       options={"xatol": 1e-9, "fatol": 1e-12, "maxiter": 4000 * k})
-        e = np.exp(res.x - res.x.max())
-        w = e / e.sum()
+        # convex in w on the simplex: SLSQP with the analytic gradient
+        res = minimize(f, np.full(k, 1.0 / k), jac=True, method="SLSQP",
+                       bounds=[(0.0, 1.0)] * k,
+                       constraints=[{"type": "eq", "fun": lambda w: w.sum() - 1.0,
+                                     "jac": lambda w: np.ones_like(w)}],
+                       options={"ftol": 1e-12, "maxiter": 200})
+        w = np.clip(res.x, 0.0, None)
+        w = w / w.sum()
     cov = np.linalg.inv(np.tensordot(w, info, axes=1))
     mean = cov @ np.einsum("k,kij,kj->i", w, info, x)
     cov = 0.5 * (cov + cov.T)

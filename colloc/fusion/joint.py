@@ -80,6 +80,7 @@ class _Problem:
     cols5: np.ndarray = field(default=None)  # (M, 5) columns touched by each observation
     flat: np.ndarray = field(default=None)  # flattened (row*n + col) of valid 5x5 entries
     mask: np.ndarray = field(default=None)  # (M, 5, 5) bool
+    free_full: np.ndarray = field(default=None)  # (n_params,) index into the 3N unit columns
 
 
 def _check_anchor(uid: int, est: PoseEstimate) -> tuple[np.ndarray, np.ndarray]:
@@ -102,16 +103,17 @@ def _obs_arrays(observations: Sequence[Observation]):
     if len(observations) == 0:
         raise EstimationError("no observations to solve from")
     try:
-        rows = [
-            (o.observer_id, o.target_id, o.range_m, o.bearing_rad, o.var_range_m2,
-             o.var_bearing_rad2)
-            for o in observations
-        ]
-    except AttributeError as exc:
+        flat = [v for o in observations for v in (o.observer_id, o.target_id, o.range_m,
+                                                   o.bearing_rad, o.var_range_m2,
+                                                   o.var_bearing_rad2)]
+        a = np.array(flat, dtype=float).reshape(-1, 6)
+    except (AttributeError, TypeError, ValueError) as exc:
         raise EstimationError(f"observations must be Observation objects: {exc}") from exc
-    ids = np.array([r[:2] for r in rows], dtype=np.int64)
-    vals = np.array([r[2:] for r in rows], dtype=float)
-    return ids[:, 0], ids[:, 1], vals[:, 0], vals[:, 1], vals[:, 2], vals[:, 3]
+    ids = a[:, :2]
+    if not np.all(np.isfinite(ids)) or np.any(ids != np.round(ids)):
+        raise EstimationError("observation unit ids must be integers")
+    ids = ids.astype(np.int64)
+    return ids[:, 0], ids[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5]
 
 
 def _build(obs_i, obs_j, range_m, bearing_rad, var_r, var_b, anchors, anchor_mode, unit_ids,
@@ -171,6 +173,8 @@ def _build(obs_i, obs_j, range_m, bearing_rad, var_r, var_b, anchors, anchor_mod
 def _structure(prob: _Problem) -> None:
     """Precompute where each observation's 5x5 block lands (the pattern never changes)."""
     c = prob.col
+    # full (3 per unit) index of each free parameter, in parameter order
+    prob.free_full = np.flatnonzero(c.ravel() >= 0)
     prob.cols5 = np.column_stack(
         [c[prob.oi, 0], c[prob.oi, 1], c[prob.oi, 2], c[prob.oj, 0], c[prob.oj, 1]]
     )
@@ -227,35 +231,77 @@ def _cost(prob, poses, loss, c):
 
 
 def _normal_equations(prob, poses, loss, c, sparse: bool):
+    """H = J^T W J (+ priors), g = J^T W e and the cost at ``poses``, with IRLS weights."""
     e_r, e_b, j_r, j_b = _residuals(prob, poses, jacobian=True)
     rho, w = _robust(e_r * e_r + e_b * e_b, loss, c)
+    d, prior_cost = _prior_terms(prob, poses)
+    cost = 0.5 * (float(rho.sum()) + prior_cost)
+    if sparse:
+        h, g = _assemble_sparse(prob, w, e_r, e_b, j_r, j_b, d)
+    else:
+        h, g = _assemble_dense(prob, w, e_r, e_b, j_r, j_b, d)
+    return h, g, cost, w
+
+
+def _assemble_dense(prob, w, e_r, e_b, j_r, j_b, d):
+    # sum the per-observation 5x5 blocks into per-unit 3x3 blocks with one bincount per
+    # entry (observer-observer, target-target, observer-target), then drop fixed columns
+    n_u = len(prob.ids)
+    sw = np.sqrt(w)
+    a, b = j_r * sw[:, None], j_b * sw[:, None]
+    hf = np.zeros((n_u, 3, n_u, 3))
+    diag = np.arange(n_u)
+    pair = prob.oi * n_u + prob.oj
+    for p in range(5):
+        for q in range(p, 5):
+            v = a[:, p] * a[:, q] + b[:, p] * b[:, q]
+            if p < 3 and q < 3:  # both observer's columns
+                s = np.bincount(prob.oi, weights=v, minlength=n_u)
+                hf[diag, p, diag, q] += s
+                if p != q:
+                    hf[diag, q, diag, p] += s
+            elif p >= 3:  # both target's columns (x_j, y_j)
+                s = np.bincount(prob.oj, weights=v, minlength=n_u)
+                hf[diag, p - 3, diag, q - 3] += s
+                if p != q:
+                    hf[diag, q - 3, diag, p - 3] += s
+            else:  # observer column p, target column q - 3
+                s = np.bincount(pair, weights=v, minlength=n_u * n_u).reshape(n_u, n_u)
+                hf[:, p, :, q - 3] += s
+                hf[:, q - 3, :, p] += s.T
+    ev = a * (sw * e_r)[:, None] + b * (sw * e_b)[:, None]
+    gf = np.zeros((n_u, 3))
+    for p in range(3):
+        gf[:, p] += np.bincount(prob.oi, weights=ev[:, p], minlength=n_u)
+    for p in range(2):
+        gf[:, p] += np.bincount(prob.oj, weights=ev[:, p + 3], minlength=n_u)
+    for k_a, k in enumerate(prob.prior_k):
+        hf[k, :, k, :] += prob.prior_info[k_a]
+        gf[k] += prob.prior_info[k_a] @ d[k_a]
+    free = prob.free_full
+    h = hf.reshape(3 * n_u, 3 * n_u)[np.ix_(free, free)]
+    return h, gf.ravel()[free]
+
+
+def _assemble_sparse(prob, w, e_r, e_b, j_r, j_b, d):
     n = prob.n_params
     outer = j_r[:, :, None] * j_r[:, None, :] + j_b[:, :, None] * j_b[:, None, :]
-    blocks = w[:, None, None] * outer
-    vals = blocks[prob.mask]
+    vals = (w[:, None, None] * outer)[prob.mask]
     gvec = w[:, None] * (j_r * e_r[:, None] + j_b * e_b[:, None])
     gmask = prob.cols5 >= 0
     g = np.bincount(prob.cols5[gmask], weights=gvec[gmask], minlength=n)
-    d, prior_cost = _prior_terms(prob, poses)
-    if sparse:
-        rows, cols = np.divmod(prob.flat, n)
-        pr, pc, pv = [rows], [cols], [vals]
-    else:
-        h = np.bincount(prob.flat, weights=vals, minlength=n * n).reshape(n, n)
+    rows, cols = np.divmod(prob.flat, n)
+    pr, pc, pv = [rows], [cols], [vals]
     for a, k in enumerate(prob.prior_k):
         cc = prob.col[k]
         g[cc] += prob.prior_info[a] @ d[a]
-        if sparse:
-            pr.append(np.repeat(cc, 3))
-            pc.append(np.tile(cc, 3))
-            pv.append(prob.prior_info[a].ravel())
-        else:
-            h[np.ix_(cc, cc)] += prob.prior_info[a]
-    if sparse:
-        h = scipy.sparse.coo_matrix(
-            (np.concatenate(pv), (np.concatenate(pr), np.concatenate(pc))), shape=(n, n)
-        ).tocsc()
-    return h, g, 0.5 * (float(rho.sum()) + prior_cost), w
+        pr.append(np.repeat(cc, 3))
+        pc.append(np.tile(cc, 3))
+        pv.append(prob.prior_info[a].ravel())
+    h = scipy.sparse.coo_matrix(
+        (np.concatenate(pv), (np.concatenate(pr), np.concatenate(pc))), shape=(n, n)
+    ).tocsc()
+    return h, g
 
 
 def _apply(prob, poses, delta):

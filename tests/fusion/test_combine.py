@@ -102,3 +102,18 @@ def test_bad_input_raises(means, covs):
 def test_bad_criterion():
     with pytest.raises(EstimationError):
         covariance_intersection([[0.0, 0.0], [1.0, 0.0]], [np.eye(2)] * 2, criterion="max")
+
+
+@pytest.mark.parametrize("crit,fn", [("det", np.linalg.det), ("trace", np.trace)])
+def test_ci_three_inputs_beat_every_simplex_sample(crit, fn):
+    rng = np.random.default_rng(9)
+    covs = []
+    for _ in range(3):
+        a = rng.normal(size=(2, 2))
+        covs.append(a @ a.T + 0.1 * np.eye(2))
+    covs = np.array(covs)
+    _, p, w = covariance_intersection(np.zeros((3, 2)), covs, criterion=crit,
+                                      return_weights=True)
+    info = np.linalg.inv(covs)
+    for ws in rng.dirichlet(np.ones(3), 300):
+        assert fn(p) <= fn(np.linalg.inv(np.tensordot(ws, info, axes=1))) * (1 + 1e-7)
