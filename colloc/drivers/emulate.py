@@ -31,6 +31,7 @@ from colloc.drivers.dxl_control_table import HardwareError, OperatingMode
 from colloc.drivers.dxl_protocol import BROADCAST_ID, ErrorCode, Instruction
 from colloc.errors import ConfigError, PacketError
 
+_CLEAR_MULTI_TURN = b"\x01\x44\x58\x4c\x22"  # Clear's option 1 and its fixed key bytes
 _WRITABLE = bytearray(ct.TABLE_SIZE)  # 1 where a byte belongs to an RW field
 _MAPPED = bytearray(ct.TABLE_SIZE)  # 1 where a byte belongs to any field
 for _f in ct.XL430_W250:
@@ -65,6 +66,7 @@ class EmulatedXL430:
         self.clock = clock
         self.reboot_time_s = reboot_time_s
         self.faults = Faults()
+        self.registered: tuple[int, bytes] | None = None  # a Reg Write waiting for Action
         self.table = bytearray(ct.TABLE_SIZE)
         for f in ct.XL430_W250:
             self.table[f.address:f.end] = f.encode(f.default or 0)
@@ -219,6 +221,27 @@ class EmulatedXL430:
             self.table[64] = 0
         self._sync_present()
 
+    def clear_multi_turn(self) -> ErrorCode:
+        """Clear (0x10) option 1: fold Present Position into one revolution, only when still."""
+        self.advance()
+        if self.table[122]:
+            return ErrorCode.RESULT_FAIL
+        self._position = self._position % ct.COUNTS_PER_REV
+        self._put("goal_position", round(self._position))
+        self._sync_present()
+        return ErrorCode.NONE
+
+    def factory_reset(self, option: int) -> None:
+        """Option 0xFF resets everything, 0x01 keeps the ID, 0x02 keeps the ID and baud rate."""
+        keep = {0xFF: (), 0x01: ("id",), 0x02: ("id", "baud_rate")}[option]
+        saved = {name: self._get(name) for name in keep}
+        for f in ct.XL430_W250:
+            if f.default is not None and f.name not in saved:
+                self.table[f.address:f.end] = f.encode(f.default)
+        for name, value in saved.items():
+            self._put(name, value)
+        self.reboot()
+
     def reboot(self) -> None:
         """RAM back to defaults, EEPROM kept; multi-turn position folds into one revolution."""
         self.advance()
@@ -368,7 +391,9 @@ class XL430Emulator:
             servos = [s for s in self.servos.values() if not s.booting()]
             if inst == Instruction.PING:
                 return [r for s in servos for r in self._reply(s, ErrorCode.NONE, self._ping(s))]
-            for servo in servos:  # broadcast writes, reboots: executed, never answered
+            if inst == Instruction.FACTORY_RESET and params == b"\xff":
+                return []  # firmware 42+ refuses a broadcast "reset all"
+            for servo in servos:  # broadcast writes, reboots, actions: executed, never answered
                 self._execute(servo, inst, params)
             return []
         servo = next((s for s in self.servos.values() if s.dxl_id == target), None)
@@ -403,6 +428,30 @@ class XL430Emulator:
             return error, b""
         if inst == Instruction.REBOOT:
             servo.reboot()
+            return ErrorCode.NONE, b""
+        if inst == Instruction.REG_WRITE:
+            if len(params) < 3:
+                return ErrorCode.DATA_LENGTH, b""
+            servo.registered = (int.from_bytes(params[0:2], "little"), bytes(params[2:]))
+            servo.table[69] = 1
+            return ErrorCode.NONE, b""
+        if inst == Instruction.ACTION:
+            if servo.registered is None:
+                return ErrorCode.INSTRUCTION, b""  # Action without Reg Write
+            (address, data), servo.registered = servo.registered, None
+            servo.table[69] = 0
+            return self._execute(servo, Instruction.WRITE, address.to_bytes(2, "little") + data)
+        if inst == Instruction.CLEAR:
+            if params != _CLEAR_MULTI_TURN:
+                return ErrorCode.DATA_RANGE, b""
+            return servo.clear_multi_turn(), b""
+        if inst == Instruction.FACTORY_RESET:
+            if len(params) != 1 or params[0] not in (0x01, 0x02, 0xFF):
+                return ErrorCode.DATA_RANGE, b""
+            old_id = servo.dxl_id
+            servo.factory_reset(params[0])
+            if servo.dxl_id != old_id:
+                self._rekey(old_id, servo)
             return ErrorCode.NONE, b""
         return ErrorCode.INSTRUCTION, b""
 

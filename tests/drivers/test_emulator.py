@@ -179,3 +179,37 @@ def test_random_instruction_packets_never_break_the_emulator():
         for delay_s, reply in emu.handle(packet):
             status = p.parse_status(reply)
             assert delay_s >= 0 and status.dxl_id in emu.servos
+
+
+def test_reg_write_action_clear_and_factory_reset():
+    clock = Clock()
+    emu = XL430Emulator([1, 2], pace=False, clock=clock, reboot_time_s=0.0)
+
+    def run(dxl_id, inst, params=b""):
+        return emu.handle(p.parse_packet(p.build_packet(dxl_id, inst, params)))
+
+    # Reg Write holds the value until a (broadcast) Action
+    for dxl_id in (1, 2):
+        assert p.parse_status(run(dxl_id, p.Instruction.REG_WRITE, b"\x41\x00\x01")[0][1]).ok
+    assert emu.servo(1).table[65] == 0 and emu.servo(1).table[69] == 1
+    assert run(p.BROADCAST_ID, p.Instruction.ACTION) == []
+    assert emu.servo(1).table[65] == emu.servo(2).table[65] == 1 and emu.servo(2).table[69] == 0
+    assert p.parse_status(run(1, p.Instruction.ACTION)[0][1]).error == ErrorCode.INSTRUCTION
+    # Clear folds a multi-turn position into one revolution
+    s = emu.servo(1)
+    s.write(11, b"\x04")
+    s.write(64, b"\x01")
+    s.write(112, u32(0))
+    s.write(116, u32(9000))
+    assert p.parse_status(run(1, p.Instruction.CLEAR, b"\x01DXL\x22")[0][1]).error == \
+        ErrorCode.RESULT_FAIL  # still moving (no time has passed)
+    clock.t += 5.0
+    assert s.position_counts == 9000
+    assert p.parse_status(run(1, p.Instruction.CLEAR, b"\x01DXL\x22")[0][1]).ok
+    assert s.position_counts == 9000 % 4096
+    # Factory reset keeping the ID
+    s.write(64, b"\x00")
+    s.write(9, b"\x00")
+    assert p.parse_status(run(1, p.Instruction.FACTORY_RESET, b"\x01")[0][1]).ok
+    assert s.table[9] == 250 and s.table[11] == 3 and s.dxl_id == 1
+    assert run(p.BROADCAST_ID, p.Instruction.FACTORY_RESET, b"\xff") == []

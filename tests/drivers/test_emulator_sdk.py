@@ -19,7 +19,10 @@ ADDR_PRESENT_POSITION = 132
 
 
 @pytest.fixture
-def sdk():
+def sdk(monkeypatch):
+    # The SDK budgets 2 x LATENCY_TIMER (16 ms, the FTDI default) per reply; its docs say to
+    # match the adapter. Our "adapter" is a thread on a shared 2-core CI box: allow 100 ms.
+    monkeypatch.setattr(dxl.port_handler, "LATENCY_TIMER", 100)
     with XL430Emulator([1, 2], 57600) as emu:
         port = dxl.PortHandler(emu.port_path)
         assert port.openPort() and port.setBaudRate(57600)
@@ -108,3 +111,25 @@ def test_unstuffed_sdk_packet_is_accepted(sdk):
     value, result, error = ph.read4ByteTxRx(port, 1, ADDR_GOAL_POSITION)
     ok(result, error)
     assert value == goal & 0xFFFFFFFF
+
+
+def test_reg_write_action_and_clear_multi_turn(sdk):
+    emu, port, ph = sdk
+    ok(*ph.write1ByteTxRx(port, 1, 11, 4))  # extended position mode
+    ok(*ph.write1ByteTxRx(port, 1, ADDR_TORQUE_ENABLE, 1))
+    ok(*ph.regWriteTxRx(port, 1, ADDR_GOAL_POSITION, 4, list((2148).to_bytes(4, "little"))))
+    goal, result, error = ph.read4ByteTxRx(port, 1, ADDR_GOAL_POSITION)
+    ok(result, error)
+    assert goal == 2048  # registered, not yet applied
+    # broadcast, as Action is meant to be used: the SDK never reads a unicast Action's status
+    ok(ph.action(port, dxl.BROADCAST_ID))
+    goal, result, error = ph.read4ByteTxRx(port, 1, ADDR_GOAL_POSITION)
+    ok(result, error)
+    assert goal == 2148
+    deadline = time.monotonic() + 5.0
+    while ph.read1ByteTxRx(port, 1, ADDR_MOVING)[0] and time.monotonic() < deadline:
+        time.sleep(0.05)
+    ok(*ph.clearMultiTurn(port, 1))
+    position, result, error = ph.read4ByteTxRx(port, 1, ADDR_PRESENT_POSITION)
+    ok(result, error)
+    assert position == 2148
