@@ -121,10 +121,10 @@ def run(configs, particles, targets: int, min_time_s: float, cpu_max: int):
                 continue
             try:
                 backend = _backend(kind, targets, n, device, graph)
-            except (ImportError, ValueError) as exc:
-                print(f"skip {label} N={n}: {exc}", file=sys.stderr)
+                backend.init(frame.shape[1], frame.shape[0])
+            except Exception as exc:  # an absent backend or device leaves its rows out
+                print(f"skip {label} N={n}: {type(exc).__name__}: {exc}", file=sys.stderr)
                 continue
-            backend.init(frame.shape[1], frame.shape[0])
             max_reps = 200 if n * targets <= 1 << 20 else 30
             step_s = _median_step(backend, frame, lut, top, bottom, min_time_s, max_reps)
             dev_s = None
@@ -132,6 +132,7 @@ def run(configs, particles, targets: int, min_time_s: float, cpu_max: int):
                 dev_s = _median_device(backend)
             rows.append((label, n, targets, step_s, dev_s,
                          bool(getattr(backend, "graph_enabled", False))))
+            print(format_table(rows[-1:], "").splitlines()[-1], file=sys.stderr, flush=True)
             del backend
     return rows
 
@@ -170,13 +171,15 @@ def main(argv=None) -> int:
 
     gpu = default_device() if args.device is None else args.device
     gpu = None if gpu in ("none", "cpu") else gpu
-    configs = [] if args.no_c else [("c", "c", None, None)]
-    configs.append(("warp-cpu", "warp", "cpu", False))
+    configs = []
     title = "colloc tracker throughput, 640x480 frame"
     if gpu is not None:
         configs += [(f"warp-{gpu}", "warp", gpu, True), (f"{gpu} nograph", "warp", gpu, False)]
         name = wp.get_device(gpu).name
         title += f"; GPU {name}, D2D copy {copy_bandwidth_gbs(gpu):.0f} GB/s (read+write)"
+    if not args.no_c:
+        configs.append(("c", "c", None, None))
+    configs.append(("warp-cpu", "warp", "cpu", False))
     rows = run(configs, args.particles, args.targets, args.min_time, args.cpu_max)
     print(format_table(rows, title))
     return 0

@@ -20,6 +20,8 @@ from colloc.tracker.warp import (  # noqa: E402
 
 DEVICES = available_devices()
 T, N = 2, 2048
+# A Warp install without its CPU compiler (a stripped GPU wheel) lists no "cpu" device.
+needs_cpu = pytest.mark.skipif("cpu" not in DEVICES, reason="Warp's CPU device is absent")
 
 
 def _native_backend():
@@ -61,7 +63,7 @@ def scene():
 def test_default_device_is_cuda_when_present():
     expected = "cuda:0" if wp.is_cuda_available() else "cpu"
     assert default_device() == expected
-    assert "cpu" in DEVICES
+    assert expected in DEVICES
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -168,6 +170,7 @@ def test_steps_match_c_backend(device, scene):
                      cb.step(frame, lut, top, bottom, f))
 
 
+@needs_cpu
 def test_graph_replay_equals_eager_launches(scene):
     # Warp records CPU graphs too: the captured step must equal stage-by-stage launches.
     frame, lut, top, bottom = scene
@@ -202,6 +205,7 @@ def test_set_state_and_lost_round_trip(device, scene):
                  ref.step(frame, lut, top, bottom, 40))
 
 
+@needs_cpu
 def test_bad_input_is_rejected(scene):
     frame, lut, top, bottom = scene
     wb = WarpBackend(1, 64, device="cpu")
