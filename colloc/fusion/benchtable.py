@@ -11,13 +11,17 @@ noise from the paper-shaped characterisation tables (colloc.fusion.noise). Per u
 
 Columns: position RMSE, mean position NEES (2 dof: 2.0 is consistent), RMSE over the CRLB of
 the joint problem (all observations; 1.0 is efficient, the paper method uses less data), and
-heading RMSE. Run with OPENBLAS_NUM_THREADS=1 for the one-core timing the issue asks for.
+heading RMSE. The timing table runs in a child process with a single-threaded BLAS
+(OPENBLAS_NUM_THREADS=1 etc.): the issue's budget is for one core, and a multi-threaded BLAS on
+a busy machine spends more time waking threads than solving 150x150 systems.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -160,40 +164,60 @@ def timing(n_units: int, reps: int, seed: int) -> tuple:
     return n_units, len(obs), sol.iterations, 1e3 * np.median(ts), 1e3 * np.min(ts)
 
 
+_ONE_THREAD = {k: "1" for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+
+
+def _timing_table(sizes, reps: int, seed: int) -> None:
+    threads = os.environ.get("OPENBLAS_NUM_THREADS", "unset")
+    print(f"Joint solve, all-pairs, one prior anchor, no initial guess "
+          f"(OPENBLAS_NUM_THREADS={threads})")
+    print("| units | observations | iterations | median ms | min ms |")
+    print("|---|---|---|---|---|")
+    for n in sizes:
+        n_rep = reps if n <= 50 else max(1, reps // 5)
+        n_u, n_obs, it, med, best = timing(n, n_rep, seed)
+        print(f"| {n_u} | {n_obs} | {it} | {med:.2f} | {best:.2f} |", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="colloc bench fusion", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=200, help="Monte-Carlo trials per scenario")
     ap.add_argument("--frames", type=int, default=5, help="all-pairs frames per window")
     ap.add_argument("--seed", type=int, default=2026)
-    ap.add_argument("--reps", type=int, default=20, help="timing repetitions (200 units: /5)")
+    ap.add_argument("--reps", type=int, default=20, help="timing repetitions (> 50 units: /5)")
     ap.add_argument("--sizes", type=int, nargs="+", default=[10, 50, 200])
+    ap.add_argument("--timing-only", action="store_true", help="print only the timing table")
+    ap.add_argument("--same-process", action="store_true",
+                    help="time in this process, with whatever BLAS threading it has")
     args = ap.parse_args(argv)
-    if args.trials < 1 or args.frames < 1 or args.reps < 1:
-        ap.error("--trials, --frames and --reps must be >= 1")
+    if args.trials < 1 or args.frames < 1 or args.reps < 1 or min(args.sizes) < 2:
+        ap.error("--trials, --frames, --reps must be >= 1 and --sizes >= 2")
 
-    print(f"Monte Carlo: {args.trials} trials, {args.frames} all-pairs frames, seed {args.seed}, "
-          "noise from PAPER_RANGE[2]/PAPER_BEARING[2], anchors exactly known")
-    if FusionEngine is None:
-        print("(colloc.fusion.engine.FusionEngine not importable: no 'filtered' rows)")
-    print("| units | anchors | method | pos RMSE m | NEES (2.0) | RMSE/CRLB | heading RMSE rad |"
-          " coverage |")
-    print("|---|---|---|---|---|---|---|---|")
-    for n, a in ((4, 2), (6, 2), (10, 3)):
-        for m, rmse, nees, ratio, hr, cov in monte_carlo(n, a, args.frames, args.trials,
-                                                          args.seed + n):
-            print(f"| {n} | {a} | {m} | {rmse:.4f} | {nees:.2f} | {ratio:.3f} | {hr:.5f} |"
-                  f" {cov:.2f} |")
-    threads = os.environ.get("OPENBLAS_NUM_THREADS", "unset")
-    print(f"\nJoint solve, all-pairs, one prior anchor, no initial guess "
-          f"(OPENBLAS_NUM_THREADS={threads})")
-    print("| units | observations | iterations | median ms | min ms |")
-    print("|---|---|---|---|---|")
-    for n in args.sizes:
-        reps = args.reps if n <= 50 else max(1, args.reps // 5)
-        n_u, n_obs, it, med, best = timing(n, reps, args.seed)
-        print(f"| {n_u} | {n_obs} | {it} | {med:.2f} | {best:.2f} |")
-    return 0
+    if not args.timing_only:
+        print(f"Monte Carlo: {args.trials} trials, {args.frames} all-pairs frames, "
+              f"seed {args.seed}, noise from PAPER_RANGE[2]/PAPER_BEARING[2], anchors exactly "
+              "known")
+        if FusionEngine is None:
+            print("(colloc.fusion.engine.FusionEngine not importable: no 'filtered' rows)")
+        print("| units | anchors | method | pos RMSE m | NEES (2.0) | RMSE/CRLB |"
+              " heading RMSE rad | coverage |")
+        print("|---|---|---|---|---|---|---|---|")
+        for n, a in ((4, 2), (6, 2), (10, 3)):
+            for m, rmse, nees, ratio, hr, cov in monte_carlo(n, a, args.frames, args.trials,
+                                                              args.seed + n):
+                print(f"| {n} | {a} | {m} | {rmse:.4f} | {nees:.2f} | {ratio:.3f} |"
+                      f" {hr:.5f} | {cov:.2f} |", flush=True)
+        print()
+    single = all(os.environ.get(k) == "1" for k in _ONE_THREAD)
+    if args.timing_only or args.same_process or single:
+        _timing_table(args.sizes, args.reps, args.seed)
+        return 0
+    cmd = [sys.executable, "-m", "colloc.fusion.benchtable", "--timing-only",
+           "--reps", str(args.reps), "--seed", str(args.seed),
+           "--sizes", *map(str, args.sizes)]
+    done = subprocess.run(cmd, env={**os.environ, **_ONE_THREAD}, check=False)
+    return done.returncode
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -102,7 +102,7 @@ def test_monte_carlo_nees_and_rmse_within_10pct_of_crlb():
     bound = crlb(poses, pairs, (VR, VB), {1: PoseEstimate(1, 0, Pose2(0, 0, 0), a_cov),
                                           2: PoseEstimate(2, 0, Pose2(0, 0, 0), a_cov)})
     trials = 500
-    nees, sq = 0.0, {u: 0.0 for u in poses}
+    nees, sq, hsq = 0.0, {u: 0.0 for u in poses}, {u: 0.0 for u in poses}
     for _ in range(trials):
         anchors = {u: mc.noisy_anchor(rng, u, poses[u], a_cov) for u in (1, 2)}
         sol = solve_swarm(mc.observe(rng, poses, pairs, VR, VB), anchors)
@@ -110,6 +110,7 @@ def test_monte_carlo_nees_and_rmse_within_10pct_of_crlb():
             e = mc.pose_error(sol.poses[u], p)
             nees += e @ np.linalg.solve(sol.covs[u], e)
             sq[u] += e[:2] @ e[:2]
+            hsq[u] += e[2] ** 2
     dof = 3 * len(poses) * trials
     lo, hi = chi2.ppf([0.025, 0.975], dof)
     # units' errors are correlated, so the band is a guide: allow its width once more
@@ -117,6 +118,8 @@ def test_monte_carlo_nees_and_rmse_within_10pct_of_crlb():
     for u in poses:
         ratio = np.sqrt(sq[u] / trials) / np.sqrt(np.trace(bound[u][:2, :2]))
         assert 0.9 <= ratio <= 1.1, (u, ratio)
+        h_ratio = np.sqrt(hsq[u] / trials) / np.sqrt(bound[u][2, 2])
+        assert 0.9 <= h_ratio <= 1.1, (u, h_ratio)
 
 
 def test_robust_loss_rejects_gross_outliers():

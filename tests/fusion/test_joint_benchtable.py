@@ -3,9 +3,9 @@
 from colloc.fusion import benchtable
 
 
-def test_benchtable_main_prints_tables(capsys):
+def test_benchtable_main_prints_tables(capfd):
     assert benchtable.main(["--trials", "2", "--frames", "1", "--reps", "1", "--sizes", "6"]) == 0
-    out = capsys.readouterr().out
+    out = capfd.readouterr().out  # the timing table comes from a child process
     for method in ("| paper |", "| joint |"):
         assert out.count(method) == 3
     assert "| 6 | 30 |" in out  # 6 units, all ordered pairs
