@@ -40,8 +40,10 @@ DEFAULTS = {
     "gate": tk.CHI2_2DOF_999,  # squared Mahalanobis distance, 2 dof
     "loss_s": 10.0,  # no accepted update this long -> re-initialise on the next fix
     "jump_count": 4,  # consecutive agreeing gated-out fixes -> re-initialise there
-    "max_coast_s": 5.0,  # an estimate this long after the last accepted update is invalid
-    "max_pos_std_m": 0.25,  # ... and one whose position std (major axis) exceeds this
+    "max_coast_s": 60.0,  # an estimate this long after the last accepted update is invalid
+    "max_pos_std_m": 0.15,  # ... and one whose position std (major axis) exceeds this
+    "reinit_pos_std_m": 1.0,  # a track this uncertain is restarted by the next direct fix
+    "confirm_count": 2,  # accepted updates after a (re)start before estimates are valid
     "reorder_lag_s": 0.0,  # hold inputs this long to put them in time order (0: no buffer)
     "anchor_hold_s": 1.0,  # a moving anchor's pose is used this far beyond its history
     "q_acc": 0.05,  # cv model: white acceleration density, m^2/s^3
@@ -150,6 +152,8 @@ class FusionEngine:
         self._gate = float(cfg["gate"])
         self._max_coast_us = int(cfg["max_coast_s"] * 1e6)
         self._max_var = float(cfg["max_pos_std_m"]) ** 2
+        self._reinit_var = float(cfg["reinit_pos_std_m"]) ** 2
+        self._confirm = int(cfg["confirm_count"])
         self._lag_us = int(cfg["reorder_lag_s"] * 1e6)
         self._hold_us = int(cfg["anchor_hold_s"] * 1e6)
         self._anchors: dict[int, _AnchorHistory] = {}
@@ -263,6 +267,10 @@ class FusionEngine:
             return False
         log.append(t_us, v, w)
         self.counters["odometry"] += 1
+        # keep the filter near the odometry's time so a prediction integrates only a short tail
+        # (inputs are in time order here: the reorder buffer, if any, has sorted them)
+        if t_trk is not None and t_us - t_trk > 50_000:
+            self._tracks[uid].advance(t_us)
         return True
 
     # --- fusion -------------------------------------------------------------------------------
@@ -306,7 +314,7 @@ class FusionEngine:
         fx, fy = ox + rng * ca, oy + rng * sa
         vperp = rng * rng * (vb + oc[2][2])
         before = trk.reset_counter
-        if trk.t_us is None or trk.lost(t_us):
+        if trk.t_us is None or trk.lost(t_us) or _major_var(trk.P) > self._reinit_var:
             cxx = vr * ca * ca + vperp * sa * sa + oc[0][0]
             cyy = vr * sa * sa + vperp * ca * ca + oc[1][1]
             cxy = (vr - vperp) * ca * sa + oc[0][1]
@@ -412,9 +420,8 @@ class FusionEngine:
             return None
         t_out = max(t_us, trk.t_us)
         s, P = trk.predicted(t_out)
-        a, b, d = P[0][0], P[0][1], P[1][1]
-        major = 0.5 * (a + d) + math.sqrt(0.25 * (a - d) ** 2 + b * b)
-        valid = (t_out - trk.t_update_us <= self._max_coast_us) and major <= self._max_var
+        valid = (t_out - trk.t_update_us <= self._max_coast_us
+                 and _major_var(P) <= self._max_var and trk.confirmed >= self._confirm)
         if not _finite(*s):
             valid = False  # never happens with finite inputs; kept so a NaN can never pass
         cov = np.array([P[0][:3], P[1][:3], P[2][:3]])
@@ -439,6 +446,12 @@ class FusionEngine:
 def _relabel(est: PoseEstimate, uid: int) -> PoseEstimate:
     return PoseEstimate(uid, est.t_us, est.pose, est.cov, est.vel_mps, est.reset_counter,
                         est.valid)
+
+
+def _major_var(P) -> float:
+    """Largest eigenvalue of the position block of P (m^2)."""
+    a, b, d = P[0][0], P[0][1], P[1][1]
+    return 0.5 * (a + d) + math.sqrt(0.25 * (a - d) ** 2 + b * b)
 
 
 def _fold3(h, cov3, vr, vb):

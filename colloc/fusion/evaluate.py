@@ -66,11 +66,11 @@ def characterise_noise(ds: mrclam.Dataset, bins: int = 6) -> tuple[NoiseTable, N
     r, er, eb = (np.concatenate(a) for a in (rng_true, res_r, res_b))
     edges = np.quantile(r, np.linspace(0.0, 1.0, bins + 1))
     rows = []
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    for lo, hi in zip(edges[:-1], edges[1:], strict=False):
         s = (r >= lo) & (r <= hi)
         rows.append((float(np.median(r[s])), _mad(er[s]), float(np.median(er[s])),
                      _mad(eb[s]), float(np.median(eb[s])), int(s.sum())))
-    d, sr, br, sb, bb, n = (np.array(c) for c in zip(*rows))
+    d, sr, br, sb, bb, n = (np.array(c) for c in zip(*rows, strict=False))
     keep = np.concatenate([[True], np.diff(d) > 0])
     tables = (NoiseTable("range", d[keep], sr[keep], br[keep], n[keep], "mrclam-landmarks"),
               NoiseTable("bearing", d[keep], sb[keep], bb[keep], n[keep], "mrclam-landmarks"))
@@ -90,7 +90,7 @@ def robot_observations(ds: mrclam.Dataset, tables) -> list[Observation]:
     for rid in ds.robots:
         m = ds.measurements[rid]
         for t_us, tgt, r, b in zip(m.t_us.tolist(), m.target.tolist(), m.range_m.tolist(),
-                                   m.bearing_rad.tolist()):
+                                   m.bearing_rad.tolist(), strict=False):
             if tgt in robots and tgt != rid and r >= 0.0:
                 out.append(Observation(rid, tgt, int(t_us), r, b, float(rt.sigma_at(r)) ** 2,
                                        float(bt.sigma_at(r)) ** 2))
@@ -210,7 +210,7 @@ def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[in
             if od is None:
                 continue
             events += [(t, 0, 1, (rid, v, w)) for t, v, w in
-                       zip(od.t_us.tolist(), od.v_mps.tolist(), od.omega_radps.tolist())]
+                       zip(od.t_us.tolist(), od.v_mps.tolist(), od.omega_radps.tolist(), strict=False)]
     grids = {}
     for rid in estimated:
         grid, _ = _grid(ds, rid, hz)

@@ -80,7 +80,7 @@ def predict_cv(s, P, dt_s: float, q_acc: float, q_phi: float):
 
 
 def predict_odometry(s, P, dx_local_m, dy_local_m, dphi_rad, v_end_mps, q_xy_m2, q_phi_rad2,
-                     q_v_m2s2, heading_known: bool = True):
+                     q_v_m2s2, heading_known: bool = True, blind_path_m: float = 0.0):
     """Apply a composed odometry increment (in place; returns s, P).
 
     The increment ``(dx_local_m, dy_local_m, dphi_rad)`` is the motion in the unit's own frame
@@ -93,9 +93,12 @@ def predict_odometry(s, P, dx_local_m, dy_local_m, dphi_rad, v_end_mps, q_xy_m2,
     dxg = c * dx_local_m - sn * dy_local_m
     dyg = sn * dx_local_m + c * dy_local_m
     if not heading_known:
-        d2 = dx_local_m * dx_local_m + dy_local_m * dy_local_m
-        P[0][0] += d2 + q_xy_m2
-        P[1][1] += d2 + q_xy_m2
+        # a displacement of unknown direction: var grows by (L + d)^2 - L^2 with L the path
+        # already travelled blind (errors of one unknown heading add up linearly, not as a walk)
+        d = math.hypot(dx_local_m, dy_local_m)
+        grow = (blind_path_m + d) ** 2 - blind_path_m**2 + q_xy_m2
+        P[0][0] += grow
+        P[1][1] += grow
         s[3] = s[4] = 0.0
         for i in range(5):
             P[3][i] = P[i][3] = P[4][i] = P[i][4] = 0.0
@@ -280,6 +283,8 @@ class Track:
         self.reset_counter = 0
         self.accepted = 0
         self.gated = 0
+        self.confirmed = 0  # accepted updates since the last (re)start
+        self.blind_path_m = 0.0  # odometry path travelled while the heading is unknown
         self._rejected: list[tuple[int, float, float, float]] = []  # (t, x, y, var) gated-out
 
     # --- state management -------------------------------------------------------------------
@@ -301,7 +306,9 @@ class Track:
         P[3][3] = P[4][4] = self.init_speed_var
         self.P = P
         self.heading_known = phi is not None
+        self.blind_path_m = 0.0
         self.t_us = self.t_update_us = t_us
+        self.confirmed = 0
         self._rejected.clear()
 
     def set_heading(self, phi: float, var_phi: float) -> None:
@@ -318,7 +325,11 @@ class Track:
         if self.odometry is None:
             return predict_cv(s, P, (t1_us - t0_us) * 1e-6, self.q_acc, self.q_phi)
         dx, dy, dphi, v_end, q_xy, q_phi, q_v = self.odometry.increment(t0_us, t1_us)
-        return predict_odometry(s, P, dx, dy, dphi, v_end, q_xy, q_phi, q_v, self.heading_known)
+        blind = self.blind_path_m
+        if not self.heading_known and s is self.s:
+            self.blind_path_m += math.hypot(dx, dy)
+        return predict_odometry(s, P, dx, dy, dphi, v_end, q_xy, q_phi, q_v, self.heading_known,
+                                blind)
 
     def advance(self, t_us: int) -> None:
         """Predict the state forward to ``t_us`` in place (never backwards)."""
@@ -352,11 +363,17 @@ class Track:
         d2 = update_rb(self.s, self.P, nu0, nu1, h, r00, r01, r11, self.gate)
         if d2 <= self.gate:
             self.accepted += 1
+            self.confirmed += 1
+            self.blind_path_m = 0.0  # the fix bounds what the blind path had displaced
             self.t_update_us = t_us
             self._rejected.clear()
             return True
         self.gated += 1
         if fix is not None:
+            if self.confirmed == 0:
+                # an unconfirmed start disagrees with the next fix: it was likely the outlier
+                self.initialise(t_us, fix[0], fix[1], ((fix[2], 0.0), (0.0, fix[2])))
+                return False
             self._note_rejected(t_us, fix)
         return False
 
@@ -368,7 +385,7 @@ class Track:
         if len(rej) < self.jump_count:
             return
         # consistent if each fix is within 3 sigma (plus 1 m/s of travel) of the previous one
-        for (ta, xa, ya, va), (tb, xb, yb, vb) in zip(rej, rej[1:]):
+        for (ta, xa, ya, va), (tb, xb, yb, vb) in zip(rej, rej[1:], strict=False):
             allow = 3.0 * math.sqrt(va + vb) + 1.0 * (tb - ta) * 1e-6
             if math.hypot(xb - xa, yb - ya) > allow:
                 return
