@@ -28,7 +28,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from colloc.errors import EstimationError
-from colloc.fusion.joint_init import initial_poses
+from colloc.fusion.joint_init import UnplacedUnits, initial_poses
 from colloc.types import Observation, Pose2, PoseEstimate, wrap_angle
 
 # variance reported for a heading no observation constrains (uniform on the circle)
@@ -45,7 +45,9 @@ class JointSolution:
     covariance (zeros for the gauge unit; the given covariance for anchors held fixed).
     heading_observed: False for a unit that observes nobody (its heading is then unconstrained:
     phi = 0, var UNOBSERVED_HEADING_VAR_RAD2). weights: per-observation robust weight (1 = inlier
-    in the L2 sense), in input order.
+    in the L2 sense), in input order (0 for observations dropped with ``partial``).
+    undetermined: with ``partial=True``, the units no chain of observations connects to the
+    anchors/gauge; they and their observations were left out.
     """
 
     poses: dict[int, np.ndarray]
@@ -56,6 +58,7 @@ class JointSolution:
     gauge_unit: int | None = None
     heading_observed: dict[int, bool] = field(default_factory=dict)
     weights: np.ndarray = field(default_factory=lambda: np.ones(0))
+    undetermined: list[int] = field(default_factory=list)
 
     def estimate(self, unit_id: int, t_us: int = 0) -> PoseEstimate:
         """The solution for one unit as a PoseEstimate."""
@@ -408,6 +411,7 @@ def solve_swarm(
     max_iterations: int = 50,
     tol: float = 1e-10,
     solver: str = "auto",
+    partial: bool = False,
 ) -> JointSolution:
     """Every unit's pose from all mutual observations in a window (weighted least squares).
 
@@ -429,6 +433,9 @@ def solve_swarm(
         The ids allowed; an observation or anchor naming another raises EstimationError.
     solver : {"auto", "dense", "sparse"}
         Normal-equation solver; "auto" picks dense up to 1500 parameters.
+    partial : bool
+        Leave out units not connected to the anchors/gauge (listed in ``undetermined``)
+        instead of raising; useful on short windows of real data.
 
     Returns
     -------
@@ -453,13 +460,31 @@ def solve_swarm(
     def gauge_pose(uid):
         return initial[uid].as_array() if uid in initial else np.zeros(3)
 
-    prob, fixed, gauge = _build(obs_i, obs_j, r, b, vr, vb, anchors, anchor_mode, unit_ids,
-                                gauge_pose)
-    known = {prob.ids[k]: m for k, (m, _) in fixed.items()}
-    known.update({prob.ids[k]: prob.prior_mean[a] for a, k in enumerate(prob.prior_k)})
-    guesses, observed = initial_poses(
-        prob.ids, obs_i, obs_j, r, b, known, {u: p.as_array() for u, p in initial.items()}
-    )
+    kept = np.arange(obs_i.size)
+    undetermined: list[int] = []
+    while True:
+        prob, fixed, gauge = _build(obs_i, obs_j, r, b, vr, vb, anchors, anchor_mode, unit_ids,
+                                    gauge_pose)
+        known = {prob.ids[k]: m for k, (m, _) in fixed.items()}
+        known.update({prob.ids[k]: prob.prior_mean[a] for a, k in enumerate(prob.prior_k)})
+        try:
+            guesses, observed = initial_poses(
+                prob.ids, obs_i, obs_j, r, b, known,
+                {u: p.as_array() for u, p in initial.items()},
+            )
+            break
+        except UnplacedUnits as exc:
+            if not partial or undetermined:
+                raise
+            # placing never depends on an unplaced unit, so one pass removes them all
+            undetermined = sorted(exc.units)
+            keep = ~(np.isin(obs_i, undetermined) | np.isin(obs_j, undetermined))
+            if not keep.any():
+                raise EstimationError(
+                    f"no unit can be placed: {undetermined} are not connected to the anchors"
+                ) from exc
+            obs_i, obs_j, r, b, vr, vb = (a[keep] for a in (obs_i, obs_j, r, b, vr, vb))
+            kept = kept[keep]
     poses = np.array([guesses[u] for u in prob.ids], dtype=float)
     # a heading no observation constrains is held at 0 and reported as unobserved
     for k, u in enumerate(prob.ids):
@@ -497,8 +522,10 @@ def solve_swarm(
         poses_out[u] = poses[k].copy()
         covs_out[u] = 0.5 * (cov + cov.T)
         head_out[u] = bool(observed[u])
+    weights = np.zeros(len(observations))
+    weights[kept] = w
     return JointSolution(poses_out, covs_out, it, float(cost), converged, gauge, head_out,
-                         w.copy())
+                         weights, undetermined)
 
 
 def crlb(

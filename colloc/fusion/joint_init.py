@@ -14,6 +14,14 @@ from colloc.errors import EstimationError
 from colloc.types import wrap_angle
 
 
+class UnplacedUnits(EstimationError):
+    """Some units cannot be placed from the known ones; ``units`` lists them."""
+
+    def __init__(self, message: str, units: list[int]):
+        super().__init__(message)
+        self.units = units
+
+
 def initial_poses(ids, obs_i, obs_j, range_m, bearing_rad, known, initial):
     """Starting poses for every unit in ``ids``.
 
@@ -36,7 +44,7 @@ def initial_poses(ids, obs_i, obs_j, range_m, bearing_rad, known, initial):
 
     Raises
     ------
-    EstimationError
+    UnplacedUnits
         A unit that no chain of observations connects to the known units.
     """
     ids = [int(u) for u in ids]
@@ -89,9 +97,9 @@ def initial_poses(ids, obs_i, obs_j, range_m, bearing_rad, known, initial):
             break
     missing = [ids[k] for k in np.flatnonzero(~has_pos)]
     if missing:
-        raise EstimationError(
+        raise UnplacedUnits(
             f"unit(s) {missing} are not connected to the anchors/gauge by enough observations"
-        )
+        , missing)
     observes = np.bincount(pi, minlength=n) > 0
     known_k = {ids.index(int(u)) for u in known}
     observed = {u: bool(k in known_k or observes[k]) for k, u in enumerate(ids)}

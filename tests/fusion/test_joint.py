@@ -197,3 +197,18 @@ def test_bad_calls_raise():
         crlb({1: poses[1]}, [(1, 2)], (VR, VB))
     with pytest.raises(EstimationError):
         crlb(poses, [], (VR, VB))
+
+
+def test_partial_leaves_out_unconnected_units():
+    _, poses = _swarm(12, 5)
+    pairs = [(1, 2), (2, 1), (1, 3), (3, 1), (2, 3), (4, 5), (5, 4)]
+    obs = _exact(poses, pairs)
+    with pytest.raises(EstimationError, match="not connected"):
+        solve_swarm(obs, {1: _fixed(1, poses[1])})
+    sol = solve_swarm(obs, {1: _fixed(1, poses[1])}, partial=True)
+    assert sol.undetermined == [4, 5]
+    assert set(sol.poses) == {1, 2, 3}
+    np.testing.assert_allclose(sol.weights[-2:], 0.0)
+    assert np.all(sol.weights[:-2] == 1.0)
+    for u in (2, 3):
+        np.testing.assert_allclose(mc.pose_error(sol.poses[u], poses[u]), 0.0, atol=1e-6)
