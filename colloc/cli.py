@@ -16,6 +16,7 @@ COMMANDS = {
     "eval": ("colloc.fusion.evaluate", "evaluate fusion on a dataset (mrclam)"),
     "sim": ("colloc.sim.cli", "run a simulated scenario end to end"),
     "replay": ("colloc.mavlink.replay", "re-run fusion on a recorded tlog"),
+    "colours": ("colloc.colour_calibration", "list named colours; fit HSV ranges from a frame"),
     "demo": ("colloc.demo", "the main job: a simulated swarm over signed MAVLink"),
 }
 
