@@ -103,6 +103,9 @@ def run_swarm(sc: Scenario, seed: int = 0, units_n: int | None = None,
         if odo is not None:
             for uid in estimated:
                 engine.add_odometry(uid, t_us, *odo.read(uid, t_s))
+        if pose_out is not None:  # every tick: the streams are paced on sim time
+            ests = engine.estimates(t_us)
+            pose_out.step(t_us, {u: e for u, e in ests.items() if u in estimated})
         if t_s + 1e-9 < next_eval[0]:
             return False
         next_eval[0] += 1.0 / eval_hz
@@ -116,8 +119,6 @@ def run_swarm(sc: Scenario, seed: int = 0, units_n: int | None = None,
             pos_err[uid].append(math.hypot(est.pose.x_m - truth.x_m, est.pose.y_m - truth.y_m))
             if engine.heading_known(uid):
                 head_err[uid].append(wrap_angle(est.pose.phi_rad - truth.phi_rad))
-        if pose_out is not None:
-            pose_out.step(t_us, {u: e for u, e in ests.items() if u in estimated})
         return False
 
     wall0 = time.perf_counter()
@@ -155,7 +156,8 @@ def run_swarm(sc: Scenario, seed: int = 0, units_n: int | None = None,
 
 
 def run_track(sc: Scenario, seed: int = 0, duration_s: float | None = None,
-              mode: str = "oracle", window_s: float = 1.0, particles: int = 1024) -> dict:
+              mode: str = "oracle", window_s: float = 1.0, particles: int = 1024,
+              pose_out=None) -> dict:
     """paper-zigzag: fixed units track a moving landmark; individual (eq. 3-7), collaborative
     (eq. 8-9 on each unit's latest observation within ``window_s``) and FusionEngine tracks."""
     target = int(sc.evaluation.get("target", 0))
@@ -191,6 +193,9 @@ def run_track(sc: Scenario, seed: int = 0, duration_s: float | None = None,
             errs["engine"].append(math.hypot(est.pose.x_m - truth.x_m, est.pose.y_m - truth.y_m))
 
     def on_tick(t_s):
+        if pose_out is not None:
+            est = engine.estimate(target, clock.now_us())
+            pose_out.step(clock.now_us(), {} if est is None else {target: est})
         if not points["truth"] or t_s - points["truth"][-1][0] >= 1.0:
             p = world.pose(target, t_s)
             points["truth"].append([t_s, p.x_m, p.y_m])

@@ -35,7 +35,7 @@ class OracleUnit:
         self.rng = rng if rng is not None else np.random.default_rng(rig.unit_id)
         self.radius = world.scenario.landmark.radius_m
         self._k = 0
-        self._last_brg: dict[int, float] = {}
+        self._last_brg: dict[int, tuple[float, float]] = {}
         self.counters = {"observations": 0, "occluded": 0, "out_of_range": 0, "absent": 0,
                          "lidar_errors": 0, "servo_timeouts": 0, "unmeasured": 0}
 
@@ -74,16 +74,21 @@ class OracleUnit:
             return []
         _, brg = self.world.truth(self.unit_id, self.target, t)
         last = self._last_brg.get(self.target)
-        self._last_brg[self.target] = brg
-        # A target still in the unit's frame is measured once the servo has settled on it
-        # (within an encoder count); one that moves across it, while tracking within aim_tol.
-        still = last is not None and abs(wrap_angle(brg - last)) < 0.5 * self.rig.servo.step_rad
-        tol = 1.05 * self.rig.servo.step_rad if still else self.aim_tol
+        self._last_brg[self.target] = (t, brg)
+        frame_s = 1.0 / self.world.scenario.camera.fps
+        if last is not None and not 0 < t - last[0] < 2.5 * frame_s:
+            last = None  # seen too long ago to tell its motion
+        # Measure once the shaft is within an encoder count of the target; for a target that
+        # moves across the unit's frame, aim where it will be at the next frame (a tracking
+        # servo leads its target), so the beam stays on it.
+        step = self.rig.servo.step_rad
+        rate = (wrap_angle(brg - last[1]) * frame_s / (t - last[0])) if last is not None else 0.0
+        moving = abs(rate) >= 0.5 * step and abs(rate) < self.aim_tol
         try:
             err = abs(wrap_angle(self.rig.servo.true_angle() - brg))
-            if err > 0.5 * self.rig.servo.step_rad:
-                self.rig.servo.set_goal_angle(brg)  # track: keep turning onto the target
-            if err > tol or (still and self.rig.servo.is_moving()):
+            if err > 0.5 * step or moving:
+                self.rig.servo.set_goal_angle(brg + (rate if moving else 0.0))
+            if err > 1.05 * step or (not moving and self.rig.servo.is_moving()):
                 return []
             enc, _ = self.rig.servo.present_angle()
         except DeviceTimeout:
