@@ -17,6 +17,7 @@ COMMANDS = {
     "sim": ("colloc.sim.cli", "run a simulated scenario end to end"),
     "replay": ("colloc.mavlink.replay", "re-run fusion on a recorded tlog"),
     "colours": ("colloc.colour_calibration", "list named colours; fit HSV ranges from a frame"),
+    "calibrate-pose": ("colloc.pose_calibration", "a unit pose from a landmark at known spots"),
     "demo": ("colloc.demo", "the main job: a simulated swarm over signed MAVLink"),
 }
 

@@ -1,0 +1,66 @@
+"""`colloc calibrate-pose`: recovers a unit's pose from a surveyed landmark, refuses bad files."""
+
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from colloc.errors import ConfigError, EstimationError
+from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE
+from colloc.pose_calibration import read_points, solve
+
+TRUE_POSE = np.array([0.4, -0.3, 0.35])
+RADIUS_M = 0.053
+
+
+def _write_points(path, landmark_xy, rng):
+    d = landmark_xy - TRUE_POSE[:2]
+    centre_range = np.hypot(d[:, 0], d[:, 1])
+    bearing = np.arctan2(d[:, 1], d[:, 0]) - TRUE_POSE[2]
+    surface = centre_range - RADIUS_M + rng.normal(0, PAPER_RANGE[1].sigma_at(centre_range))
+    bearing = bearing + rng.normal(0, PAPER_BEARING[1].sigma_at(centre_range))
+    lines = ["x_m,y_m,range_m,bearing_rad"] + [
+        f"{x},{y},{r},{b}" for (x, y), r, b in zip(landmark_xy, surface, bearing, strict=True)]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_recovers_the_pose_within_its_covariance(tmp_path):
+    rng = np.random.default_rng(0)
+    grid = np.array([(x, y) for x in (2.0, 4.0, 6.0) for y in (-1.0, 0.5, 2.0)])
+    path = tmp_path / "points.csv"
+    _write_points(path, grid, rng)
+    pose, cov = solve(read_points(str(path)), PAPER_RANGE[1], PAPER_BEARING[1], RADIUS_M)
+    err = pose - TRUE_POSE
+    nees = float(err @ np.linalg.solve(cov, err))
+    assert nees < 16.3  # chi-square(3) at 99.9%
+    assert np.hypot(*err[:2]) < 0.03
+
+
+def test_cli_prints_an_anchor_block(tmp_path):
+    grid = np.array([(3.0, -1.0), (3.0, 1.0), (6.0, 0.0), (8.0, 2.0)])
+    path = tmp_path / "points.csv"
+    _write_points(path, grid, np.random.default_rng(1))
+    out = subprocess.run([sys.executable, "-m", "colloc.cli", "calibrate-pose", str(path),
+                          "--unit-id", "2"], capture_output=True, text=True, check=True)
+    anchor = tomllib.loads(out.stdout)["anchor"][0]
+    assert anchor["id"] == 2
+    assert abs(anchor["x_m"] - TRUE_POSE[0]) < 0.05 and abs(anchor["phi_rad"] - TRUE_POSE[2]) < 0.02
+
+
+def test_bad_files_and_geometry(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x_m,y_m,range_m\n1,2,3\n")
+    with pytest.raises(ConfigError, match="bearing_rad"):
+        read_points(str(bad))
+    bad.write_text("x_m,y_m,range_m,bearing_rad\n1,2,oops,0\n")
+    with pytest.raises(ConfigError, match=":2: not a number"):
+        read_points(str(bad))
+    bad.write_text("x_m,y_m,range_m,bearing_rad\n1,2,-3,0\n")
+    with pytest.raises(ConfigError, match="negative range"):
+        read_points(str(bad))
+    one_spot = tmp_path / "one.csv"
+    _write_points(one_spot, np.array([(3.0, 0.0)]), np.random.default_rng(2))
+    with pytest.raises(EstimationError):
+        solve(read_points(str(one_spot)), PAPER_RANGE[1], PAPER_BEARING[1], RADIUS_M)
