@@ -49,6 +49,7 @@ def split_frames(datagram: bytes) -> tuple[list[bytes], int]:
     garbage = 0
     i, n = 0, len(datagram)
     in_junk = False
+    find = datagram.find
     while i < n and len(frames) < MAX_FRAMES_PER_DATAGRAM:
         b = datagram[i]
         if b == MAGIC_V2 or b == MAGIC_V1:
@@ -61,7 +62,9 @@ def split_frames(datagram: bytes) -> tuple[list[bytes], int]:
         if not in_junk:
             garbage += 1
             in_junk = True
-        i += 1
+        # skip to the next candidate magic byte in C, not byte by byte in Python
+        nxt = [j for j in (find(b"\xfd", i + 1), find(b"\xfe", i + 1)) if j >= 0]
+        i = min(nxt) if nxt else n
     return frames, garbage
 
 
