@@ -102,20 +102,21 @@ def test_monte_carlo_nees_and_rmse_within_10pct_of_crlb():
     bound = crlb(poses, pairs, (VR, VB), {1: PoseEstimate(1, 0, Pose2(0, 0, 0), a_cov),
                                           2: PoseEstimate(2, 0, Pose2(0, 0, 0), a_cov)})
     trials = 500
-    nees, sq, hsq = 0.0, {u: 0.0 for u in poses}, {u: 0.0 for u in poses}
+    nees, sq, hsq = ({u: 0.0 for u in poses} for _ in range(3))
     for _ in range(trials):
         anchors = {u: mc.noisy_anchor(rng, u, poses[u], a_cov) for u in (1, 2)}
         sol = solve_swarm(mc.observe(rng, poses, pairs, VR, VB), anchors)
         for u, p in poses.items():
             e = mc.pose_error(sol.poses[u], p)
-            nees += e @ np.linalg.solve(sol.covs[u], e)
+            nees[u] += e @ np.linalg.solve(sol.covs[u], e)
             sq[u] += e[:2] @ e[:2]
             hsq[u] += e[2] ** 2
-    dof = 3 * len(poses) * trials
-    lo, hi = chi2.ppf([0.025, 0.975], dof)
-    # units' errors are correlated, so the band is a guide: allow its width once more
-    assert lo - (hi - lo) / 2 <= nees <= hi + (hi - lo) / 2
+    # per unit, the NEES summed over independent trials is chi2(3 * trials); a 95% band
+    # shared over the units (Bonferroni), since the units' errors within a trial correlate
+    alpha = 0.05 / len(poses)
+    lo, hi = chi2.ppf([alpha / 2, 1 - alpha / 2], 3 * trials)
     for u in poses:
+        assert lo <= nees[u] <= hi, (u, nees[u] / trials)
         ratio = np.sqrt(sq[u] / trials) / np.sqrt(np.trace(bound[u][:2, :2]))
         assert 0.9 <= ratio <= 1.1, (u, ratio)
         h_ratio = np.sqrt(hsq[u] / trials) / np.sqrt(bound[u][2, 2])
