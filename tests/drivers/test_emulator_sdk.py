@@ -64,7 +64,10 @@ def test_write_goal_and_watch_it_move_at_profile_velocity(sdk):
             break
         time.sleep(0.05)
     speed = 100 * 0.229 / 60 * 4096  # counts per second at Profile Velocity 100
-    assert samples[-1][1:] == (3048, 0)
+    assert samples[-1][2] == 0, "never stopped"
+    final, result, error = ph.read4ByteTxRx(port, 1, ADDR_PRESENT_POSITION)
+    ok(result, error)
+    assert final == 3048  # read after Moving went 0 (the last sample's position came before)
     moving = [(t, pos) for t, pos, m in samples if m]
     assert len(moving) >= 3 and all(a[1] < b[1] for a, b in zip(moving, moving[1:], strict=False))
     (ta, pa), (tb, pb) = moving[0], moving[-1]
