@@ -12,12 +12,16 @@ def _generate_dialect() -> None:
     sys.path.insert(0, str(ROOT))
     try:
         from colloc.mavlink import dialect
-    except ImportError as exc:  # pymavlink absent in an isolated build env: load() does it later
+
+        out = ROOT / "colloc" / "mavlink" / "generated"
+        if not dialect._is_fresh(out):
+            dialect.generate_python(out)
+    except ImportError as exc:
+        # pymavlink absent from an isolated build env: colloc.mavlink.dialect.load()
+        # generates the module on first use instead
         print(f"colloc: MAVLink dialect not generated at build time ({exc})", file=sys.stderr)
-        return
     finally:
         sys.path.pop(0)
-    dialect.generate_python(ROOT / "colloc" / "mavlink" / "generated")
 
 
 class BuildPyWithDialect(build_py):

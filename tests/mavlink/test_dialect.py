@@ -37,7 +37,7 @@ def test_generation_is_deterministic(tmp_path):
     a = dialect.generate_python(tmp_path / "a")
     b = dialect.generate_python(tmp_path / "b")
     assert a.read_bytes() == b.read_bytes()
-    assert (tmp_path / "a" / "digest.txt").read_text().strip() == dialect.source_digest()
+    assert dialect.source_digest() in (tmp_path / "a" / "_digest.py").read_text()
     # the package's copy is the same generator output
     assert a.read_bytes() == (dialect.GENERATED_DIR / "colloc.py").read_bytes()
 

@@ -94,7 +94,7 @@ def test_pymavlink_reads_our_tlog(tmp_path):
 def test_stale_generated_dialect_is_regenerated(tmp_path, monkeypatch):
     gen = tmp_path / "gen"
     dialect.generate_python(gen)
-    (gen / "digest.txt").write_text("stale\n")
+    (gen / "_digest.py").write_text('DIGEST = "stale"\n')
     assert not dialect._is_fresh(gen)
     dialect.generate_python(gen)
     assert dialect._is_fresh(gen)
