@@ -84,6 +84,8 @@ class _Problem:
     flat: np.ndarray = field(default=None)  # flattened (row*n + col) of valid 5x5 entries
     mask: np.ndarray = field(default=None)  # (M, 5, 5) bool
     free_full: np.ndarray = field(default=None)  # (n_params,) index into the 3N unit columns
+    at_i: tuple | None = None  # moving anchors: ((M, 3) poses, (M,) mask) for the observer
+    at_j: tuple | None = None  # ... and for the target
 
 
 def _check_anchor(uid: int, est: PoseEstimate) -> tuple[np.ndarray, np.ndarray]:
@@ -110,13 +112,14 @@ def _obs_arrays(observations: Sequence[Observation]):
                                                    o.bearing_rad, o.var_range_m2,
                                                    o.var_bearing_rad2)]
         a = np.array(flat, dtype=float).reshape(-1, 6)
+        t_us = np.array([o.t_capture_us for o in observations], dtype=np.int64)
     except (AttributeError, TypeError, ValueError) as exc:
         raise EstimationError(f"observations must be Observation objects: {exc}") from exc
     ids = a[:, :2]
     if not np.all(np.isfinite(ids)) or np.any(ids != np.round(ids)):
         raise EstimationError("observation unit ids must be integers")
     ids = ids.astype(np.int64)
-    return ids[:, 0], ids[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5]
+    return ids[:, 0], ids[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5], t_us
 
 
 def _build(obs_i, obs_j, range_m, bearing_rad, var_r, var_b, anchors, anchor_mode, unit_ids,
@@ -187,9 +190,28 @@ def _structure(prob: _Problem) -> None:
     prob.flat = flat[prob.mask]
 
 
+def _moving_anchors(prob, anchors, anchor_at, obs_i, obs_j, t_us) -> None:
+    """Per-observation poses of the anchors at capture time, (M, 3) with NaN elsewhere."""
+    for side, ids_side in (("at_i", obs_i), ("at_j", obs_j)):
+        out = np.full((ids_side.size, 3), np.nan)
+        for uid in anchors:
+            sel = np.flatnonzero(ids_side == uid)
+            if sel.size:
+                p = np.asarray(anchor_at(uid, t_us[sel]), dtype=float)
+                if p.shape != (sel.size, 3) or not np.all(np.isfinite(p)):
+                    raise EstimationError(
+                        f"anchor_at({uid}, t) must give {(sel.size, 3)} finite poses")
+                out[sel] = p
+        setattr(prob, side, (out, ~np.isnan(out[:, 0])))
+
+
 def _residuals(prob: _Problem, poses: np.ndarray, jacobian: bool):
     """Whitened residuals (pred - meas) / sigma, shape (M,) each; Jacobians (M, 5) each."""
     pi, pj = poses[prob.oi], poses[prob.oj]
+    if prob.at_i is not None:
+        # moving anchors: their pose at each observation's capture time
+        pi = np.where(prob.at_i[1][:, None], prob.at_i[0], pi)
+        pj = np.where(prob.at_j[1][:, None], prob.at_j[0], pj)
     dx, dy = pj[:, 0] - pi[:, 0], pj[:, 1] - pi[:, 1]
     q = np.maximum(dx * dx + dy * dy, 1e-18)  # coincident guesses: keep the Jacobian finite
     rh = np.sqrt(q)
@@ -412,6 +434,7 @@ def solve_swarm(
     tol: float = 1e-10,
     solver: str = "auto",
     partial: bool = False,
+    anchor_at=None,
 ) -> JointSolution:
     """Every unit's pose from all mutual observations in a window (weighted least squares).
 
@@ -436,6 +459,10 @@ def solve_swarm(
     partial : bool
         Leave out units not connected to the anchors/gauge (listed in ``undetermined``)
         instead of raising; useful on short windows of real data.
+    anchor_at : callable (unit_id, t_us (K,) int64) -> (K, 3) array, optional
+        Moving anchors (``anchor_mode="fixed"`` only): each observation from or to an anchor
+        uses the anchor's pose at its capture time instead of the static ``anchors`` pose
+        (which still seeds the initial guess). The other units are still taken as static.
 
     Returns
     -------
@@ -455,7 +482,9 @@ def solve_swarm(
     if solver not in ("auto", "dense", "sparse"):
         raise EstimationError(f"solver must be 'auto', 'dense' or 'sparse', got {solver!r}")
     initial = dict(initial or {})
-    obs_i, obs_j, r, b, vr, vb = _obs_arrays(observations)
+    obs_i, obs_j, r, b, vr, vb, t_us = _obs_arrays(observations)
+    if anchor_at is not None and anchor_mode != "fixed":
+        raise EstimationError("anchor_at needs anchor_mode='fixed'")
 
     def gauge_pose(uid):
         return initial[uid].as_array() if uid in initial else np.zeros(3)
@@ -483,7 +512,8 @@ def solve_swarm(
                 raise EstimationError(
                     f"no unit can be placed: {undetermined} are not connected to the anchors"
                 ) from exc
-            obs_i, obs_j, r, b, vr, vb = (a[keep] for a in (obs_i, obs_j, r, b, vr, vb))
+            obs_i, obs_j, r, b, vr, vb, t_us = (a[keep] for a in (obs_i, obs_j, r, b, vr, vb,
+                                                                   t_us))
             kept = kept[keep]
     poses = np.array([guesses[u] for u in prob.ids], dtype=float)
     # a heading no observation constrains is held at 0 and reported as unobserved
@@ -499,6 +529,8 @@ def solve_swarm(
     if prob.n_params == 0:
         raise EstimationError("nothing to estimate: every unit is fixed")
     _structure(prob)
+    if anchor_at is not None:
+        _moving_anchors(prob, anchors, anchor_at, obs_i, obs_j, t_us)
     sparse = solver == "sparse" or (solver == "auto" and prob.n_params > _DENSE_MAX_PARAMS)
 
     # robust losses are not convex: graduate from L2 through wide knees down to loss_scale,

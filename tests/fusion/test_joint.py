@@ -213,3 +213,28 @@ def test_partial_leaves_out_unconnected_units():
     assert np.all(sol.weights[:-2] == 1.0)
     for u in (2, 3):
         np.testing.assert_allclose(mc.pose_error(sol.poses[u], poses[u]), 0.0, atol=1e-6)
+
+
+def test_moving_anchors_through_anchor_at():
+    _, poses = _swarm(13, 4)
+    vel = {1: np.array([0.3, -0.2, 0.05]), 2: np.array([-0.1, 0.25, -0.04])}
+
+    def at(uid, t_us):
+        return poses[uid] + np.outer(np.asarray(t_us) * 1e-6, vel[uid])
+
+    obs = []
+    for t_us in (0, 500_000, 1_000_000):
+        now = {u: (at(u, [t_us])[0] if u in vel else p) for u, p in poses.items()}
+        obs += [Observation(o.observer_id, o.target_id, t_us, o.range_m, o.bearing_rad, VR, VB)
+                for o in mc.observe(np.random.default_rng(0), now, mc.all_pairs(poses),
+                                    1e-18, 1e-18)]
+    anchors = {u: _fixed(u, at(u, [500_000])[0]) for u in vel}
+    sol = solve_swarm(obs, anchors, anchor_mode="fixed", anchor_at=at)
+    for u in (3, 4):
+        np.testing.assert_allclose(mc.pose_error(sol.poses[u], poses[u]), 0.0, atol=1e-7)
+    static = solve_swarm(obs, anchors, anchor_mode="fixed")
+    assert max(np.hypot(*(static.poses[u][:2] - poses[u][:2])) for u in (3, 4)) > 1e-3
+    with pytest.raises(EstimationError):
+        solve_swarm(obs, anchors, anchor_at=at)  # needs anchor_mode="fixed"
+    with pytest.raises(EstimationError):
+        solve_swarm(obs, anchors, anchor_mode="fixed", anchor_at=lambda u, t: np.zeros((1, 3)))
