@@ -97,7 +97,7 @@ class Tracker:
     backend : "c" (default), "numpy" (reference) or "warp".
     device : backend device ("cpu", "cuda:0" for warp); None for the default.
     seed : RNG seed; the same seed and frames give the same detections.
-    params : PFParams (defaults if None).
+    params : PFParams (``PFParams.for_particles(particles)`` if None).
     colours : overrides of the named colours, {name: HsvRange | (h_lo, h_hi, s_lo, ...)}.
     """
 
@@ -110,7 +110,7 @@ class Tracker:
         if not isinstance(particles, (int, np.integer)) or particles < 1:
             raise ConfigError(f"particles must be a positive integer, got {particles!r}")
         self.particles = int(particles)
-        self.params = params if params is not None else PFParams()
+        self.params = params if params is not None else PFParams.for_particles(self.particles)
         try:
             self.params.validate(self.particles)
         except ValueError as exc:
