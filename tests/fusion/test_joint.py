@@ -217,7 +217,7 @@ def test_partial_leaves_out_unconnected_units():
 
 def test_moving_anchors_through_anchor_at():
     _, poses = _swarm(13, 4)
-    vel = {1: np.array([0.3, -0.2, 0.05]), 2: np.array([-0.1, 0.25, -0.04])}
+    vel = {1: np.array([1.0, -0.8, 0.2]), 2: np.array([-0.6, 0.9, -0.15])}
 
     def at(uid, t_us):
         return poses[uid] + np.outer(np.asarray(t_us) * 1e-6, vel[uid])
