@@ -197,3 +197,22 @@ def test_split_frames_handles_junk_between_frames(key):
     frames, junk = codec.split_frames(b"xx" + a + b"yyy" + b + a[:10])
     assert frames == [a, b]
     assert junk == 3
+
+
+def test_multicast_endpoint_round_trip(key):
+    from conftest import free_udp_port
+
+    url = f"mcast:239.255.76.67:{free_udp_port()}"
+    try:
+        lst = ObservationListener(url, key)
+    except OSError as exc:  # no multicast-capable interface in this sandbox
+        pytest.skip(f"multicast unavailable: {exc}")
+    try:
+        with ObservationPublisher([url], key, 3) as pub:
+            pub.send(obs())
+            got = drain(lst, 1)
+            if pub.send_errors:
+                pytest.skip("multicast send not routable here")
+        assert [g.t_capture_us for g in got] == [obs().t_capture_us]
+    finally:
+        lst.close()

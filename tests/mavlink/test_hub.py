@@ -181,3 +181,39 @@ def test_hub_main_with_the_real_engine_then_colloc_replay_json(setup, key, capsy
 def test_hub_without_units_is_a_config_error():
     with pytest.raises(ConfigError):
         hub_main(["--listen", "udpin:127.0.0.1:0", "--duration", "0"])
+
+
+class _Tty(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_status_redraws_in_place_on_a_tty(setup, key):
+    tmp, ports, write = setup
+    cfg = swarm.load(write())
+    out = _Tty()
+    hub = Hub(cfg, engine=StandInEngine(cfg.unit_ids, cfg.anchors), key=key, out=out,
+              tlog_path=str(tmp / "tty.tlog"))
+    try:
+        hub.print_status(time.monotonic())
+        hub.print_status(time.monotonic())
+    finally:
+        hub.close()
+    text = out.getvalue()
+    n = len(cfg.unit_ids) + 1
+    assert text.count(f"\x1b[{n}F\x1b[J") == 1  # second refresh moves up over the first
+    assert "unit   1" in text and "anchor" in text and "never" in text
+
+
+def test_colloc_cli_dispatches_replay(setup, key, capsys):
+    from colloc.cli import main as colloc_main
+
+    tmp, ports, write = setup
+    cfg = swarm.load(write())
+    hub = Hub(cfg, engine=StandInEngine(cfg.unit_ids, cfg.anchors), key=key, out=None)
+    hub.estimate(2, 5)  # one recorded output (no estimate yet)
+    hub.close()
+    # the real engine also has no estimate of unit 2 before any observation
+    assert colloc_main(["replay", str(tmp / "hub.tlog"), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["outputs"] == 1 and result["identical"]
