@@ -68,6 +68,7 @@ class TargetState:
     last_bearing_rad: float | None = None  # unit frame, where it was last seen
     last_measured_us: int | None = None
     last_range_m: float | None = None
+    measured_bearing_rad: float | None = None
     observations: int = 0
     failed_visits: int = 0
     retry_after_us: int = 0
@@ -103,11 +104,12 @@ class UnitController:
                  bearing_table: NoiseTable = PAPER_BEARING[1],
                  clock: Callable[[], int] = _monotonic_us, *, landmark_radius_m: float = 0.053,
                  centre_tolerance_rad: float = 0.004, sweep_step_rad: float = 0.5,
-                 settle_frames: int = 2, measurements_per_visit: int = 3,
+                 settle_frames: int = 6, measurements_per_visit: int = 3,
                  max_attempts_per_visit: int = 30, visit_timeout_s: float = 15.0,
                  retry_lost_after_s: float = 5.0, memory_s: float = 3.0, frozen_limit: int = 5,
                  lidar_samples: int = 1, uncertainty: Callable[[int], float | None] | None = None,
-                 uncertainty_weight: float = 10.0,
+                 uncertainty_weight: float = 10.0, max_bearing_jump_rad: float = 0.3,
+                 transition_dz_m: float | None = None,
                  camera_factory: Callable[[], FrameSource] | None = None):
         if not targets:
             raise ValueError("a unit needs at least one target")
@@ -138,12 +140,17 @@ class UnitController:
         self.lidar_samples = lidar_samples
         self.uncertainty = uncertainty
         self.uncertainty_weight = uncertainty_weight
+        self.max_bearing_jump_rad = max_bearing_jump_rad
+        self.transition_dz_m = transition_dz_m
         self.camera_factory = camera_factory
         self.monitor = FrameMonitor()
         self.counters: dict[str, int] = dict.fromkeys((
             "frames", "frozen_frames", "camera_frozen", "camera_errors", "camera_reopened",
             "servo_timeouts", "servo_errors", "lidar_bus_errors", "lidar_no_signal",
-            "lidar_timeouts", "measure_failures", "visits", "visits_failed", "targets_lost",
+            "lidar_timeouts", "measure_failures", "false_detections", "ambiguous",
+            "range_mismatch", "visits",
+            "visits_failed",
+            "targets_lost",
             "observations"), 0)
         self.latencies_us: deque[int] = deque(maxlen=100_000)
         self.events: deque[tuple[int, int, str]] = deque(maxlen=1000)  # (t_us, target, why)
@@ -221,6 +228,7 @@ class UnitController:
         self._sweep_dir = 1.0
         self._reached = {1.0: False, -1.0: False}
         self._settled = 0
+        self._rejected_rad: list[float] = []  # bearings where the target proved false
 
     def _score(self, state: TargetState, now_us: int) -> float:
         if state.last_measured_us is None:
@@ -261,7 +269,22 @@ class UnitController:
 
     # -- measuring --------------------------------------------------------------------------
 
-    def _measure(self, state: TargetState, bearing_rad: float, t_capture_us: int):
+    def _row_check(self, range_m: float, v_px: float, rivals_v: list[float]) -> str | None:
+        """Why the range does not belong to this detection, or None. A landmark at range d has
+        its colour transition on row cy - fy * dz / d; a beam that hit the background, or a
+        false pair just above/below another landmark, lands on another row."""
+        if self.transition_dz_m is None:
+            return None
+        v_pred = self.cy - self.fy * self.transition_dz_m / range_m
+        err = abs(v_px - v_pred)
+        if err > max(3.0, self.fy * 0.05 / range_m):  # 5 cm at the landmark, at least 3 px
+            return "range_mismatch"
+        if any(abs(v - v_pred) <= err for v in rivals_v):
+            return "ambiguous"
+        return None
+
+    def _measure(self, state: TargetState, bearing_rad: float, t_capture_us: int,
+                 v_px: float | None = None, rivals_v: list[float] = ()):
         surface = []
         for _ in range(self.lidar_samples):
             try:
@@ -276,12 +299,20 @@ class UnitController:
         mean_m, var_m2 = self.range_table.mean_and_variance(surface)
         mean_m -= float(self.range_table.bias_at(mean_m))
         range_m = max(0.0, mean_m) + self.landmark_radius_m
+        why = None if v_px is None or range_m <= 0 else self._row_check(range_m, v_px,
+                                                                        list(rivals_v))
+        if why is not None:
+            self.counters[why] += 1
+            self.counters["measure_failures"] += 1
+            self._rejected_rad.append(wrap_angle(bearing_rad))
+            return None
         var_bearing = float(self.bearing_table.sigma_at(range_m)) ** 2
         obs = Observation(observer_id=self.unit_id, target_id=state.target_id,
                           t_capture_us=int(t_capture_us), range_m=float(range_m),
                           bearing_rad=float(wrap_angle(bearing_rad)),
                           var_range_m2=float(var_m2), var_bearing_rad2=var_bearing)
         state.last_measured_us, state.last_range_m = t_capture_us, range_m
+        state.measured_bearing_rad = obs.bearing_rad
         state.observations += 1
         state.status = "measured"
         self.counters["observations"] += 1
@@ -294,8 +325,10 @@ class UnitController:
             return min(self.centre_tolerance_rad, 0.8 * half_width)
         return self.centre_tolerance_rad
 
-    def _search(self, state: TargetState, angle: float | None, now_us: int) -> None:
-        """Go to where the target was last seen, else sweep end to end until both ends seen."""
+    def _search(self, state: TargetState, angle: float | None, now_us: int,
+                forming: bool = False) -> None:
+        """Go to where the target was last seen, else sweep end to end until both ends seen.
+        ``forming``: the tracker has hits on the target but no lock yet, so wait longer."""
         if angle is None:
             return
         if (not self._used_memory and state.last_bearing_rad is not None
@@ -309,7 +342,7 @@ class UnitController:
         if not ok or moving:
             return
         self._settled += 1
-        if self._settled <= self.settle_frames:
+        if self._settled <= self.settle_frames * (4 if forming else 1):
             return  # give the tracker a few still frames to lock on
         if abs(angle - self._sweep_dir * SWEEP_LIMIT_RAD) < 0.01:
             self._reached[self._sweep_dir] = True
@@ -337,13 +370,17 @@ class UnitController:
         detections = self.tracker.step(frame.image_bgr)
         t_us = frame.t_capture_us
         angle, fresh = self._angle_at(t_us)
-        offsets = {}
-        for tid, det in zip(self.order, detections, strict=True):
-            if not det.detected:
-                continue
-            # pixel right of centre = clockwise = negative angle
-            offsets[tid] = math.atan2(self.cx - float(det.u), self.fx)
-            if fresh:
+        detected = {tid: det for tid, det in zip(self.order, detections, strict=True)
+                    if det.detected}
+        false, ambiguous = self._screen(detected, angle, t_us)
+        if false:
+            self.counters["false_detections"] += len(false)
+            detected = {t: d for t, d in detected.items() if t not in false}
+        # pixel right of centre = clockwise = negative angle
+        offsets = {tid: math.atan2(self.cx - float(det.u), self.fx)
+                   for tid, det in detected.items()}
+        for tid in offsets:
+            if fresh and tid not in ambiguous:
                 state = self.targets[tid]
                 state.last_seen_us = t_us
                 state.last_bearing_rad = wrap_angle(angle + offsets[tid])
@@ -358,6 +395,10 @@ class UnitController:
             self._end_visit(t_us, False, "visit timed out")
             return []
         out: list[Observation] = []
+        if self.current in offsets and angle is not None and any(
+                abs(wrap_angle(angle + offsets[self.current] - r)) < self.max_bearing_jump_rad / 4
+                for r in self._rejected_rad):
+            del offsets[self.current]  # the false pair again: keep searching elsewhere
         if self.current in offsets:
             alpha = offsets[self.current]
             if angle is None:
@@ -368,7 +409,15 @@ class UnitController:
             if not fresh:
                 return out  # centred, but no encoder reading to stamp the bearing with
             self._visit_attempts += 1
-            obs = self._measure(state, angle + alpha, t_us)
+            rivals_v = [float(d.v) for t, d in detected.items()
+                        if t != self.current and t in ambiguous]
+            if rivals_v and self.transition_dz_m is None:
+                self.counters["ambiguous"] += 1  # no geometry to tell them apart
+                if self._visit_attempts >= self.max_attempts_per_visit:
+                    self._end_visit(t_us, False, "ambiguous: another pair in the same column")
+                return out
+            obs = self._measure(state, angle + alpha, t_us,
+                                float(detected[self.current].v), rivals_v)
             if obs is not None:
                 out.append(obs)
                 self.latencies_us.append(self.clock() - t_us)
@@ -378,10 +427,42 @@ class UnitController:
             elif self._visit_attempts >= self.max_attempts_per_visit:
                 self._end_visit(t_us, False, "lidar gave no valid range")
             return out
-        self._search(state, angle, t_us)
+        det = detections[self.order.index(self.current)]
+        self._search(state, angle, t_us, float(getattr(det, "hit_fraction", 0.0)) > 0.0)
         if all(self._reached.values()):
             self._end_visit(t_us, False, "not found")
         return out
+
+    def _implausible(self, tid: int, bearing_rad: float | None, now_us: int) -> bool:
+        """A detection far from where that target was measured moments ago is a false one
+        (units move slowly; a background stripe above another landmark does not)."""
+        state = self.targets[tid]
+        if bearing_rad is None or state.last_measured_us is None \
+                or state.measured_bearing_rad is None:
+            return False
+        recent = now_us - state.last_measured_us < 3 * self.memory_us
+        return recent and abs(wrap_angle(bearing_rad - state.measured_bearing_rad)) > \
+            self.max_bearing_jump_rad
+
+    def _screen(self, detected: dict, angle: float | None, now_us: int) -> tuple[set, set]:
+        """(false, ambiguous) target ids. False: implausible given a recent measurement.
+        Ambiguous: detected in the same image column as another plausible detection; the beam
+        would hit whichever is nearer, so neither can be measured."""
+        false = set()
+        for tid, det in detected.items():
+            bearing = None if angle is None else \
+                angle + math.atan2(self.cx - float(det.u), self.fx)
+            if self._implausible(tid, bearing, now_us):
+                false.add(tid)
+        ambiguous = set()
+        items = [(t, d) for t, d in detected.items() if t not in false]
+        for i, (ta, a) in enumerate(items):
+            for tb, b in items[i + 1:]:
+                width_px = max(float(getattr(a, "scale_px", 0.0)),
+                               float(getattr(b, "scale_px", 0.0)), 4.0)
+                if abs(float(a.u) - float(b.u)) < width_px:
+                    ambiguous.update((ta, tb))
+        return false, ambiguous
 
     def target_status(self) -> dict[int, dict]:
         """Per target: status, observation count, age of the last measurement."""
@@ -410,10 +491,24 @@ class OffsetServo:
         return self.servo.is_moving()
 
 
-def build_tracker(pairs: list[tuple[str, str]], particles: int, backend: str, seed: int):
-    from colloc.tracker import Tracker
+def unit_pf_params():
+    """Tracker tunables for a unit: landmarks are small far away (a 53 mm cylinder at 8 m is a
+    few pixels wide), so lost particles diffuse less (they keep a single hit's neighbourhood),
+    a hit weighs much more than a miss, more of the lost particles are re-drawn each frame, and
+    the scale prior stops at 40 px (a smaller pattern still fits a near landmark's transition).
+    A landmark coming into view is then found in 1-6 frames instead of tens."""
+    from colloc.tracker.params import PFParams
 
-    return Tracker(pairs=pairs, particles=particles, backend=backend, seed=seed)
+    return PFParams(sigma_pos_lost_px=3.0, scale_max_px=40.0, weight_hi=65536,
+                    reseed_fraction=0.3)
+
+
+def build_tracker(pairs: list[tuple[str, str]], particles: int, backend: str, seed: int):
+    """One batched tracker over every pair (``colloc.tracker.Tracker``; until that facade is
+    importable, the same backends driven by ``colloc.unitbench.BackendTracker``)."""
+    from colloc.unitbench import make_tracker
+
+    return make_tracker(pairs, particles, backend, seed, unit_pf_params())
 
 
 def _hardware(config_path: str):
@@ -452,7 +547,7 @@ def _hardware(config_path: str):
         cfg.unit_id, tracker, servo, lidar, camera, cfg.peers, cam.intrinsics, range_table,
         bearing_table, landmark_radius_m=cfg.landmark_radius_m,
         centre_tolerance_rad=ctl.centre_tolerance_rad, sweep_step_rad=ctl.sweep_step_rad,
-        measurements_per_visit=ctl.measurements_per_visit,
+        settle_frames=ctl.settle_frames, measurements_per_visit=ctl.measurements_per_visit,
         max_attempts_per_visit=ctl.max_attempts_per_visit, visit_timeout_s=ctl.visit_timeout_s,
         retry_lost_after_s=ctl.retry_lost_after_s, memory_s=ctl.memory_s,
         frozen_limit=ctl.frozen_limit, lidar_samples=cfg.lidar.samples)
@@ -460,10 +555,12 @@ def _hardware(config_path: str):
 
 
 def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, stepped: bool = False,
-                   particles: int = 4096, backend: str = "c", tracker=None):
+                   particles: int = 4096, backend: str = "c", tracker=None,
+                   targets: Sequence[int] | None = None):
     """A UnitController on the simulator's sensors for ``unit_id`` of a scenario.
 
-    Returns (controller, clock). ``stepped=False`` runs in real time (``colloc-unit --sim``).
+    ``targets`` limits the peers measured (default: every other unit). Returns (controller,
+    clock); ``stepped=False`` runs in real time (``colloc-unit --sim``).
     """
     import numpy as np
 
@@ -488,13 +585,19 @@ def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, stepped: 
     renderer = Renderer(scn.camera, scn.landmark, colours, seed)
     camera = SimCamera(world, unit_id, servo, clock, renderer, fps=scn.camera.fps, rng=rng,
                        faults=faults)
-    peers = {u.id: (u.top, u.bottom) for u in scn.units if u.id != unit_id}
+    lm = scn.landmark
+    transition_dz = lm.base_m + lm.height_m / 2 - scn.camera.height_m
+    peers = {u.id: (u.top, u.bottom) for u in scn.units
+             if u.id != unit_id and (targets is None or u.id in targets)}
+    if not peers:
+        raise ConfigError(f"{scn.path}: unit {unit_id} has no peers to measure")
     if tracker is None:
         tracker = build_tracker(list(peers.values()), particles, backend, seed)
     controller = UnitController(unit_id, tracker, servo, lidar, camera, peers, renderer.k,
                                 PAPER_RANGE[spec.sensor], PAPER_BEARING[spec.sensor], clock,
                                 landmark_radius_m=scn.landmark.radius_m,
-                                lidar_samples=scn.lidar.samples)
+                                lidar_samples=scn.lidar.samples,
+                                transition_dz_m=transition_dz)
     return controller, clock
 
 
