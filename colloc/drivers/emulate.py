@@ -530,15 +530,14 @@ def main(argv: list[str] | None = None) -> int:
     emulator = XL430Emulator(ids, args.baud, pace=not args.no_pace,
                              initial_position=args.position)
     done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    # both signals just end the wait, whenever they come (even before the loop is entered)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
     with emulator:
         print(emulator.port_path, flush=True)
         print(f"emulating XL430-W250-T ids {ids} at {args.baud} baud; Ctrl-C stops",
               file=sys.stderr, flush=True)
-        try:
-            while not done.wait(0.5):
-                pass
-        except KeyboardInterrupt:
+        while not done.wait(0.5):
             pass
     return 0
 
