@@ -51,14 +51,16 @@ def scene(width: int = 640, height: int = 480):
     return frame, lut, 1, 2
 
 
-def _backend(kind: str, targets: int, particles: int, device: str | None, graph: bool | None):
+def _backend(kind: str, targets: int, particles: int, device: str | None, graph: bool | None,
+             blocking=None):
     if kind == "c":
         from colloc.tracker.native import NativeBackend
 
         return NativeBackend(targets, particles, seed=1)
     from colloc.tracker.warp import WarpBackend
 
-    return WarpBackend(targets, particles, seed=1, device=device, graph=graph)
+    return WarpBackend(targets, particles, seed=1, device=device, graph=graph,
+                       blocking=blocking)
 
 
 def _median_step(backend, frame, lut, top, bottom, min_time_s: float, max_reps: int):
@@ -92,6 +94,20 @@ def _median_device(backend, batch: int = 20, batches: int = 7) -> float:
     return statistics.median(per_step)
 
 
+def stage_profile(backend, reps: int = 20) -> dict[str, float]:
+    """Median device milliseconds of each stage of eager (uncaptured) steps, from CUDA events."""
+    import warp as wp
+
+    per_stage: dict[str, list[float]] = {}
+    for _ in range(reps):
+        marks: list = []
+        backend._stages(marks)
+        wp.synchronize_event(marks[-1][1])
+        for (_, e0), (name, e1) in zip(marks, marks[1:], strict=False):
+            per_stage.setdefault(name, []).append(wp.get_event_elapsed_time(e0, e1))
+    return {name: statistics.median(v) for name, v in per_stage.items()}
+
+
 def copy_bandwidth_gbs(device: str, nbytes: int = 1 << 30) -> float:
     """Device-to-device copy rate (bytes read + written) of a large array: the memory ceiling."""
     import warp as wp
@@ -110,17 +126,18 @@ def copy_bandwidth_gbs(device: str, nbytes: int = 1 << 30) -> float:
     return 2 * nbytes / statistics.median(times) / 1e9
 
 
-def run(configs, particles, targets: int, min_time_s: float, cpu_max: int):
+def run(configs, particles, targets: int, min_time_s: float, cpu_max: int,
+        profile: bool = False):
     frame, lut, top_bit, bottom_bit = scene()
     top = np.full(targets, top_bit, np.uint16)
     bottom = np.full(targets, bottom_bit, np.uint16)
     rows = []
-    for label, kind, device, graph in configs:
+    for label, kind, device, graph, *blocking in configs:
         for n in particles:
             if (kind == "c" or device == "cpu") and n * targets > cpu_max:
                 continue
             try:
-                backend = _backend(kind, targets, n, device, graph)
+                backend = _backend(kind, targets, n, device, graph, *blocking)
                 backend.init(frame.shape[1], frame.shape[0])
             except Exception as exc:  # an absent backend or device leaves its rows out
                 print(f"skip {label} N={n}: {type(exc).__name__}: {exc}", file=sys.stderr)
@@ -130,6 +147,10 @@ def run(configs, particles, targets: int, min_time_s: float, cpu_max: int):
             dev_s = None
             if getattr(backend, "graph_enabled", False) and backend.device.is_cuda:
                 dev_s = _median_device(backend)
+                if profile:
+                    stages = stage_profile(backend)
+                    print(f"stages {label} T={targets} N={n} (eager, ms): " + ", ".join(
+                        f"{k} {v:.4f}" for k, v in stages.items()), file=sys.stderr)
             rows.append((label, n, targets, step_s, dev_s,
                          bool(getattr(backend, "graph_enabled", False))))
             print(format_table(rows[-1:], "").splitlines()[-1], file=sys.stderr, flush=True)
@@ -159,6 +180,11 @@ def main(argv=None) -> int:
     parser.add_argument("--min-time", type=float, default=0.5, help="seconds timed per row")
     parser.add_argument("--no-c", action="store_true", help="leave out the C backend")
     parser.add_argument("--save-scene", metavar="NPZ", help="write the scene arrays and exit")
+    parser.add_argument("--profile", action="store_true",
+                        help="also print a per-stage device profile of each CUDA row")
+    parser.add_argument("--blocking", nargs="*", default=[], metavar="THREADSxPER",
+                        help="extra CUDA rows with these resampling blockings, e.g. 128x16")
+    parser.add_argument("--gpu-only", action="store_true", help="leave out the CPU rows")
     args = parser.parse_args(argv)
     if args.save_scene:
         frame, lut, top, bottom = scene()
@@ -175,12 +201,17 @@ def main(argv=None) -> int:
     title = "colloc tracker throughput, 640x480 frame"
     if gpu is not None:
         configs += [(f"warp-{gpu}", "warp", gpu, True), (f"{gpu} nograph", "warp", gpu, False)]
+        for spec in args.blocking:
+            threads, per = (int(v) for v in spec.lower().split("x"))
+            configs.append((f"{gpu} {spec}", "warp", gpu, True, (threads, per)))
         name = wp.get_device(gpu).name
         title += f"; GPU {name}, D2D copy {copy_bandwidth_gbs(gpu):.0f} GB/s (read+write)"
-    if not args.no_c:
-        configs.append(("c", "c", None, None))
-    configs.append(("warp-cpu", "warp", "cpu", False))
-    rows = run(configs, args.particles, args.targets, args.min_time, args.cpu_max)
+    if not args.gpu_only:
+        if not args.no_c:
+            configs.append(("c", "c", None, None))
+        configs.append(("warp-cpu", "warp", "cpu", False))
+    rows = run(configs, args.particles, args.targets, args.min_time, args.cpu_max,
+               args.profile)
     print(format_table(rows, title))
     return 0
 

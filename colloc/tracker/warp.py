@@ -23,9 +23,9 @@ import numpy as np
 from colloc.tracker import rng
 from colloc.tracker.params import INIT_FRAME, LUT_SIZE, PATTERN, PFParams
 
-# Tiled (reduction) kernels: threads per block, particles per thread, most blocks per target.
-# Warp runs CPU blocks as one thread (block_dim 1), so the CPU takes long runs per "block".
-_BLOCKING = {"cuda": (256, 4, 1024), "cpu": (1, 4096, 64)}
+# Resample + reduce: threads per block and outputs per thread (a block owns block*per_thread
+# contiguous outputs). Warp runs CPU blocks as one thread (block_dim 1): long runs there.
+_BLOCKING = {"cuda": (256, 8), "cpu": (1, 1024)}
 _PARTIALS = 7  # per block: sum x, sum y, sum xx, sum xy, sum yy, sum s, hits
 
 
@@ -244,11 +244,10 @@ def _kernels() -> types.SimpleNamespace:
 
     @wp.func
     def systematic_source(cum: wp.array(dtype=wp.int32), base: int, offset: wp.uint32,
-                          total: wp.uint32, r: wp.uint64, i: int, n: int):
-        # pos_i = (i*total + R) / N; the smallest j with cum[j] > pos_i (pos_i < total).
+                          total: wp.uint32, r: wp.uint64, i: int, n: int, lo: int, hi: int):
+        # pos_i = (i*total + R) / N; the smallest j in [lo, hi] with cum[j] > pos_i. The caller
+        # guarantees the answer lies there: [0, N-1] always does, since pos_i < total.
         pos = (wp.uint64(i) * wp.uint64(total) + r) / wp.uint64(n)
-        lo = int(0)  # noqa: UP018
-        hi = n - 1
         while lo < hi:
             mid = (lo + hi) >> 1
             if wp.uint64(target_cum(cum, base, mid, offset)) > pos:
@@ -266,16 +265,16 @@ def _kernels() -> types.SimpleNamespace:
         base = t * n
         off = target_offset(cum, base)
         total = target_cum(cum, base, n - 1, off)
-        src[tid] = systematic_source(cum, base, off, total, resample_r(fkey, t, total), i, n)
+        src[tid] = systematic_source(cum, base, off, total, resample_r(fkey, t, total), i, n,
+                                     0, n - 1)
 
     @wp.kernel
     def k_resample_reduce(state_in: wp.array3d(dtype=wp.float32),
                           state_out: wp.array3d(dtype=wp.float32),
                           cum: wp.array(dtype=wp.int32), hit: wp.array(dtype=wp.uint8),
-                          ctrl: wp.array(dtype=wp.uint32), n: int,
+                          ctrl: wp.array(dtype=wp.uint32), n: int, chunk: int,
                           partials: wp.array3d(dtype=wp.float64)):
         t, b, lane = wp.tid()
-        nblocks = partials.shape[1]
         bd = wp.block_dim()
         base = t * n
         off = target_offset(cum, base)
@@ -288,9 +287,19 @@ def _kernels() -> types.SimpleNamespace:
         syy = wp.float64(0.0)
         ss = wp.float64(0.0)
         hits = wp.float64(0.0)
-        i = b * bd + lane
-        while i < n:
-            j = systematic_source(cum, base, off, total, r, i, n)
+        # Each block owns the contiguous outputs [start, end). The sources are monotone in i,
+        # so two full searches bound the block's sources and each output searches only that
+        # narrow range (cache-resident) instead of all N.
+        start = b * chunk
+        end = wp.min(start + chunk, n)
+        j_lo = int(0)  # noqa: UP018
+        j_hi = int(0)  # noqa: UP018
+        if start < end:
+            j_lo = systematic_source(cum, base, off, total, r, start, n, 0, n - 1)
+            j_hi = systematic_source(cum, base, off, total, r, end - 1, n, j_lo, n - 1)
+        i = start + lane
+        while i < end:
+            j = systematic_source(cum, base, off, total, r, i, n, j_lo, j_hi)
             x = state_in[t, 0, j]
             y = state_in[t, 1, j]
             s = state_in[t, 4, j]
@@ -308,7 +317,7 @@ def _kernels() -> types.SimpleNamespace:
             syy += dy * dy
             ss += wp.float64(s)
             hits += wp.float64(hit[base + i])  # hits of the weighting, before resampling
-            i += bd * nblocks
+            i += bd
         # Block tree reductions (shared memory), one partial per block: no contended atomics.
         tx = wp.tile_sum(wp.tile(sx))
         ty = wp.tile_sum(wp.tile(sy))
@@ -444,13 +453,15 @@ class WarpBackend:
     classify_frame : bool or None
         Classify every pixel through the LUT once per frame before the particle tests (default:
         on for CUDA, where it turns three scattered byte loads and a LUT load per test into one).
+    blocking : (int, int) or None
+        Resampling blocks: (threads per block, outputs per thread); a tuning knob for benchmarks.
     """
 
     name = "warp"
 
     def __init__(self, targets: int, particles: int, seed: int = 0,
                  params: PFParams | None = None, device=None, *, graph: bool | None = None,
-                 classify_frame: bool | None = None):
+                 classify_frame: bool | None = None, blocking: tuple[int, int] | None = None):
         if int(targets) < 1 or int(particles) < 1:
             raise ValueError("need targets >= 1 and particles >= 1")
         if int(targets) * int(particles) >= 2**31:
@@ -483,8 +494,13 @@ class WarpBackend:
         self._top = wp.zeros(t, dtype=wp.uint16, device=d)
         self._bottom = wp.zeros(t, dtype=wp.uint16, device=d)
         self._pattern = wp.array(PATTERN, dtype=wp.vec2, device=d)
-        self._block, per_thread, most = _BLOCKING["cuda" if cuda else "cpu"]
-        self._nblocks = max(1, min(math.ceil(n / (self._block * per_thread)), most))
+        self._block, per_thread = blocking or _BLOCKING["cuda" if cuda else "cpu"]
+        if not cuda:
+            self._block = 1  # Warp's CPU blocks are one thread
+        if self._block < 1 or per_thread < 1:
+            raise ValueError(f"blocking must be positive, got {blocking}")
+        self._chunk = self._block * per_thread
+        self._nblocks = math.ceil(n / self._chunk)
         self._partials = wp.zeros((t, self._nblocks, _PARTIALS), dtype=wp.float64, device=d)
         self._det = wp.zeros((t, 9), dtype=wp.float64, device=d)
         self._ctrl = wp.zeros(1, dtype=wp.uint32, device=d)  # [frame key] read by the kernels
@@ -557,16 +573,28 @@ class WarpBackend:
                 self._stages()
             self._graph = capture.graph
 
-    def _stages(self) -> None:
-        """Everything one step runs on the device, in stream order (captured on CUDA)."""
+    def _stages(self, marks: list | None = None) -> None:
+        """Everything one step runs on the device, in stream order (captured on CUDA).
+
+        With ``marks`` (a list), a timing event is recorded after each stage (CUDA only):
+        ``(stage_name, wp.Event)`` pairs for a per-stage profile.
+        """
         wp, k, d, p = self._wp, self._k, self.device, self.params
         t, n = self.targets, self.particles
+
+        def mark(name):
+            if marks is not None:
+                marks.append((name, wp.record_event(wp.Event(d, enable_timing=True))))
+
+        mark("start")
         if d.is_cuda:
             wp.copy(self._frame, self._frame_host)
             wp.copy(self._ctrl, self._ctrl_host)
+            mark("upload")
         if self.classify_frame:
             wp.launch(k.k_classify, dim=self.width * self.height, device=d,
                       inputs=[self._frame, self._lut, self._bits_img, self.width])
+            mark("classify")
         f32 = np.float32
         wp.launch(k.k_predict_weight, dim=t * n, device=d, inputs=[
             self._state_b, self._state_a, self._weight, self._hit, self._lost, self._ctrl,
@@ -577,16 +605,21 @@ class WarpBackend:
             float(f32(p.sigma_scale_rel)), float(f32(p.scale_min_px)),
             float(f32(p.scale_max_px)), float(f32(p.reseed_fraction)),
             int(p.weight_hi), int(p.weight_lo)])
+        mark("predict_weight")
         wp.utils.array_scan(self._weight, self._cum, inclusive=True)
+        mark("scan")
         bd = self._block
         wp.launch(k.k_resample_reduce, dim=(t, self._nblocks, bd), block_dim=bd, device=d,
                   inputs=[self._state_a, self._state_b, self._cum, self._hit, self._ctrl, n,
-                          self._partials])
+                          self._chunk, self._partials])
+        mark("resample_reduce")
         wp.launch(k.k_finalise, dim=(t, bd), block_dim=bd, device=d,
                   inputs=[self._partials, n, float(p.spread_threshold_px),
                           float(p.min_hit_fraction), self._det, self._lost])
+        mark("finalise")
         if d.is_cuda:
             wp.copy(self._det_host, self._det)
+            mark("download")
 
     def _upload_config(self, lut, top_mask, bottom_mask) -> None:
         """Copy the LUT and masks to the device only when they change (once per configuration)."""
