@@ -61,8 +61,11 @@ def initial_poses(ids, obs_i, obs_j, range_m, bearing_rad, known, initial):
 
     pos, head = np.zeros((n, 2)), np.zeros(n)
     has_pos, has_head = np.zeros(n, bool), np.zeros(n, bool)
+    where = {u: k for k, u in enumerate(ids)}
     for u, p in {**initial, **known}.items():
-        k = ids.index(int(u))
+        k = where.get(int(u))
+        if k is None:
+            continue  # a guess for a unit this window does not mention
         pos[k], head[k] = np.asarray(p[:2], float), float(p[2])
         has_pos[k] = has_head[k] = True
     while True:
@@ -101,7 +104,7 @@ def initial_poses(ids, obs_i, obs_j, range_m, bearing_rad, known, initial):
             f"unit(s) {missing} are not connected to the anchors/gauge by enough observations"
         , missing)
     observes = np.bincount(pi, minlength=n) > 0
-    known_k = {ids.index(int(u)) for u in known}
+    known_k = {where[int(u)] for u in known if int(u) in where}
     observed = {u: bool(k in known_k or observes[k]) for k, u in enumerate(ids)}
     guesses = {u: np.array([pos[k, 0], pos[k, 1], head[k] if has_head[k] else 0.0])
                for k, u in enumerate(ids)}
