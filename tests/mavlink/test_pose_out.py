@@ -222,3 +222,35 @@ def test_pymavlink_receiver_with_signing_gets_stream_and_wrong_key_sees_nothing(
     assert odo[-1].x == pytest.approx(2.0) and odo[-1].y == pytest.approx(1.0)
     assert got_bad == []
     assert bad.mav.signing.badsig_count > 0
+
+
+def test_serial_autopilot_link_on_a_pty():
+    import pty
+    import select
+    import tty
+
+    from colloc.mavlink import codec
+
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    tty.setraw(master)
+    name = os.ttyname(slave)
+    s = PoseStreamer(f"serial:{name}:921600", 2, rate_hz=10.0, source=lambda t: est(t_us=t))
+    try:
+        s.run_pending(0.0)
+        s.run_pending(0.1)
+        data = b""
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            if select.select([master], [], [], 0.05)[0]:
+                data += os.read(master, 4096)
+            frames, junk = codec.split_frames(data)
+            if len(frames) >= 3:
+                break
+    finally:
+        s.close()
+        os.close(master)
+        os.close(slave)
+    assert junk == 0
+    types = [codec.decode(f).get_type() for f in frames]
+    assert types == ["HEARTBEAT", "ODOMETRY", "ODOMETRY"]
