@@ -176,7 +176,7 @@ def _build(obs_i, obs_j, range_m, bearing_rad, var_r, var_b, anchors, anchor_mod
     return prob, fixed, gauge
 
 
-def _structure(prob: _Problem) -> None:
+def _structure(prob: _Problem, sparse: bool) -> None:
     """Precompute where each observation's 5x5 block lands (the pattern never changes)."""
     c = prob.col
     # full (3 per unit) index of each free parameter, in parameter order
@@ -184,6 +184,8 @@ def _structure(prob: _Problem) -> None:
     prob.cols5 = np.column_stack(
         [c[prob.oi, 0], c[prob.oi, 1], c[prob.oi, 2], c[prob.oj, 0], c[prob.oj, 1]]
     )
+    if not sparse:
+        return  # the dense path sums per-unit blocks and needs no flat index
     valid = prob.cols5 >= 0
     prob.mask = valid[:, :, None] & valid[:, None, :]
     flat = prob.cols5[:, :, None] * prob.n_params + prob.cols5[:, None, :]
@@ -528,10 +530,10 @@ def solve_swarm(
     prob.n_params = int(free.size)
     if prob.n_params == 0:
         raise EstimationError("nothing to estimate: every unit is fixed")
-    _structure(prob)
+    sparse = solver == "sparse" or (solver == "auto" and prob.n_params > _DENSE_MAX_PARAMS)
+    _structure(prob, sparse)
     if anchor_at is not None:
         _moving_anchors(prob, anchors, anchor_at, obs_i, obs_j, t_us)
-    sparse = solver == "sparse" or (solver == "auto" and prob.n_params > _DENSE_MAX_PARAMS)
 
     # robust losses are not convex: graduate from L2 through wide knees down to loss_scale,
     # so that a gross outlier in the initial guess does not pick the basin
@@ -622,9 +624,9 @@ def crlb(
     remap[free] = np.arange(free.size)
     prob.col = np.where(prob.col >= 0, remap[np.maximum(prob.col, 0)], -1)
     prob.n_params = int(free.size)
-    _structure(prob)
-    p_true = np.array([truth[u] for u in prob.ids])
     sparse = prob.n_params > _DENSE_MAX_PARAMS
+    _structure(prob, sparse)
+    p_true = np.array([truth[u] for u in prob.ids])
     h, _, _, _ = _normal_equations(prob, p_true, "l2", 1.0, sparse)
     blocks = _marginals(prob, h, sparse)
     _conditioned(prob, blocks)
