@@ -9,6 +9,7 @@ a frozen camera; a unit that is absent is neither rendered nor hit by a beam (co
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
@@ -20,19 +21,36 @@ from colloc.sim.scenario import FaultSpec, LidarSpec, ServoSpec
 from colloc.types import wrap_angle
 
 
+EPOCH_ENV = "COLLOC_SIM_EPOCH_US"
+
+
 class SimClock:
     """Simulation time. ``stepped=True``: time moves only by ``advance``/``sleep``;
-    otherwise it is wall time (``time.monotonic``) since construction, plus ``start_s``."""
+    otherwise it is wall time (``time.monotonic``) since construction, plus ``start_s``.
 
-    def __init__(self, stepped: bool = True, start_s: float = 0.0):
+    Real time with a shared ``epoch_us`` (argument, or the COLLOC_SIM_EPOCH_US environment
+    variable): world time is Unix time since the epoch, so several processes simulate one world,
+    and stamps (``now_us``) are Unix-epoch microseconds like the hardware's (CONTRACTS.md).
+    """
+
+    def __init__(self, stepped: bool = True, start_s: float = 0.0, epoch_us: int | None = None):
         self.stepped = stepped
         self._t = float(start_s)
         self._origin = time.monotonic() - float(start_s)
+        if epoch_us is None and not stepped and os.environ.get(EPOCH_ENV):
+            epoch_us = int(os.environ[EPOCH_ENV])
+        self.epoch_us = None if stepped else epoch_us
 
     def now_s(self) -> float:
-        return self._t if self.stepped else time.monotonic() - self._origin
+        if self.stepped:
+            return self._t
+        if self.epoch_us is not None:
+            return (time.time_ns() // 1000 - self.epoch_us) / 1e6
+        return time.monotonic() - self._origin
 
     def now_us(self) -> int:
+        if self.epoch_us is not None:
+            return time.time_ns() // 1000
         return int(round(self.now_s() * 1e6))
 
     def __call__(self) -> int:  # a clock callable in microseconds, like the hardware's

@@ -1,0 +1,349 @@
+"""``colloc demo``: the main job on its embedded default — a simulated swarm over signed MAVLink.
+
+Every unit of the demo world (colloc/demo_swarm.toml: two anchors, two moving robots) runs as its
+own ``colloc-unit --sim`` process: it renders its camera, tracks the others' landmarks with the C
+tracker, aims its simulated servo and lidar, and publishes signed observations over loopback UDP.
+A ``colloc-hub`` process fuses them and streams each robot's pose (ODOMETRY, 30 Hz, signed) to a
+simulated autopilot — this process, a pymavlink endpoint that drops anything unsigned. At the end
+it compares every received pose with the world's truth and prints a table (position and heading
+error, output rate, latency) and writes plots to the output folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from colloc.errors import CollocError
+from colloc.sim.sensors import EPOCH_ENV
+from colloc.types import wrap_angle
+
+DEMO_SCENARIO = Path(__file__).with_name("demo_swarm.toml")
+AUTOPILOT_SYSTEM_ID = 250
+WARMUP_S = 8.0  # first fixes come once every unit has searched and measured its peers
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class PoseSample:
+    t_rx_us: int
+    time_usec: int
+    north_m: float
+    east_m: float
+    yaw_rad: float
+    cov_ne: np.ndarray  # 2x2 over (north, east)
+    quality: int
+    reset_counter: int
+
+
+@dataclass
+class SinkStats:
+    poses: dict[int, list[PoseSample]] = field(default_factory=dict)
+    heartbeats: dict[int, int] = field(default_factory=dict)
+    unsigned_or_bad: int = 0
+
+
+class AutopilotSink(threading.Thread):
+    """The simulated autopilot: receives every robot's ODOMETRY, verifying MAVLink 2 signatures."""
+
+    def __init__(self, port: int, key: bytes):
+        super().__init__(daemon=True)
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}",
+                                               source_system=AUTOPILOT_SYSTEM_ID)
+        self.conn.setup_signing(key, sign_outgoing=False)  # unsigned input is now rejected
+        self.stats = SinkStats()
+        self._halt = threading.Event()
+
+    def run(self) -> None:
+        while not self._halt.is_set():
+            msg = self.conn.recv_match(blocking=True, timeout=0.2)
+            if msg is None:
+                continue
+            kind, sysid = msg.get_type(), msg.get_srcSystem()
+            if kind == "ODOMETRY":
+                self.stats.poses.setdefault(sysid, []).append(_pose_sample(msg))
+            elif kind == "HEARTBEAT":
+                self.stats.heartbeats[sysid] = self.stats.heartbeats.get(sysid, 0) + 1
+
+    def stop(self) -> SinkStats:
+        self._halt.set()
+        self.join(timeout=2.0)
+        signing = self.conn.mav.signing
+        self.stats.unsigned_or_bad = int(getattr(signing, "badsig_count", 0)
+                                         + getattr(signing, "unsigned_count", 0))
+        self.conn.close()
+        return self.stats
+
+
+def _pose_sample(msg) -> PoseSample:
+    w, x, y, z = msg.q
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    c = msg.pose_covariance  # upper triangle of the 6x6 over (x, y, z, roll, pitch, yaw)
+    cov = np.array([[c[0], c[1]], [c[1], c[6]]]) if math.isfinite(c[0]) else np.full((2, 2), np.nan)
+    return PoseSample(time.time_ns() // 1000, int(msg.time_usec), float(msg.x), float(msg.y),
+                      yaw, cov, int(msg.quality), int(msg.reset_counter))
+
+
+def _swarm_toml(scn, key_path: Path, hub_port: int, ap_port: int, tlog: Path) -> str:
+    from colloc.sim.world import World
+
+    world = World(scn, 0)
+    lines = ["[swarm]", f'key_file = "{key_path}"', f'listen = "udpin:127.0.0.1:{hub_port}"',
+             f'tlog = "{tlog}"', "status_period_s = 5.0", ""]
+    for u in scn.units:
+        lines += ["[[unit]]", f"id = {u.id}", f'autopilot = "udpout:127.0.0.1:{ap_port}"',
+                  "rate_hz = 30.0", 'messages = ["odometry"]', "sign_autopilot = true", ""]
+    for u in scn.units:
+        if u.anchor:
+            p = world.pose(u.id, 0.0)
+            lines += ["[[anchor]]", f"id = {u.id}", f"x_m = {p.x_m}", f"y_m = {p.y_m}",
+                      f"phi_rad = {p.phi_rad}", "sigma_xy_m = 0.01", "sigma_phi_rad = 0.005", ""]
+    return "\n".join(lines)
+
+
+def _observation_latency_ms(tlog: Path) -> np.ndarray:
+    """Capture-to-hub latency of every observation the hub received, from its tlog stamps."""
+    from colloc.mavlink import codec
+    from colloc.mavlink.tlog import read_tlog
+
+    out = []
+    if not tlog.exists():
+        return np.array([])
+    for t_us, frame in read_tlog(tlog):
+        try:
+            msg = codec.decode(frame)
+        except CollocError:
+            continue
+        if msg is not None and msg.get_type() == "COLLOC_OBSERVATION":
+            out.append((t_us - msg.t_capture_us) / 1000.0)
+    return np.array(out)
+
+
+def analyse(stats: SinkStats, scn, epoch_us: int, seed: int, tlog: Path) -> dict:
+    """Per robot: errors of every tracked pose received against the truth at its timestamp."""
+    from colloc.sim.world import World
+
+    world = World(scn, seed)
+    latency = _observation_latency_ms(tlog)
+    report = {"robots": {}, "rejected_at_autopilot": stats.unsigned_or_bad,
+              "observation_latency_ms": _percentiles(latency)}
+    for u in scn.units:
+        samples = stats.poses.get(u.id, [])
+        rows = []
+        for s in samples:
+            t_s = (s.time_usec - epoch_us) / 1e6
+            if s.quality < 0 or t_s < WARMUP_S:
+                continue
+            truth = world.pose(u.id, t_s)
+            # NED: north = y, east = x, yaw_ned = pi/2 - phi
+            err_m = math.hypot(s.north_m - truth.y_m, s.east_m - truth.x_m)
+            err_yaw = abs(wrap_angle(s.yaw_rad - (math.pi / 2 - truth.phi_rad)))
+            rows.append((t_s, err_m, err_yaw, s))
+        span_s = ((samples[-1].t_rx_us - samples[0].t_rx_us) / 1e6) if len(samples) > 1 else 0.0
+        errs = np.array([r[1] for r in rows])
+        yaws = np.array([r[2] for r in rows])
+        report["robots"][u.id] = {
+            "anchor": bool(u.anchor),
+            "messages": len(samples),
+            "tracked": len(rows),
+            "tracked_share": len(rows) / max(1, sum(
+                1 for s in samples if (s.time_usec - epoch_us) / 1e6 >= WARMUP_S)),
+            "rate_hz": (len(samples) - 1) / span_s if span_s > 0 else 0.0,
+            "heartbeats": stats.heartbeats.get(u.id, 0),
+            "position_error_m": _percentiles(errs),
+            "heading_error_rad": _percentiles(yaws),
+            "resets": max((s.reset_counter for s in samples), default=0),
+            "_rows": rows,
+        }
+    return report
+
+
+def _percentiles(x: np.ndarray) -> dict:
+    if x.size == 0:
+        return {"count": 0, "median": None, "p95": None, "p99": None, "max": None}
+    return {"count": int(x.size), "median": float(np.median(x)),
+            "p95": float(np.percentile(x, 95)), "p99": float(np.percentile(x, 99)),
+            "max": float(x.max())}
+
+
+def _fmt(value, scale=1.0, digits=3) -> str:
+    return "-" if value is None else f"{value * scale:.{digits}f}"
+
+
+def print_table(report: dict, out=sys.stdout) -> None:
+    head = (f"{'robot':>5} {'role':<7} {'poses':>6} {'tracked':>7} {'pos err med':>11} "
+            f"{'p95 [m]':>8} {'yaw err med':>11} {'p95 [deg]':>9} {'rate [Hz]':>9}")
+    print(head, file=out)
+    print("-" * len(head), file=out)
+    for uid, r in report["robots"].items():
+        pe, he = r["position_error_m"], r["heading_error_rad"]
+        print(f"{uid:>5} {'anchor' if r['anchor'] else 'robot':<7} {r['messages']:>6} "
+              f"{r['tracked_share']:>7.0%} {_fmt(pe['median']):>11} {_fmt(pe['p95']):>8} "
+              f"{_fmt(he['median'], 180 / math.pi, 2):>11} {_fmt(he['p95'], 180 / math.pi, 2):>9} "
+              f"{r['rate_hz']:>9.1f}", file=out)
+    lat = report["observation_latency_ms"]
+    print(f"capture-to-hub latency of {lat['count']} observations: median "
+          f"{_fmt(lat['median'], digits=1)} ms, p99 {_fmt(lat['p99'], digits=1)} ms; "
+          f"unsigned/forged packets dropped at the autopilot: {report['rejected_at_autopilot']}",
+          file=out)
+
+
+def write_plots(report: dict, scn, seed: int, epoch_us: int, out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Ellipse
+
+    from colloc.sim.world import World
+
+    world = World(scn, seed)
+    fig, ax = plt.subplots(figsize=(8, 6.5))
+    fig2, (ax_e, ax_y) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for k, (uid, r) in enumerate(report["robots"].items()):
+        colour = colours[k % len(colours)]
+        rows = r["_rows"]
+        ts = np.linspace(0.0, max([row[0] for row in rows], default=1.0), 400)
+        truth = np.array([[world.pose(uid, t).x_m, world.pose(uid, t).y_m] for t in ts])
+        label = f"unit {uid}" + (" (anchor)" if r["anchor"] else "")
+        ax.plot(truth[:, 0], truth[:, 1], "-", color=colour, lw=1, alpha=0.6,
+                label=f"{label} truth")
+        if not rows:
+            continue
+        est = np.array([[row[3].east_m, row[3].north_m] for row in rows])
+        ax.plot(est[:, 0], est[:, 1], ".", color=colour, ms=2, label=f"{label} estimate")
+        for row in rows[:: max(1, len(rows) // 12)]:
+            s = row[3]
+            cov_en = s.cov_ne[::-1, ::-1]  # (north, east) -> (east, north)
+            if not np.all(np.isfinite(cov_en)):
+                continue
+            vals, vecs = np.linalg.eigh(cov_en)
+            angle = math.degrees(math.atan2(vecs[1, 1], vecs[0, 1]))
+            w, h = 2 * 2.0 * np.sqrt(np.maximum(vals[::-1], 0))  # 2-sigma ellipse
+            ax.add_patch(Ellipse((s.east_m, s.north_m), w, h, angle=angle, fill=False,
+                                 color=colour, lw=0.8))
+        t = np.array([row[0] for row in rows])
+        ax_e.plot(t, [row[1] for row in rows], ".", ms=2, color=colour, label=label)
+        ax_y.plot(t, np.degrees([row[2] for row in rows]), ".", ms=2, color=colour)
+    ax.set(xlabel="x (east) [m]", ylabel="y (north) [m]", aspect="equal",
+           title="colloc demo: truth, fused poses and 2-sigma covariance ellipses")
+    ax.legend(fontsize=7, loc="best")
+    ax_e.set(ylabel="position error [m]", title="error of the poses received by the autopilot")
+    ax_y.set(xlabel="world time [s]", ylabel="heading error [deg]")
+    ax_e.legend(fontsize=7)
+    paths = [out_dir / "map.png", out_dir / "error_over_time.png"]
+    fig.savefig(paths[0], dpi=110, bbox_inches="tight")
+    fig2.savefig(paths[1], dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    plt.close(fig2)
+    return paths
+
+
+def _stop(proc: subprocess.Popen, wait_s: float = 5.0) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(wait_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_path: Path,
+        log=sys.stdout) -> dict:
+    from colloc.mavlink.keys import generate_key
+    from colloc.sim import scenario as scenario_mod
+
+    scn = scenario_mod.load(scenario_path)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    key_path = out_dir / "swarm.key"
+    key = generate_key(key_path, overwrite=True)
+    hub_port, ap_port = _free_udp_port(), _free_udp_port()
+    tlog = out_dir / "hub.tlog"
+    swarm_path = out_dir / "swarm.toml"
+    swarm_path.write_text(_swarm_toml(scn, key_path, hub_port, ap_port, tlog))
+    sink = AutopilotSink(ap_port, key)
+    sink.start()
+    epoch_us = time.time_ns() // 1000 + 2_000_000  # world time 0, once every process is up
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **{EPOCH_ENV: str(epoch_us)})
+    procs = []
+    with open(out_dir / "hub.log", "w") as hub_log:
+        hub = subprocess.Popen([sys.executable, "-m", "colloc.hub", "--config", str(swarm_path),
+                                "--duration", str(duration_s + 6.0)],
+                               stdout=hub_log, stderr=subprocess.STDOUT, env=env)
+        procs.append(hub)
+        for u in scn.units:
+            unit_log = open(out_dir / f"unit{u.id}.log", "w")  # noqa: SIM115 - closed below
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "colloc.unit", "--sim", str(scenario_path), "--id",
+                 str(u.id), "--seed", str(seed), "--endpoint", f"udpout:127.0.0.1:{hub_port}",
+                 "--key", str(key_path), "--duration",
+                 str(duration_s + 2.0), "--particles", str(particles), "--status-every", "10"],
+                stdout=unit_log, stderr=subprocess.STDOUT, env=env))
+            unit_log.close()
+        try:
+            end = time.monotonic() + duration_s + 2.0
+            while time.monotonic() < end:
+                time.sleep(min(10.0, max(0.0, end - time.monotonic())))
+                counts = {uid: len(v) for uid, v in sorted(sink.stats.poses.items())}
+                print(f"  t={(time.time_ns() // 1000 - epoch_us) / 1e6:5.1f} s  poses received "
+                      f"per robot: {counts}", file=log, flush=True)
+                dead = [p for p in procs if p.poll() not in (None, 0)]
+                if dead:
+                    raise CollocError(f"a demo process exited with {dead[0].returncode}: "
+                                      f"see the logs in {out_dir}")
+        finally:
+            for p in procs[1:]:
+                _stop(p)
+            time.sleep(1.0)  # the hub drains what is in flight
+            _stop(hub)
+    stats = sink.stop()
+    report = analyse(stats, scn, epoch_us, seed, tlog)
+    report["plots"] = [str(p) for p in write_plots(report, scn, seed, epoch_us, out_dir)]
+    return report
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="colloc demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=50.0, help="seconds of world time")
+    parser.add_argument("--out", default="colloc-demo", help="folder for logs, tlog and plots")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--particles", type=int, default=2048, help="per target, per unit")
+    parser.add_argument("--scenario", default=str(DEMO_SCENARIO), help="a swarm scenario file")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    args = parser.parse_args(argv)
+    if args.duration <= WARMUP_S:
+        raise CollocError(f"--duration must exceed the {WARMUP_S:.0f} s warm-up")
+    out_dir = Path(args.out).resolve()
+    print(f"colloc demo: {Path(args.scenario).name}, each unit a colloc-unit --sim process, "
+          f"signed MAVLink on loopback, {args.duration:.0f} s; output in {out_dir}", flush=True)
+    report = run(args.duration, out_dir, args.seed, args.particles, Path(args.scenario))
+    robots = {uid: {k: v for k, v in r.items() if not k.startswith("_")}
+              for uid, r in report["robots"].items()}
+    (out_dir / "report.json").write_text(json.dumps({**report, "robots": robots}, indent=1))
+    if args.json:
+        print(json.dumps({**report, "robots": robots}))
+    else:
+        print_table(report)
+        print(f"plots: {', '.join(report['plots'])}; report: {out_dir / 'report.json'}")
+    return 0
