@@ -233,6 +233,7 @@ class PoseStreamer:
         self._jumps = 0
         self.sent = {"odometry": 0, "vision_position_estimate": 0, "heartbeat": 0}
         self.missed_deadlines = 0
+        self.write_errors = 0
         self.lateness_s: list[float] = []  # send time - deadline, for the jitter benchmark
         self.keep_lateness = False
         self._thread: threading.Thread | None = None
@@ -310,7 +311,9 @@ class PoseStreamer:
 
     def _send(self, msg) -> None:
         frame = pack(self._mav, msg)
-        if self._link.write(frame) and self._tlog is not None:
+        if not self._link.write(frame):
+            self.write_errors += 1
+        if self._tlog is not None:  # logged even if the write failed: replay rebuilds it
             self._tlog.write(frame)
 
     # -- scheduling -------------------------------------------------------------------------

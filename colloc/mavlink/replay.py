@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import struct
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -32,12 +33,14 @@ class ReplayResult:
     outputs: int = 0
     mismatches: int = 0
     first_mismatch: dict | None = None
+    poses: int = 0
+    pose_mismatches: int = 0
     other_frames: int = 0
     engine_counters: dict = field(default_factory=dict)
 
     @property
     def identical(self) -> bool:
-        return self.mismatches == 0 and self.outputs > 0
+        return self.mismatches == 0 and self.pose_mismatches == 0 and self.outputs > 0
 
 
 _FIELDS = ("t_us", "x_m", "y_m", "phi_rad", "cov", "vel_x_mps", "vel_y_mps", "unit_id",
@@ -55,6 +58,61 @@ def _same(a, b) -> bool:
     if isinstance(a, float) or isinstance(b, float):
         return _bits(float(a)) == _bits(float(b))
     return a == b
+
+
+class _PoseCheck:
+    """Rebuilds each streamed robot's ODOMETRY / VISION_POSITION_ESTIMATE from the replayed
+    estimate and compares every field with the recorded frame."""
+
+    def __init__(self, record: dict, res: ReplayResult):
+        from colloc.mavlink import pose_out
+
+        mod = dialect.load()
+        self.ids = {mod.MAVLINK_MSG_ID_ODOMETRY, mod.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE}
+        self._component = pose_out.COMPONENT_ID
+        self._res = res
+        self._streamers, self._encoders = {}, {}
+        for uid, spec in record.get("streams", {}).items():
+            u = int(uid)
+            self._streamers[u] = pose_out.PoseStreamer(
+                "", u, messages=tuple(spec["messages"]), mount_offset_m=spec["mount_offset_m"],
+                z_m=spec["z_m"], link=_NullLink())
+            self._encoders[u] = mod.MAVLink(None, srcSystem=u, srcComponent=self._component)
+        self._last: dict = {}
+        self._pending: dict = {u: deque() for u in self._streamers}
+
+    def estimate(self, uid: int, est) -> None:
+        self._last[uid] = est
+
+    def handles(self, sysid: int, msg) -> bool:
+        return sysid in self._streamers and msg.get_srcComponent() == self._component
+
+    def check(self, sysid: int, msg) -> None:
+        res = self._res
+        res.poses += 1
+        pending = self._pending[sysid]
+        if not pending:
+            est = self._last.get(sysid)
+            if est is not None:
+                pending.extend(self._streamers[sysid].build_messages(est))
+        expected = pending.popleft() if pending else None
+        if expected is not None:
+            enc = self._encoders[sysid]
+            expected = codec.decode(pack(enc, expected))
+        ok = expected is not None and expected.get_type() == msg.get_type() and all(
+            _same(getattr(msg, f), getattr(expected, f)) for f in msg.get_fieldnames())
+        if not ok:
+            res.pose_mismatches += 1
+            if res.first_mismatch is None:
+                res.first_mismatch = {"recorded": str(msg), "replayed": str(expected)}
+
+
+class _NullLink:
+    def write(self, frame: bytes) -> bool:
+        return True
+
+    def close(self) -> None:
+        pass
 
 
 def load_record(log: Path, config: str | None) -> dict:
@@ -78,6 +136,7 @@ def replay(log: str | Path, record: dict, engine_factory=None) -> ReplayResult:
     mod = dialect.load()
     encoder = mod.MAVLink(None, srcSystem=HUB_SYSTEM_ID, srcComponent=HUB_COMPONENT_ID)
     res = ReplayResult()
+    poses = _PoseCheck(record, res)
     for _t, frame in read_tlog(log):
         msg = codec.decode(frame)
         mid = msg.get_msgId()
@@ -94,10 +153,13 @@ def replay(log: str | Path, record: dict, engine_factory=None) -> ReplayResult:
             again = _fields(codec.decode(pack(encoder, fused_pose_message(
                 encoder, msg.unit_id, msg.t_request_us, est))))
             res.outputs += 1
+            poses.estimate(msg.unit_id, est)
             if not _same(recorded, again):
                 res.mismatches += 1
                 if res.first_mismatch is None:
                     res.first_mismatch = {"recorded": repr(recorded), "replayed": repr(again)}
+        elif mid in poses.ids and poses.handles(sysid, msg):
+            poses.check(sysid, msg)
         else:
             res.other_frames += 1
     res.engine_counters = dict(getattr(engine, "counters", {}))
@@ -119,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({**asdict(result), "identical": result.identical}))
     else:
         print(f"{log}: {result.observations} observations ({result.rejected} rejected), "
-              f"{result.outputs} outputs re-computed, {result.mismatches} mismatches"
+              f"{result.outputs} estimates and {result.poses} pose frames re-computed, "
+              f"{result.mismatches + result.pose_mismatches} mismatches"
               + (" -> bit-identical" if result.identical else ""))
         if result.first_mismatch:
             print(f"first mismatch: {result.first_mismatch}")

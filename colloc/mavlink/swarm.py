@@ -153,6 +153,12 @@ def to_record(cfg: SwarmConfig) -> dict:
                        "t_us": a.t_us, "cov": np.asarray(a.cov).tolist()}
             for uid, a in cfg.anchors.items()
         },
+        # how each streamed robot's pose messages were built (replay rebuilds them)
+        "streams": {
+            str(u.unit_id): {"messages": list(u.messages), "mount_offset_m": list(u.mount_offset_m),
+                             "z_m": u.z_m}
+            for u in cfg.units if u.autopilot
+        },
     }
 
 

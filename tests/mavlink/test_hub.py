@@ -127,6 +127,15 @@ def test_hub_fuses_streams_logs_and_replays_bit_for_bit(setup, key):
     record = json.loads((tmp / "hub.tlog.json").read_text())
     res = replay.replay(tmp / "hub.tlog", record, engine_factory=StandInEngine)
     assert res.identical and res.outputs >= 40 and res.observations > 20
+    # every ODOMETRY / VISION_POSITION_ESTIMATE sent was rebuilt field for field
+    assert res.poses >= len(odo) + len(vpe)  # the receiver may miss the last few
+    assert res.poses >= 40 and res.pose_mismatches == 0
+
+    # streams rebuilt with another height differ: the pose frames are really compared
+    other = json.loads(json.dumps(record))
+    other["streams"]["2"]["z_m"] = 0.5
+    res_z = replay.replay(tmp / "hub.tlog", other, engine_factory=StandInEngine)
+    assert res_z.mismatches == 0 and res_z.pose_mismatches == res_z.poses > 0
 
     # a replay against a different engine, or a tampered log, is caught
     class Shifted(StandInEngine):
