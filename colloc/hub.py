@@ -28,6 +28,7 @@ from colloc.types import PoseEstimate
 HUB_SYSTEM_ID = 245  # records of the hub's own estimates in the tlog
 HUB_COMPONENT_ID = 191
 NO_ESTIMATE = 2  # COLLOC_FUSED_POSE.valid when the engine had no estimate yet
+_STATE_NAMES = {0: "idle", 1: "search", 2: "track", 3: "lost", 4: "FAULT"}
 
 
 def fused_pose_message(mav, uid: int, t_us: int, est: PoseEstimate | None):
@@ -98,6 +99,8 @@ class Hub:
         self.rejected = 0
         self._next_status = time.monotonic()
         self._status_lines = 0
+        self.unit_status: dict[int, object] = {}  # latest COLLOC_UNIT_STATUS per unit
+        self._pose_rate = {uid: _Rate() for uid in self.streamers}
 
     def _source(self, uid: int):
         return lambda t_us: self.estimate(uid, t_us)
@@ -116,7 +119,11 @@ class Hub:
         now = time.monotonic()
         wait = max(0.0, min([max_wait_s, *(d - now for d in deadlines)]))
         fused = 0
-        for obs in self.listener.poll(wait):
+        observations = self.listener.poll(wait)
+        for msg in self.listener.messages:
+            if msg.get_type() == "COLLOC_UNIT_STATUS" and msg.unit_id == msg.get_srcSystem():
+                self.unit_status[msg.unit_id] = msg
+        for obs in observations:
             self.observations += 1
             now = time.monotonic()
             if obs.observer_id in self._obs_rate:
@@ -128,8 +135,9 @@ class Hub:
             else:
                 self.rejected += 1
         now = time.monotonic()
-        for streamer in self.streamers.values():
-            streamer.run_pending(now)
+        for uid, streamer in self.streamers.items():
+            if streamer.run_pending(now):
+                self._pose_rate[uid].add(now)
         if self.cfg.status_period_s > 0 and now >= self._next_status:
             self._next_status = now + self.cfg.status_period_s
             self.print_status(now)
@@ -149,10 +157,16 @@ class Hub:
             else:
                 var = 0.5 * (float(est.cov[0][0]) + float(est.cov[1][1]))
                 sigma = f"{math.sqrt(max(var, 0.0)):7.3f}m" + ("" if est.valid else " LOST")
-            s = self.streamers.get(uid)
-            out = "-" if s is None else str(sum(s.sent[m] for m in s.messages))
-            lines.append(f"unit {uid:3d}  last fix {age}  sigma {sigma}  "
-                         f"obs {self._obs_rate[uid].rate(now):6.1f}/s  poses sent {out}")
+            rate = self._pose_rate.get(uid)
+            out = "     -" if rate is None else f"{rate.rate(now):6.1f}/s"
+            line = (f"unit {uid:3d}  last fix {age}  sigma {sigma}  "
+                    f"obs {self._obs_rate[uid].rate(now):6.1f}/s  pose out {out}")
+            st = self.unit_status.get(uid)
+            if st is not None:
+                line += (f"  [{_STATE_NAMES.get(st.state, st.state)} {st.frame_rate_hz:4.1f} fps"
+                         f" faults lidar {st.lidar_faults} servo {st.servo_faults}"
+                         f" camera {st.camera_faults}]")
+            lines.append(line)
         c = self.listener.counters
         lines.append(f"bus: accepted {c['accepted']} unsigned {c['unsigned']} bad_sig "
                      f"{c['bad_signature']} replayed {c['replayed']} malformed {c['malformed']}"

@@ -100,6 +100,7 @@ def test_hub_fuses_streams_logs_and_replays_bit_for_bit(setup, key):
     pub = ObservationPublisher([f"udpout:127.0.0.1:{ports['listen']}"], key, system_id=1)
     forger = ObservationPublisher([f"udpout:127.0.0.1:{ports['listen']}"], None, system_id=1)
     forger.send(Observation(1, 2, 1, 1.0, 0.0, 1e-4, 1e-5))  # unsigned: counted, never fused
+    pub.send_status(state=2, frame_rate_hz=29.0, lidar_faults=3)
     try:
         msgs = run_hub(hub, pub, autopilot, 1.0)
     finally:
@@ -120,6 +121,8 @@ def test_hub_fuses_streams_logs_and_replays_bit_for_bit(setup, key):
     text = out.getvalue()
     assert "unit   2" in text and "last fix" in text and "sigma" in text and "unsigned 1" in text
     assert "\x1b[" not in text  # not a tty: plain lines
+    assert "[track 29.0 fps faults lidar 3" in text  # the unit's own COLLOC_UNIT_STATUS
+    assert "pose out" in text
 
     # the tlog: observations in, poses out, fused-pose records; pymavlink-format records
     kinds = {codec.decode(f).get_type() for _, f in read_tlog(tmp / "hub.tlog")}
