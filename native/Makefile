@@ -30,16 +30,16 @@ $(BUILD)/bench: $(SRC) $(HDR) tests/bench_colloc_pf.c | $(BUILD)
 	$(CC) $(CFLAGS) -O3 -I. $(SRC) tests/bench_colloc_pf.c -lm -o $@
 
 test: $(BUILD)/test_host
-	./$(BUILD)/test_host
+	$(BUILD)/test_host
 
 asan: $(BUILD)/test_asan
-	ASAN_OPTIONS=detect_leaks=1 UBSAN_OPTIONS=print_stacktrace=1 ./$(BUILD)/test_asan
+	ASAN_OPTIONS=detect_leaks=1 UBSAN_OPTIONS=print_stacktrace=1 $(BUILD)/test_asan
 
 aarch64: $(BUILD)/test_aarch64
-	$(QEMU) ./$(BUILD)/test_aarch64
+	$(QEMU) $(BUILD)/test_aarch64
 
 bench: $(BUILD)/bench
-	./$(BUILD)/bench
+	$(BUILD)/bench
 
 clean:
 	rm -rf $(BUILD)

@@ -33,7 +33,7 @@ class Detection:
     spread_px: float
     scale_px: float
     hit_fraction: float
-    cov: np.ndarray = field(repr=False)
+    cov: np.ndarray = field(repr=False, compare=False)
 
     @classmethod
     def from_row(cls, pair: tuple[str, str], row: np.ndarray) -> Detection:

@@ -1,0 +1,124 @@
+"""The Tracker facade: bad input is refused before C, strided rows are fine, sizes re-init."""
+
+import builtins
+
+import numpy as np
+import pytest
+from _scenes import block_scene
+
+from colloc.errors import ConfigError
+from colloc.tracker import Detection, Tracker
+from colloc.tracker.native import NativeBackend, NativeError
+from colloc.tracker.params import PFParams
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return block_scene()
+
+
+@pytest.mark.parametrize("frame,exc", [
+    ([[0, 0, 0]], TypeError),                                   # not an array
+    (np.zeros((24, 32, 3), np.float32), TypeError),             # wrong dtype
+    (np.zeros((24, 32), np.uint8), ValueError),                 # grey
+    (np.zeros((24, 32, 4), np.uint8), ValueError),              # BGRA
+    (np.zeros((0, 32, 3), np.uint8), ValueError),               # empty
+    (np.zeros((24, 64, 3), np.uint8)[:, ::2], ValueError),      # pixel-strided view
+    (np.zeros((24, 32, 3), np.uint8)[::-1], ValueError),        # negative row stride
+    (np.zeros((3, 24, 32), np.uint8).transpose(1, 2, 0), ValueError),  # planar
+])
+def test_bad_frames_raise_before_c(frame, exc):
+    tracker = Tracker(particles=64)
+    with pytest.raises(exc):
+        tracker.step(frame)
+    assert tracker.frame_index == 0
+
+
+def test_row_strided_view_equals_contiguous_copy(scene):
+    frame, _ = scene
+    wide = np.zeros((frame.shape[0], frame.shape[1] + 40, 3), np.uint8)
+    wide[:, 20:20 + frame.shape[1]] = frame
+    view = wide[:, 20:20 + frame.shape[1]]
+    assert not view.flags.c_contiguous
+    a, b = Tracker(particles=1000, seed=4), Tracker(particles=1000, seed=4)
+    for _ in range(5):
+        da, db = a.step(view), b.step(frame.copy())
+    assert da[0] == db[0] and da[0].detected
+    np.testing.assert_array_equal(a.backend.state, b.backend.state)
+
+
+def test_detection_fields_and_reinit_on_new_size(scene):
+    frame, _ = scene
+    tracker = Tracker([("green", "red"), "red/green"], particles=2000, seed=1)
+    for _ in range(15):
+        dets = tracker.step(frame)
+    d = dets[0]
+    assert isinstance(d, Detection) and d.pair == ("green", "red") and d.detected
+    assert abs(d.u - 160) < 3 and abs(d.v - 120) < 3
+    assert d.cov.shape == (2, 2) and d.spread_px**2 == pytest.approx(
+        np.linalg.eigvalsh(d.cov).max(), rel=1e-6, abs=1e-9)
+    assert 0 < d.hit_fraction <= 1 and d.scale_px >= 3
+    assert not dets[1].detected
+    small = np.ascontiguousarray(frame[:100, :150])
+    tracker.step(small)
+    state = tracker.backend.state
+    assert tracker.size == (150, 100)
+    assert state[:, 0].max() <= 149 and state[:, 1].max() <= 99
+
+
+def test_configuration_errors():
+    with pytest.raises(ConfigError):
+        Tracker([("green", "green")])
+    with pytest.raises(ConfigError):
+        Tracker(["green-red"])
+    with pytest.raises(ConfigError):
+        Tracker([])
+    with pytest.raises(ConfigError):
+        Tracker(particles=0)
+    with pytest.raises(ConfigError, match="unknown colour"):
+        Tracker([("green", "mauve")])
+    with pytest.raises(ConfigError, match="backend"):
+        Tracker(backend="opencl")
+    with pytest.raises(ConfigError, match="2\\^31"):
+        Tracker(particles=1 << 20, params=PFParams(weight_hi=4096))
+
+
+def test_for_particles_keeps_large_counts_valid():
+    assert PFParams.for_particles(4096).weight_hi == 4096
+    p = PFParams.for_particles(8_000_000)
+    p.validate(8_000_000)
+    assert p.weight_hi < 4096
+
+
+def test_warp_missing_gives_clear_error(monkeypatch):
+    real_import = builtins.__import__
+
+    def no_warp(name, *args, **kwargs):
+        if name == "warp" or name.startswith("warp."):
+            raise ImportError("No module named 'warp'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.delitem(__import__("sys").modules, "colloc.tracker.warp", raising=False)
+    monkeypatch.setattr(builtins, "__import__", no_warp)
+    with pytest.raises(ImportError, match="warp-lang"):
+        Tracker(backend="warp")
+
+
+def test_native_backend_checks_and_status(scene):
+    frame, lut = scene
+    b = NativeBackend(1, 256)
+    with pytest.raises(RuntimeError, match="init"):
+        b.step(frame, lut, [1], [2], 0)
+    b.init(frame.shape[1], frame.shape[0])
+    with pytest.raises(ValueError):
+        b.step(frame[:10], lut, [1], [2], 0)
+    with pytest.raises(ValueError):
+        b.step(frame, lut[:100], [1], [2], 0)
+    with pytest.raises(ValueError):
+        b.set_state(np.zeros((1, 5, 3), np.float32))
+    with pytest.raises(ValueError):
+        NativeBackend(1, 64, device="cuda")
+    # a status from C surfaces as an exception, never as a silent result
+    b._cp.weight_lo = 0
+    with pytest.raises(NativeError, match="status 3"):
+        b.step(frame, lut, [1], [2], 0)

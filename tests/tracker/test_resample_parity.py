@@ -1,0 +1,101 @@
+"""Systematic resampling (exact in integers) and C vs NumPy state parity, frame by frame."""
+
+import numpy as np
+import pytest
+from _scenes import block_scene, pair_masks
+from colloc.tracker._colloc_pf import lib
+
+from colloc.tracker import rng
+from colloc.tracker.native import NativeBackend
+from colloc.tracker.params import PFParams
+from colloc.tracker.reference import NumpyBackend
+
+
+def python_resample(weights, total_key_h):
+    """The spec's step 3 in Python integers, one target."""
+    w = [int(x) for x in weights]
+    n = len(w)
+    cum, acc = [], 0
+    for x in w:
+        acc += x
+        cum.append(acc)
+    total = cum[-1]
+    r = (total_key_h * total) >> 32
+    out, j = [], 0
+    for i in range(n):
+        pos = (i * total + r) // n
+        while cum[j] <= pos:
+            j += 1
+        out.append(j)
+    return np.array(out)
+
+
+def resample_numpy(weights, seed=5, frame=3):
+    b = NumpyBackend(len(weights), weights.shape[1], seed=seed)
+    return b._resample(weights, rng.frame_key(seed, frame))
+
+
+def test_identity_on_equal_weights():
+    w = np.full((3, 1000), 7, dtype=np.uint32)
+    np.testing.assert_array_equal(resample_numpy(w), np.tile(np.arange(1000), (3, 1)))
+
+
+def test_proportions_within_one_copy():
+    g = np.random.default_rng(1)
+    n = 2000
+    w = np.where(g.random((2, n)) < 0.3, 256, 1).astype(np.uint32)
+    src = resample_numpy(w)
+    for t in range(2):
+        copies = np.bincount(src[t], minlength=n)
+        expect = n * w[t] / w[t].sum()
+        assert np.all(np.abs(copies - expect) < 1.0)
+        assert np.all(np.diff(src[t]) >= 0)  # systematic resampling keeps order
+
+
+@pytest.mark.parametrize("n,whi", [(1000, 256), (1 << 19, 4095)])
+def test_exact_against_python_integers(n, whi):
+    # the second case takes the cumulative total close to 2^31
+    g = np.random.default_rng(n)
+    w = np.where(g.random((1, n)) < 0.9, whi, 1).astype(np.uint32)
+    seed, frame = 5, 3
+    h = int(rng.draw(rng.particle_key(rng.frame_key(seed, frame), np.uint32(0xFFFFFFFF)), 0))
+    expect = python_resample(w[0], h)
+    np.testing.assert_array_equal(resample_numpy(w, seed, frame)[0], expect)
+
+
+def run_both(frames, targets, n, params=None, simd=True, seed=3, n_frames=6):
+    nb, cb = NumpyBackend(targets, n, seed, params), NativeBackend(targets, n, seed, params)
+    top, bottom = pair_masks(targets)
+    had = lib.colloc_pf_simd(-1)
+    lib.colloc_pf_simd(1 if simd else 0)
+    try:
+        for b in (nb, cb):
+            b.init(frames[0][0].shape[1], frames[0][0].shape[0])
+        for f in range(n_frames):
+            frame, lut = frames[f % len(frames)]
+            dn = nb.step(frame, lut, top, bottom, f)
+            dc = cb.step(frame, lut, top, bottom, f)
+            np.testing.assert_array_equal(cb.state, nb.state, err_msg=f"frame {f}")
+            np.testing.assert_array_equal(cb.lost, nb.lost)
+            np.testing.assert_allclose(dc, dn, rtol=1e-9, atol=1e-6)
+    finally:
+        lib.colloc_pf_simd(had)
+    return dc
+
+
+@pytest.mark.parametrize("simd", [True, False])
+def test_c_matches_numpy_bit_for_bit(simd):
+    frames = [block_scene(seed=k, centre=(150 + 4 * k, 120 + 2 * k)) for k in range(3)]
+    det = run_both(frames, targets=2, n=3001, simd=simd)  # not a multiple of the SIMD width
+    assert det[0, 5] == 1.0 and det[1, 5] == 0.0  # green/red found, red/green absent
+
+
+def test_c_matches_numpy_with_large_total():
+    frames = [block_scene(seed=1)]
+    run_both(frames, targets=1, n=1 << 19, params=PFParams(weight_hi=4095), n_frames=2)
+
+
+def test_c_matches_numpy_at_image_borders():
+    # a landmark cut by the top-left corner: pattern pixels fall outside the image
+    frame, lut = block_scene(width=64, height=48, centre=(6, 4), half_width=8, band=10)
+    run_both([(frame, lut)], targets=1, n=2048, params=PFParams(scale_max_px=60.0))
