@@ -35,10 +35,20 @@ def make_units(world: World, clock: SimClock, seed: int, mode: str = "oracle",
             units[uid] = OracleUnit(world, rig, tg, clock, samples,
                                     rng=np.random.default_rng([seed, uid, 0x0AC1E]))
         else:
-            from colloc.sim.unit_adapter import make_controller
-
-            units[uid] = make_controller(world, rig, tg, clock, seed, particles, samples)
+            units[uid] = _controller(world, rig, tg, clock, seed, particles, samples)
     return units, rigs
+
+
+def _controller(world, rig, targets, clock, seed, particles, samples):
+    """colloc.unit.UnitController on this rig: the C tracker over the rendered frames."""
+    from colloc.unit import UnitController, build_tracker
+
+    sc = world.scenario
+    peers = {t: (world.units[t].top, world.units[t].bottom) for t in targets}
+    tracker = build_tracker(list(peers.values()), particles, "c", seed * 1000 + rig.unit_id)
+    return UnitController(rig.unit_id, tracker, rig.servo, rig.lidar, rig.camera, peers,
+                          rig.camera.intrinsics, rig.range_table, rig.bearing_table, clock,
+                          landmark_radius_m=sc.landmark.radius_m, lidar_samples=samples)
 
 
 def run_ticks(units: dict, clock: SimClock, dt_s: float, until_s: float, on_obs=None,

@@ -20,17 +20,17 @@ import numpy as np
 from colloc.errors import ConfigError
 from colloc.sim.scenario import CameraSpec, LandmarkSpec
 
-# Named landmark colours as OpenCV HSV (H in 0-180): saturated and bright, away from skin and
-# sky so the tracker's HSV ranges pick them out of the photographs.
+# Named landmark colours as OpenCV HSV (H in 0-180): saturated and bright, each well inside
+# the tracker's named range (colloc.tracker.colours.NAMED; a test checks it).
 COLOUR_HSV = {
     "red": (0, 235, 210),
     "orange": (14, 235, 235),
-    "yellow": (30, 220, 225),
+    "yellow": (27, 220, 225),
     "green": (60, 220, 185),
-    "cyan": (90, 220, 205),
-    "blue": (120, 225, 205),
+    "cyan": (92, 220, 205),
+    "blue": (114, 225, 205),
     "purple": (138, 200, 190),
-    "magenta": (155, 210, 210),
+    "magenta": (157, 210, 210),
 }
 BODY_BGR = (48, 46, 44)
 
@@ -168,7 +168,7 @@ class Renderer:
         s = np.where(cols, (b - np.sqrt(np.maximum(disc, 0.0))) / a, cF)  # cF: any finite
         # Lambert shading from the surface normal in the horizontal plane
         nF, nL = (s - cF) / radius, (s * xn - cL) / radius
-        shade = 0.45 + 0.55 * np.clip(nF * light_fl[0] + nL * light_fl[1], 0.0, 1.0)
+        shade = 0.6 + 0.4 * np.clip(nF * light_fl[0] + nL * light_fl[1], 0.0, 1.0)
         z_all = [z for lo, hi, _ in bands for z in (lo, hi)]
         v_of = {z: k.cy_px - k.fy_px * (z - self.cam.height_m) / s for z in set(z_all)}
         vmin = min(np.min(np.where(cols, v_of[max(z_all)], np.inf)), h)

@@ -175,11 +175,19 @@ def _span(v):
     return None
 
 
+def _nonneg(v):
+    return None if v >= 0 else "must be >= 0"
+
+
+_MAY_BE_ZERO = {"noise_sigma", "lighting_amplitude", "base_m", "height_m"}
+
+
 def _dataclass_from(reader: _Reader, cls, kinds: dict):
     kwargs = {}
     for key, kind in kinds.items():
         default = getattr(cls, key)
-        checker = _positive if kind in (int, float) else None
+        checker = ((_nonneg if key in _MAY_BE_ZERO else _positive) if kind in (int, float)
+                   else None)
         kwargs[key] = reader.get(key, kind, default, checker)
     reader.unknown(kinds)
     return cls(**kwargs)
