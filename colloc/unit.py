@@ -96,6 +96,12 @@ class UnitController:
     uncertainty : callable(target_id) -> float or None, optional
         How uncertain the fused estimate of a target is (e.g. covariance trace, m^2); the
         scheduler visits uncertain targets sooner.
+    transition_dz_m : float, optional
+        Height of the landmarks' colour transition above the camera's optical centre (m).
+        With it a range is kept only if the detection lies on the row a landmark at that range
+        would (``_row_check``); without it, targets sharing an image column are not measured.
+    max_bearing_jump_rad : float
+        A detection this far from the target's bearing measured moments ago is taken as false.
     """
 
     def __init__(self, unit_id: int, tracker, servo: PanServo, lidar: Rangefinder,
@@ -550,7 +556,8 @@ def _hardware(config_path: str):
         settle_frames=ctl.settle_frames, measurements_per_visit=ctl.measurements_per_visit,
         max_attempts_per_visit=ctl.max_attempts_per_visit, visit_timeout_s=ctl.visit_timeout_s,
         retry_lost_after_s=ctl.retry_lost_after_s, memory_s=ctl.memory_s,
-        frozen_limit=ctl.frozen_limit, lidar_samples=cfg.lidar.samples)
+        frozen_limit=ctl.frozen_limit, lidar_samples=cfg.lidar.samples,
+        transition_dz_m=cfg.transition_above_camera_m)
     return controller, publisher
 
 

@@ -109,6 +109,7 @@ class UnitConfig:
     pair: tuple[str, str]
     peers: dict[int, tuple[str, str]]
     landmark_radius_m: float = 0.053
+    transition_above_camera_m: float | None = None
     camera: CameraConfig = field(default_factory=CameraConfig)
     servo: ServoConfig = field(default_factory=ServoConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
@@ -201,6 +202,8 @@ def from_dict(data: dict, path: str | Path = "<unit config>") -> UnitConfig:
     unit_id = unit.get("id", int, check=_unit_id, why="must be 1..254")
     pair = _pair(unit)
     radius = unit.get("landmark_radius_m", float, 0.053, _positive, "must be > 0")
+    transition_dz = unit.get("transition_above_camera_m", float, None,
+                             lambda v: abs(v) < 5.0, "must be within +-5 m")
     unit.finish()
 
     peers_table = root.sub("peers")
@@ -326,7 +329,8 @@ def from_dict(data: dict, path: str | Path = "<unit config>") -> UnitConfig:
     root.finish()
 
     return UnitConfig(path=path, unit_id=unit_id, pair=pair, peers=peers,
-                      landmark_radius_m=radius, camera=camera, servo=servo, lidar=lidar,
+                      landmark_radius_m=radius, transition_above_camera_m=transition_dz,
+                      camera=camera, servo=servo, lidar=lidar,
                       tracker=tracker, mount=mount, mavlink=mavlink, noise=noise,
                       control=control)
 

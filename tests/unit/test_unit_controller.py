@@ -254,3 +254,79 @@ def test_bad_construction():
     with pytest.raises(ValueError, match="intrinsics"):
         UnitController(1, _NoTracker(1), _Still(), None, _BlankCamera(), {2: ("a", "b")},
                        (0.0, 1.0, 1.0, 1.0))
+
+
+class _Scripted:
+    """A tracker whose detections the test sets: {target_id: (u, v)}."""
+
+    def __init__(self, order):
+        self.order = order
+        self.now = {}
+
+    def step(self, image):
+        return [Detection(True, *self.now[t], 1.0, 10.0, 0.2) if t in self.now
+                else Detection(False, 0, 0, 0, 0, 0) for t in self.order]
+
+
+class _FixedLidar:
+    def __init__(self, range_m):
+        self.range_m = range_m
+        self.reads = 0
+
+    def read(self):
+        from colloc.drivers.interfaces import RangeReading
+
+        self.reads += 1
+        return RangeReading(self.range_m, 0)
+
+
+def _scripted_controller(range_m=3.0, dz=None):
+    targets = {2: ("a", "b"), 3: ("c", "d")}
+    tracker = _Scripted([2, 3])
+    ctl = UnitController(1, tracker, _Still(), _FixedLidar(range_m), _BlankCamera(), targets,
+                         (500.0, 500.0, 320.0, 240.0), clock=lambda: 0, landmark_radius_m=0.0,
+                         transition_dz_m=dz, measurements_per_visit=100)
+    ctl.current = 2
+    return ctl, tracker
+
+
+def test_row_check_keeps_a_range_only_on_the_landmarks_row():
+    ctl, tracker = _scripted_controller(range_m=3.0, dz=0.15)
+    v_true = 240 - 500 * 0.15 / 3.0  # 215
+    tracker.now = {2: (320.0, v_true)}
+    assert len(ctl.step()) == 1
+    tracker.now = {2: (320.0, v_true - 15)}  # a beam echo that cannot come from this landmark
+    assert ctl.step() == []
+    assert ctl.counters["range_mismatch"] == 1
+
+
+def test_same_column_pairs_resolved_by_the_row_or_skipped():
+    # without geometry: neither is measured, the lidar is not even fired
+    ctl, tracker = _scripted_controller(range_m=3.0, dz=None)
+    tracker.now = {2: (320.0, 200.0), 3: (321.0, 215.0)}
+    assert ctl.step() == [] and ctl.lidar.reads == 0
+    assert ctl.counters["ambiguous"] == 1
+    # with geometry: the current target (2) is the false pair above 3's landmark
+    ctl, tracker = _scripted_controller(range_m=3.0, dz=0.15)
+    tracker.now = {2: (320.0, 200.0), 3: (321.0, 215.0)}
+    assert ctl.step() == []
+    assert ctl.counters["range_mismatch"] == 1
+    # ... and that bearing is then ignored for target 2 for the rest of the visit
+    assert ctl.step() == [] and ctl.lidar.reads == 1
+    # the genuine one is measured when it is the current target
+    ctl, tracker = _scripted_controller(range_m=3.0, dz=0.15)
+    ctl.current = 3
+    tracker.now = {2: (320.0, 200.0), 3: (320.5, 215.0)}
+    (obs,) = ctl.step()
+    assert obs.target_id == 3 and obs.range_m == pytest.approx(3.0)
+
+
+def test_detection_far_from_a_fresh_measurement_is_false():
+    ctl, tracker = _scripted_controller(range_m=3.0, dz=0.15)
+    tracker.now = {2: (320.0, 215.0)}
+    assert len(ctl.step()) == 1  # measured at bearing 0
+    ctl.current = 3
+    tracker.now = {2: (20.0, 215.0), 3: (500.0, 215.0)}  # 2 "jumped" by 0.54 rad in 33 ms
+    ctl.step()
+    assert ctl.counters["false_detections"] == 1
+    assert ctl.targets[2].last_bearing_rad == pytest.approx(0.0)

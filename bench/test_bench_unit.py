@@ -1,0 +1,50 @@
+"""pytest-benchmark of the unit loop: 8 targets x 4096 particles, C backend, simulated sensors.
+
+The issue's target: the loop sustains >= 30 frames/s on this machine. The benchmark times one
+``UnitController.step()`` (frame read included: the simulator renders it); the table with the
+capture-to-observation latency (median, p99) is ``colloc bench unit`` (colloc/unitbench.py).
+"""
+
+from __future__ import annotations
+
+import tempfile
+
+import pytest
+
+from colloc.unit import build_sim_unit, unit_pf_params
+from colloc.unitbench import make_tracker, ring_scenario, run
+
+FRAME_S = 1 / 30
+
+
+@pytest.fixture(scope="module")
+def unit():
+    path = ring_scenario(f"{tempfile.mkdtemp(prefix='colloc-bench-unit-')}/ring.toml", 8)
+    from colloc.unitbench import _PAIRS
+
+    tracker = make_tracker(_PAIRS[:8], 4096, "c", 0, unit_pf_params())
+    controller, clock = build_sim_unit(path, 1, stepped=True, tracker=tracker)
+    return controller, clock
+
+
+def test_bench_unit_step_8x4096(benchmark, unit):
+    controller, clock = unit
+    produced = []
+
+    def one_frame():
+        produced.extend(controller.step())
+        clock.advance(FRAME_S)
+
+    benchmark.pedantic(one_frame, rounds=600, iterations=1, warmup_rounds=10)
+    benchmark.extra_info["observations"] = len(produced)
+    benchmark.extra_info["counters"] = {k: v for k, v in controller.counters.items() if v}
+    assert benchmark.stats.stats.median < FRAME_S, "the unit loop cannot keep up with 30 fps"
+    assert produced, "the unit measured nothing in 20 s of simulated time"
+
+
+def test_bench_unit_latency(benchmark):
+    result = benchmark.pedantic(run, kwargs={"frames": 900}, rounds=1, iterations=1)
+    benchmark.extra_info.update({k: v for k, v in result.items() if k != "counters"})
+    assert result["loop_fps"] >= 30.0
+    assert result["observations"] > 0
+    assert result["latency_p99_ms"] < 1000 * FRAME_S
