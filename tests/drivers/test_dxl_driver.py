@@ -218,3 +218,20 @@ def test_vanished_port_is_a_bus_error():
         assert bus.counters["bus_errors"] + bus.counters["timeouts"] >= 1
     finally:
         bus.close()
+
+
+def test_deadline_follows_baud_and_packet_length():
+    class Port:  # never touched: deadline_s is arithmetic on the bus settings
+        def close(self):
+            pass
+
+    slow = Dynamixel(Port(), 57600, latency_s=0.0, return_delay_s=0.0)
+    fast = Dynamixel(Port(), 1_000_000, latency_s=0.0, return_delay_s=0.0)
+    # a Present Position read: 14 bytes out, 15 back, 10 bits a byte
+    assert slow.deadline_s(14, 15) == pytest.approx(29 * 10 / 57600)
+    assert fast.deadline_s(14, 15) == pytest.approx(29 * 10 / 1e6)
+    # a sync read of two servos waits for both replies and both return delays
+    bus = Dynamixel(Port(), 57600, latency_s=0.034, return_delay_s=0.0005)
+    assert bus.deadline_s(16, 15, replies=2) == pytest.approx(46 * 10 / 57600 + 0.001 + 0.034)
+    with pytest.raises(ConfigError):
+        Dynamixel(Port(), 0)
