@@ -238,3 +238,18 @@ def test_moving_anchors_through_anchor_at():
         solve_swarm(obs, anchors, anchor_at=at)  # needs anchor_mode="fixed"
     with pytest.raises(EstimationError):
         solve_swarm(obs, anchors, anchor_mode="fixed", anchor_at=lambda u, t: np.zeros((1, 3)))
+
+
+def test_crlb_single_observation_equals_eq7():
+    from colloc.fusion.gaussian import polar_to_position
+
+    poses = {1: np.array([1.0, 2.0, 0.4]), 2: np.array([4.0, 6.0, -1.0])}
+    bound = crlb(poses, [(1, 2)], (VR, VB), {1: _fixed(1, poses[1])})
+    d = poses[2][:2] - poses[1][:2]
+    _, cov = polar_to_position(np.hypot(*d), np.arctan2(d[1], d[0]) - 0.4, VR, VB,
+                               poses[1][:2], 0.4)
+    np.testing.assert_allclose(bound[2][:2, :2], cov, rtol=1e-9)
+    assert bound[2][2, 2] == UNOBSERVED_HEADING_VAR_RAD2
+    np.testing.assert_allclose(bound[1], 0.0)
+    # without anchors the lowest id is the gauge: same answer
+    np.testing.assert_allclose(crlb(poses, [(1, 2)], (VR, VB))[2][:2, :2], cov, rtol=1e-9)
