@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 import socket
 
 import numpy as np
@@ -34,11 +33,12 @@ def udp_port() -> int:
 
 
 @pytest.fixture(autouse=True)
-def _home(tmp_path_factory, monkeypatch):
+def _env(tmp_path_factory, monkeypatch):
     # MAVSDK and the dialect cache write under HOME; keep them out of the real one
     monkeypatch.setenv("HOME", str(tmp_path_factory.mktemp("home")))
-    yield
-    os.environ.pop("COLLOC_TEST_NOTHING", None)
+    # without MAVLINK20, pymavlink's mavutil picks its MAVLink 1 dialect, which ignores
+    # signatures: every pymavlink peer in these tests is a MAVLink 2 one
+    monkeypatch.setenv("MAVLINK20", "1")
 
 
 class StandInEngine:

@@ -5,7 +5,6 @@ matches the simulator's truth converted to NED."""
 from __future__ import annotations
 
 import math
-import os
 import time
 
 import numpy as np
@@ -40,7 +39,6 @@ def test_ned_positions_match_simulated_truth(key):
         anchors=anchors, listen=f"udpin:127.0.0.1:{listen}", status_period_s=0.0,
     )
     hub = Hub(cfg, key=key, out=None)
-    os.environ["MAVLINK20"] = "1"
     ap = mavutil.mavlink_connection(f"udpin:127.0.0.1:{ap_port}", dialect="common")
     ap.setup_signing(key, sign_outgoing=False)  # the autopilot holds the swarm key
     pubs = {u: ObservationPublisher([f"udpout:127.0.0.1:{listen}"], key, u)

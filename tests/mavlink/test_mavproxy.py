@@ -80,7 +80,6 @@ def test_mavproxy_routes_signed_observations_and_writes_a_readable_tlog(tmp_path
     # the last 100 sent after forwarding began all arrived
     assert {o.t_capture_us for o in sent[-100:]} <= {g.t_capture_us for g in got}
 
-    os.environ["MAVLINK20"] = "1"
     from pymavlink import mavutil
 
     conn = mavutil.mavlink_connection(str(tlog), dialect="common")

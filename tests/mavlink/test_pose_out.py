@@ -181,8 +181,6 @@ def test_bad_url_raises():
 
 
 def _receiver(port, key=None):
-    # without MAVLINK20 set, mavutil picks the MAVLink 1 dialect, which ignores signatures
-    os.environ["MAVLINK20"] = "1"
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="common")
     if key is not None:
         conn.setup_signing(key, sign_outgoing=False)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import socket
 import time
 
@@ -84,7 +83,6 @@ def test_pymavlink_reads_our_tlog(tmp_path):
     with TlogWriter(path) as w:
         for _ in range(3):
             w.write(bytes(mav.heartbeat_encode(18, 8, 0, 0, 4).pack(mav)))
-    os.environ["MAVLINK20"] = "1"
     conn = mavutil.mavlink_connection(str(path), dialect="common")
     got = list(iter(lambda: conn.recv_match(type="HEARTBEAT"), None))
     assert len(got) == 3 and all(m.get_srcSystem() == 9 for m in got)
