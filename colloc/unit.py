@@ -40,8 +40,9 @@ _LIDAR_ERRORS = {BusError: "lidar_bus_errors", MeasurementError: "lidar_no_signa
                  DeviceTimeout: "lidar_timeouts"}
 
 
-def _monotonic_us() -> int:
-    return time.monotonic_ns() // 1000
+def _unix_us() -> int:
+    """Stamps that cross processes are Unix-epoch microseconds (CONTRACTS.md, time base)."""
+    return time.time_ns() // 1000
 
 
 def _pinhole(intrinsics) -> tuple[float, float, float, float]:
@@ -108,7 +109,7 @@ class UnitController:
                  camera: FrameSource, targets: Mapping[int, tuple[str, str]], intrinsics,
                  range_table: NoiseTable = PAPER_RANGE[1],
                  bearing_table: NoiseTable = PAPER_BEARING[1],
-                 clock: Callable[[], int] = _monotonic_us, *, landmark_radius_m: float = 0.053,
+                 clock: Callable[[], int] = _unix_us, *, landmark_radius_m: float = 0.053,
                  centre_tolerance_rad: float = 0.004, sweep_step_rad: float = 0.5,
                  settle_frames: int = 6, measurements_per_visit: int = 3,
                  max_attempts_per_visit: int = 30, visit_timeout_s: float = 15.0,
@@ -199,10 +200,8 @@ class UnitController:
         history = self._angle_history
         before = [h for h in history if h[0] <= t_us]
         after = [h for h in history if h[0] >= t_us]
-        if not before:
-            return after[0][1]
-        if not after:
-            return before[-1][1]
+        if not before or not after:
+            return history[-1][1]  # outside the readings: the freshest one
         (t0, a0), (t1, a1) = before[-1], after[0]
         if t1 == t0:
             return a1
@@ -563,11 +562,12 @@ def _hardware(config_path: str):
 
 def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, stepped: bool = False,
                    particles: int = 4096, backend: str = "c", tracker=None,
-                   targets: Sequence[int] | None = None):
+                   targets: Sequence[int] | None = None, epoch_us: int | None = None):
     """A UnitController on the simulator's sensors for ``unit_id`` of a scenario.
 
     ``targets`` limits the peers measured (default: every other unit). Returns (controller,
-    clock); ``stepped=False`` runs in real time (``colloc-unit --sim``).
+    clock); ``stepped=False`` runs in real time (``colloc-unit --sim``), world time = Unix time
+    since ``epoch_us`` (default: COLLOC_SIM_EPOCH_US, else this process's start).
     """
     import numpy as np
 
@@ -582,7 +582,7 @@ def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, stepped: 
     if spec.passive:
         raise ConfigError(f"{scn.path}: unit {unit_id} is passive (a landmark only)")
     world = World(scn, seed)
-    clock = SimClock(stepped=stepped)
+    clock = SimClock(stepped=stepped, epoch_us=epoch_us)
     faults = tuple(f for f in scn.faults if f.unit == unit_id)
     rng = np.random.default_rng([seed, unit_id])
     servo = SimServo(clock, scn.servo, faults=faults, rng=rng)
@@ -621,6 +621,9 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--sim", metavar="SCENARIO", help="simulate this unit's sensors")
     parser.add_argument("--id", type=int, help="unit id in the scenario (with --sim)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--epoch-us", type=int, default=None,
+                        help="Unix time (us) of world time 0, shared by every unit process "
+                             "(default: $COLLOC_SIM_EPOCH_US, else now)")
     parser.add_argument("--duration", type=float, default=0.0,
                         help="stop after this many seconds (0 = until interrupted)")
     parser.add_argument("--endpoint", action="append", default=[],
@@ -639,9 +642,14 @@ def main(argv: list[str] | None = None) -> int:
                 parser.error("--sim needs --id")
             from colloc.mavlink.bus import ObservationPublisher
             from colloc.mavlink.keys import load_key
+            from colloc.sim import scenario as scenario_mod
 
+            if scenario_mod.load(args.sim).unit(args.id).passive:
+                print(f"unit {args.id}: passive in {args.sim} (a landmark only), nothing to do")
+                return 0
             controller, _ = build_sim_unit(args.sim, args.id, args.seed,
-                                           particles=args.particles, backend=args.backend)
+                                           particles=args.particles, backend=args.backend,
+                                           epoch_us=args.epoch_us)
             key = load_key(args.key) if args.key else None
             publisher = ObservationPublisher(args.endpoint or None, key, args.id)
     except CollocError as exc:

@@ -85,8 +85,9 @@ def decode_status(value: int) -> list[str]:
     return names
 
 
-def _monotonic_us() -> int:
-    return time.monotonic_ns() // 1000
+def _unix_us() -> int:
+    """Stamps that cross processes are Unix-epoch microseconds (CONTRACTS.md, time base)."""
+    return time.time_ns() // 1000
 
 
 class LidarLite:
@@ -114,7 +115,7 @@ class LidarLite:
     def __init__(self, bus, address: int = DEFAULT_ADDRESS, *, bias_every: int = 100,
                  retries: int = 3, busy_timeout_s: float = 0.05, poll_interval_s: float = 0.0002,
                  reject: Status = DEFAULT_REJECT, min_range_m: float = 0.05,
-                 clock_us: Callable[[], int] = _monotonic_us):
+                 clock_us: Callable[[], int] = _unix_us):
         if not 0 <= address <= 0x7F:
             raise ValueError(f"I2C address must be 7-bit, got {address:#x}")
         if bias_every < 1:

@@ -52,3 +52,8 @@ def test_config_errors_exit_with_a_message(tmp_path, capsys):
     assert "ConfigError" in err and str(bad) in err and "[unit] id" in err
     assert main(["--sim", "no-such-scenario", "--id", "1"]) == 1
     assert "unknown scenario" in capsys.readouterr().err
+
+
+def test_passive_unit_has_nothing_to_do(capsys):
+    assert main(["--sim", "paper-stationary", "--id", "3", "--duration", "1"]) == 0
+    assert "passive" in capsys.readouterr().out
