@@ -9,6 +9,10 @@ noise from the paper-shaped characterisation tables (colloc.fusion.noise). Per u
 - joint: ``solve_swarm`` over every observation of the window;
 - filtered: ``FusionEngine`` fed the same observations in time order, read at the last frame.
 
+A fourth scenario has anchors known only to 2 cm / 0.01 rad: each anchor's pose error is
+shared by all its observations, so eq. 8-9 (which assumes independence) is overconfident;
+"paper-CI" fuses the same estimates by covariance intersection instead.
+
 Columns: position RMSE, mean position NEES (2 dof: 2.0 is consistent), RMSE over the CRLB of
 the joint problem (all observations; 1.0 is efficient, the paper method uses less data), and
 heading RMSE. The timing table runs in a child process with a single-threaded BLAS
@@ -27,7 +31,7 @@ import time
 import numpy as np
 
 from colloc.fusion import montecarlo as mc
-from colloc.fusion.combine import information_fusion
+from colloc.fusion.combine import covariance_intersection, information_fusion
 from colloc.fusion.gaussian import polar_to_position
 from colloc.fusion.intercal import fuse_orientations, orientation_from_mutual
 from colloc.fusion.joint import crlb, solve_swarm
@@ -50,8 +54,12 @@ def var_bearing(d):
     return float(PAPER_BEARING[2].sigma_at(d)) ** 2
 
 
-def paper_estimates(obs, anchors: dict, unknown) -> dict:
-    """Eq. 6-10 per unknown unit: {id: (xy (2,), cov (2, 2), phi or None)}."""
+def paper_estimates(obs, anchors: dict, unknown, fuse: str = "info") -> dict:
+    """Eq. 6-10 per unknown unit: {id: (xy (2,), cov (2, 2), phi or None)}.
+
+    ``fuse="info"`` combines the per-observation positions by eq. 8-9, ``"ci"`` by covariance
+    intersection (consistent when they share an anchor's pose error).
+    """
     into = {u: [] for u in unknown}
     back = {}
     for o in obs:
@@ -70,7 +78,10 @@ def paper_estimates(obs, anchors: dict, unknown) -> dict:
             np.array([o.range_m for o in lst]), np.array([o.bearing_rad for o in lst]),
             np.array([o.var_range_m2 for o in lst]), np.array([o.var_bearing_rad2 for o in lst]),
             s[:, :2], s[:, 2], cs[:, :2, :2], cs[:, 2, 2])
-        mean, p = information_fusion(xy, cov)
+        if fuse == "ci":
+            mean, p = covariance_intersection(xy, cov)
+        else:
+            mean, p = information_fusion(xy, cov)
         phis, pvars = [], []
         for o, sk, ck in zip(lst, s, cs, strict=True):
             r = back.get((o.observer_id, u, o.t_capture_us))
@@ -99,16 +110,22 @@ def _engine_estimates(obs, anchors, ids, t_end_us):
     return out
 
 
-def monte_carlo(n_units: int, n_anchors: int, frames: int, trials: int, seed: int) -> list:
-    """Rows (method, rmse_m, nees, crlb_ratio, heading_rmse_rad, coverage) for one scenario."""
+def monte_carlo(n_units: int, n_anchors: int, frames: int, trials: int, seed: int,
+                anchor_cov=None) -> list:
+    """Rows (method, rmse_m, nees, crlb_ratio, heading_rmse_rad, coverage) for one scenario.
+
+    ``anchor_cov`` (3, 3): anchors known only to that covariance (their reported pose is drawn
+    around the truth each trial, and the paper method is run with eq. 8-9 and with CI);
+    None: exactly known.
+    """
     rng = np.random.default_rng(seed)
     side = 3.0 * np.sqrt(n_units)
     p = mc.random_poses(rng, n_units, side_m=side, min_sep_m=1.0)
     poses = {k + 1: p[k] for k in range(n_units)}
     ids = sorted(poses)
     anchor_ids, unknown = ids[:n_anchors], ids[n_anchors:]
-    anchors = {u: PoseEstimate(u, 0, Pose2(*map(float, poses[u])), np.zeros((3, 3)))
-               for u in anchor_ids}
+    a_cov = np.zeros((3, 3)) if anchor_cov is None else np.asarray(anchor_cov, dtype=float)
+    anchors = {u: PoseEstimate(u, 0, Pose2(*map(float, poses[u])), a_cov) for u in anchor_ids}
     pairs = mc.all_pairs(ids)
     every = [pr for _ in range(frames) for pr in pairs]
     dist = [np.hypot(*(poses[j][:2] - poses[i][:2])) for i, j in every]
@@ -116,16 +133,22 @@ def monte_carlo(n_units: int, n_anchors: int, frames: int, trials: int, seed: in
                                 np.array([var_bearing(d) for d in dist])), anchors)
     bound_ms = np.mean([np.trace(bound[u][:2, :2]) for u in unknown])
     methods = ["paper", "joint"] + (["filtered"] if FusionEngine is not None else [])
+    if anchor_cov is not None:
+        methods.insert(1, "paper-CI")
     acc = {m: {"sq": 0.0, "nees": 0.0, "n": 0, "hsq": 0.0, "hn": 0} for m in methods}
     for _ in range(trials):
         obs = [o for f in range(frames)
                for o in mc.observe(rng, poses, pairs, var_range, var_bearing, f * FRAME_US)]
+        if anchor_cov is not None:
+            anchors = {u: mc.noisy_anchor(rng, u, poses[u], a_cov) for u in anchor_ids}
         sol = solve_swarm(obs, anchors)
         got = {
             "paper": paper_estimates(obs, anchors, unknown),
             "joint": {u: (sol.poses[u][:2], sol.covs[u][:2, :2], sol.poses[u][2])
                       for u in unknown},
         }
+        if anchor_cov is not None:
+            got["paper-CI"] = paper_estimates(obs, anchors, unknown, fuse="ci")
         if FusionEngine is not None:
             got["filtered"] = _engine_estimates(obs, anchors, ids, (frames - 1) * FRAME_US)
         for m in methods:
@@ -197,16 +220,18 @@ def main(argv: list[str] | None = None) -> int:
     if not args.timing_only:
         print(f"Monte Carlo: {args.trials} trials, {args.frames} all-pairs frames, "
               f"seed {args.seed}, noise from PAPER_RANGE[2]/PAPER_BEARING[2], anchors exactly "
-              "known")
+              "known unless a σ is given")
         if FusionEngine is None:
             print("(colloc.fusion.engine.FusionEngine not importable: no 'filtered' rows)")
         print("| units | anchors | method | pos RMSE m | NEES (2.0) | RMSE/CRLB |"
               " heading RMSE rad | coverage |")
         print("|---|---|---|---|---|---|---|---|")
-        for n, a in ((4, 2), (6, 2), (10, 3)):
+        uncertain = np.diag([0.02**2, 0.02**2, 0.01**2])
+        for n, a, a_cov in ((4, 2, None), (6, 2, None), (10, 3, None), (6, 2, uncertain)):
+            label = f"{a}" if a_cov is None else f"{a} (σ 2 cm, 0.01 rad)"
             for m, rmse, nees, ratio, hr, cov in monte_carlo(n, a, args.frames, args.trials,
-                                                              args.seed + n):
-                print(f"| {n} | {a} | {m} | {rmse:.4f} | {nees:.2f} | {ratio:.3f} |"
+                                                              args.seed + n, a_cov):
+                print(f"| {n} | {label} | {m} | {rmse:.4f} | {nees:.2f} | {ratio:.3f} |"
                       f" {hr:.5f} | {cov:.2f} |", flush=True)
         print()
     single = all(os.environ.get(k) == "1" for k in _ONE_THREAD)

@@ -7,7 +7,8 @@ def test_benchtable_main_prints_tables(capfd):
     assert benchtable.main(["--trials", "2", "--frames", "1", "--reps", "1", "--sizes", "6"]) == 0
     out = capfd.readouterr().out  # the timing table comes from a child process
     for method in ("| paper |", "| joint |"):
-        assert out.count(method) == 3
+        assert out.count(method) == 4
+    assert out.count("| paper-CI |") == 1  # only the scenario with uncertain anchors
     assert "| 6 | 30 |" in out  # 6 units, all ordered pairs
     assert "nan" not in out.split("Joint solve")[1]
 
