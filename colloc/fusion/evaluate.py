@@ -43,55 +43,62 @@ from colloc.types import Observation, Pose2, PoseEstimate, wrap_angle
 VICON_VAR = 1e-4  # Vicon ~1 cm: variance given to ground-truth anchor poses (m^2, rad^2)
 
 
-def characterise_noise(ds: mrclam.Dataset, bins: int = 6) -> tuple[NoiseTable, NoiseTable]:
-    """Range and bearing noise tables from measurements of the fixed landmarks.
+def _landmark_residual_frame(ds: mrclam.Dataset, rid: int):
+    """The robot's landmark measurements with the landmark's true position in the robot's
+    frame (observer pose from truth): (range (N,), bearing (N,), local (N, 2))."""
+    m = ds.measurements[rid]
+    sel = np.array([t in ds.landmarks for t in m.target.tolist()], dtype=bool)
+    oxy, ophi, inside = ds.groundtruth[rid].at(m.t_us[sel])
+    lm = np.array([ds.landmarks[t] for t in m.target[sel].tolist()]).reshape(-1, 2)
+    d = lm - oxy
+    c, s = np.cos(ophi), np.sin(ophi)
+    local = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
+    return m.range_m[sel][inside], m.bearing_rad[sel][inside], local[inside]
 
-    Residual = measured - true (observer from ground truth), binned by true range at equal-count
-    quantiles; sigma = 1.4826 MAD (robust to mis-read barcodes), bias = median."""
+
+def characterise_noise(ds: mrclam.Dataset, bins: int = 6) -> tuple[NoiseTable, NoiseTable]:
+    """Range and bearing noise tables from the measurements of the fixed landmarks.
+
+    Residual = measured - true (observer pose from
+    truth), binned by true range at equal-count quantiles; sigma = 1.4826 MAD (robust to
+    mis-read barcodes), bias = median."""
     rng_true, res_r, res_b = [], [], []
     for rid in ds.robots:
-        m = ds.measurements[rid]
-        sel = np.array([t in ds.landmarks for t in m.target], dtype=bool)
-        if not sel.any():
-            continue
-        oxy, ophi, inside = ds.groundtruth[rid].at(m.t_us[sel])
-        lm = np.array([ds.landmarks[t] for t in m.target[sel]])
-        d = lm - oxy
-        true_r = np.hypot(d[:, 0], d[:, 1])
-        rng_true.append(true_r[inside])
-        res_r.append((m.range_m[sel] - true_r)[inside])
-        res_b.append(wrap_angle(m.bearing_rad[sel] - (np.arctan2(d[:, 1], d[:, 0]) - ophi))[inside])
-    if not rng_true or sum(len(a) for a in rng_true) < 10 * bins:
+        r, b, local = _landmark_residual_frame(ds, rid)
+        true_r = np.hypot(local[:, 0], local[:, 1])
+        rng_true.append(true_r)
+        res_r.append(r - true_r)
+        res_b.append(wrap_angle(b - np.arctan2(local[:, 1], local[:, 0])))
+    if sum(len(a) for a in rng_true) < 10 * bins:
         raise ConfigError(f"{ds.path}: too few landmark measurements to characterise the noise")
     r, er, eb = (np.concatenate(a) for a in (rng_true, res_r, res_b))
     edges = np.quantile(r, np.linspace(0.0, 1.0, bins + 1))
     rows = []
-    for lo, hi in zip(edges[:-1], edges[1:], strict=False):
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         s = (r >= lo) & (r <= hi)
         rows.append((float(np.median(r[s])), _mad(er[s]), float(np.median(er[s])),
                      _mad(eb[s]), float(np.median(eb[s])), int(s.sum())))
-    d, sr, br, sb, bb, n = (np.array(c) for c in zip(*rows, strict=False))
+    d, sr, br, sb, bb, n = (np.array(c) for c in zip(*rows, strict=True))
     keep = np.concatenate([[True], np.diff(d) > 0])
-    tables = (NoiseTable("range", d[keep], sr[keep], br[keep], n[keep], "mrclam-landmarks"),
-              NoiseTable("bearing", d[keep], sb[keep], bb[keep], n[keep], "mrclam-landmarks"))
-    return tables
+    return (NoiseTable("range", d[keep], sr[keep], br[keep], n[keep], "mrclam-landmarks"),
+            NoiseTable("bearing", d[keep], sb[keep], bb[keep], n[keep], "mrclam-landmarks"))
 
 
 def _mad(x: np.ndarray) -> float:
     return max(1.4826 * float(np.median(np.abs(x - np.median(x)))), 1e-6)
 
 
-def robot_observations(ds: mrclam.Dataset, tables) -> list[Observation]:
-    """Every robot-to-robot measurement as an Observation (noise from the tables), time-sorted
-    (stable by observer)."""
+def robot_observations(ds: mrclam.Dataset, tables, landmarks: bool = False) -> list[Observation]:
+    """Every robot-to-robot measurement (robot-to-landmark with ``landmarks``) as an
+    Observation (noise from the tables), time-sorted (stable by observer)."""
     rt, bt = tables
     out = []
-    robots = set(ds.robots)
+    targets = set(ds.landmarks) if landmarks else set(ds.robots)
     for rid in ds.robots:
         m = ds.measurements[rid]
         for t_us, tgt, r, b in zip(m.t_us.tolist(), m.target.tolist(), m.range_m.tolist(),
-                                   m.bearing_rad.tolist(), strict=False):
-            if tgt in robots and tgt != rid and r >= 0.0:
+                                   m.bearing_rad.tolist(), strict=True):
+            if tgt in targets and tgt != rid and r >= 0.0:
                 out.append(Observation(rid, tgt, int(t_us), r, b, float(rt.sigma_at(r)) ** 2,
                                        float(bt.sigma_at(r)) ** 2))
     out.sort(key=lambda o: o.t_capture_us)
@@ -195,13 +202,20 @@ def _gt_pose(ds, rid: int, t_us: int) -> PoseEstimate:
 
 
 def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[int], motion: str,
-               hz: float):
+               hz: float, landmark_obs: list[Observation] = ()):
     """Replay observations (and odometry) through one FusionEngine in time order; query every
     estimated robot on its grid. Anchor poses come from truth at each observation's time.
+    ``landmark_obs`` (robot -> fixed landmark) are fused with the landmarks as static anchors.
 
     Returns {rid: (grid_t (M,), est_xy (M, 2), est_phi (M,), valid (M,) bool)} and counters."""
-    eng = FusionEngine(ds.robots, motion=motion)
+    static = {}
+    if landmark_obs:
+        for lid, (x, y) in ds.landmarks.items():
+            static[lid] = PoseEstimate(lid, 0, Pose2(x, y, 0.0), np.diag([VICON_VAR, VICON_VAR,
+                                                                          0.0]))
+    eng = FusionEngine(tuple(ds.robots) + tuple(static), static, motion=motion)
     keep = [o for o in obs if o.target_id in estimated or o.observer_id in estimated]
+    keep += [o for o in landmark_obs if o.observer_id in estimated]
     # events: (t_us, order, kind, payload); order puts inputs before queries at equal times
     events = [(o.t_capture_us, 0, 0, o) for o in keep]
     if motion == "odometry":
@@ -210,7 +224,8 @@ def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[in
             if od is None:
                 continue
             events += [(t, 0, 1, (rid, v, w)) for t, v, w in
-                       zip(od.t_us.tolist(), od.v_mps.tolist(), od.omega_radps.tolist(), strict=False)]
+                       zip(od.t_us.tolist(), od.v_mps.tolist(), od.omega_radps.tolist(),
+                           strict=True)]
     grids = {}
     for rid in estimated:
         grid, _ = _grid(ds, rid, hz)
@@ -259,11 +274,15 @@ def _score_tracks(ds, tracks: dict, with_heading: bool):
 
 
 def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float = 0.25,
-             anchors=(1, 2), robots=None):
-    """All four modes on one MRCLAM folder. Returns (summary dict, details for plots)."""
+             anchors=(1, 2), robots=None, landmarks: bool = False):
+    """All four modes on one MRCLAM folder. Returns (summary dict, details for plots).
+
+    ``landmarks``: also fuse the robots' measurements of the fixed landmarks (static anchors)
+    in the filtered and anchored modes (individual/collaborative never use them)."""
     ds = mrclam.load(path, robots)
     tables = characterise_noise(ds)
     obs = robot_observations(ds, tables)
+    lm_obs = robot_observations(ds, tables, landmarks=True) if landmarks else []
     if not obs:
         raise ConfigError(f"{path}: no robot-to-robot measurements")
     ind = individual(ds, obs)
@@ -278,14 +297,14 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
     filtered, counters_f = {}, {}
     for rid in observed:
         others = set(ds.robots) - {rid}
-        tr, cnt = run_engine(ds, obs, others, [rid], motion, hz)
+        tr, cnt = run_engine(ds, obs, others, [rid], motion, hz, lm_obs)
         filtered.update(tr)
         for k, v in cnt.items():
             counters_f[k] = counters_f.get(k, 0) + v
     summary["filtered"] = _score_tracks(ds, filtered, False)
     anchor_set = {a for a in anchors if a in ds.robots}
     estimated = [r for r in ds.robots if r not in anchor_set]
-    anchored, counters_a = run_engine(ds, obs, anchor_set, estimated, motion, hz)
+    anchored, counters_a = run_engine(ds, obs, anchor_set, estimated, motion, hz, lm_obs)
     summary["anchored"] = _score_tracks(ds, anchored, True)
     details = {"ds": ds, "tables": tables, "individual": ind, "collaborative": col,
                "filtered": filtered, "anchored": anchored,
@@ -347,11 +366,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grid-hz", type=float, default=10.0)
     parser.add_argument("--window", type=float, default=0.25, help="collaborative window, s")
     parser.add_argument("--anchors", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--landmarks", action="store_true",
+                        help="also fuse robot-to-fixed-landmark measurements (static anchors) in "
+                             "the filtered and anchored modes")
     args = parser.parse_args(argv)
     if not (args.grid_hz > 0 and math.isfinite(args.grid_hz) and args.window > 0):
         raise ConfigError("--grid-hz and --window must be > 0")
     summary, details = evaluate(args.dir, args.motion, args.grid_hz, args.window,
-                                tuple(args.anchors))
+                                tuple(args.anchors), landmarks=args.landmarks)
     if args.plots:
         for p in _plots(details, args.plots):
             print(f"wrote {p}", file=sys.stderr)
