@@ -20,7 +20,6 @@ from colloc.fusion.noise import NoiseTable
 from colloc.sim.scenario import FaultSpec, LidarSpec, ServoSpec
 from colloc.types import wrap_angle
 
-
 EPOCH_ENV = "COLLOC_SIM_EPOCH_US"
 
 
