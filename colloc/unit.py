@@ -479,23 +479,6 @@ class UnitController:
 # -- colloc-unit ------------------------------------------------------------------------------
 
 
-class OffsetServo:
-    """A PanServo whose encoder zero is ``zero_rad`` off the unit's heading."""
-
-    def __init__(self, servo: PanServo, zero_rad: float):
-        self.servo, self.zero_rad = servo, zero_rad
-
-    def set_goal_angle(self, angle_rad: float) -> None:
-        self.servo.set_goal_angle(wrap_angle(angle_rad + self.zero_rad))
-
-    def present_angle(self) -> tuple[float, int]:
-        angle, t_us = self.servo.present_angle()
-        return wrap_angle(angle - self.zero_rad), t_us
-
-    def is_moving(self) -> bool:
-        return self.servo.is_moving()
-
-
 def unit_pf_params():
     """Tracker tunables for a unit: landmarks are small far away (a 53 mm cylinder at 8 m is a
     few pixels wide), so lost particles diffuse less (they keep a single hit's neighbourhood),
@@ -516,7 +499,10 @@ def build_tracker(pairs: list[tuple[str, str]], particles: int, backend: str, se
     return make_tracker(pairs, particles, backend, seed, unit_pf_params())
 
 
-def _hardware(config_path: str):
+def build_hardware_unit(config_path: str, *, i2c_bus=None):
+    """(UnitController, ObservationPublisher) for ``unit.toml`` on real devices: the camera
+    (V4L2, or a video file / image folder named as ``device``), the XL430 pan servo, the
+    LIDAR-Lite (on ``i2c_bus`` if given: any SMBus-like object, e.g. a FakeLidarBus)."""
     from colloc import unit_config
     from colloc.drivers.camera import ImageFolderSource, VideoFileSource, open_device
     from colloc.drivers.dynamixel import DynamixelPanServo
@@ -538,9 +524,15 @@ def _hardware(config_path: str):
                              lock_exposure=cam.lock_exposure, exposure=cam.exposure,
                              lock_white_balance=cam.lock_white_balance,
                              white_balance_k=cam.white_balance_k)
-    servo = OffsetServo(DynamixelPanServo.open(cfg.servo.port, baud=cfg.servo.baud,
-                                               servo_id=cfg.servo.id), cfg.servo.zero_offset_rad)
-    lidar = LidarLite.open(cfg.lidar.i2c_bus, cfg.lidar.address, bias_every=cfg.lidar.bias_every)
+    # the encoder count that looks along the unit's heading (put the 0/4095 seam behind it)
+    zero_counts = round(cfg.servo.zero_offset_rad * 4096 / (2 * math.pi)) % 4096
+    servo = DynamixelPanServo.open(cfg.servo.port, baud=cfg.servo.baud, servo_id=cfg.servo.id,
+                                   zero_offset_counts=zero_counts)
+    if i2c_bus is None:
+        lidar = LidarLite.open(cfg.lidar.i2c_bus, cfg.lidar.address,
+                               bias_every=cfg.lidar.bias_every)
+    else:
+        lidar = LidarLite(i2c_bus, cfg.lidar.address, bias_every=cfg.lidar.bias_every)
     lidar.apply_preset(cfg.lidar.preset)
     key = load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None
     publisher = ObservationPublisher(list(cfg.mavlink.endpoints) or None, key,
@@ -636,7 +628,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
         if args.config:
-            controller, publisher = _hardware(args.config)
+            controller, publisher = build_hardware_unit(args.config)
         else:
             if args.id is None:
                 parser.error("--sim needs --id")

@@ -10,7 +10,7 @@ from standin import Detection, StandinTracker
 
 from colloc.errors import CameraError, DeviceTimeout
 from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE
-from colloc.unit import OffsetServo, UnitController, build_sim_unit
+from colloc.unit import UnitController, build_sim_unit
 
 PAIRS = [("blue", "yellow"), ("magenta", "green")]
 TRUTH = {2: (math.hypot(3.0, 1.0), math.atan2(1.0, 3.0)),
@@ -236,14 +236,6 @@ def test_encoder_angle_is_interpolated_to_the_capture_time():
     ctl.servo.goal = 0.7
     ctl._angle_history.clear()
     assert ctl._angle_at(0) == (pytest.approx(0.7), True)
-
-
-def test_offset_servo_shifts_the_encoder_zero():
-    raw = _Still()
-    servo = OffsetServo(raw, 0.5)
-    servo.set_goal_angle(0.25)
-    assert raw.goal == pytest.approx(0.75)
-    assert servo.present_angle()[0] == pytest.approx(0.25)
 
 
 def test_bad_construction():

@@ -1,0 +1,106 @@
+"""``colloc-unit --config`` wiring on stand-ins for absent hardware: the XL430 emulator on a pty,
+the register-level fake I2C bus, and a video file (MJPG) as the camera; observations go out
+signed over real UDP."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from colloc.drivers.camera import EndOfStream
+from colloc.drivers.emulate import XL430Emulator
+from colloc.drivers.fake_bus import FakeLidarBus
+from colloc.mavlink.bus import ObservationListener
+from colloc.mavlink.keys import generate_key
+from colloc.sim import scenario as scenario_mod
+from colloc.sim.render import Renderer
+from colloc.sim.world import World
+from colloc.unit import build_hardware_unit
+
+SURFACE_M = 3.0
+RADIUS_M = 0.053
+
+WORLD = f'''
+name = "video"
+duration_s = 10.0
+[area]
+x_m = [-2.0, 12.0]
+y_m = [-6.0, 6.0]
+[[unit]]
+id = 1
+top = "green"
+bottom = "red"
+trajectory = {{ kind = "static", pose = [0.0, 0.0, 0.0] }}
+[[unit]]
+id = 2
+top = "blue"
+bottom = "yellow"
+trajectory = {{ kind = "static", pose = [{SURFACE_M + RADIUS_M}, 0.0, 0.0] }}
+'''
+
+
+@pytest.fixture
+def video(tmp_path):
+    """60 frames of unit 2's landmark straight ahead, as unit 1's camera sees it."""
+    path = tmp_path / "world.toml"
+    path.write_text(WORLD)
+    scn = scenario_mod.load(path)
+    world = World(scn, 0)
+    renderer = Renderer(scn.camera, scn.landmark, {1: ("green", "red"), 2: ("blue", "yellow")})
+    out = tmp_path / "ahead.avi"
+    writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"MJPG"), 30.0,
+                             (scn.camera.width_px, scn.camera.height_px))
+    rng = np.random.default_rng(0)
+    for k in range(60):
+        writer.write(renderer.render(world, 1, 0.0, k / 30, rng))
+    writer.release()
+    assert cv2.VideoCapture(str(out)).get(cv2.CAP_PROP_FRAME_COUNT) == 60
+    return out, renderer.k
+
+
+def test_config_path_measures_with_emulated_servo_fake_lidar_and_video(tmp_path, video):
+    clip, k = video
+    key = generate_key(tmp_path / "swarm.key")
+    listener = ObservationListener("udpin:127.0.0.1:0", key)
+    with XL430Emulator(ids=(1,)) as emulator:
+        config = tmp_path / "unit.toml"
+        config.write_text(f'''
+[unit]
+id = 1
+top = "green"
+bottom = "red"
+transition_above_camera_m = 0.15
+[peers]
+2 = {{ top = "blue", bottom = "yellow" }}
+[camera]
+device = "{clip.name}"
+[camera.intrinsics]
+fx = {k.fx_px}
+fy = {k.fy_px}
+[servo]
+port = "{emulator.port_path}"
+zero_offset_rad = 3.141592653589793  # the emulator starts at 2048 counts: looking ahead
+[mavlink]
+endpoints = ["udpout:127.0.0.1:{listener.port}"]
+key_file = "swarm.key"
+''')
+        bus = FakeLidarBus(lambda t_s: SURFACE_M)
+        controller, publisher = build_hardware_unit(str(config), i2c_bus=bus)
+        sent = []
+        with pytest.raises(EndOfStream):
+            for _ in range(100):
+                for obs in controller.step():
+                    publisher.send(obs)
+                    sent.append(obs)
+        publisher.close()
+        assert emulator.counters["rx_packets"] > 50  # the servo was really driven
+    got = listener.poll(timeout_s=0.5)
+    listener.close()
+    assert sent, f"nothing measured: {controller.counters}"
+    assert len(got) == len(sent)
+    for obs in got:
+        assert (obs.observer_id, obs.target_id) == (1, 2)
+        assert obs.range_m == pytest.approx(SURFACE_M + RADIUS_M, abs=0.006)
+        assert obs.bearing_rad == pytest.approx(0.0, abs=0.01)
+    assert bus.triggers[0] == 0x04  # first reading bias-corrected
