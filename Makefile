@@ -4,7 +4,8 @@ VENV ?= .venv
 VPY := $(VENV)/bin/python
 MAVPROXY_VENV ?= .venv-mavproxy
 
-.PHONY: setup demo test test-fast lint ctest ctest-asan ctest-aarch64 mavlink-c bench mavproxy-venv clean
+.PHONY: setup demo test test-fast lint ctest ctest-asan ctest-aarch64 mavlink-c bench mavproxy-venv \
+	emulate-xl430 test-hardware clean
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -46,6 +47,14 @@ mavlink-c: setup
 
 bench: setup
 	$(VPY) -m pytest bench --benchmark-only -q
+
+# A virtual XL430 on a pty (prints its path): drive it with colloc or DynamixelSDK.
+emulate-xl430: setup
+	$(VENV)/bin/colloc emulate xl430 --ids 1,2
+
+# Real devices attached: COLLOC_DXL_PORT, COLLOC_I2C_BUS, COLLOC_CAMERA (README, Hardware tests).
+test-hardware: setup
+	COLLOC_HARDWARE=1 $(VPY) -m pytest -v -m hardware tests
 
 clean:
 	rm -rf build native/tests/build .pytest_cache .benchmarks colloc/tracker/_colloc_pf*.so
