@@ -104,6 +104,11 @@ def polar_to_position(
     if s.shape[-1:] != (2,):
         raise EstimationError(f"observer_xy must have shape (..., 2), got {s.shape}")
 
+    try:
+        np.broadcast_shapes(rng.shape, brg.shape, var_r.shape, var_b.shape, s.shape[:-1],
+                            phi.shape, var_phi.shape)
+    except ValueError as exc:
+        raise EstimationError(f"input shapes do not broadcast: {exc}") from exc
     # paper V.A: the lidar reads the cylinder's surface; its axis lies one radius further
     rho = rng + radius
     ang = brg + phi
@@ -126,7 +131,10 @@ def polar_to_position(
             raise EstimationError("observer_cov_xy must be symmetric")
         if np.any(np.linalg.eigvalsh(sig) < -1e-12):
             raise EstimationError("observer_cov_xy must be positive semi-definite")
-        cov = cov + sig
+        try:
+            cov = cov + sig
+        except ValueError as exc:
+            raise EstimationError(f"observer_cov_xy does not broadcast: {exc}") from exc
     lead = np.broadcast_shapes(xy.shape[:-1], cov.shape[:-2])
     return (
         np.array(np.broadcast_to(xy, lead + (2,))),

@@ -97,6 +97,8 @@ def test_measurement_from_samples_eq1_2():
         {"observer_cov_xy": [[1.0, 0.5], [0.0, 1.0]]},
         {"observer_cov_xy": [[-1.0, 0.0], [0.0, 1.0]]},
         {"landmark_radius_m": -0.05},
+        {"range_m": [1.0, 2.0, 3.0], "observer_xy": np.zeros((4, 2))},
+        {"range_m": [1.0, 2.0], "observer_cov_xy": np.tile(np.eye(2), (3, 1, 1))},
     ],
 )
 def test_bad_input_raises(kwargs):
