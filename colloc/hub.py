@@ -80,7 +80,8 @@ class Hub:
         self.tlog = TlogWriter(tlog_path) if tlog_path else None
         if tlog_path:
             Path(tlog_path + ".json").write_text(json.dumps(swarm.to_record(cfg), indent=1))
-        self.listener = ObservationListener(cfg.listen, key, tlog=self.tlog)
+        # a small batch per step keeps pose deadlines while a burst is drained
+        self.listener = ObservationListener(cfg.listen, key, tlog=self.tlog, max_datagrams=256)
         self._mav = dialect.load().MAVLink(None, srcSystem=HUB_SYSTEM_ID,
                                            srcComponent=HUB_COMPONENT_ID)
         self.streamers: dict[int, PoseStreamer] = {}

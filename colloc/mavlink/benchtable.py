@@ -128,10 +128,15 @@ def bench_throughput(rate: float = 5000.0, duration_s: float = 5.0) -> dict:
 
     count = int(rate * duration_s)
     port = _free_port()
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the autopilot: never read
+    sink.bind(("127.0.0.1", 0))
     cfg = swarm.SwarmConfig(
-        units=[swarm.UnitOut(2)], anchors={1: swarm.anchor_estimate(1, 0, 0, 0, 0.01, 0.005)},
+        units=[swarm.UnitOut(2, autopilot=f"udpout:127.0.0.1:{sink.getsockname()[1]}")],
+        anchors={1: swarm.anchor_estimate(1, 0, 0, 0, 0.01, 0.005)},
         listen=f"udpin:127.0.0.1:{port}", status_period_s=0.0)
     hub = Hub(cfg, key=BENCH_KEY, out=None)
+    streamer = hub.streamers[2]
+    streamer.keep_lateness = True
     procs, _ = _start(mp.get_context("fork"), [(port, rate, count, "valid", 0)])
     first = last = None
     cpu0 = time.process_time()
@@ -147,13 +152,18 @@ def bench_throughput(rate: float = 5000.0, duration_s: float = 5.0) -> dict:
     finally:
         procs[0].join(10)
         hub.close()
+        sink.close()
     got = hub.observations
+    late = np.array(streamer.lateness_s[1:] or [math.nan])
     span = (last - first) if first is not None and last > first else math.nan
     return {
         "rate_offered": rate, "sent": count, "received": got, "lost": count - got,
         "fused": hub.engine.counters.get("accepted", 0), "rate_received": (got - 1) / span,
         "hub_cpu_us_per_obs": 1e6 * (time.process_time() - cpu0) / max(got, 1),
         "counters": dict(hub.listener.counters), "no_loss": got == count,
+        "pose_sends_under_load": streamer.sent["odometry"],
+        "pose_lateness_p99_ms": float(np.percentile(late, 99) * 1e3),
+        "pose_missed_deadlines": streamer.missed_deadlines,
     }
 
 
@@ -238,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
             ("fused", str(r["fused"])),
             ("received rate", f"{r['rate_received']:.0f} obs/s"),
             ("hub cpu (incl. polling)", f"{r['hub_cpu_us_per_obs']:.1f} us/obs"),
+            ("30 Hz pose out meanwhile", f"{r['pose_sends_under_load']} sent, lateness p99 "
+             f"{r['pose_lateness_p99_ms']:.2f} ms, {r['pose_missed_deadlines']} missed"),
         ]))
     if "flood" in results:
         r = results["flood"]
