@@ -112,6 +112,7 @@ def polar_to_position(
     # paper V.A: the lidar reads the cylinder's surface; its axis lies one radius further
     rho = rng + radius
     ang = brg + phi
+    rho, ang = np.broadcast_arrays(rho, ang)
     c, sn = np.cos(ang), np.sin(ang)
     # eq. 6: x = rho cos(phi + theta) + u, y = rho sin(phi + theta) + v
     xy = s + rho[..., None] * np.stack([c, sn], axis=-1)

@@ -53,6 +53,12 @@ def test_vectorised_matches_loop():
         np.testing.assert_allclose(cov[k], ck)
 
 
+def test_array_range_with_scalar_bearing_broadcasts():
+    xy, cov = polar_to_position([1.0, 2.0], 0.0, 1e-4, 1e-6, [0.0, 0.0], 0.0)
+    np.testing.assert_allclose(xy, [[1.0, 0.0], [2.0, 0.0]])
+    np.testing.assert_allclose(cov[:, 1, 1], [1e-6, 4e-6])
+
+
 def test_monte_carlo_nees_in_95_band():
     # 500 seeded trials, observer pose uncertain too: NEES sum ~ chi2(2 * 500)
     rng = np.random.default_rng(20260101)
