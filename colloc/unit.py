@@ -36,6 +36,7 @@ from colloc.types import Observation, wrap_angle
 SERVO_LIMIT_RAD = math.pi  # position mode: one revolution, no wrap through the back
 SWEEP_LIMIT_RAD = math.pi - 0.01  # sweep ends, inside the limit (-pi wraps to +pi)
 _SERVO_ERRORS = (DeviceTimeout, ServoError, PacketError, BusError)
+_TRACK_STATE = {"idle": 0, "search": 1, "track": 2, "lost": 3, "fault": 4}
 _LIDAR_ERRORS = {BusError: "lidar_bus_errors", MeasurementError: "lidar_no_signal",
                  DeviceTimeout: "lidar_timeouts"}
 
@@ -162,6 +163,7 @@ class UnitController:
         self.latencies_us: deque[int] = deque(maxlen=100_000)
         self.events: deque[tuple[int, int, str]] = deque(maxlen=1000)  # (t_us, target, why)
         self.current: int | None = None
+        self.mode = "idle"  # idle | search | track | lost | fault (COLLOC_TRACK_STATE)
         self._last_visited: int | None = None
         self._angle_history: deque[tuple[int, float]] = deque(maxlen=16)
         self._goal_rad: float | None = None
@@ -362,9 +364,11 @@ class UnitController:
         """Process one frame; returns the observations it produced (0 or 1)."""
         frame = self._read_frame()
         if frame is None:
+            self.mode = "fault"
             return []
         self.counters["frames"] += 1
         if self.monitor.check(frame):
+            self.mode = "fault" if self.monitor.frozen_run >= self.frozen_limit else self.mode
             self.counters["frozen_frames"] += 1
             if self.monitor.frozen_run >= self.frozen_limit and not self._frozen_episode:
                 self._frozen_episode = True
@@ -404,6 +408,7 @@ class UnitController:
                 abs(wrap_angle(angle + offsets[self.current] - r)) < self.max_bearing_jump_rad / 4
                 for r in self._rejected_rad):
             del offsets[self.current]  # the false pair again: keep searching elsewhere
+        self.mode = "track" if self.current in offsets else "search"
         if self.current in offsets:
             alpha = offsets[self.current]
             if angle is None:
@@ -436,7 +441,23 @@ class UnitController:
         self._search(state, angle, t_us, float(getattr(det, "hit_fraction", 0.0)) > 0.0)
         if all(self._reached.values()):
             self._end_visit(t_us, False, "not found")
+            self.mode = "lost"
         return out
+
+    def status(self) -> dict:
+        """Health in COLLOC_UNIT_STATUS terms (``ObservationPublisher.send_status`` keywords)."""
+        c = self.counters
+        now = self.clock()
+        tracked = sum(1 for s in self.targets.values() if s.last_measured_us is not None
+                      and now - s.last_measured_us < 3 * self.memory_us)
+        return {
+            "frames": c["frames"], "observations": c["observations"],
+            "lidar_faults": c["lidar_bus_errors"] + c["lidar_no_signal"] + c["lidar_timeouts"],
+            "servo_faults": c["servo_timeouts"] + c["servo_errors"],
+            "camera_faults": c["camera_errors"] + c["camera_frozen"],
+            "rejected": c["range_mismatch"] + c["ambiguous"] + c["false_detections"],
+            "state": _TRACK_STATE[self.mode], "targets_tracked": tracked,
+        }
 
     def _implausible(self, tid: int, bearing_rad: float | None, now_us: int) -> bool:
         """A detection far from where that target was measured moments ago is a false one
@@ -649,6 +670,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     start = time.monotonic()
     next_status = start + args.status_every
+    next_health, last = start + 1.0, (start, 0, 0)
     try:
         while not args.duration or time.monotonic() - start < args.duration:
             try:
@@ -656,6 +678,14 @@ def main(argv: list[str] | None = None) -> int:
                     publisher.send(obs)
             except EndOfStream:
                 break
+            now = time.monotonic()
+            if now >= next_health:  # COLLOC_UNIT_STATUS at 1 Hz, with rates since the last
+                health = controller.status()
+                dt = max(1e-6, now - last[0])
+                publisher.send_status(frame_rate_hz=(health["frames"] - last[1]) / dt,
+                                      obs_rate_hz=(health["observations"] - last[2]) / dt,
+                                      **health)
+                next_health, last = now + 1.0, (now, health["frames"], health["observations"])
             if args.status_every and time.monotonic() >= next_status:
                 next_status += args.status_every
                 print(_summary(controller), flush=True)

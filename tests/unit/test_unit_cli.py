@@ -23,11 +23,12 @@ def test_sim_unit_publishes_signed_observations_over_udp(scene, tmp_path, capsys
     result = {}
     worker = threading.Thread(target=lambda: result.setdefault("rc", main(argv)), daemon=True)
     worker.start()
-    got = []
-    while worker.is_alive() or not got:
+    got, status = [], []
+    while True:
+        alive = worker.is_alive()
         got += listener.poll(timeout_s=0.2)
-        if not worker.is_alive():
-            got += listener.poll(timeout_s=0.2)
+        status += [m for m in listener.messages if m.get_type() == "COLLOC_UNIT_STATUS"]
+        if not alive:
             break
     worker.join(10)
     assert result["rc"] == 0
@@ -36,7 +37,9 @@ def test_sim_unit_publishes_signed_observations_over_udp(scene, tmp_path, capsys
     for obs in got:
         assert obs.observer_id == 1
         assert obs.range_m == pytest.approx(truth[obs.target_id], abs=0.08)
-    assert listener.counters["accepted"] == len(got)
+    assert listener.counters["accepted"] >= len(got)
+    assert status and status[-1].frames > 60  # 1 Hz health with counters
+    assert 20 < status[-1].frame_rate_hz < 40
     assert wrong.poll(timeout_s=0.2) == []  # a listener with another key fuses nothing
     assert wrong.counters["bad_signature"] >= 1
     assert "unit 1:" in capsys.readouterr().out

@@ -322,3 +322,17 @@ def test_detection_far_from_a_fresh_measurement_is_false():
     ctl.step()
     assert ctl.counters["false_detections"] == 1
     assert ctl.targets[2].last_bearing_rad == pytest.approx(0.0)
+
+
+def test_status_summarises_health_for_the_unit_status_message(scene):
+    controller, clock = build_sim_unit(str(scene(FAULTS)), 1, stepped=True,
+                                       tracker=StandinTracker(PAIRS))
+    assert controller.status()["state"] == 0  # idle before the first frame
+    _run(controller, clock, 120)
+    health = controller.status()
+    c = controller.counters
+    assert health["frames"] == 120
+    assert health["lidar_faults"] == c["lidar_bus_errors"] + c["lidar_no_signal"]
+    assert health["servo_faults"] == c["servo_timeouts"] > 0
+    assert health["state"] in (1, 2, 3, 4)
+    assert 1 <= health["targets_tracked"] <= 2
