@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from colloc.mavlink.bus import ObservationListener, ObservationPublisher
+from colloc.mavlink.bus import ObservationPublisher
 from colloc.mavlink.pose_out import PoseStreamer
 from colloc.types import Observation, Pose2, PoseEstimate
 
@@ -121,22 +121,35 @@ def _start(ctx, jobs: list[tuple]) -> tuple[list, object]:
     return procs, go
 
 
-def bench_throughput(rate: float = 5000.0, duration_s: float = 5.0) -> dict:
-    """Signed observations at ``rate``/s into a Hub (listener + FusionEngine + status)."""
+def _bench_hub(port: int):
+    """A Hub listening on ``port``, fusing units 1 (anchor) and 2, streaming 2 at 30 Hz to a
+    socket nobody reads (the autopilot)."""
     from colloc.hub import Hub
     from colloc.mavlink import swarm
 
-    count = int(rate * duration_s)
-    port = _free_port()
-    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the autopilot: never read
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
     cfg = swarm.SwarmConfig(
         units=[swarm.UnitOut(2, autopilot=f"udpout:127.0.0.1:{sink.getsockname()[1]}")],
         anchors={1: swarm.anchor_estimate(1, 0, 0, 0, 0.01, 0.005)},
         listen=f"udpin:127.0.0.1:{port}", status_period_s=0.0)
     hub = Hub(cfg, key=BENCH_KEY, out=None)
-    streamer = hub.streamers[2]
-    streamer.keep_lateness = True
+    hub.streamers[2].keep_lateness = True
+    return hub, sink
+
+
+def _pose_stats(streamer) -> dict:
+    late = np.array(streamer.lateness_s[1:] or [math.nan])
+    return {"pose_sends": streamer.sent["odometry"],
+            "pose_lateness_p99_ms": float(np.percentile(late, 99) * 1e3),
+            "pose_missed_deadlines": streamer.missed_deadlines}
+
+
+def bench_throughput(rate: float = 5000.0, duration_s: float = 5.0) -> dict:
+    """Signed observations at ``rate``/s into a Hub (listener, FusionEngine, pose out)."""
+    count = int(rate * duration_s)
+    port = _free_port()
+    hub, sink = _bench_hub(port)
     procs, _ = _start(mp.get_context("fork"), [(port, rate, count, "valid", 0)])
     first = last = None
     cpu0 = time.process_time()
@@ -154,52 +167,54 @@ def bench_throughput(rate: float = 5000.0, duration_s: float = 5.0) -> dict:
         hub.close()
         sink.close()
     got = hub.observations
-    late = np.array(streamer.lateness_s[1:] or [math.nan])
     span = (last - first) if first is not None and last > first else math.nan
     return {
         "rate_offered": rate, "sent": count, "received": got, "lost": count - got,
         "fused": hub.engine.counters.get("accepted", 0), "rate_received": (got - 1) / span,
         "hub_cpu_us_per_obs": 1e6 * (time.process_time() - cpu0) / max(got, 1),
         "counters": dict(hub.listener.counters), "no_loss": got == count,
-        "pose_sends_under_load": streamer.sent["odometry"],
-        "pose_lateness_p99_ms": float(np.percentile(late, 99) * 1e3),
-        "pose_missed_deadlines": streamer.missed_deadlines,
+        **_pose_stats(hub.streamers[2]),
     }
 
 
 def bench_flood(flood_pps: float = 50000.0, valid_pps: float = 200.0,
                 duration_s: float = 3.0) -> dict:
-    """Garbage + unsigned flood alongside a trickle of signed observations."""
-    lst = ObservationListener("udpin:127.0.0.1:0", BENCH_KEY, rcvbuf_bytes=8 << 20,
-                              max_datagrams=2048)
+    """Garbage + unsigned flood alongside a trickle of signed observations, into a Hub."""
+    port = _free_port()
+    hub, sink = _bench_hub(port)
     n_flood, n_valid = int(flood_pps * duration_s), int(valid_pps * duration_s)
-    procs, _ = _start(mp.get_context("fork"), [(lst.port, flood_pps, n_flood, "flood", 1),
-                                                (lst.port, valid_pps, n_valid, "valid", 2)])
-    got, polls, poll_max = 0, [], 0.0
+    procs, _ = _start(mp.get_context("fork"), [(port, flood_pps, n_flood, "flood", 1),
+                                                (port, valid_pps, n_valid, "valid", 2)])
+    steps = []
     end = time.monotonic() + duration_s + 5.0
     try:
         while time.monotonic() < end:
             p0 = time.perf_counter()
-            got += len(lst.poll(0.005))
-            dt = time.perf_counter() - p0
-            polls.append(dt)
-            poll_max = max(poll_max, dt)
+            hub.step(max_wait_s=0.005)
+            steps.append(time.perf_counter() - p0)
             if not any(p.is_alive() for p in procs):
-                got += len(lst.poll(0.2))
+                hub.step(max_wait_s=0.2)
                 break
     finally:
         for p in procs:
             p.join(10)
-        lst.close()
-    c = dict(lst.counters)
+        hub.close()
+        sink.close()
+    c = dict(hub.listener.counters)
     dropped = c["unsigned"] + c["malformed"] + c["bad_signature"]
+    got = hub.observations
     return {
         "flood_offered_pps": flood_pps, "flood_sent": n_flood, "flood_dropped_counted": dropped,
         "valid_sent": n_valid, "valid_received": got,
-        "valid_fraction": got / max(n_valid, 1), "poll_max_ms": poll_max * 1e3,
-        "poll_median_ms": statistics.median(polls) * 1e3 if polls else math.nan,
-        "counters": c,
+        "valid_fraction": got / max(n_valid, 1), "step_max_ms": max(steps) * 1e3,
+        "step_median_ms": statistics.median(steps) * 1e3, "counters": c,
+        **_pose_stats(hub.streamers[2]),
     }
+
+
+def _pose_row(r: dict) -> tuple[str, str]:
+    return ("30 Hz pose out meanwhile", f"{r['pose_sends']} sent, lateness p99 "
+            f"{r['pose_lateness_p99_ms']:.2f} ms, {r['pose_missed_deadlines']} missed")
 
 
 def _table(rows: list[tuple[str, str]]) -> str:
@@ -242,22 +257,23 @@ def main(argv: list[str] | None = None) -> int:
         ]))
     if "throughput" in results:
         r = results["throughput"]
-        print(f"\nhub inner loop, {r['rate_offered']:.0f} signed obs/s offered")
+        print(f"\nhub, {r['rate_offered']:.0f} signed obs/s offered")
         print(_table([
             ("sent / received / lost", f"{r['sent']} / {r['received']} / {r['lost']}"),
             ("fused", str(r["fused"])),
             ("received rate", f"{r['rate_received']:.0f} obs/s"),
             ("hub cpu (incl. polling)", f"{r['hub_cpu_us_per_obs']:.1f} us/obs"),
-            ("30 Hz pose out meanwhile", f"{r['pose_sends_under_load']} sent, lateness p99 "
-             f"{r['pose_lateness_p99_ms']:.2f} ms, {r['pose_missed_deadlines']} missed"),
+            _pose_row(r),
         ]))
     if "flood" in results:
         r = results["flood"]
-        print(f"\nflood, {r['flood_offered_pps']:.0f} garbage+unsigned packets/s")
+        print(f"\nhub under a flood of {r['flood_offered_pps']:.0f} garbage+unsigned packets/s")
         print(_table([
             ("flood sent / dropped+counted", f"{r['flood_sent']} / {r['flood_dropped_counted']}"),
             ("valid sent / received", f"{r['valid_sent']} / {r['valid_received']}"),
-            ("poll median / max", f"{r['poll_median_ms']:.2f} / {r['poll_max_ms']:.2f} ms"),
+            ("hub step median / max",
+             f"{r['step_median_ms']:.2f} / {r['step_max_ms']:.2f} ms"),
+            _pose_row(r),
         ]))
     return 0
 
