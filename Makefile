@@ -45,8 +45,9 @@ ctest-aarch64:
 mavlink-c: setup
 	$(VPY) -m colloc.mavlink.dialect --c-out build/mavlink-c
 
+# Single-threaded BLAS: the figures are per core, and threads only add noise on a shared box.
 bench: setup
-	$(VPY) -m pytest bench --benchmark-only -q
+	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(VPY) -m pytest bench --benchmark-only -q
 
 # A virtual XL430 on a pty (prints its path): drive it with colloc or DynamixelSDK.
 emulate-xl430: setup
