@@ -182,7 +182,7 @@ class Renderer:
             mask = (rows >= v_of[hi][None, :]) & (rows < v_of[lo][None, :]) & cols[None, :]
             if mask.any():
                 colour = np.clip(shade[:, None] * bgr[None, :], 0, 255).astype(np.uint8)
-                region[mask] = np.broadcast_to(colour[None], region.shape)[mask]
+                np.copyto(region, colour[None], where=mask[:, :, None])
 
     def render(self, world, observer_id: int, pan_rad: float, t_s: float,
                rng: np.random.Generator | None = None) -> np.ndarray:
