@@ -368,17 +368,50 @@ class UnitController:
             return []
         self.counters["frames"] += 1
         if self.monitor.check(frame):
-            self.mode = "fault" if self.monitor.frozen_run >= self.frozen_limit else self.mode
-            self.counters["frozen_frames"] += 1
-            if self.monitor.frozen_run >= self.frozen_limit and not self._frozen_episode:
-                self._frozen_episode = True
-                self.counters["camera_frozen"] += 1
-                self.events.append((frame.t_capture_us, -1, "camera frozen"))
+            self._frozen(frame.t_capture_us)
             return []  # a stale image says nothing about now
         self._frozen_episode = False
-        detections = self.tracker.step(frame.image_bgr)
         t_us = frame.t_capture_us
+        detections = self.tracker.step(frame.image_bgr)
         angle, fresh = self._angle_at(t_us)
+        detected, ambiguous, offsets = self._locate(detections, angle, fresh, t_us)
+
+        if self.current is None:
+            self.current = self._choose(t_us)
+            self._reset_visit(t_us)
+        state = self.targets[self.current]
+        if t_us - self._visit_start_us > self.visit_timeout_us:
+            self._end_visit(t_us, False, "visit timed out")
+            return []
+        if self.current in offsets and angle is not None and any(
+                abs(wrap_angle(angle + offsets[self.current] - r)) < self.max_bearing_jump_rad / 4
+                for r in self._rejected_rad):
+            del offsets[self.current]  # the false pair again: keep searching elsewhere
+        self.mode = "track" if self.current in offsets else "search"
+        if self.current in offsets:
+            if angle is None:
+                return []
+            return self._aim_and_measure(state, detected, ambiguous, offsets[self.current],
+                                         angle, fresh, t_us)
+        det = detections[self.order.index(self.current)]
+        self._search(state, angle, t_us, float(getattr(det, "hit_fraction", 0.0)) > 0.0)
+        if all(self._reached.values()):
+            self._end_visit(t_us, False, "not found")
+            self.mode = "lost"
+        return []
+
+    def _frozen(self, t_us: int) -> None:
+        self.counters["frozen_frames"] += 1
+        if self.monitor.frozen_run >= self.frozen_limit:
+            self.mode = "fault"
+            if not self._frozen_episode:
+                self._frozen_episode = True
+                self.counters["camera_frozen"] += 1
+                self.events.append((t_us, -1, "camera frozen"))
+
+    def _locate(self, detections, angle, fresh: bool, t_us: int):
+        """(plausible detections, ambiguous ids, pixel offset angles) of this frame; remembers
+        where each unambiguous target was seen."""
         detected = {tid: det for tid, det in zip(self.order, detections, strict=True)
                     if det.detected}
         false, ambiguous = self._screen(detected, angle, t_us)
@@ -395,54 +428,35 @@ class UnitController:
                 state.last_bearing_rad = wrap_angle(angle + offsets[tid])
                 if state.status in ("unseen", "lost"):
                     state.status = "seen"
+        return detected, ambiguous, offsets
 
-        if self.current is None:
-            self.current = self._choose(t_us)
-            self._reset_visit(t_us)
-        state = self.targets[self.current]
-        if t_us - self._visit_start_us > self.visit_timeout_us:
-            self._end_visit(t_us, False, "visit timed out")
+    def _aim_and_measure(self, state: TargetState, detected: dict, ambiguous: set,
+                         alpha: float, angle: float, fresh: bool, t_us: int):
+        """Turn towards the current target; once centred, measure it."""
+        if abs(alpha) > self._tolerance(state):
+            self._set_goal(angle + alpha)
             return []
-        out: list[Observation] = []
-        if self.current in offsets and angle is not None and any(
-                abs(wrap_angle(angle + offsets[self.current] - r)) < self.max_bearing_jump_rad / 4
-                for r in self._rejected_rad):
-            del offsets[self.current]  # the false pair again: keep searching elsewhere
-        self.mode = "track" if self.current in offsets else "search"
-        if self.current in offsets:
-            alpha = offsets[self.current]
-            if angle is None:
-                return out
-            if abs(alpha) > self._tolerance(state):
-                self._set_goal(angle + alpha)
-                return out
-            if not fresh:
-                return out  # centred, but no encoder reading to stamp the bearing with
-            self._visit_attempts += 1
-            rivals_v = [float(d.v) for t, d in detected.items()
-                        if t != self.current and t in ambiguous]
-            if rivals_v and self.transition_dz_m is None:
-                self.counters["ambiguous"] += 1  # no geometry to tell them apart
-                if self._visit_attempts >= self.max_attempts_per_visit:
-                    self._end_visit(t_us, False, "ambiguous: another pair in the same column")
-                return out
-            obs = self._measure(state, angle + alpha, t_us,
-                                float(detected[self.current].v), rivals_v)
-            if obs is not None:
-                out.append(obs)
-                self.latencies_us.append(self.clock() - t_us)
-                self._visit_measured += 1
-                if self._visit_measured >= self.measurements_per_visit:
-                    self._end_visit(t_us, True)
-            elif self._visit_attempts >= self.max_attempts_per_visit:
+        if not fresh:
+            return []  # centred, but no encoder reading to stamp the bearing with
+        self._visit_attempts += 1
+        rivals_v = [float(d.v) for t, d in detected.items()
+                    if t != self.current and t in ambiguous]
+        if rivals_v and self.transition_dz_m is None:
+            self.counters["ambiguous"] += 1  # no geometry to tell them apart
+            if self._visit_attempts >= self.max_attempts_per_visit:
+                self._end_visit(t_us, False, "ambiguous: another pair in the same column")
+            return []
+        obs = self._measure(state, angle + alpha, t_us, float(detected[self.current].v),
+                            rivals_v)
+        if obs is None:
+            if self._visit_attempts >= self.max_attempts_per_visit:
                 self._end_visit(t_us, False, "lidar gave no valid range")
-            return out
-        det = detections[self.order.index(self.current)]
-        self._search(state, angle, t_us, float(getattr(det, "hit_fraction", 0.0)) > 0.0)
-        if all(self._reached.values()):
-            self._end_visit(t_us, False, "not found")
-            self.mode = "lost"
-        return out
+            return []
+        self.latencies_us.append(self.clock() - t_us)
+        self._visit_measured += 1
+        if self._visit_measured >= self.measurements_per_visit:
+            self._end_visit(t_us, True)
+        return [obs]
 
     def status(self) -> dict:
         """Health in COLLOC_UNIT_STATUS terms (``ObservationPublisher.send_status`` keywords)."""
