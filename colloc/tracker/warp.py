@@ -243,11 +243,24 @@ def _kernels() -> types.SimpleNamespace:
         return (wp.uint64(h) * wp.uint64(total)) >> wp.uint64(32)
 
     @wp.func
+    def div_exact(num: wp.uint64, n: int, inv_n: wp.float64):
+        # floor(num / n) without a 64-bit integer division (slow on GPUs): num < 2^54 and
+        # the quotient < 2^31, so the float64 estimate is off by at most one; fix it exactly.
+        q = wp.int64(wp.float64(num) * inv_n)
+        rem = wp.int64(num) - q * wp.int64(n)
+        if rem < wp.int64(0):
+            q = q - wp.int64(1)
+        elif rem >= wp.int64(n):
+            q = q + wp.int64(1)
+        return wp.uint64(q)
+
+    @wp.func
     def systematic_source(cum: wp.array(dtype=wp.int32), base: int, offset: wp.uint32,
-                          total: wp.uint32, r: wp.uint64, i: int, n: int, lo: int, hi: int):
+                          total: wp.uint32, r: wp.uint64, i: int, n: int, inv_n: wp.float64,
+                          lo: int, hi: int):
         # pos_i = (i*total + R) / N; the smallest j in [lo, hi] with cum[j] > pos_i. The caller
         # guarantees the answer lies there: [0, N-1] always does, since pos_i < total.
-        pos = (wp.uint64(i) * wp.uint64(total) + r) / wp.uint64(n)
+        pos = div_exact(wp.uint64(i) * wp.uint64(total) + r, n, inv_n)
         while lo < hi:
             mid = (lo + hi) >> 1
             if wp.uint64(target_cum(cum, base, mid, offset)) > pos:
@@ -265,8 +278,9 @@ def _kernels() -> types.SimpleNamespace:
         base = t * n
         off = target_offset(cum, base)
         total = target_cum(cum, base, n - 1, off)
+        inv_n = wp.float64(1.0) / wp.float64(n)
         src[tid] = systematic_source(cum, base, off, total, resample_r(fkey, t, total), i, n,
-                                     0, n - 1)
+                                     inv_n, 0, n - 1)
 
     @wp.kernel
     def k_resample_reduce(state_in: wp.array3d(dtype=wp.float32),
@@ -294,12 +308,13 @@ def _kernels() -> types.SimpleNamespace:
         end = wp.min(start + chunk, n)
         j_lo = int(0)  # noqa: UP018
         j_hi = int(0)  # noqa: UP018
+        inv_n = wp.float64(1.0) / wp.float64(n)
         if start < end:
-            j_lo = systematic_source(cum, base, off, total, r, start, n, 0, n - 1)
-            j_hi = systematic_source(cum, base, off, total, r, end - 1, n, j_lo, n - 1)
+            j_lo = systematic_source(cum, base, off, total, r, start, n, inv_n, 0, n - 1)
+            j_hi = systematic_source(cum, base, off, total, r, end - 1, n, inv_n, j_lo, n - 1)
         i = start + lane
         while i < end:
-            j = systematic_source(cum, base, off, total, r, i, n, j_lo, j_hi)
+            j = systematic_source(cum, base, off, total, r, i, n, inv_n, j_lo, j_hi)
             x = state_in[t, 0, j]
             y = state_in[t, 1, j]
             s = state_in[t, 4, j]
