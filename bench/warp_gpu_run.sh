@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# One lent-GPU session of the Warp benchmark (docs/gpu.md), run from the repository root on the
+# device machine after `mkdir -p ~/w && cp .wa/* ~/w/` (previous call) with .wb/ carried:
+#   source .wb/unpack.sh, restore Warp's CPU compiler, build the C kernel, then tests, parity,
+#   per-stage profile and the table. Writes everything under $OUT; prints the table last.
+set -u
+source .wb/unpack.sh
+[ -f ~/w/warp-clang.so.xz ] && xz -dc ~/w/warp-clang.so.xz > ~/site/warp/bin/warp-clang.so
+export PYTHONPATH=$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
+export COLLOC_TEST_SCENE_NPZ=$PWD/.wb/test_scene.npz COLLOC_SCENE_NPZ=$PWD/.wb/bench_scene.npz
+out=${OUT:-/tmp/out}; mkdir -p "$out"
+python3 colloc/tracker/_build.py > "$out/build.log" 2>&1 || echo "C BUILD FAILED (see build.log)"
+nvidia-smi --query-gpu=name,driver_version,clocks.sm,clocks.mem,power.draw --format=csv
+python3 -m pytest tests/tracker/test_warp.py -q -p no:cacheprovider > "$out/pytest.txt" 2>&1
+tail -2 "$out/pytest.txt"
+python3 bench/warp_parity.py --device cuda:0 --targets 4 --particles 4194304 --frames 3 \
+    > "$out/parity.txt" 2>&1; tail -1 "$out/parity.txt"
+python3 bench/warp_table.py --gpu-only --profile --particles ${PROFILE_N:-65536 1048576 4194304 8000000} \
+    --blocking ${BLOCKINGS:-128x16 256x16 512x8 256x4} > "$out/profile.txt" 2> "$out/profile_err.txt"
+grep stages "$out/profile_err.txt" | grep -v "x[0-9]" | sed 's/(eager, ms)//'
+cat "$out/profile.txt"
+python3 bench/warp_table.py --no-c --gpu-only --targets 4 --particles 1048576 4194304 \
+    > "$out/table_t4.txt" 2>&1
+python3 bench/warp_table.py --particles ${TABLE_N:-1024 4096 16384 65536 262144 1048576 4194304 8000000} \
+    > "$out/table.txt" 2> "$out/table_err.txt"
+tail -4 "$out/table_t4.txt"
+cat "$out/table.txt"
