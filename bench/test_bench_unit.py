@@ -42,8 +42,12 @@ def test_bench_unit_step_8x4096(benchmark, unit):
     assert produced, "the unit measured nothing in 20 s of simulated time"
 
 
-def test_bench_unit_latency(benchmark):
-    result = benchmark.pedantic(run, kwargs={"frames": 900}, rounds=1, iterations=1)
+@pytest.mark.parametrize("lidar_acquisition_ms", [0.0, 4.0])
+def test_bench_unit_latency(benchmark, lidar_acquisition_ms):
+    """0: the simulated lidar (instant); 4: the LidarLite driver on the fake I2C bus."""
+    result = benchmark.pedantic(run, kwargs={"frames": 900,
+                                             "lidar_acquisition_ms": lidar_acquisition_ms},
+                                rounds=1, iterations=1)
     benchmark.extra_info.update({k: v for k, v in result.items() if k != "counters"})
     assert result["loop_fps"] >= 30.0
     assert result["observations"] > 0

@@ -10,8 +10,9 @@ Reported, in wall time on this machine:
 - latency: from the frame's delivery by the camera to the observation leaving ``step()``
   (median and p99 over every observation).
 
-The simulated lidar answers at once; a real LIDAR-Lite adds its acquisition time (a few ms per
-reading at the default acquisition count) to the latency of each measured frame.
+The simulated lidar answers at once; ``--lidar-acquisition-ms`` puts the real LidarLite driver
+on the register-level fake bus in between (transactions, busy polling, acquisition time), as a
+real LIDAR-Lite adds its acquisition time to the latency of each measured frame.
 """
 
 from __future__ import annotations
@@ -129,10 +130,28 @@ def ring_scenario(path, targets: int = 8, radius_m: float = 2.5, moving: bool = 
     return str(path)
 
 
-def run(frames: int = 300, targets: int = 8, particles: int = 4096, backend: str = "c",
-        scenario: str | None = None, unit_id: int = 1, seed: int = 0, warmup: int = 10) -> dict:
+def lidar_over_fake_bus(sim_lidar, acquisition_s: float):
+    """The real LidarLite driver on the register-level fake bus, fed by the simulated lidar:
+    I2C transactions, busy polling and the acquisition time as on hardware."""
+    from colloc.drivers.fake_bus import FakeLidarBus
+    from colloc.drivers.lidar_lite import LidarLite
+    from colloc.errors import MeasurementError
+
+    def range_fn(t_s):
+        try:
+            return sim_lidar.read().range_m
+        except MeasurementError:
+            return None  # no return: the fake sets INVALID_SIGNAL
+
+    return LidarLite(FakeLidarBus(range_fn, acquisition_s=acquisition_s), bias_every=100)
+
+
+def run(frames: int = 900, targets: int = 8, particles: int = 4096, backend: str = "c",
+        scenario: str | None = None, unit_id: int = 1, seed: int = 0, warmup: int = 10,
+        lidar_acquisition_ms: float = 0.0) -> dict:
     """Run the loop for ``frames`` frames and return the figures (see module docstring).
-    ``scenario`` None: a ring of ``targets`` peers around unit 1 (``ring_scenario``)."""
+    ``scenario`` None: a ring of ``targets`` peers around unit 1 (``ring_scenario``).
+    ``lidar_acquisition_ms`` > 0: measure through the LidarLite driver on the fake bus."""
     import tempfile
 
     from colloc.sim import scenario as scenario_mod
@@ -150,6 +169,8 @@ def run(frames: int = 300, targets: int = 8, particles: int = 4096, backend: str
     tracker = make_tracker(pairs, particles, backend, seed, unit_pf_params())
     controller, clock = build_sim_unit(scenario, unit_id, seed, stepped=True, tracker=tracker,
                                        targets=peer_ids)
+    if lidar_acquisition_ms > 0:
+        controller.lidar = lidar_over_fake_bus(controller.lidar, lidar_acquisition_ms / 1e3)
     camera = _TimedCamera(controller.camera)
     controller.camera = camera
     dt_s = 1.0 / scn.camera.fps
@@ -170,6 +191,7 @@ def run(frames: int = 300, targets: int = 8, particles: int = 4096, backend: str
     lat = np.array(latencies_ms) if latencies_ms else np.array([np.nan])
     return {
         "frames": frames, "targets": targets, "particles": particles, "backend": backend,
+        "lidar_acquisition_ms": lidar_acquisition_ms,
         "image": f"{scn.camera.width_px}x{scn.camera.height_px}",
         "loop_fps": frames / wall_s, "unit_fps": frames / unit_s,
         "render_ms_per_frame": camera.read_s / frames * 1e3,
@@ -182,20 +204,26 @@ def run(frames: int = 300, targets: int = 8, particles: int = 4096, backend: str
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="colloc bench unit", description=__doc__.split("\n")[0])
-    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--frames", type=int, default=900)
     parser.add_argument("--targets", type=int, default=8)
     parser.add_argument("--particles", type=int, default=4096)
     parser.add_argument("--backend", default="c", choices=("c", "numpy"))
     parser.add_argument("--scenario", default=None,
                         help="scenario name or file (default: a ring of peers around unit 1)")
+    parser.add_argument("--lidar-acquisition-ms", type=float, default=0.0,
+                        help="measure through the LidarLite driver on the fake I2C bus with "
+                             "this acquisition time (0 = the simulated lidar, instant)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
-    result = run(args.frames, args.targets, args.particles, args.backend, args.scenario)
+    result = run(args.frames, args.targets, args.particles, args.backend, args.scenario,
+                 lidar_acquisition_ms=args.lidar_acquisition_ms)
     if args.json:
         print(json.dumps(result))
         return 0
     print(f"unit loop, {result['targets']} targets x {result['particles']} particles, "
-          f"{result['backend']} backend, {result['image']} frames, {result['frames']} frames")
+          f"{result['backend']} backend, {result['image']} frames, {result['frames']} frames, "
+          + (f"LidarLite on the fake bus ({args.lidar_acquisition_ms:g} ms acquisition)"
+             if args.lidar_acquisition_ms > 0 else "simulated lidar"))
     rows = [("loop fps (with rendering)", f"{result['loop_fps']:.1f}"),
             ("unit fps (without rendering)", f"{result['unit_fps']:.1f}"),
             ("render ms/frame", f"{result['render_ms_per_frame']:.2f}"),
