@@ -104,3 +104,21 @@ key_file = "swarm.key"
         assert obs.range_m == pytest.approx(SURFACE_M + RADIUS_M, abs=0.006)
         assert obs.bearing_rad == pytest.approx(0.0, abs=0.01)
     assert bus.triggers[0] == 0x04  # first reading bias-corrected
+
+
+@pytest.mark.hardware
+def test_real_unit_from_config():
+    """COLLOC_UNIT_CONFIG=unit.toml: camera, XL430 and LIDAR-Lite attached, a peer in view."""
+    import os
+
+    path = os.environ.get("COLLOC_UNIT_CONFIG")
+    if not path:
+        pytest.skip("set COLLOC_UNIT_CONFIG to the unit.toml of the attached unit")
+    controller, publisher = build_hardware_unit(path)
+    try:
+        obs = [o for _ in range(300) for o in controller.step()]
+    finally:
+        publisher.close()
+        controller.camera.close()
+    assert controller.counters["frames"] == 300
+    assert obs, f"no peer measured in 300 frames: {controller.counters}"
