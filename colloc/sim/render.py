@@ -109,6 +109,7 @@ class Renderer:
         self.light_phase = float(rng.uniform(0, 2 * math.pi))
         shape = (camera.height_px, camera.width_px, 3)
         self.noise = []
+        self._noise_i: dict[int, int] = {}  # per camera: the renderer may serve several
         if camera.noise_sigma > 0:
             for _ in range(6):
                 n = rng.normal(0.0, camera.noise_sigma, shape)
@@ -211,7 +212,10 @@ class Renderer:
         if abs(gain - 1.0) > 1e-3:
             img = cv2.convertScaleAbs(img, alpha=gain)
         if self.noise:
-            i = int(rng.integers(len(self.noise))) if rng is not None else 0
+            # never the same noise twice running: a still scene must not look like a frozen camera
+            step = 1 + (int(rng.integers(len(self.noise) - 1)) if rng is not None else 0)
+            i = (self._noise_i.get(observer_id, 0) + step) % len(self.noise)
+            self._noise_i[observer_id] = i
             cv2.add(img, self.noise[i][0], dst=img)
             cv2.subtract(img, self.noise[i][1], dst=img)
         return img
