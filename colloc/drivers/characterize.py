@@ -101,9 +101,39 @@ def _sim_world(kind: str, d: float, seed: int, range_table, bearing_table):
                                          rng=np.random.default_rng([seed, int(d * 1000)]))
 
 
+def _tracker_bearings(d, samples, seed, stream, particles):
+    """Bearings of the rendered landmark through the unit's C tracker (encoder + pixel offset)."""
+    from colloc.sim.rig import make_renderer
+    from colloc.sim.sensors import SimCamera
+    from colloc.unit import build_tracker
+
+    world, clock, rig, _ = _sim_world("bearing", d, seed, PAPER_RANGE[1], PAPER_BEARING[1])
+    k = make_renderer(world.scenario, seed).k
+    cam = SimCamera(world, 1, rig.servo, clock, make_renderer(world.scenario, seed),
+                    rng=np.random.default_rng(seed))
+    tracker = build_tracker([("blue", "yellow")], particles, "c", seed)
+    enc, _ = rig.servo.present_angle()
+    for _ in range(30):  # let the particles find it
+        tracker.step(cam.read().image_bgr)
+        clock.advance(1 / 30)
+
+    def read():
+        det = tracker.step(cam.read().image_bgr)[0]
+        clock.advance(1 / 30)
+        if not det.detected:
+            raise MeasurementError("landmark not detected")
+        return enc + math.atan((k.cx_px - det.u) / k.fx_px)
+
+    vals, misses = _collect(f"bearing {d:g} m (tracker)", samples, read, stream)
+    return np.array(vals), misses
+
+
 def collect_sim(kind, distances, samples, seed=0, table: NoiseTable | None = None,
-                stream=None) -> dict[float, tuple[np.ndarray, float]]:
-    """{distance: (readings, true value)} from the simulator following ``table``."""
+                stream=None, pipeline: str = "oracle",
+                particles: int = 4096) -> dict[float, tuple[np.ndarray, float]]:
+    """{distance: (readings, true value)} from the simulator following ``table``; for bearing
+    with ``pipeline="tracker"``, the rendered frames through the real tracker instead (what the
+    simulated unit actually achieves, to characterise the simulator itself)."""
     rt = table if (table is not None and kind == "range") else PAPER_RANGE[1]
     bt = table if (table is not None and kind == "bearing") else PAPER_BEARING[1]
     out = {}
@@ -113,6 +143,9 @@ def collect_sim(kind, distances, samples, seed=0, table: NoiseTable | None = Non
             vals, _ = _collect(f"range {d:g} m", samples,
                                lambda lidar=rig.lidar: lidar.read().range_m, stream)
             out[d] = (np.array(vals), d)
+        elif pipeline == "tracker":
+            vals, _ = _tracker_bearings(d, samples, seed, stream, particles)
+            out[d] = (vals, _SIM_BEARING_RAD)
         else:
             rig.servo.set_goal_angle(_SIM_BEARING_RAD)
             clock.advance(1.0)
@@ -242,6 +275,8 @@ def main(argv: list[str]) -> int:
     src.add_argument("--replay", metavar="LOG", help="JSON lines of {distance_m, value}")
     p.add_argument("--sim-table", metavar="JSON",
                    help="noise table the simulator follows (default: paper sensor 1)")
+    p.add_argument("--pipeline", choices=("oracle", "tracker"), default="oracle",
+                   help="--sim bearing: table noise (oracle) or rendered frames + C tracker")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="noise table JSON to write")
     p.add_argument("--plot", help="PNG to write (default: OUT with .png)")
@@ -273,8 +308,10 @@ def main(argv: list[str]) -> int:
                                   f"not {args.kind}")
         else:
             reference = (PAPER_RANGE if args.kind == "range" else PAPER_BEARING)[1]
-        data = collect_sim(args.kind, distances, samples, args.seed, reference)
-        sensor = args.sensor or f"sim:{reference.sensor}"
+        data = collect_sim(args.kind, distances, samples, args.seed, reference,
+                           pipeline=args.pipeline, particles=args.particles)
+        sensor = args.sensor or (f"sim:{reference.sensor}" if args.pipeline == "oracle"
+                                 else "sim:rendered+tracker")
     else:
         if args.camera.isdigit():
             args.camera = int(args.camera)

@@ -104,3 +104,14 @@ def test_hardware_mode_prompts_and_reads(monkeypatch):
     assert len(prompts) == 2 and "1 m" in prompts[0] and "2.5 m" in prompts[1]
     assert [v.size for v, _ in data.values()] == [5, 5]
     assert data[2.5][0].mean() == pytest.approx(2.5, abs=0.01) and data[2.5][1] == 2.5
+
+
+def test_sim_bearing_through_the_real_tracker(tmp_path):
+    pytest.importorskip("colloc.unit")
+    out = tmp_path / "bt.json"
+    characterize.main(["bearing", "--sim", "--pipeline", "tracker", "--distances", "2,4",
+                       "--samples", "20", "--particles", "1024", "--out", str(out)])
+    table = NoiseTable.load(out)
+    # the rendered landmark is tracked to well under the paper's 0.2-0.3 degrees
+    assert np.all(table.sigma < np.deg2rad(0.2)) and np.all(np.abs(table.bias) < 0.005)
+    assert table.sensor == "sim:rendered+tracker"
