@@ -27,35 +27,39 @@ static inline uint32_t lut_index(const uint8_t *px)
     return ((uint32_t)(px[0] >> 3) << 10) | ((uint32_t)(px[1] >> 3) << 5) | (uint32_t)(px[2] >> 3);
 }
 
-/* Does pixel (floor(fx), floor(fy)) carry a bit of mask? Outside the image: no. */
-static inline int has_bit(const colloc_image *img, const uint16_t *lut, float fx, float fy,
-                          uint16_t mask)
+/* Bits of mask carried by pixel (floor(fx), floor(fy)); 0 outside the image. Branch-free: an
+ * outside pixel reads pixel 0 and is masked, so a test costs no misprediction. */
+static inline uint32_t pixel_bits(const colloc_image *img, const uint16_t *lut, float fx,
+                                  float fy, uint32_t mask)
 {
     const int32_t ix = floor_i(fx), iy = floor_i(fy);
-    if ((uint32_t)ix >= img->width || (uint32_t)iy >= img->height) {
-        return 0;
-    }
-    const uint8_t *px = img->pixels + (size_t)iy * img->row_stride + 3 * (size_t)ix;
-    return (lut[lut_index(px)] & mask) != 0;
+    const uint32_t inside = ((uint32_t)ix < img->width) & ((uint32_t)iy < img->height);
+    const size_t off = ((size_t)(uint32_t)iy * img->row_stride + 3 * (size_t)(uint32_t)ix)
+                       & (0 - (size_t)inside);
+    return lut[lut_index(img->pixels + off)] & mask & (0u - inside);
 }
 
 /* Scalar test of particle (x, y, s): all 2P tests pass? PATTERN unrolled in the spec's order:
- * (0, .25), (0, .75), (-.25, .5), (.25, .5); above at y - py*s (top), below at y + py*s. */
+ * (0, .25), (0, .75), (-.25, .5), (.25, .5); above at y - py*s (top), below at y + py*s.
+ * The first pair decides most particles; the other six run only when it passes (one branch). */
 static inline uint32_t test_one(const colloc_image *img, const uint16_t *lut, uint16_t top,
                                 uint16_t bottom, float x, float y, float s)
 {
-    const float d25 = 0.25f * s, d75 = 0.75f * s, d50 = 0.5f * s;
-    if (!has_bit(img, lut, x, y - d25, top) || !has_bit(img, lut, x, y + d25, bottom)) {
+    const float d25 = 0.25f * s;
+    const uint32_t first = (pixel_bits(img, lut, x, y - d25, top) != 0)
+                           & (pixel_bits(img, lut, x, y + d25, bottom) != 0);
+    if (!first) {
         return 0;
     }
-    if (!has_bit(img, lut, x, y - d75, top) || !has_bit(img, lut, x, y + d75, bottom)) {
-        return 0;
-    }
+    const float d75 = 0.75f * s, d50 = 0.5f * s;
     const float xl = x + -0.25f * s, xr = x + 0.25f * s;
-    if (!has_bit(img, lut, xl, y - d50, top) || !has_bit(img, lut, xl, y + d50, bottom)) {
-        return 0;
-    }
-    return has_bit(img, lut, xr, y - d50, top) && has_bit(img, lut, xr, y + d50, bottom);
+    uint32_t ok = pixel_bits(img, lut, x, y - d75, top) != 0;
+    ok &= pixel_bits(img, lut, x, y + d75, bottom) != 0;
+    ok &= pixel_bits(img, lut, xl, y - d50, top) != 0;
+    ok &= pixel_bits(img, lut, xl, y + d50, bottom) != 0;
+    ok &= pixel_bits(img, lut, xr, y - d50, top) != 0;
+    ok &= pixel_bits(img, lut, xr, y + d50, bottom) != 0;
+    return ok;
 }
 
 static uint32_t weigh_scalar(const colloc_image *img, const uint16_t *lut, uint16_t top,
@@ -76,42 +80,69 @@ static uint32_t weigh_scalar(const colloc_image *img, const uint16_t *lut, uint1
 typedef struct {
     const uint8_t *pix_m1;  /* pixels - 1: a 4-byte read ending at a pixel's red byte */
     const int *lut;
-    __m256i w, h, stride, minus1, five_bits, lut_last_idx;
-    __m256i pixel0_bits;    /* lut index of pixel 0 (its 4-byte read would start before it) */
+    __m256i w, h, stride, minus1, lut_last_idx;
+    __m256i pixel0;         /* pixel 0 as that read would see it (the read would start before) */
     __m256i lut_last;       /* lut[COLLOC_LUT_SIZE - 1] (its 4-byte read would end past it) */
 } vctx;
 
-/* 8 lanes: all-ones where pixel (floor(fx), floor(fy)) is inside and has a bit of mask. */
-__attribute__((target("avx2"))) static inline __m256i vbits(const vctx *c, __m256 fx, __m256 fy,
-                                                            __m256i mask)
+/* floor() of 8 floats as int32, and whether each lies in [0, limit). */
+__attribute__((target("avx2"))) static inline __m256i vfloor(__m256 v)
 {
-    const __m256i ix = _mm256_cvttps_epi32(_mm256_floor_ps(fx));
-    const __m256i iy = _mm256_cvttps_epi32(_mm256_floor_ps(fy));
-    const __m256i inside = _mm256_and_si256(
-        _mm256_and_si256(_mm256_cmpgt_epi32(c->w, ix), _mm256_cmpgt_epi32(ix, c->minus1)),
-        _mm256_and_si256(_mm256_cmpgt_epi32(c->h, iy), _mm256_cmpgt_epi32(iy, c->minus1)));
-    const __m256i ix3 = _mm256_add_epi32(_mm256_add_epi32(ix, ix), ix);
-    const __m256i off = _mm256_and_si256(
-        _mm256_add_epi32(_mm256_mullo_epi32(iy, c->stride), ix3), inside);
+    return _mm256_cvttps_epi32(_mm256_floor_ps(v));
+}
+
+__attribute__((target("avx2"))) static inline __m256i vin(const vctx *c, __m256i i, __m256i lim)
+{
+    return _mm256_and_si256(_mm256_cmpgt_epi32(lim, i), _mm256_cmpgt_epi32(i, c->minus1));
+}
+
+/* 8 lanes: all-ones where the pixel at byte offset `off` (valid where `inside`) carries a bit of
+ * mask. Outside lanes have off = 0 and are masked out of both gathers. */
+__attribute__((target("avx2"))) static inline __m256i vbits(const vctx *c, __m256i off,
+                                                            __m256i inside, __m256i mask)
+{
     const __m256i zero = _mm256_setzero_si256();
     const __m256i at0 = _mm256_cmpeq_epi32(off, zero);  /* pixel 0, or outside */
-    const __m256i gmask = _mm256_andnot_si256(at0, inside);
     __m256i v = _mm256_mask_i32gather_epi32(zero, (const int *)(const void *)c->pix_m1, off,
-                                            gmask, 1);
-    v = _mm256_srli_epi32(v, 8);  /* b | g << 8 | r << 16 */
-    __m256i idx = _mm256_or_si256(
-        _mm256_or_si256(_mm256_slli_epi32(_mm256_and_si256(_mm256_srli_epi32(v, 3), c->five_bits),
-                                          10),
-                        _mm256_slli_epi32(_mm256_and_si256(_mm256_srli_epi32(v, 11),
-                                                           c->five_bits), 5)),
-        _mm256_and_si256(_mm256_srli_epi32(v, 19), c->five_bits));
-    idx = _mm256_blendv_epi8(idx, c->pixel0_bits, at0);
+                                            _mm256_andnot_si256(at0, inside), 1);
+    v = _mm256_blendv_epi8(v, c->pixel0, at0);
+    /* bytes (prev, b, g, r): idx = (b >> 3) << 10 | (g >> 3) << 5 | (r >> 3) */
+    const __m256i idx = _mm256_or_si256(
+        _mm256_or_si256(_mm256_and_si256(_mm256_srli_epi32(v, 1), _mm256_set1_epi32(0x7c00)),
+                        _mm256_and_si256(_mm256_srli_epi32(v, 14), _mm256_set1_epi32(0x3e0))),
+        _mm256_srli_epi32(v, 27));
     const __m256i last = _mm256_cmpeq_epi32(idx, c->lut_last_idx);
     __m256i e = _mm256_mask_i32gather_epi32(zero, c->lut, idx,
                                             _mm256_xor_si256(last, c->minus1), 2);
     e = _mm256_blendv_epi8(e, c->lut_last, last);
-    /* all-ones where the pixel is inside and carries a bit of mask (masks are < 2^16) */
+    /* masks are < 2^16, so the low half of the 32-bit read is the entry */
     return _mm256_cmpgt_epi32(_mm256_and_si256(_mm256_and_si256(e, mask), inside), zero);
+}
+
+/* Byte offset and inside flag of pixel (column ix, row floor(fy)); off is 0 when outside. */
+__attribute__((target("avx2"))) static inline __m256i voff(const vctx *c, __m256i col3,
+                                                           __m256i in_x, __m256 fy,
+                                                           __m256i *inside)
+{
+    const __m256i iy = vfloor(fy);
+    *inside = _mm256_and_si256(in_x, vin(c, iy, c->h));
+    return _mm256_and_si256(_mm256_add_epi32(_mm256_mullo_epi32(iy, c->stride), col3), *inside);
+}
+
+/* One test pair: the above pixel has the top bit and the below pixel the bottom bit. */
+__attribute__((target("avx2"))) static inline __m256i vpair(const vctx *c, __m256i col3,
+                                                            __m256i in_x, __m256 ya, __m256 yb,
+                                                            __m256i top, __m256i bottom)
+{
+    __m256i in_a, in_b;
+    const __m256i off_a = voff(c, col3, in_x, ya, &in_a);
+    const __m256i off_b = voff(c, col3, in_x, yb, &in_b);
+    return _mm256_and_si256(vbits(c, off_a, in_a, top), vbits(c, off_b, in_b, bottom));
+}
+
+__attribute__((target("avx2"))) static inline __m256i vcol3(__m256i ix)
+{
+    return _mm256_add_epi32(_mm256_add_epi32(ix, ix), ix);
 }
 
 __attribute__((target("avx2"))) static uint32_t weigh_avx2(const colloc_image *img,
@@ -127,35 +158,37 @@ __attribute__((target("avx2"))) static uint32_t weigh_avx2(const colloc_image *i
     c.h = _mm256_set1_epi32((int)img->height);
     c.stride = _mm256_set1_epi32((int)(uint32_t)img->row_stride);
     c.minus1 = _mm256_set1_epi32(-1);
-    c.five_bits = _mm256_set1_epi32(31);
     c.lut_last_idx = _mm256_set1_epi32(COLLOC_LUT_SIZE - 1);
-    c.pixel0_bits = _mm256_set1_epi32((int)lut_index(img->pixels));
+    const uint8_t *p0 = img->pixels;
+    c.pixel0 = _mm256_set1_epi32((int)((uint32_t)p0[0] << 8 | (uint32_t)p0[1] << 16
+                                       | (uint32_t)p0[2] << 24));
     c.lut_last = _mm256_set1_epi32((int)lut[COLLOC_LUT_SIZE - 1]);
     const __m256i mtop = _mm256_set1_epi32(top), mbot = _mm256_set1_epi32(bottom);
-    const __m256i zero = _mm256_setzero_si256(), one = _mm256_set1_epi32(1);
+    const __m256i one = _mm256_set1_epi32(1);
     const __m256 q = _mm256_set1_ps(0.25f), h3 = _mm256_set1_ps(0.75f);
     const __m256 half = _mm256_set1_ps(0.5f), mq = _mm256_set1_ps(-0.25f);
-    __m256i acc = zero;
+    __m256i acc = _mm256_setzero_si256();
     uint32_t i = 0;
     for (; i + 8 <= n; i += 8) {
         const __m256 xi = _mm256_loadu_ps(x + i), yi = _mm256_loadu_ps(y + i);
         const __m256 si = _mm256_loadu_ps(s + i);
         const __m256 d25 = _mm256_mul_ps(q, si);
-        __m256i ok = _mm256_and_si256(vbits(&c, xi, _mm256_sub_ps(yi, d25), mtop),
-                                      vbits(&c, xi, _mm256_add_ps(yi, d25), mbot));
+        const __m256i ix0 = vfloor(xi);
+        const __m256i in0 = vin(&c, ix0, c.w), col0 = vcol3(ix0);
+        __m256i ok = vpair(&c, col0, in0, _mm256_sub_ps(yi, d25), _mm256_add_ps(yi, d25), mtop,
+                           mbot);
         /* most lanes of a lost target fail the first pair: skip the rest when all do */
         if (!_mm256_testz_si256(ok, ok)) {
             const __m256 d75 = _mm256_mul_ps(h3, si), d50 = _mm256_mul_ps(half, si);
-            const __m256 xl = _mm256_add_ps(xi, _mm256_mul_ps(mq, si));
-            const __m256 xr = _mm256_add_ps(xi, _mm256_mul_ps(q, si));
             const __m256 ya = _mm256_sub_ps(yi, d50), yb = _mm256_add_ps(yi, d50);
-            const __m256i t1 = _mm256_and_si256(vbits(&c, xi, _mm256_sub_ps(yi, d75), mtop),
-                                                vbits(&c, xi, _mm256_add_ps(yi, d75), mbot));
-            const __m256i t2 = _mm256_and_si256(vbits(&c, xl, ya, mtop), vbits(&c, xl, yb, mbot));
-            const __m256i t3 = _mm256_and_si256(vbits(&c, xr, ya, mtop), vbits(&c, xr, yb, mbot));
-            ok = _mm256_and_si256(ok, t1);
-            ok = _mm256_and_si256(ok, t2);
-            ok = _mm256_and_si256(ok, t3);
+            ok = _mm256_and_si256(ok, vpair(&c, col0, in0, _mm256_sub_ps(yi, d75),
+                                            _mm256_add_ps(yi, d75), mtop, mbot));
+            const __m256i ixl = vfloor(_mm256_add_ps(xi, _mm256_mul_ps(mq, si)));
+            ok = _mm256_and_si256(ok, vpair(&c, vcol3(ixl), vin(&c, ixl, c.w), ya, yb, mtop,
+                                            mbot));
+            const __m256i ixr = vfloor(_mm256_add_ps(xi, d25));
+            ok = _mm256_and_si256(ok, vpair(&c, vcol3(ixr), vin(&c, ixr, c.w), ya, yb, mtop,
+                                            mbot));
         }
         const __m256i flag = _mm256_and_si256(ok, one);
         _mm256_storeu_si256((__m256i *)(void *)(hit + i), flag);

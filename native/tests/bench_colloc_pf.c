@@ -66,8 +66,13 @@ static double run(uint32_t n, int present, int frames)
     return best;
 }
 
-int main(void)
+int main(int argc, char **argv)
 {
+    /* `bench portable`: time the portable (non-SIMD) pixel tests */
+    if (argc > 1 && strcmp(argv[1], "portable") == 0) {
+        colloc_pf_simd(0);
+    }
+    printf("SIMD pixel tests: %s\n", colloc_pf_simd(-1) ? "on" : "off");
     run(4096, 1, 400);
     run(4096, 0, 400);
     run(65536, 1, 100);
