@@ -18,6 +18,7 @@ COMMANDS = {
     "replay": ("colloc.mavlink.replay", "re-run fusion on a recorded tlog"),
     "colours": ("colloc.colour_calibration", "list named colours; fit HSV ranges from a frame"),
     "calibrate-pose": ("colloc.pose_calibration", "a unit pose from a landmark at known spots"),
+    "key": ("colloc.mavlink.keys", "generate a swarm key file or print its fingerprint"),
     "demo": ("colloc.demo", "the main job: a simulated swarm over signed MAVLink"),
 }
 
