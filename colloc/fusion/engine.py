@@ -54,6 +54,7 @@ DEFAULTS = {
     "odo_k_w": 0.1,  # odometry yaw-rate error, fraction of |omega|
     "odo_w0_radps": 0.01,  # ... plus this floor
     "odo_hold_s": 1.0,  # an odometry sample older than this is not trusted
+    "odo_tau_s": 1.0,  # correlation time of the odometry errors (variance ~ sigma^2 tau dt)
 }
 
 _COUNTERS = (
@@ -165,7 +166,8 @@ class FusionEngine:
             odo = None
             if cfg["motion"] == "odometry":
                 odo = tk.OdometryLog(cfg["odo_k_v"], cfg["odo_v0_mps"], cfg["odo_k_w"],
-                                     cfg["odo_w0_radps"], hold_s=cfg["odo_hold_s"])
+                                     cfg["odo_w0_radps"], tau_s=cfg["odo_tau_s"],
+                                     hold_s=cfg["odo_hold_s"])
                 self._odo[uid] = odo
             self._tracks[uid] = tk.Track(cfg["q_acc"], cfg["q_phi"], self._gate, cfg["loss_s"],
                                          int(cfg["jump_count"]), cfg["init_speed_var"], odo)
@@ -221,7 +223,7 @@ class FusionEngine:
         item = (o, t, rng, brg, vr, vb)
         if self._lag_us == 0:
             return self._fuse(t_us, item)
-        self._push(t_us, 0, item)
+        self._push(t_us, 1, item)
         return True
 
     def add_odometry(self, unit_id: int, t_us: int, v_mps: float, omega_radps: float) -> bool:
@@ -234,7 +236,7 @@ class FusionEngine:
             return False
         if self._lag_us == 0:
             return self._odometry(t_us, (uid, v, w))
-        self._push(t_us, 1, (uid, v, w))
+        self._push(t_us, 0, (uid, v, w))
         return True
 
     def flush(self) -> None:
@@ -243,7 +245,8 @@ class FusionEngine:
             self._dispatch(heapq.heappop(self._heap))
 
     def _push(self, t_us: int, kind: int, item) -> None:
-        heapq.heappush(self._heap, (t_us, self._seq, kind, item))
+        # equal times: odometry (kind 0) before observations (kind 1), then arrival order
+        heapq.heappush(self._heap, (t_us, kind, self._seq, item))
         self._seq += 1
         if self._newest_us is None or t_us > self._newest_us:
             self._newest_us = t_us
@@ -252,8 +255,8 @@ class FusionEngine:
             self._dispatch(heapq.heappop(self._heap))
 
     def _dispatch(self, entry) -> None:
-        t_us, _, kind, item = entry
-        if kind == 0:
+        t_us, kind, _, item = entry
+        if kind == 1:
             self._fuse(t_us, item)
         else:
             self._odometry(t_us, item)

@@ -16,7 +16,7 @@ they fit the ``t_capture_us`` convention without float rounding.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +33,10 @@ class Trajectory:
     t_us: np.ndarray
     xy_m: np.ndarray
     phi_rad: np.ndarray
+    phi_unwrapped: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "phi_unwrapped", np.unwrap(self.phi_rad))
 
     def at(self, t_us) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Interpolate at ``t_us`` (M,): returns (xy (M, 2), phi (M,), inside (M,) bool).
@@ -42,7 +46,7 @@ class Trajectory:
         t = np.atleast_1d(np.asarray(t_us, dtype=np.int64))
         x = np.interp(t, self.t_us, self.xy_m[:, 0])
         y = np.interp(t, self.t_us, self.xy_m[:, 1])
-        phi = wrap_angle(np.interp(t, self.t_us, np.unwrap(self.phi_rad)))
+        phi = wrap_angle(np.interp(t, self.t_us, self.phi_unwrapped))
         idx = np.clip(np.searchsorted(self.t_us, t), 1, len(self.t_us) - 1)
         gap = self.t_us[idx] - self.t_us[idx - 1]
         inside = (t >= self.t_us[0]) & (t <= self.t_us[-1]) & (gap <= 500_000)
