@@ -1,0 +1,20 @@
+"""`colloc bench tracker` runs end to end (tiny timing budget; no timed assertions here)."""
+
+from colloc.tracker import benchtable
+
+
+def test_bench_table_runs_and_has_every_row(capsys):
+    r = benchtable.measure(min_time_s=0.001, warp=False)
+    assert all(r[k] > 0 for k in ("c_4096", "c_65536", "numpy_4096", "opencv_640x480"))
+    text = benchtable.format_table(r)
+    for row in ("C vs NumPy throughput, N=4096", "C ns/particle/frame, N=65536",
+                "C N=4096 / OpenCV full frame 640x480", "1920x1080"):
+        assert row in text
+
+
+def test_opencv_detector_finds_the_landmark():
+    frame, _ = benchtable.scene()
+    centre = benchtable.OpenCvDetector()(frame)
+    assert centre is not None
+    absent, _ = benchtable.scene(present=False)
+    assert benchtable.OpenCvDetector()(absent) is None
