@@ -200,7 +200,7 @@ def test_split_frames_handles_junk_between_frames(key):
 
 
 def test_multicast_endpoint_round_trip(key):
-    from conftest import free_udp_port
+    from mavhelpers import free_udp_port
 
     url = f"mcast:239.255.76.67:{free_udp_port()}"
     try:

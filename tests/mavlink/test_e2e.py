@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import free_udp_port
+from mavhelpers import free_udp_port
 
 from colloc.hub import Hub
 from colloc.mavlink import swarm

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import StandInEngine, free_udp_port
+from mavhelpers import StandInEngine, free_udp_port
 
 from colloc.errors import ConfigError
 from colloc.hub import Hub

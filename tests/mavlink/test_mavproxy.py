@@ -29,7 +29,7 @@ def _python_of(script: str) -> str:
 
 
 def test_mavproxy_routes_signed_observations_and_writes_a_readable_tlog(tmp_path, key):
-    from conftest import free_udp_port
+    from mavhelpers import free_udp_port
 
     p_in, p_out = free_udp_port(), free_udp_port()
     tlog = tmp_path / "route.tlog"

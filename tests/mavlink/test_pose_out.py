@@ -198,7 +198,7 @@ def _collect(conn, seconds):
 
 def test_pymavlink_receiver_with_signing_gets_stream_and_wrong_key_sees_nothing(
         udp_port, key, other_key):
-    from conftest import free_udp_port
+    from mavhelpers import free_udp_port
 
     port2 = free_udp_port()
     good, bad = _receiver(udp_port, key), _receiver(port2, other_key)
