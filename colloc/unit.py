@@ -338,9 +338,7 @@ class UnitController:
         ``forming``: the tracker has hits on the target but no lock yet, so wait longer."""
         if angle is None:
             return
-        if (not self._used_memory and state.last_bearing_rad is not None
-                and state.last_seen_us is not None
-                and now_us - state.last_seen_us < self.memory_us):
+        if not self._used_memory and state.last_bearing_rad is not None:
             self._used_memory = True
             self._set_goal(state.last_bearing_rad)
             self._settled = 0
