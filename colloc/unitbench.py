@@ -56,8 +56,12 @@ class BackendTracker:
                  params=None):
         if backend == "c":
             from colloc.tracker.native import NativeBackend as Backend
-        else:
+        elif backend == "warp":
+            from colloc.tracker.warp import WarpBackend as Backend
+        elif backend == "numpy":
             from colloc.tracker.reference import NumpyBackend as Backend
+        else:
+            raise ValueError(f"backend must be 'c', 'numpy' or 'warp', got {backend!r}")
         names = sorted({c for pair in pairs for c in pair})
         self.lut = _lut(names)
         self.top = np.array([1 << names.index(t) for t, _ in pairs], np.uint16)
