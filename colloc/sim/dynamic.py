@@ -205,6 +205,8 @@ def run_track(sc: Scenario, seed: int = 0, duration_s: float | None = None,
         "scenario": sc.name, "seed": seed, "mode": mode, "observers": observers,
         "summary": {
             "individual_rmse_m": [_rmse(errs["individual"][u]) for u in observers],
+            "individual_median_m": [float(np.median(errs["individual"][u]))
+                                    if errs["individual"][u] else None for u in observers],
             "collaborative_rmse_m": _rmse(errs["collaborative"]),
             "engine_rmse_m": _rmse(errs["engine"]),
             "observations": [len(errs["individual"][u]) for u in observers],

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from colloc.errors import ConfigError
+from colloc.errors import ConfigError, EstimationError
 from colloc.fusion.combine import information_fusion
 from colloc.fusion.intercal import intercalibrate
 from colloc.sim.dynamic import ANCHOR_COV
@@ -46,6 +46,7 @@ def run_intercal(sc: Scenario, seed: int = 0, trials: int | None = None,
     pairs = {(i, target) for i in known_ids} | {(target, i) for i in known_ids}
     res = {k: {"pos": [], "head": [], "pos_sd": [], "head_sd": []}
            for k in ("position_only", "eq10_12", "refined")}
+    incomplete = 0
     for _ in range(trials):
         got: dict[tuple[int, int], object] = {}
 
@@ -55,8 +56,11 @@ def run_intercal(sc: Scenario, seed: int = 0, trials: int | None = None,
                 got[key] = obs
             return len(got) == len(pairs)
 
-        run_ticks(units, clock, 1.0 / sc.camera.fps, clock.now_s() + 20.0, on_obs=on_obs)
+        run_ticks(units, clock, 1.0 / sc.camera.fps, clock.now_s() + 60.0, on_obs=on_obs)
         obs = list(got.values())
+        if len(got) < len(pairs):
+            incomplete += 1  # some unit did not measure some peer within a minute
+            continue
         seen_by = [o for o in obs if o.target_id == target]
         if seen_by:
             ests = [individual_estimate(world, o, clock.now_s()) for o in seen_by]
@@ -72,7 +76,9 @@ def run_intercal(sc: Scenario, seed: int = 0, trials: int | None = None,
             r["head"].append(wrap_angle(est.pose.phi_rad - truth.phi_rad))
             r["pos_sd"].append(math.sqrt(np.trace(est.cov[:2, :2])))
             r["head_sd"].append(math.sqrt(est.cov[2, 2]))
-    summary = {}
+    if incomplete == trials:
+        raise EstimationError(f"{sc.path}: no trial got every mutual observation in 60 s")
+    summary = {"incomplete_trials": incomplete}
     for key, r in res.items():
         summary[key] = {"position_rmse_m": _rms(r["pos"]),
                         "predicted_position_sd_m": _rms(r["pos_sd"]),
