@@ -29,14 +29,15 @@ const float colloc_pf_max_scale_px = 65536.0f;
 #define COLLOC_CLONES
 #endif
 
-static int use_simd = 1;
+static int use_simd = 2; /* the highest level the CPU has */
 
-int colloc_pf_simd(int enable)
+int colloc_pf_simd(int level)
 {
-    if (enable >= 0) {
-        use_simd = enable != 0;
+    if (level >= 0) {
+        use_simd = level;
     }
-    return use_simd && colloc_weigh_simd_available();
+    const int best = colloc_weigh_simd_level();
+    return use_simd < best ? use_simd : best;
 }
 
 colloc_status colloc_rng_fill(uint32_t seed, uint32_t frame, uint32_t g0, uint32_t count,

@@ -64,9 +64,10 @@ typedef struct {
 colloc_status colloc_rng_fill(uint32_t seed, uint32_t frame, uint32_t g0, uint32_t count,
                               uint32_t k, uint32_t *out);
 
-/* SIMD pixel tests (AVX2 on x86-64; identical results): enable = 1 on, 0 off (portable loop),
- * -1 query. Returns 1 when the SIMD path is in use. Process-wide; for tests and benchmarks. */
-int colloc_pf_simd(int enable);
+/* SIMD pixel tests on x86-64 (identical results): level caps the instruction set, 0 portable,
+ * 1 AVX2, 2 AVX-512F (the default); -1 only queries. Returns the level in use (capped by the
+ * CPU). Process-wide; for tests and benchmarks. */
+int colloc_pf_simd(int level);
 
 /* Check params for the given particle count (also done by init and step). */
 colloc_status colloc_pf_check_params(const colloc_pf_params *params, uint32_t particles);

@@ -1,9 +1,9 @@
 /* Step 2 of docs/tracker-kernel.md: the pixel-pattern test of every particle.
  *
- * Two implementations with identical results: a portable scalar loop that stops at the first
- * failed test, and (x86-64 with GCC/Clang) an AVX2 loop that tests 8 particles at once with
- * gathers, chosen at run time when the CPU has AVX2. Both read only bytes inside the image and
- * the LUT (gathers are masked at the two buffer ends).
+ * Three implementations with identical results: a portable scalar loop, and (x86-64 with
+ * GCC/Clang) AVX2 and AVX-512F loops that test 8 or 16 particles at once with gathers, chosen at
+ * run time from the CPU. All read only bytes inside the image and the LUT (gathers are masked
+ * at the two buffer ends).
  */
 #include "colloc_weigh.h"
 
@@ -147,7 +147,8 @@ __attribute__((target("avx2"))) static inline __m256i vcol3(__m256i ix)
 
 __attribute__((target("avx2"))) static uint32_t weigh_avx2(const colloc_image *img,
                                                            const uint16_t *lut, uint16_t top,
-                                                           uint16_t bottom, uint32_t n,
+                                                           uint16_t bottom, uint32_t i0,
+                                                           uint32_t n,
                                                            const float *x, const float *y,
                                                            const float *s, uint32_t *hit)
 {
@@ -168,7 +169,7 @@ __attribute__((target("avx2"))) static uint32_t weigh_avx2(const colloc_image *i
     const __m256 q = _mm256_set1_ps(0.25f), h3 = _mm256_set1_ps(0.75f);
     const __m256 half = _mm256_set1_ps(0.5f), mq = _mm256_set1_ps(-0.25f);
     __m256i acc = _mm256_setzero_si256();
-    uint32_t i = 0;
+    uint32_t i = i0;
     for (; i + 8 <= n; i += 8) {
         const __m256 xi = _mm256_loadu_ps(x + i), yi = _mm256_loadu_ps(y + i);
         const __m256 si = _mm256_loadu_ps(s + i);
@@ -203,12 +204,96 @@ __attribute__((target("avx2"))) static uint32_t weigh_avx2(const colloc_image *i
     return hits + weigh_scalar(img, lut, top, bottom, i, n, x, y, s, hit);
 }
 
-static int have_avx2(void)
+/* 16 lanes with AVX-512F: compares give lane masks directly, and masked gathers keep a
+ * per-lane default (pixel 0, the last LUT entry), so no blends are needed. */
+__attribute__((target("avx512f"))) static inline __mmask16 zbits(
+    const uint8_t *pix_m1, const int *lut, __m512i off, __mmask16 inside, __m512i pixel0,
+    __m512i lut_last, __m512i mask)
+{
+    const __mmask16 gather = _mm512_mask_cmpneq_epi32_mask(inside, off, _mm512_setzero_si512());
+    const __m512i v = _mm512_mask_i32gather_epi32(pixel0, gather, off, pix_m1, 1);
+    const __m512i idx = _mm512_or_si512(
+        _mm512_or_si512(_mm512_and_si512(_mm512_srli_epi32(v, 1), _mm512_set1_epi32(0x7c00)),
+                        _mm512_and_si512(_mm512_srli_epi32(v, 14), _mm512_set1_epi32(0x3e0))),
+        _mm512_srli_epi32(v, 27));
+    const __mmask16 not_last = _mm512_mask_cmpneq_epi32_mask(
+        inside, idx, _mm512_set1_epi32(COLLOC_LUT_SIZE - 1));
+    const __m512i e = _mm512_mask_i32gather_epi32(lut_last, not_last, idx, lut, 2);
+    return _mm512_mask_test_epi32_mask(inside, e, mask);
+}
+
+typedef struct {
+    const uint8_t *pix_m1;
+    const int *lut;
+    __m512i w, h, stride, pixel0, lut_last, top, bottom;
+} zctx;
+
+__attribute__((target("avx512f"))) static inline __mmask16 zpair(const zctx *c, __m512i ix,
+                                                                  __m512 ya, __m512 yb)
+{
+    const __mmask16 in_x = _mm512_cmplt_epu32_mask(ix, c->w);
+    const __m512i col3 = _mm512_add_epi32(_mm512_add_epi32(ix, ix), ix);
+    const __m512i iya = _mm512_cvttps_epi32(_mm512_floor_ps(ya));
+    const __m512i iyb = _mm512_cvttps_epi32(_mm512_floor_ps(yb));
+    const __mmask16 in_a = in_x & _mm512_cmplt_epu32_mask(iya, c->h);
+    const __mmask16 in_b = in_x & _mm512_cmplt_epu32_mask(iyb, c->h);
+    const __m512i off_a = _mm512_maskz_add_epi32(in_a, _mm512_mullo_epi32(iya, c->stride), col3);
+    const __m512i off_b = _mm512_maskz_add_epi32(in_b, _mm512_mullo_epi32(iyb, c->stride), col3);
+    return zbits(c->pix_m1, c->lut, off_a, in_a, c->pixel0, c->lut_last, c->top)
+           & zbits(c->pix_m1, c->lut, off_b, in_b, c->pixel0, c->lut_last, c->bottom);
+}
+
+__attribute__((target("avx512f"))) static uint32_t weigh_avx512(const colloc_image *img,
+                                                                const uint16_t *lut,
+                                                                uint16_t top, uint16_t bottom,
+                                                                uint32_t n, const float *x,
+                                                                const float *y, const float *s,
+                                                                uint32_t *hit)
+{
+    const uint8_t *p0 = img->pixels;
+    zctx c;
+    c.pix_m1 = img->pixels - 1;
+    c.lut = (const int *)(const void *)lut;
+    c.w = _mm512_set1_epi32((int)img->width);
+    c.h = _mm512_set1_epi32((int)img->height);
+    c.stride = _mm512_set1_epi32((int)(uint32_t)img->row_stride);
+    c.pixel0 = _mm512_set1_epi32((int)((uint32_t)p0[0] << 8 | (uint32_t)p0[1] << 16
+                                       | (uint32_t)p0[2] << 24));
+    c.lut_last = _mm512_set1_epi32((int)lut[COLLOC_LUT_SIZE - 1]);
+    c.top = _mm512_set1_epi32(top);
+    c.bottom = _mm512_set1_epi32(bottom);
+    const __m512 q = _mm512_set1_ps(0.25f), h3 = _mm512_set1_ps(0.75f);
+    const __m512 half = _mm512_set1_ps(0.5f), mq = _mm512_set1_ps(-0.25f);
+    const __m512i one = _mm512_set1_epi32(1);
+    uint32_t hits = 0, i = 0;
+    for (; i + 16 <= n; i += 16) {
+        const __m512 xi = _mm512_loadu_ps(x + i), yi = _mm512_loadu_ps(y + i);
+        const __m512 si = _mm512_loadu_ps(s + i);
+        const __m512 d25 = _mm512_mul_ps(q, si);
+        const __m512i ix0 = _mm512_cvttps_epi32(_mm512_floor_ps(xi));
+        __mmask16 ok = zpair(&c, ix0, _mm512_sub_ps(yi, d25), _mm512_add_ps(yi, d25));
+        if (ok) {
+            const __m512 d75 = _mm512_mul_ps(h3, si), d50 = _mm512_mul_ps(half, si);
+            const __m512 ya = _mm512_sub_ps(yi, d50), yb = _mm512_add_ps(yi, d50);
+            ok &= zpair(&c, ix0, _mm512_sub_ps(yi, d75), _mm512_add_ps(yi, d75));
+            const __m512i ixl =
+                _mm512_cvttps_epi32(_mm512_floor_ps(_mm512_add_ps(xi, _mm512_mul_ps(mq, si))));
+            ok &= zpair(&c, ixl, ya, yb);
+            const __m512i ixr = _mm512_cvttps_epi32(_mm512_floor_ps(_mm512_add_ps(xi, d25)));
+            ok &= zpair(&c, ixr, ya, yb);
+        }
+        _mm512_storeu_si512((void *)(hit + i), _mm512_maskz_mov_epi32(ok, one));
+        hits += (uint32_t)__builtin_popcount((unsigned)ok);
+    }
+    return hits + weigh_avx2(img, lut, top, bottom, i, n, x, y, s, hit);
+}
+
+static int cpu_level(void)
 {
     static int cached = -1;
     if (cached < 0) {
         __builtin_cpu_init();
-        cached = __builtin_cpu_supports("avx2") ? 1 : 0;
+        cached = __builtin_cpu_supports("avx512f") ? 2 : __builtin_cpu_supports("avx2") ? 1 : 0;
     }
     return cached;
 }
@@ -216,22 +301,26 @@ static int have_avx2(void)
 
 uint32_t colloc_weigh(const colloc_image *img, const uint16_t *lut, uint16_t top,
                       uint16_t bottom, uint32_t n, const float *x, const float *y,
-                      const float *s, uint32_t *hit, int allow_simd)
+                      const float *s, uint32_t *hit, int max_level)
 {
 #ifdef COLLOC_HAVE_AVX2
-    if (allow_simd && have_avx2()) {
-        return weigh_avx2(img, lut, top, bottom, n, x, y, s, hit);
+    const int level = max_level < cpu_level() ? max_level : cpu_level();
+    if (level >= 2) {
+        return weigh_avx512(img, lut, top, bottom, n, x, y, s, hit);
+    }
+    if (level == 1) {
+        return weigh_avx2(img, lut, top, bottom, 0, n, x, y, s, hit);
     }
 #else
-    (void)allow_simd;
+    (void)max_level;
 #endif
     return weigh_scalar(img, lut, top, bottom, 0, n, x, y, s, hit);
 }
 
-int colloc_weigh_simd_available(void)
+int colloc_weigh_simd_level(void)
 {
 #ifdef COLLOC_HAVE_AVX2
-    return have_avx2();
+    return cpu_level();
 #else
     return 0;
 #endif

@@ -7,12 +7,12 @@
 #include "colloc_pf.h"
 
 /* hit[i] = 1 where particle i passes all 2P tests, else 0, for i in [0, n); returns the count.
- * allow_simd = 0 forces the portable scalar loop (same results). */
+ * max_level caps the instruction set: 0 portable, 1 AVX2, 2 AVX-512F (same results). */
 uint32_t colloc_weigh(const colloc_image *img, const uint16_t *lut, uint16_t top,
                       uint16_t bottom, uint32_t n, const float *x, const float *y,
-                      const float *s, uint32_t *hit, int allow_simd);
+                      const float *s, uint32_t *hit, int max_level);
 
-/* 1 when the AVX2 path is compiled in and the CPU has AVX2. */
-int colloc_weigh_simd_available(void);
+/* The best level compiled in and supported by this CPU (0, 1 or 2). */
+int colloc_weigh_simd_level(void);
 
 #endif

@@ -123,7 +123,7 @@ def measure(min_time_s: float = 0.3, warp: bool = True) -> dict:
     """Every figure of the table, in one run (seconds per frame unless named otherwise)."""
     frame, lut = scene()
     absent, _ = scene(present=False)
-    r: dict = {"simd": bool(_simd(-1))}
+    r: dict = {"simd": _simd(-1)}
     for n in (1024, 4096, 16384, 65536):
         r[f"c_{n}"] = median_step_s(backend_stepper("c", n, frame, lut), min_time_s)
     r["c_65536_absent"] = median_step_s(backend_stepper("c", 65536, absent, lut), min_time_s)
@@ -158,7 +158,7 @@ def measure(min_time_s: float = 0.3, warp: bool = True) -> dict:
 def format_table(r: dict) -> str:
     ns = {n: r[f"c_{n}"] / n * 1e9 for n in (1024, 4096, 16384, 65536)}
     lines = [f"colloc tracker benchmark (one thread, medians; CPU {_cpu_name()}; "
-             f"C SIMD path {'AVX2' if r['simd'] else 'off'})", ""]
+             f"C pixel tests {('portable', 'AVX2', 'AVX-512F')[r['simd']]})", ""]
     wc = r.get("warp_cpu", {})
 
     def warp_col(n):

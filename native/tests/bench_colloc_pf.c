@@ -68,11 +68,11 @@ static double run(uint32_t n, int present, int frames)
 
 int main(int argc, char **argv)
 {
-    /* `bench portable`: time the portable (non-SIMD) pixel tests */
-    if (argc > 1 && strcmp(argv[1], "portable") == 0) {
-        colloc_pf_simd(0);
+    /* `bench LEVEL`: cap the pixel tests' instruction set (0 portable, 1 AVX2, 2 AVX-512F) */
+    if (argc > 1) {
+        colloc_pf_simd(atoi(argv[1]));
     }
-    printf("SIMD pixel tests: %s\n", colloc_pf_simd(-1) ? "on" : "off");
+    printf("SIMD level: %d\n", colloc_pf_simd(-1));
     run(4096, 1, 400);
     run(4096, 0, 400);
     run(65536, 1, 100);

@@ -179,26 +179,33 @@ static void test_tracks_transition(void)
     free_fixture(&f);
 }
 
-/* The SIMD and the portable pixel tests give the same states, bit for bit. */
+/* Every SIMD level (AVX2, AVX-512F) gives the portable loop's states, bit for bit. */
 static void test_simd_matches_scalar(void)
 {
-    fixture a = make_fixture(1), b = make_fixture(1);
     colloc_pf_params p = default_params();
     const int had = colloc_pf_simd(-1);
-    CHECK(colloc_pf_init(&p, 11, 2, N, W, H, a.state, a.lost) == COLLOC_OK);
-    CHECK(colloc_pf_init(&p, 11, 2, N, W, H, b.state, b.lost) == COLLOC_OK);
+    const int best = colloc_pf_simd(2);
+    fixture ref = make_fixture(1);
+    CHECK(colloc_pf_init(&p, 11, 2, N, W, H, ref.state, ref.lost) == COLLOC_OK);
+    colloc_pf_simd(0);
     for (uint32_t frame = 0; frame < 12; ++frame) {
-        colloc_pf_simd(1);
-        CHECK(step(&a, &p, frame, 2) == COLLOC_OK);
-        colloc_pf_simd(0);
-        CHECK(step(&b, &p, frame, 2) == COLLOC_OK);
+        CHECK(step(&ref, &p, frame, 2) == COLLOC_OK);
+    }
+    for (int level = 1; level <= best; ++level) {
+        fixture f = make_fixture(1);
+        CHECK(colloc_pf_init(&p, 11, 2, N, W, H, f.state, f.lost) == COLLOC_OK);
+        CHECK(colloc_pf_simd(level) == level);
+        for (uint32_t frame = 0; frame < 12; ++frame) {
+            CHECK(step(&f, &p, frame, 2) == COLLOC_OK);
+        }
+        CHECK(memcmp(f.state, ref.state, sizeof(float) * 2 * 5 * N) == 0);
+        CHECK(memcmp(f.det, ref.det, sizeof f.det) == 0);
+        free_fixture(&f);
     }
     colloc_pf_simd(had);
-    CHECK(memcmp(a.state, b.state, sizeof(float) * 2 * 5 * N) == 0);
-    CHECK(memcmp(a.det, b.det, sizeof a.det) == 0);
-    printf("simd path %s\n", had ? "available (compared)" : "not available (scalar twice)");
-    free_fixture(&a);
-    free_fixture(&b);
+    printf("simd levels compared with the portable loop: %d (%s)\n", best,
+           best == 2 ? "AVX2, AVX-512F" : best == 1 ? "AVX2" : "none available");
+    free_fixture(&ref);
 }
 
 /* Same seed, same result; another seed, another result. */

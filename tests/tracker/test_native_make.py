@@ -31,4 +31,4 @@ def test_make_aarch64(tmp_path):
     if shutil.which("aarch64-linux-gnu-gcc") is None or shutil.which("qemu-aarch64") is None:
         pytest.skip("aarch64-linux-gnu-gcc or qemu-aarch64 not installed")
     out = make("aarch64", tmp_path)
-    assert "not available" in out  # no AVX2 on aarch64: the portable path ran
+    assert "none available" in out  # no AVX on aarch64: the portable path ran

@@ -63,11 +63,11 @@ def test_exact_against_python_integers(n, whi):
     np.testing.assert_array_equal(resample_numpy(w, seed, frame)[0], expect)
 
 
-def run_both(frames, targets, n, params=None, simd=True, seed=3, n_frames=6):
+def run_both(frames, targets, n, params=None, simd=2, seed=3, n_frames=6):
     nb, cb = NumpyBackend(targets, n, seed, params), NativeBackend(targets, n, seed, params)
     top, bottom = pair_masks(targets)
     had = lib.colloc_pf_simd(-1)
-    lib.colloc_pf_simd(1 if simd else 0)
+    lib.colloc_pf_simd(simd)
     try:
         for b in (nb, cb):
             b.init(frames[0][0].shape[1], frames[0][0].shape[0])
@@ -83,8 +83,10 @@ def run_both(frames, targets, n, params=None, simd=True, seed=3, n_frames=6):
     return dc
 
 
-@pytest.mark.parametrize("simd", [True, False])
+@pytest.mark.parametrize("simd", [0, 1, 2], ids=["portable", "avx2", "avx512"])
 def test_c_matches_numpy_bit_for_bit(simd):
+    if lib.colloc_pf_simd(-1) < simd and simd > 0:
+        pytest.skip("this CPU lacks that instruction set")
     frames = [block_scene(seed=k, centre=(150 + 4 * k, 120 + 2 * k)) for k in range(3)]
     det = run_both(frames, targets=2, n=3001, simd=simd)  # not a multiple of the SIMD width
     assert det[0, 5] == 1.0 and det[1, 5] == 0.0  # green/red found, red/green absent
