@@ -118,7 +118,8 @@ class UnitController:
                  lidar_samples: int = 1, uncertainty: Callable[[int], float | None] | None = None,
                  uncertainty_weight: float = 10.0, max_bearing_jump_rad: float = 0.3,
                  transition_dz_m: float | None = None,
-                 camera_factory: Callable[[], FrameSource] | None = None):
+                 camera_factory: Callable[[], FrameSource] | None = None,
+                 reopen_interval_s: float = 1.0):
         if not targets:
             raise ValueError("a unit needs at least one target")
         if unit_id in targets:
@@ -151,6 +152,8 @@ class UnitController:
         self.max_bearing_jump_rad = max_bearing_jump_rad
         self.transition_dz_m = transition_dz_m
         self.camera_factory = camera_factory
+        self.reopen_interval_us = int(reopen_interval_s * 1e6)
+        self._next_reopen_us = 0
         self.monitor = FrameMonitor()
         self.counters: dict[str, int] = dict.fromkeys((
             "frames", "frozen_frames", "camera_frozen", "camera_errors", "camera_reopened",
@@ -216,13 +219,21 @@ class UnitController:
             raise
         except CameraError as exc:
             self.counters["camera_errors"] += 1
-            self.events.append((self.clock(), -1, f"camera: {exc}"))
-            if self.camera_factory is not None:
+            now = self.clock()
+            self.events.append((now, -1, f"camera: {exc}"))
+            if self.camera_factory is not None and now >= self._next_reopen_us:
+                self._next_reopen_us = now + self.reopen_interval_us  # don't hammer the driver
+                try:
+                    self.camera.close()
+                except CameraError:
+                    pass
                 try:
                     self.camera = self.camera_factory()
                     self.counters["camera_reopened"] += 1
                 except CameraError:
                     self.counters["camera_errors"] += 1
+            elif self.camera_factory is not None:
+                time.sleep(0.01)  # a dead camera must not spin the loop
             return None
 
     # -- scheduling -------------------------------------------------------------------------
@@ -547,16 +558,20 @@ def build_hardware_unit(config_path: str, *, i2c_bus=None):
     range_table, bearing_table = unit_config.noise_tables(cfg)
     cam = cfg.camera
     device = cam.device
+    reopen = None  # a live camera that disappears is re-opened; files and folders are not
     if isinstance(device, str) and not device.startswith("/dev/"):
         from pathlib import Path
 
         p = Path(device) if Path(device).is_absolute() else cfg.path.parent / device
         camera = ImageFolderSource(p, fps=cam.fps) if p.is_dir() else VideoFileSource(p)
     else:
-        camera = open_device(device, width=cam.width, height=cam.height, fps=cam.fps,
-                             lock_exposure=cam.lock_exposure, exposure=cam.exposure,
-                             lock_white_balance=cam.lock_white_balance,
-                             white_balance_k=cam.white_balance_k)
+        def reopen():
+            return open_device(device, width=cam.width, height=cam.height, fps=cam.fps,
+                               lock_exposure=cam.lock_exposure, exposure=cam.exposure,
+                               lock_white_balance=cam.lock_white_balance,
+                               white_balance_k=cam.white_balance_k)
+
+        camera = reopen()
     # the encoder count that looks along the unit's heading (put the 0/4095 seam behind it)
     zero_counts = round(cfg.servo.zero_offset_rad * 4096 / (2 * math.pi)) % 4096
     servo = DynamixelPanServo.open(cfg.servo.port, baud=cfg.servo.baud, servo_id=cfg.servo.id,
@@ -581,7 +596,7 @@ def build_hardware_unit(config_path: str, *, i2c_bus=None):
         max_attempts_per_visit=ctl.max_attempts_per_visit, visit_timeout_s=ctl.visit_timeout_s,
         retry_lost_after_s=ctl.retry_lost_after_s, memory_s=ctl.memory_s,
         frozen_limit=ctl.frozen_limit, lidar_samples=cfg.lidar.samples,
-        transition_dz_m=cfg.transition_above_camera_m)
+        transition_dz_m=cfg.transition_above_camera_m, camera_factory=reopen)
     return controller, publisher
 
 

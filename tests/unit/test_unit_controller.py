@@ -220,6 +220,30 @@ def test_camera_and_servo_failures_are_counted_not_raised():
     assert ctl.counters["frames"] == 4
 
 
+def test_a_vanished_camera_is_reopened_at_most_once_per_interval():
+    now = [0]
+    ctl = _controller({2: ("a", "b")})
+    ctl.clock = lambda: now[0]
+    ctl.camera = _BlankCamera(fail_after=0)
+    attempts = []
+
+    def factory():
+        attempts.append(now[0])
+        if len(attempts) < 2:
+            raise CameraError("still unplugged")
+        return _BlankCamera()
+
+    ctl.camera_factory = factory
+    for _ in range(5):  # same instant: one attempt only
+        ctl.step()
+    assert attempts == [0]
+    now[0] = 1_000_000  # one interval later: try again, and it is back
+    ctl.step()
+    assert attempts == [0, 1_000_000] and ctl.counters["camera_reopened"] == 1
+    ctl.step()
+    assert ctl.counters["frames"] == 1
+
+
 def test_encoder_angle_is_interpolated_to_the_capture_time():
     ctl = _controller({2: ("a", "b")})
     ctl._angle_history.extend([(0, 0.0), (100, 1.0)])
