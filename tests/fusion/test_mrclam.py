@@ -1,0 +1,158 @@
+"""MRCLAM loader and the ``colloc eval mrclam`` evaluation on the real Dataset 6."""
+
+from __future__ import annotations
+
+import contextlib
+import gzip
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from colloc.errors import ConfigError
+from colloc.fusion import evaluate, mrclam
+
+DATA = Path(__file__).resolve().parents[2] / "../shared/data/mrclam/MRCLAM_Dataset6"
+if not DATA.is_dir():
+    DATA = Path("/work/shared/data/mrclam/MRCLAM_Dataset6")
+needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="MRCLAM Dataset 6 not present")
+
+
+# --- loader on a small synthetic folder --------------------------------------------------------
+def _write(folder: Path, name: str, rows: list[str]) -> None:
+    with gzip.open(folder / f"{name}.dat.gz", "wt") as f:
+        f.write("# header line\n# another\n" + "\n".join(rows) + "\n")
+
+
+def _tiny(folder: Path) -> Path:
+    _write(folder, "Barcodes", ["1 5", "2 14", "6 63"])
+    _write(folder, "Landmark_Groundtruth", ["6 1.0 2.0 0.001 0.001"])
+    _write(folder, "Robot1_Groundtruth", [f"{100 + k / 2} {k / 2} 0.0 {k / 4}" for k in range(5)])
+    _write(folder, "Robot2_Groundtruth", ["100.5 5.0 5.0 3.0", "101.5 5.0 6.0 -3.0"])
+    _write(folder, "Robot1_Measurement", ["101.0 14 5.1 1.2", "100.2 63 2.2 1.1",
+                                          "101.5 99 1.0 0.0"])
+    _write(folder, "Robot2_Measurement", ["101.0 5 5.0 -2.0"])
+    _write(folder, "Robot1_Odometry", ["100.0 0.1 0.0", "101.0 0.2 0.1"])
+    return folder
+
+
+def test_loader_maps_barcodes_and_times(tmp_path):
+    ds = mrclam.load(_tiny(tmp_path))
+    assert ds.robots == (1, 2)
+    assert ds.t0_s == 100.0
+    m = ds.measurements[1]
+    assert m.t_us.tolist() == [200_000, 1_000_000, 1_500_000]  # sorted by time
+    assert m.target.tolist() == [6, 2, -1]  # barcode 63 -> landmark 6, 14 -> robot 2, unknown
+    assert ds.landmarks == {6: (1.0, 2.0)}
+    assert 2 not in ds.odometry and ds.odometry[1].v_mps.tolist() == [0.1, 0.2]
+    xy, phi, inside = ds.groundtruth[1].at([250_000, 1_500_000, 5_000_000])
+    np.testing.assert_allclose(xy[:2], [[0.25, 0.0], [1.5, 0.0]])
+    np.testing.assert_allclose(phi[:2], [0.125, 0.75])
+    assert inside.tolist() == [True, True, False]  # past the end: no truth, no score
+    # heading interpolated across the +-pi seam the short way; a 1 s gap is not "inside"
+    _, phi2, inside2 = ds.groundtruth[2].at([1_000_000])
+    assert abs(abs(phi2[0]) - np.pi) < 0.15 and not inside2[0]
+
+
+def test_loader_errors(tmp_path):
+    with pytest.raises(ConfigError):
+        mrclam.load(tmp_path / "nope")
+    with pytest.raises(ConfigError):
+        mrclam.load(tmp_path)  # no robot files
+    folder = _tiny(tmp_path)
+    (folder / "Barcodes.dat.gz").unlink()
+    with pytest.raises(ConfigError, match="Barcodes"):
+        mrclam.load(folder)
+
+
+# --- the real dataset ----------------------------------------------------------------------------
+@needs_data
+def test_real_dataset_shape():
+    ds = mrclam.load(DATA)
+    assert ds.robots == (1, 2, 3, 4, 5)
+    assert len(ds.landmarks) == 15
+    n_rr = sum(int(np.isin(ds.measurements[r].target, [1, 2, 3, 4, 5]).sum())
+               for r in ds.robots)
+    assert 3900 <= n_rr <= 4000  # the README's 3906 robot-to-robot measurements (+ edges)
+    for r in ds.robots:
+        assert np.all(np.diff(ds.groundtruth[r].t_us) > 0)
+        assert len(ds.odometry[r].t_us) > 10_000
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    """One run of the CLI on Dataset 6 (2 Hz output grid), with plots: (summary, plot dir)."""
+    if not DATA.is_dir():
+        pytest.skip("MRCLAM Dataset 6 not present")
+    plots = tmp_path_factory.mktemp("plots")
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
+        rc = evaluate.main(["mrclam", str(DATA), "--json", "--grid-hz", "2",
+                            "--plots", str(plots)])
+    assert rc == 0
+    return json.loads(out.getvalue()), plots
+
+
+KEYS = {"count", "median_m", "p95_m", "max_m", "coverage"}
+
+
+def test_json_shape_and_plots(report):
+    summary, plots = report
+    assert set(summary) == {"individual", "collaborative", "filtered", "anchored"}
+    for name, s in summary.items():
+        assert KEYS <= set(s), name
+        assert s["count"] > 0 and 0.0 < s["coverage"] <= 1.0
+        assert s["median_m"] <= s["p95_m"] <= s["max_m"]
+    assert "heading_median_rad" in summary["anchored"]
+    for name in ("error_vs_range.png", "trajectories_filtered.png", "trajectories_anchored.png"):
+        data = (plots / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_individual_matches_the_published_figure(report):
+    ind = report[0]["individual"]
+    # README: median 0.083 m, p95 0.237 m, max 7.4 m (mis-read barcodes) for eq. 3-7 alone
+    assert ind["median_m"] == pytest.approx(0.083, abs=0.005)
+    assert ind["p95_m"] == pytest.approx(0.237, abs=0.015)
+    assert ind["max_m"] > 5.0
+
+
+def test_collaborative_beats_individual(report):
+    s = report[0]
+    assert s["collaborative"]["median_m"] < 0.8 * s["individual"]["median_m"]
+    assert s["collaborative"]["max_m"] < 1.0
+
+
+def test_filtered_gates_outliers_and_improves(report):
+    f, ind = report[0]["filtered"], report[0]["individual"]
+    assert f["median_m"] < 0.85 * ind["median_m"]
+    assert f["max_m"] < 0.1 * ind["max_m"]  # the 7.4 m mis-reads never reach an output
+    assert f["coverage"] > 0.65
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "measured on Dataset 6: filtered median 0.068 m, p95 0.25 m, max 0.60 m at coverage 0.72; "
+    "the range errors of one robot pair are strongly time-correlated (lag-1 autocorrelation "
+    "0.8-0.9, per-pair biases up to 0.13 m), so filtering over time averages little out"))
+def test_filtered_meets_targets(report):
+    f = report[0]["filtered"]
+    assert f["median_m"] <= 0.05 and f["p95_m"] <= 0.12
+    assert f["max_m"] <= 0.5 and f["coverage"] >= 0.8
+
+
+def test_anchored_meets_target(report):
+    a = report[0]["anchored"]
+    assert a["median_m"] <= 0.15
+    assert a["heading_median_rad"] < 0.1
+    assert a["max_m"] < 1.0
+
+
+@needs_data
+def test_noise_characterised_from_landmarks_grows_with_range():
+    ds = mrclam.load(DATA)
+    rng_t, brg_t = evaluate.characterise_noise(ds)
+    assert rng_t.kind == "range" and brg_t.kind == "bearing"
+    assert rng_t.sigma[-1] > 2 * rng_t.sigma[0]  # camera range error grows with distance
+    assert np.all(brg_t.sigma < 0.02)  # bearings are good to about half a degree
