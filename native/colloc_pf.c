@@ -3,13 +3,14 @@
  * Portable C11. Float arithmetic follows the spec's operation order and must be built with
  * -ffp-contract=off so that no FMA changes the rounding (parity with NumPy and Warp).
  * Per target the frame runs as: predict (state -> scratch, vectorisable), weight + prefix sum
- * (scratch -> cum, scalar early-exit pixel tests), resample + estimate (scratch -> state,
- * one merge walk, no division per particle).
+ * (scratch -> cum; SIMD gathers where the CPU has them), resample (branch-free indices, then a
+ * gather scratch -> state), estimate.
  */
 #include "colloc_pf.h"
 
 #include <math.h>
 #include <stddef.h>
+#include <string.h>
 
 #include "colloc_rng.h"
 #include "colloc_weigh.h"
@@ -211,37 +212,53 @@ static void cumulate(const colloc_pf_params *p, uint32_t n, uint32_t *cum)
     }
 }
 
-/* Step 3, systematic resampling by a merge walk (pos_i increases, so the search index only
- * moves forward), gathering scratch -> state. pos_i = (i * total + r) / N is carried as quotient
- * and remainder: no division per particle. */
-static void resample(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t *restrict cum,
-                     const float *restrict sc, float *restrict st)
+/* Step 3, systematic resampling without a search loop. With pos_i = (i * total + r) / N, the
+ * spec's src(i) = min{j : cum[j] > pos_i} equals #{j : e_j <= i}, where e_j = ceil((cum[j] N -
+ * r) / total) (0 when negative) is the first output that lands past source j. e_j does not
+ * decrease with j, so mark[e_j] = j + 1 (the last write wins) and a running maximum give src
+ * with no data-dependent branch (a merge walk mispredicts on every irregular step). e_j is
+ * estimated in double and made exact by integer checks: the estimate is within 1 of the
+ * quotient, which is < 2^24. mark: n + 1 uint32; on return mark[0..n) holds src. */
+static void resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t *restrict cum,
+                           uint32_t *restrict mark)
 {
     const uint64_t total = cum[n - 1];
     const uint32_t hkey = colloc_draw(colloc_particle_key(fkey, RESAMPLE_G - t), 0);
     const uint64_t r = ((uint64_t)hkey * total) >> 32;
-    const uint64_t q_step = total / n, r_step = total % n;
-    uint64_t pos = r / n, rem = r % n;
+    const double inv_total = 1.0 / (double)total;
+    memset(mark, 0, sizeof(uint32_t) * ((size_t)n + 1));
+    for (uint32_t j = 0; j < n; ++j) {
+        const uint64_t cn = (uint64_t)cum[j] * n;
+        const uint64_t a = cn > r ? cn - r : 0; /* e_j = ceil(a / total) */
+        uint64_t q = (uint64_t)((double)a * inv_total);
+        q -= q > 0;
+        q += q * total < a;
+        q += q * total < a;
+        q += q * total < a;
+        mark[q] = j + 1;
+    }
+    uint32_t m = 0;
+    for (uint32_t i = 0; i < n; ++i) {
+        m = mark[i] > m ? mark[i] : m;
+        mark[i] = m;
+    }
+}
+
+/* Gather scratch -> state by src. */
+static void gather(uint32_t n, const uint32_t *restrict src, const float *restrict sc,
+                   float *restrict st)
+{
     const float *x = sc, *y = sc + n, *vx = sc + 2 * (size_t)n, *vy = sc + 3 * (size_t)n;
     const float *s = sc + 4 * (size_t)n;
     float *ox = st, *oy = st + n, *ovx = st + 2 * (size_t)n, *ovy = st + 3 * (size_t)n;
     float *os = st + 4 * (size_t)n;
-    uint32_t j = 0;
     for (uint32_t i = 0; i < n; ++i) {
-        while (cum[j] <= pos) {
-            ++j;
-        }
+        const uint32_t j = src[i];
         ox[i] = x[j];
         oy[i] = y[j];
         ovx[i] = vx[j];
         ovy[i] = vy[j];
         os[i] = s[j];
-        pos += q_step;
-        rem += r_step;
-        if (rem >= n) {
-            rem -= n;
-            ++pos;
-        }
     }
 }
 
@@ -315,11 +332,11 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
                              uint32_t targets, uint32_t particles, const colloc_image *image,
                              const uint16_t *lut, const uint16_t *top_mask,
                              const uint16_t *bottom_mask, float *state, float *scratch,
-                             uint32_t *cum, uint8_t *lost, double *det)
+                             uint32_t *work, uint8_t *lost, double *det)
 {
     if (params == NULL || image == NULL || image->pixels == NULL || lut == NULL
         || top_mask == NULL || bottom_mask == NULL || state == NULL || scratch == NULL
-        || cum == NULL || lost == NULL || det == NULL) {
+        || work == NULL || lost == NULL || det == NULL) {
         return COLLOC_ERR_NULL;
     }
     colloc_status st = check_sizes(targets, particles, image->width, image->height);
@@ -339,6 +356,7 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
     const uint32_t fkey = colloc_frame_key(seed, frame);
     const float w = (float)image->width, h = (float)image->height;
     const size_t n = particles;
+    uint32_t *cum = work, *src = work + n;
     for (uint32_t t = 0; t < targets; ++t) {
         float *tstate = state + (size_t)t * 5 * n;
         predict(params, fkey, t * particles, particles, lost[t] != 0, w, h, tstate, scratch);
@@ -346,7 +364,13 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
                                            scratch, scratch + n, scratch + 4 * n, cum, use_simd);
         cumulate(params, particles, cum);
         double *d = det + (size_t)t * COLLOC_DET_FIELDS;
-        resample(fkey, t, particles, cum, scratch, tstate);
+        if (hits == 0 || hits == particles) {
+            /* all weights equal: systematic resampling is the identity (exactly, see spec) */
+            memcpy(tstate, scratch, sizeof(float) * 5 * n);
+        } else {
+            resample_index(fkey, t, particles, cum, src);
+            gather(particles, src, scratch, tstate);
+        }
         estimate(params, particles, tstate, hits, d);
         lost[t] = d[5] == 0.0;
     }

@@ -80,13 +80,14 @@ colloc_status colloc_pf_init(const colloc_pf_params *params, uint32_t seed, uint
 
 /* One frame for every target: predict, weight, systematic resampling, estimate.
  * lut: COLLOC_LUT_SIZE colour masks; top_mask/bottom_mask: T masks (the pair's colour bits).
- * state (T * 5 * N) and lost (T) are updated in place; scratch: 5 * N floats; cum: N uint32;
+ * state (T * 5 * N) and lost (T) are updated in place; scratch: 5 * N floats;
+ * work: 2 * N + 1 uint32 (cumulative weights, then resampling indices);
  * det: T * COLLOC_DET_FIELDS doubles out. All buffers are the caller's; nothing is allocated. */
 colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint32_t frame,
                              uint32_t targets, uint32_t particles, const colloc_image *image,
                              const uint16_t *lut, const uint16_t *top_mask,
                              const uint16_t *bottom_mask, float *state, float *scratch,
-                             uint32_t *cum, uint8_t *lost, double *det);
+                             uint32_t *work, uint8_t *lost, double *det);
 /* CDEF-END */
 
 #ifdef __cplusplus

@@ -69,7 +69,7 @@ class NativeBackend:
         # every per-frame buffer is allocated once, here
         self._state = np.zeros((t, 5, n), dtype=np.float32)
         self._scratch = np.zeros((5, n), dtype=np.float32)
-        self._cum = np.zeros(n, dtype=np.uint32)
+        self._cum = np.zeros(2 * n + 1, dtype=np.uint32)  # cumulative weights, then indices
         self._lost = np.ones(t, dtype=np.uint8)
         self._det = np.zeros((t, 9), dtype=np.float64)
         self._image = ffi.new("colloc_image *")

@@ -21,7 +21,7 @@ static double run(uint32_t n, int present, int frames)
     uint8_t *img = malloc((size_t)w * h * 3);
     uint16_t *lut = calloc(COLLOC_LUT_SIZE, sizeof *lut);
     float *state = malloc(sizeof(float) * 5 * n), *scratch = malloc(sizeof(float) * 5 * n);
-    uint32_t *cum = malloc(sizeof(uint32_t) * n);
+    uint32_t *cum = malloc(sizeof(uint32_t) * (2 * (size_t)n + 1));
     uint8_t lost = 1;
     double det[COLLOC_DET_FIELDS];
     for (size_t i = 0; i < (size_t)w * h * 3; ++i) {
@@ -39,8 +39,9 @@ static double run(uint32_t n, int present, int frames)
             }
         }
     }
-    colloc_pf_params prm = {2.0f, 12.0f, 1.0f, 0.8f, 0.05f, 3.0f, 120.0f, 0.1f, 20.0f, 0.02f,
-                            256, 1};
+    /* PFParams.for_particles(n) defaults (colloc/tracker/params.py) */
+    colloc_pf_params prm = {4.0f, 8.0f, 1.0f, 0.95f, 0.05f, 3.0f, 120.0f, 0.05f, 25.0f, 0.01f,
+                            n <= 524287u ? 4096u : (uint32_t)(0x7fffffffu / n), 1};
     const colloc_image im = {img, w, h, (size_t)w * 3};
     const uint16_t top = 1, bottom = 2;
     colloc_pf_init(&prm, 1, 1, n, w, h, state, &lost);

@@ -46,7 +46,7 @@ static fixture make_fixture(int with_target)
     f.lut = calloc(COLLOC_LUT_SIZE, sizeof *f.lut);
     f.state = malloc(sizeof(float) * 2 * 5 * N);
     f.scratch = malloc(sizeof(float) * 5 * N);
-    f.cum = malloc(sizeof(uint32_t) * N);
+    f.cum = malloc(sizeof(uint32_t) * (2 * N + 1));
     uint32_t h = 12345u;
     for (size_t i = 0; i < (size_t)W * H * 3; ++i) {
         h = h * 1664525u + 1013904223u;
