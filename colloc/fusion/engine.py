@@ -205,7 +205,8 @@ class FusionEngine:
         except (AttributeError, TypeError, ValueError, OverflowError):
             c["rejected_nonfinite"] += 1
             return False
-        if not _finite(rng, brg, vr, vb):
+        isf = math.isfinite
+        if not (isf(rng) and isf(brg) and isf(vr) and isf(vb)):
             c["rejected_nonfinite"] += 1
             return False
         if rng < 0.0:
@@ -459,13 +460,16 @@ def _major_var(P) -> float:
 
 def _fold3(h, cov3, vr, vb):
     """R = diag(vr, vb) + h cov3 h^T for h 2x3 (observer pose uncertainty)."""
-    h0, h1 = h
-    a = [sum(cov3[i][j] * h0[j] for j in range(3)) for i in range(3)]
-    b = [sum(cov3[i][j] * h1[j] for j in range(3)) for i in range(3)]
-    r00 = vr + h0[0] * a[0] + h0[1] * a[1] + h0[2] * a[2]
-    r01 = h1[0] * a[0] + h1[1] * a[1] + h1[2] * a[2]
-    r11 = vb + h1[0] * b[0] + h1[1] * b[1] + h1[2] * b[2]
-    return r00, r01, r11
+    (h00, h01, h02), (h10, h11, h12) = h
+    c0, c1, c2 = cov3
+    a0 = c0[0] * h00 + c0[1] * h01 + c0[2] * h02
+    a1 = c1[0] * h00 + c1[1] * h01 + c1[2] * h02
+    a2 = c2[0] * h00 + c2[1] * h01 + c2[2] * h02
+    b0 = c0[0] * h10 + c0[1] * h11 + c0[2] * h12
+    b1 = c1[0] * h10 + c1[1] * h11 + c1[2] * h12
+    b2 = c2[0] * h10 + c2[1] * h11 + c2[2] * h12
+    return (vr + h00 * a0 + h01 * a1 + h02 * a2, h10 * a0 + h11 * a1 + h12 * a2,
+            vb + h10 * b0 + h11 * b1 + h12 * b2)
 
 
 def _fold2(h, cov3, vr, vb):
