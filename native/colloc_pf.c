@@ -217,8 +217,8 @@ static void cumulate(const colloc_pf_params *p, uint32_t n, uint32_t *cum)
  * r) / total) (0 when negative) is the first output that lands past source j. e_j does not
  * decrease with j, so mark[e_j] = j + 1 (the last write wins) and a running maximum give src
  * with no data-dependent branch (a merge walk mispredicts on every irregular step). e_j is
- * estimated in double and made exact by integer checks: the estimate is within 1 of the
- * quotient, which is < 2^24. mark: n + 1 uint32; on return mark[0..n) holds src. */
+ * estimated in double and made exact by integer checks (a < 2^62 and the quotient is <= N, so
+ * the estimate is within 1 of it). mark: n + 1 uint32; on return mark[0..n) holds src. */
 static void resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t *restrict cum,
                            uint32_t *restrict mark)
 {
