@@ -230,7 +230,8 @@ static void resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t
     for (uint32_t j = 0; j < n; ++j) {
         const uint64_t cn = (uint64_t)cum[j] * n;
         const uint64_t a = cn > r ? cn - r : 0; /* e_j = ceil(a / total) */
-        uint64_t q = (uint64_t)((double)a * inv_total);
+        /* through int64 (a < 2^62): unsigned 64-bit <-> double conversions cost a branch */
+        uint64_t q = (uint64_t)(int64_t)((double)(int64_t)a * inv_total);
         q -= q > 0;
         q += q * total < a;
         q += q * total < a;
