@@ -102,6 +102,8 @@ def backend_stepper(kind: str, particles: int, frame, lut, targets: int = 1, war
     backend.init(frame.shape[1], frame.shape[0])
     top = np.ones(targets, np.uint16)
     bottom = np.full(targets, 2, np.uint16)
+    for arr in (lut, top, bottom):
+        arr.flags.writeable = False  # as the Tracker does: fixed per configuration
     counter = [0]
 
     def step():

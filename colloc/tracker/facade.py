@@ -121,6 +121,8 @@ class Tracker:
         bit = {c.name: np.uint16(1 << k) for k, c in enumerate(self.colours)}
         self.top_mask = np.array([bit[t] for t, _ in self.pairs], dtype=np.uint16)
         self.bottom_mask = np.array([bit[b] for _, b in self.pairs], dtype=np.uint16)
+        for arr in (self.lut, self.top_mask, self.bottom_mask):
+            arr.flags.writeable = False  # fixed per configuration; lets backends cache them
         self.backend_name = backend
         self.backend = load_backend(backend)(len(self.pairs), self.particles, seed=seed,
                                              params=self.params, device=device)

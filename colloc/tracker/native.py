@@ -78,6 +78,7 @@ class NativeBackend:
         self._p_cum = _ptr("uint32_t *", self._cum)
         self._p_lost = _ptr("uint8_t *", self._lost)
         self._p_det = _ptr("double *", self._det)
+        self._ptrs: dict = {}
         self.width = 0
         self.height = 0
 
@@ -103,6 +104,22 @@ class NativeBackend:
             raise ValueError(f"lost must have shape {self._lost.shape}, got {arr.shape}")
         self._lost[...] = (arr != 0)
 
+    def _cached(self, slot: str, arr, shape, ctype: str):
+        """A C pointer to ``arr`` as contiguous uint16 of ``shape``; reused while the caller
+        passes the same unchanged array object (the facade does, every frame)."""
+        hit = self._ptrs.get(slot)
+        if hit is not None and hit[0] is arr:
+            return hit[1:]
+        if slot == "lut" and not (isinstance(arr, np.ndarray) and arr.shape == shape
+                                  and arr.dtype == np.uint16 and arr.flags.c_contiguous):
+            raise ValueError(f"lut must be a contiguous {shape} uint16 array")
+        data = np.ascontiguousarray(arr, dtype=np.uint16).reshape(shape)
+        ptr = _ptr(ctype, data)
+        # only a read-only array is safe to reuse by identity (it cannot change in place)
+        if isinstance(arr, np.ndarray) and not arr.flags.writeable:
+            self._ptrs[slot] = (arr, data, ptr)
+        return data, ptr  # the caller holds `data` alive across the C call
+
     def init(self, width: int, height: int) -> None:
         if int(width) < 1 or int(height) < 1:
             raise ValueError(f"image size must be positive, got {width}x{height}")
@@ -121,19 +138,17 @@ class NativeBackend:
             raise ValueError(f"frame must be a ({self.height}, {self.width}, 3) uint8 array")
         if frame.strides[1:] != (3, 1) or frame.strides[0] < 3 * self.width:
             raise ValueError("frame pixels must be contiguous within a row (strides (*, 3, 1))")
-        if not (isinstance(lut, np.ndarray) and lut.shape == (LUT_SIZE,)
-                and lut.dtype == np.uint16 and lut.flags.c_contiguous):
-            raise ValueError(f"lut must be a contiguous ({LUT_SIZE},) uint16 array")
-        top = np.ascontiguousarray(top_mask, dtype=np.uint16).reshape(self.targets)
-        bottom = np.ascontiguousarray(bottom_mask, dtype=np.uint16).reshape(self.targets)
+        lut_a, p_lut = self._cached("lut", lut, (LUT_SIZE,), "const uint16_t *")
+        top_a, p_top = self._cached("top", top_mask, (self.targets,), "const uint16_t *")
+        bot_a, p_bottom = self._cached("bottom", bottom_mask, (self.targets,), "const uint16_t *")
         img = self._image
-        # a row-strided view is passed by address (from_buffer wants a contiguous buffer);
+        # by address (from_buffer wants a contiguous buffer, a row-strided view is not);
         # `frame` stays referenced for the duration of the call
-        img.pixels = ffi.cast("const uint8_t *", frame.ctypes.data)
+        img.pixels = ffi.cast("const uint8_t *", frame.__array_interface__["data"][0])
         img.width, img.height, img.row_stride = self.width, self.height, frame.strides[0]
         check("colloc_pf_step", lib.colloc_pf_step(
             self._cp, self.seed, int(frame_index) & 0xFFFFFFFF, self.targets, self.particles,
-            img, _ptr("const uint16_t *", lut), _ptr("const uint16_t *", top),
-            _ptr("const uint16_t *", bottom), self._p_state, self._p_scratch, self._p_cum,
+            img, p_lut, p_top, p_bottom, self._p_state, self._p_scratch, self._p_cum,
             self._p_lost, self._p_det))
+        del lut_a, top_a, bot_a
         return self._det.copy()
