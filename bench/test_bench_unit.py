@@ -11,8 +11,8 @@ import tempfile
 
 import pytest
 
-from colloc.unit import build_sim_unit, unit_pf_params
-from colloc.unitbench import make_tracker, ring_scenario, run
+from colloc.unit import build_sim_unit, build_tracker
+from colloc.unitbench import _PAIRS, ring_scenario, run
 
 FRAME_S = 1 / 30
 
@@ -20,9 +20,7 @@ FRAME_S = 1 / 30
 @pytest.fixture(scope="module")
 def unit():
     path = ring_scenario(f"{tempfile.mkdtemp(prefix='colloc-bench-unit-')}/ring.toml", 8)
-    from colloc.unitbench import _PAIRS
-
-    tracker = make_tracker(_PAIRS[:8], 4096, "c", 0, unit_pf_params())
+    tracker = build_tracker(_PAIRS[:8], 4096, "c", 0)
     controller, clock = build_sim_unit(path, 1, stepped=True, tracker=tracker)
     return controller, clock
 

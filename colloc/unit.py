@@ -536,11 +536,11 @@ def unit_pf_params():
 
 
 def build_tracker(pairs: list[tuple[str, str]], particles: int, backend: str, seed: int):
-    """One batched tracker over every pair (``colloc.tracker.Tracker``; until that facade is
-    importable, the same backends driven by ``colloc.unitbench.BackendTracker``)."""
-    from colloc.unitbench import make_tracker
+    """One batched ``colloc.tracker.Tracker`` over every pair, with the unit's tunables."""
+    from colloc.tracker import Tracker
 
-    return make_tracker(pairs, particles, backend, seed, unit_pf_params())
+    return Tracker(pairs=pairs, particles=particles, backend=backend, seed=seed,
+                   params=unit_pf_params())
 
 
 def build_hardware_unit(config_path: str, *, i2c_bus=None):

@@ -21,71 +21,7 @@ import argparse
 import json
 import time
 
-import cv2
 import numpy as np
-
-from colloc.sim.render import COLOUR_HSV
-from colloc.tracker.params import LUT_SIZE
-
-
-def _lut(names: list[str], hue_tol: int = 6, min_sat: int = 150, min_val: int = 60):
-    """uint16 colour masks over the 5-bit-per-channel BGR cube, one bit per named colour."""
-    i = np.arange(LUT_SIZE)
-    bgr = np.stack([(i >> 10) & 31, (i >> 5) & 31, i & 31], axis=1) * 8 + 4
-    hsv = cv2.cvtColor(bgr.astype(np.uint8)[:, None, :], cv2.COLOR_BGR2HSV)[:, 0, :].astype(int)
-    lut = np.zeros(LUT_SIZE, np.uint16)
-    for bit, name in enumerate(names):
-        dh = np.abs(hsv[:, 0] - COLOUR_HSV[name][0])
-        near = np.minimum(dh, 180 - dh) <= hue_tol
-        lut[near & (hsv[:, 1] >= min_sat) & (hsv[:, 2] >= min_val)] |= np.uint16(1 << bit)
-    return lut
-
-
-class _Det:
-    __slots__ = ("u", "v", "spread_px", "scale_px", "hit_fraction", "detected")
-
-    def __init__(self, row):
-        self.u, self.v, self.spread_px, self.scale_px, self.hit_fraction = row[:5]
-        self.detected = bool(row[5])
-
-
-class BackendTracker:
-    """A batched tracker straight on a backend (``colloc.tracker.Tracker`` when it exists)."""
-
-    def __init__(self, pairs, particles: int = 4096, backend: str = "c", seed: int = 0,
-                 params=None):
-        if backend == "c":
-            from colloc.tracker.native import NativeBackend as Backend
-        elif backend == "warp":
-            from colloc.tracker.warp import WarpBackend as Backend
-        elif backend == "numpy":
-            from colloc.tracker.reference import NumpyBackend as Backend
-        else:
-            raise ValueError(f"backend must be 'c', 'numpy' or 'warp', got {backend!r}")
-        names = sorted({c for pair in pairs for c in pair})
-        self.lut = _lut(names)
-        self.top = np.array([1 << names.index(t) for t, _ in pairs], np.uint16)
-        self.bottom = np.array([1 << names.index(b) for _, b in pairs], np.uint16)
-        self.backend = Backend(len(pairs), particles, seed, params)
-        self.frame_index = 0
-        self._size = None
-
-    def step(self, image_bgr):
-        h, w = image_bgr.shape[:2]
-        if self._size != (w, h):
-            self.backend.init(w, h)
-            self._size = (w, h)
-        det = self.backend.step(image_bgr, self.lut, self.top, self.bottom, self.frame_index)
-        self.frame_index += 1
-        return [_Det(row) for row in det]
-
-
-def make_tracker(pairs, particles: int, backend: str, seed: int = 0, params=None):
-    try:
-        from colloc.tracker import Tracker
-    except ImportError:
-        return BackendTracker(pairs, particles, backend, seed, params)
-    return Tracker(pairs=pairs, particles=particles, backend=backend, seed=seed, params=params)
 
 
 class _TimedCamera:
@@ -159,7 +95,7 @@ def run(frames: int = 900, targets: int = 8, particles: int = 4096, backend: str
     import tempfile
 
     from colloc.sim import scenario as scenario_mod
-    from colloc.unit import build_sim_unit, unit_pf_params
+    from colloc.unit import build_sim_unit, build_tracker
 
     if scenario is None:
         tmp = tempfile.mkdtemp(prefix="colloc-unitbench-")
@@ -170,7 +106,7 @@ def run(frames: int = 900, targets: int = 8, particles: int = 4096, backend: str
         raise ValueError(f"scenario {scenario!r} has only {len(peer_ids)} peers for unit "
                          f"{unit_id}")
     pairs = [(scn.unit(i).top, scn.unit(i).bottom) for i in peer_ids]
-    tracker = make_tracker(pairs, particles, backend, seed, unit_pf_params())
+    tracker = build_tracker(pairs, particles, backend, seed)
     controller, clock = build_sim_unit(scenario, unit_id, seed, stepped=True, tracker=tracker,
                                        targets=peer_ids)
     if lidar_acquisition_ms > 0:
