@@ -30,7 +30,7 @@ def test_builtin_scenarios_load():
         sc = load(name)
         assert sc.units and sc.evaluation["kind"]
     swarm = load("swarm")
-    assert len(swarm.units) >= 8 and sum(u.anchor for u in swarm.units) >= 2
+    assert sum(not u.anchor for u in swarm.units) >= 8 and sum(u.anchor for u in swarm.units) >= 2
     st = load("paper-stationary")
     assert len(st.unit(3).trajectory["positions"]) == 90
     assert st.landmark.radius_m == 0.053 and st.landmark.height_m == 0.2
