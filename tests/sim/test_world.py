@@ -84,3 +84,20 @@ def test_absent_unit_and_walls():
     assert not w.present(7, 65.0) and w.present(7, 59.0) and w.present(7, 70.0)
     assert w.wall_distance(5.0, 5.0, 0.0) == pytest.approx(5.0)
     assert w.wall_distance(5.0, 5.0, math.pi / 4) == pytest.approx(5.0 * math.sqrt(2))
+
+
+def test_scripted_keyframes_interpolate_and_hold(tmp_path):
+    from pathlib import Path
+
+    from colloc.sim.scenario import parse
+
+    sc = parse({"area": {"x_m": [0.0, 10.0], "y_m": [0.0, 10.0]}, "unit": [
+        {"id": 1, "top": "green", "bottom": "red", "trajectory": {
+            "kind": "scripted", "keyframes": [[0.0, 1.0, 1.0, 3.0], [10.0, 3.0, 5.0, -3.0]]}}]},
+        Path("<t>"))
+    w = World(sc)
+    mid = w.pose(1, 5.0)
+    assert (mid.x_m, mid.y_m) == pytest.approx((2.0, 3.0))
+    # heading goes the short way through +-pi, not through 0
+    assert abs(mid.phi_rad) == pytest.approx(math.pi, abs=1e-9)
+    assert w.pose(1, 99.0).as_array() == pytest.approx([3.0, 5.0, -3.0])
