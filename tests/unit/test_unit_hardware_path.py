@@ -11,6 +11,7 @@ import pytest
 from colloc.drivers.camera import EndOfStream
 from colloc.drivers.emulate import XL430Emulator
 from colloc.drivers.fake_bus import FakeLidarBus
+from colloc.drivers.lidar_lite import Status
 from colloc.mavlink.bus import ObservationListener
 from colloc.mavlink.keys import generate_key
 from colloc.sim import scenario as scenario_mod
@@ -85,7 +86,9 @@ zero_offset_rad = 3.141592653589793  # the emulator starts at 2048 counts: looki
 endpoints = ["udpout:127.0.0.1:{listener.port}"]
 key_file = "swarm.key"
 ''')
-        bus = FakeLidarBus(lambda t_s: SURFACE_M)
+        # an I2C storm (every 10th transaction fails) and one reading without a valid signal
+        bus = FakeLidarBus(lambda t_s: SURFACE_M, fail_every=10,
+                           status_faults={2: int(Status.HEALTH | Status.INVALID_SIGNAL)})
         controller, publisher = build_hardware_unit(str(config), i2c_bus=bus)
         sent = []
         with pytest.raises(EndOfStream):
@@ -104,6 +107,9 @@ key_file = "swarm.key"
         assert obs.range_m == pytest.approx(SURFACE_M + RADIUS_M, abs=0.006)
         assert obs.bearing_rad == pytest.approx(0.0, abs=0.01)
     assert bus.triggers[0] == 0x04  # first reading bias-corrected
+    assert controller.counters["lidar_no_signal"] == 1  # the status fault, counted
+    assert controller.lidar.counters["bus_errors"] > 0  # the storm, absorbed by retries
+    assert controller.counters["lidar_bus_errors"] == 0
 
 
 @pytest.mark.hardware
