@@ -5,11 +5,6 @@ import pytest
 from colloc.sim.scenario import parse
 
 
-def static(uid, x, y, phi=0.0, top="green", bottom="red", **kw):
-    return {"id": uid, "top": top, "bottom": bottom,
-            "trajectory": {"kind": "static", "pose": [x, y, phi]}, **kw}
-
-
 @pytest.fixture
 def make_scenario():
     """A factory: a scenario from unit dicts, camera noise and lighting swing off."""

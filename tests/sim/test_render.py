@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 import pytest
-from conftest import static
+from simhelpers import static
 
 from colloc.errors import ConfigError
 from colloc.sim.render import COLOUR_HSV, Renderer, colour_bgr

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import static
+from simhelpers import static
 
 from colloc.drivers.interfaces import FrameSource, PanServo, Rangefinder
 from colloc.errors import BusError, CameraError, DeviceTimeout, MeasurementError
