@@ -232,8 +232,7 @@ static void resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t
         const uint64_t a = cn > r ? cn - r : 0; /* e_j = ceil(a / total) */
         /* through int64 (a < 2^62): unsigned 64-bit <-> double conversions cost a branch */
         uint64_t q = (uint64_t)(int64_t)((double)(int64_t)a * inv_total);
-        q -= q > 0;
-        q += q * total < a;
+        /* q is floor(a / total) - 1, + 0 or + 1; two steps reach the ceiling in every case */
         q += q * total < a;
         q += q * total < a;
         mark[q] = j + 1;
@@ -327,6 +326,32 @@ static void estimate(const colloc_pf_params *p, uint32_t n, const float *restric
     det[6] = cxx;
     det[7] = cxy;
     det[8] = cyy;
+}
+
+colloc_status colloc_pf_resample_indices(uint32_t seed, uint32_t frame, uint32_t t, uint32_t n,
+                                         const uint32_t *weights, uint32_t *work,
+                                         uint32_t *src)
+{
+    if (weights == NULL || work == NULL || src == NULL) {
+        return COLLOC_ERR_NULL;
+    }
+    if (n == 0) {
+        return COLLOC_ERR_SIZE;
+    }
+    uint64_t acc = 0;
+    for (uint32_t i = 0; i < n; ++i) {
+        if (weights[i] == 0) {
+            return COLLOC_ERR_PARAM;
+        }
+        acc += weights[i];
+        if (acc >= (1ULL << 31)) {
+            return COLLOC_ERR_PARAM;
+        }
+        work[i] = (uint32_t)acc;
+    }
+    resample_index(colloc_frame_key(seed, frame), t, n, work, work + n);
+    memcpy(src, work + n, sizeof(uint32_t) * n);
+    return COLLOC_OK;
 }
 
 colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint32_t frame,

@@ -69,6 +69,12 @@ colloc_status colloc_rng_fill(uint32_t seed, uint32_t frame, uint32_t g0, uint32
  * CPU). Process-wide; for tests and benchmarks. */
 int colloc_pf_simd(int level);
 
+/* Step 3 alone, for tests: systematic resampling indices of target t on frame `frame` from
+ * integer weights (each >= 1, sum < 2^31). work: 2 * n + 1 uint32; src: n uint32 out. */
+colloc_status colloc_pf_resample_indices(uint32_t seed, uint32_t frame, uint32_t t, uint32_t n,
+                                         const uint32_t *weights, uint32_t *work,
+                                         uint32_t *src);
+
 /* Check params for the given particle count (also done by init and step). */
 colloc_status colloc_pf_check_params(const colloc_pf_params *params, uint32_t particles);
 

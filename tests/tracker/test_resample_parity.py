@@ -101,3 +101,52 @@ def test_c_matches_numpy_at_image_borders():
     # a landmark cut by the top-left corner: pattern pixels fall outside the image
     frame, lut = block_scene(width=64, height=48, centre=(6, 4), half_width=8, band=10)
     run_both([(frame, lut)], targets=1, n=2048, params=PFParams(scale_max_px=60.0))
+
+
+def c_resample(weights, seed, frame, t):
+    from colloc.tracker._colloc_pf import ffi
+
+    w = np.ascontiguousarray(weights, dtype=np.uint32)
+    n = len(w)
+    work = np.empty(2 * n + 1, np.uint32)
+    src = np.empty(n, np.uint32)
+    status = lib.colloc_pf_resample_indices(seed, frame, t, n, ffi.from_buffer("uint32_t[]", w),
+                                            ffi.from_buffer("uint32_t[]", work),
+                                            ffi.from_buffer("uint32_t[]", src))
+    assert status == 0
+    return src
+
+
+@pytest.mark.parametrize("case", range(40))
+def test_c_search_free_resampling_is_exact(case):
+    # the C kernel finds src without a search (ceiling quotients estimated in double, then
+    # corrected in integers); compare with the spec's walk in Python integers on many shapes
+    g = np.random.default_rng(case)
+    n = int(g.choice([1, 2, 3, 7, 64, 1000, 4096, 70001]))
+    kind = case % 5
+    if kind == 0:
+        w = np.where(g.random(n) < g.random(), 4096, 1)
+    elif kind == 1:
+        w = g.integers(1, 300, n)
+    elif kind == 2:
+        w = np.full(n, int(g.integers(1, 1000)))
+    elif kind == 3:
+        w = np.ones(n, dtype=np.int64)
+        w[g.integers(n)] = (2**31 - 1) - n  # one heavy particle, total at the limit
+    else:
+        w = g.integers(1, max(2, (2**31 - 1) // n), n)  # totals near 2^31
+    seed, frame, t = int(g.integers(2**32)), int(g.integers(2**32)), int(g.integers(4))
+    h = int(rng.draw(rng.particle_key(rng.frame_key(seed, frame),
+                                      np.uint32(0xFFFFFFFF - t)), 0))
+    np.testing.assert_array_equal(c_resample(w, seed, frame, t), python_resample(w, h))
+
+
+def test_c_resampling_refuses_bad_weights():
+    from colloc.tracker._colloc_pf import ffi
+
+    w = np.array([1, 0, 2], np.uint32)
+    work, src = np.empty(7, np.uint32), np.empty(3, np.uint32)
+    args = [ffi.from_buffer("uint32_t[]", a) for a in (w, work, src)]
+    assert lib.colloc_pf_resample_indices(0, 0, 0, 3, *args) == lib.COLLOC_ERR_PARAM
+    w[:] = 2**30
+    assert lib.colloc_pf_resample_indices(0, 0, 0, 3, *args) == lib.COLLOC_ERR_PARAM
