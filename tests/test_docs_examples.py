@@ -1,0 +1,41 @@
+"""The example configurations in docs/ are what the loaders accept (the docs cannot drift)."""
+
+from pathlib import Path
+
+import pytest
+
+from colloc import unit_config
+from colloc.errors import ConfigError
+from colloc.fusion.engine import DEFAULTS, FusionEngine
+from colloc.mavlink import swarm
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+
+
+def test_unit_example_loads():
+    cfg = unit_config.load(DOCS / "unit.example.toml")
+    assert cfg.unit_id == 1 and cfg.pair == ("green", "red")
+    assert sorted(cfg.peers) == [2, 3]
+
+
+def test_swarm_example_loads_and_builds_an_engine():
+    cfg = swarm.load(DOCS / "swarm.example.toml")
+    assert [u.unit_id for u in cfg.units] == [3]
+    assert sorted(cfg.anchors) == [1, 2]
+    FusionEngine(cfg.unit_ids, cfg.anchors, **cfg.fusion)
+
+
+def test_swarm_example_names_only_real_fusion_options():
+    text = (DOCS / "swarm.example.toml").read_text()
+    fusion = text.split("[fusion]", 1)[1].split("[[unit]]", 1)[0]
+    commented = [line.strip().removeprefix("# ") for line in fusion.splitlines()
+                 if line.strip().startswith("# ")]
+    keys = [line.split("=")[0].strip() for line in commented if "=" in line]
+    assert keys and all(k in DEFAULTS for k in keys), keys
+
+
+def test_a_typo_in_the_swarm_config_names_the_file(tmp_path):
+    bad = tmp_path / "swarm.toml"
+    bad.write_text("[[anchor]]\nid = 1\nx_m = 'east'\n")
+    with pytest.raises(ConfigError, match="swarm.toml"):
+        swarm.load(bad)
