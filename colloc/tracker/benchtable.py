@@ -3,7 +3,7 @@
 Rows: C vs the NumPy reference at N = 4096, ns per particle per frame at N = 65536 (landmark
 present and absent), one pair at N = 4096 vs OpenCV's full-frame detector (cvtColor + two
 inRange + a transition search) on 640x480, and cost vs frame size; a Warp-cpu column when
-colloc.tracker.warp imports. Medians of per-frame wall times, one thread.
+colloc.tracker.warp imports. Per-frame wall times, one thread: the best of three medians.
 """
 
 from __future__ import annotations
@@ -75,17 +75,25 @@ class OpenCvDetector:
         return m["m10"] / m["m00"], m["m01"] / m["m00"] + g
 
 
-def median_step_s(step, min_time_s: float, min_reps: int = 5, max_reps: int = 2000) -> float:
-    """Median wall time of ``step()``, after 3 warm-up calls."""
+def median_step_s(step, min_time_s: float, min_reps: int = 5, max_reps: int = 2000,
+                  rounds: int = 3) -> float:
+    """Wall time of ``step()``: the lowest of ``rounds`` medians (after 3 warm-up calls).
+
+    The best of several medians keeps a burst of load from other processes on a shared
+    machine out of the figure, while each median still ignores single outliers.
+    """
     for _ in range(3):
         step()
-    times = []
-    t_end = time.perf_counter() + min_time_s
-    while len(times) < min_reps or (time.perf_counter() < t_end and len(times) < max_reps):
-        t0 = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    best = float("inf")
+    for _ in range(rounds):
+        times = []
+        t_end = time.perf_counter() + min_time_s / rounds
+        while len(times) < min_reps or (time.perf_counter() < t_end and len(times) < max_reps):
+            t0 = time.perf_counter()
+            step()
+            times.append(time.perf_counter() - t0)
+        best = min(best, statistics.median(times))
+    return best
 
 
 def backend_stepper(kind: str, particles: int, frame, lut, targets: int = 1, warm: int = 20,
@@ -121,7 +129,7 @@ def _simd(enable: int) -> int:
     return lib.colloc_pf_simd(enable)
 
 
-def measure(min_time_s: float = 0.3, warp: bool = True) -> dict:
+def measure(min_time_s: float = 0.6, warp: bool = True) -> dict:
     """Every figure of the table, in one run (seconds per frame unless named otherwise)."""
     frame, lut = scene()
     absent, _ = scene(present=False)
@@ -159,7 +167,7 @@ def measure(min_time_s: float = 0.3, warp: bool = True) -> dict:
 
 def format_table(r: dict) -> str:
     ns = {n: r[f"c_{n}"] / n * 1e9 for n in (1024, 4096, 16384, 65536)}
-    lines = [f"colloc tracker benchmark (one thread, medians; CPU {_cpu_name()}; "
+    lines = [f"colloc tracker benchmark (one thread, best of 3 medians; CPU {_cpu_name()}; "
              f"C pixel tests {('portable', 'AVX2', 'AVX-512F')[r['simd']]})", ""]
     wc = r.get("warp_cpu", {})
 
@@ -215,7 +223,7 @@ def _cpu_name() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="colloc bench tracker", description=__doc__.splitlines()[0])
-    p.add_argument("--min-time", type=float, default=0.3, help="seconds timed per figure")
+    p.add_argument("--min-time", type=float, default=0.6, help="seconds timed per figure")
     p.add_argument("--no-warp", action="store_true", help="leave out the Warp-cpu column")
     args = p.parse_args(argv)
     cv2.setNumThreads(1)  # one thread, like the C kernel
