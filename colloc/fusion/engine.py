@@ -9,8 +9,12 @@ unit's pose (x, y, phi) with a 3x3 covariance, predicted to any time, comes out.
   it by a known unit updates its position (eq. 3-7 in EKF form, the observer's covariance
   folded into the measurement noise); its own observation of a known unit updates position
   and heading (the EKF form of eq. 10: the bearing it measures fixes its heading). Between two
-  estimated units the measurement is split: each side is updated with twice the measurement
-  covariance (so the pair uses its information once) plus the other side's covariance.
+  estimated units both sides take the measurement (plus the other side's covariance) by
+  covariance intersection, since their correlation is unknown; such relayed fixes never
+  confirm a (re)start on their own.
+- A (re)started track is valid only once confirmed: fixes from two different known observers,
+  or several from one over ``confirm_span_s`` (a camera can mis-read a barcode a few frames
+  running); and while its position std is below ``max_pos_std_m``.
 - Out-of-order input: with ``reorder_lag_s`` > 0 inputs wait in a time-ordered buffer until
   they are that much older than the newest input seen; anything that still arrives older than
   a track's filter time is rejected and counted (``rejected_out_of_order``). No retrodiction.
@@ -43,7 +47,8 @@ DEFAULTS = {
     "max_coast_s": 60.0,  # an estimate this long after the last accepted update is invalid
     "max_pos_std_m": 0.15,  # ... and one whose position std (major axis) exceeds this
     "reinit_pos_std_m": 1.0,  # a track this uncertain is restarted by the next direct fix
-    "confirm_count": 2,  # accepted updates after a (re)start before estimates are valid
+    "confirm_count": 3,  # a (re)start is valid after fixes from 2 observers, or this many
+    "confirm_span_s": 2.0,  # ... from one observer spanning this long (mis-reads repeat)
     "reorder_lag_s": 0.0,  # hold inputs this long to put them in time order (0: no buffer)
     "anchor_hold_s": 1.0,  # a moving anchor's pose is used this far beyond its history
     "q_acc": 0.05,  # cv model: white acceleration density, m^2/s^3
@@ -155,6 +160,7 @@ class FusionEngine:
         self._max_var = float(cfg["max_pos_std_m"]) ** 2
         self._reinit_var = float(cfg["reinit_pos_std_m"]) ** 2
         self._confirm = int(cfg["confirm_count"])
+        self._confirm_us = int(cfg["confirm_span_s"] * 1e6)
         self._lag_us = int(cfg["reorder_lag_s"] * 1e6)
         self._hold_us = int(cfg["anchor_hold_s"] * 1e6)
         self._anchors: dict[int, _AnchorHistory] = {}
@@ -293,19 +299,20 @@ class FusionEngine:
             if a is None:
                 c["rejected_anchor_stale"] += 1
                 return False
-            return self._target_update(self._tracks[t], t_us, a, rng, brg, vr, vb, 1.0)
+            return self._target_update(self._tracks[t], t_us, a, rng, brg, vr, vb, False, o)
         if t_known:
             a = self._anchor_at(t, t_us)
             if a is None:
                 c["rejected_anchor_stale"] += 1
                 return False
-            return self._observer_update(self._tracks[o], t_us, a, rng, brg, vr, vb, 1.0)
-        return self._mutual_update(t_us, self._tracks[o], self._tracks[t], rng, brg, vr, vb)
+            return self._observer_update(self._tracks[o], t_us, a, rng, brg, vr, vb, False)
+        return self._mutual_update(t_us, o, t, rng, brg, vr, vb)
 
     def _resets(self, trk: tk.Track, before: int) -> None:
         self.counters["resets"] += trk.reset_counter - before
 
-    def _target_update(self, trk: tk.Track, t_us, obs_pose, rng, brg, vr, vb, split) -> bool:
+    def _target_update(self, trk: tk.Track, t_us, obs_pose, rng, brg, vr, vb, ci: bool,
+                       obs_id: int | None = None) -> bool:
         """The observer's pose (x, y, phi, cov3) is given; update the target's track."""
         c = self.counters
         if trk.t_us is not None and t_us < trk.t_us:
@@ -318,11 +325,13 @@ class FusionEngine:
         fx, fy = ox + rng * ca, oy + rng * sa
         vperp = rng * rng * (vb + oc[2][2])
         before = trk.reset_counter
+        if trk.t_us is not None and not trk.lost(t_us):
+            trk.advance(t_us)  # the restart test below is on the covariance at t_us
         if trk.t_us is None or trk.lost(t_us) or _major_var(trk.P) > self._reinit_var:
             cxx = vr * ca * ca + vperp * sa * sa + oc[0][0]
             cyy = vr * sa * sa + vperp * ca * ca + oc[1][1]
             cxy = (vr - vperp) * ca * sa + oc[0][1]
-            trk.initialise(t_us, fx, fy, ((cxx, cxy), (cxy, cyy)))
+            trk.initialise(t_us, fx, fy, ((cxx, cxy), (cxy, cyy)), source=obs_id)
             self._resets(trk, before)
             c["initialised"] += 1
             return True
@@ -333,11 +342,12 @@ class FusionEngine:
             c["gated"] += 1
             return False
         # measurement noise: the sensor's plus the observer's pose uncertainty mapped through h
-        r00, r01, r11 = _fold3(h_obs, oc, vr * split, vb * split)
+        r00, r01, r11 = _fold3(h_obs, oc, vr, vb)
         h = ((h_tgt[0][0], h_tgt[0][1], 0.0), (h_tgt[1][0], h_tgt[1][1], 0.0))
         nu1 = tk.wrap(brg - (direction - ophi))
         fix = (fx, fy, vr + vperp + oc[0][0] + oc[1][1])
-        ok = trk.fuse(t_us, rng - r, nu1, h, r00, r01, r11, fix)
+        # a fix relayed by an estimated unit neither confirms a start nor signals a jump
+        ok = trk.fuse(t_us, rng - r, nu1, h, r00, r01, r11, None if ci else fix, obs_id, ci)
         self._resets(trk, before)
         if ok:
             c["accepted"] += 1
@@ -345,7 +355,7 @@ class FusionEngine:
             c["gated"] += 1
         return ok
 
-    def _observer_update(self, trk: tk.Track, t_us, tgt_pose, rng, brg, vr, vb, split) -> bool:
+    def _observer_update(self, trk: tk.Track, t_us, tgt_pose, rng, brg, vr, vb, ci: bool) -> bool:
         """The target's position is given (x, y, _, cov3); update the observer's track,
         position and heading (the unit's own bearing to a known unit fixes its heading)."""
         c = self.counters
@@ -365,12 +375,13 @@ class FusionEngine:
         if not trk.heading_known:
             # eq. 10 in position form: heading = direction to the known unit - measured bearing
             pos_var = max(P[0][0], P[1][1]) + max(tc[0][0], tc[1][1])
-            trk.set_heading(direction - brg, vb * split + pos_var / (r * r))
+            trk.set_heading(direction - brg, vb + pos_var / (r * r))
             c["heading_initialised"] += 1
             return True
-        r00, r01, r11 = _fold2(h_tgt, tc, vr * split, vb * split)
+        r00, r01, r11 = _fold2(h_tgt, tc, vr, vb)
         before = trk.reset_counter
-        ok = trk.fuse(t_us, rng - r, tk.wrap(brg - (direction - s[2])), h_obs, r00, r01, r11)
+        ok = trk.fuse(t_us, rng - r, tk.wrap(brg - (direction - s[2])), h_obs, r00, r01, r11,
+                      ci=ci)
         self._resets(trk, before)
         if ok:
             c["accepted"] += 1
@@ -378,8 +389,9 @@ class FusionEngine:
             c["gated"] += 1
         return ok
 
-    def _mutual_update(self, t_us, to: tk.Track, tt: tk.Track, rng, brg, vr, vb) -> bool:
+    def _mutual_update(self, t_us, o_id: int, t_id: int, rng, brg, vr, vb) -> bool:
         c = self.counters
+        to, tt = self._tracks[o_id], self._tracks[t_id]
         o_ok = to.t_us is not None and not to.lost(t_us)
         t_ok = tt.t_us is not None and not tt.lost(t_us)
         if not o_ok or not to.heading_known:
@@ -391,15 +403,16 @@ class FusionEngine:
         so, po = to.predicted(t_us)
         obs_pose = (so[0], so[1], so[2], tuple(tuple(po[i][:3]) for i in range(3)))
         if not t_ok:
-            return self._target_update(tt, t_us, obs_pose, rng, brg, vr, vb, 1.0)
+            return self._target_update(tt, t_us, obs_pose, rng, brg, vr, vb, True, o_id)
         st, pt = tt.predicted(t_us)
         tgt_pose = (st[0], st[1], st[2], tuple(tuple(pt[i][:3]) for i in range(3)))
-        # split the measurement between the two tracks (R doubled for each): used once in all
+        # both tracks take the measurement by covariance intersection: their correlation
+        # (they may have been placed by the same anchors) is unknown
         n_acc = c["accepted"]
-        if not self._target_update(tt, t_us, obs_pose, rng, brg, vr, vb, 2.0):
+        if not self._target_update(tt, t_us, obs_pose, rng, brg, vr, vb, True, o_id):
             return False
         c["accepted"] = n_acc  # count the pair once
-        return self._observer_update(to, t_us, tgt_pose, rng, brg, vr, vb, 2.0)
+        return self._observer_update(to, t_us, tgt_pose, rng, brg, vr, vb, True)
 
     # --- outputs ------------------------------------------------------------------------------
     def estimate(self, unit_id: int, t_us: int) -> PoseEstimate | None:
@@ -424,8 +437,8 @@ class FusionEngine:
             return None
         t_out = max(t_us, trk.t_us)
         s, P = trk.predicted(t_out)
-        valid = (t_out - trk.t_update_us <= self._max_coast_us
-                 and _major_var(P) <= self._max_var and trk.confirmed >= self._confirm)
+        valid = (t_out - trk.t_update_us <= self._max_coast_us and _major_var(P) <= self._max_var
+                 and trk.is_confirmed(self._confirm, self._confirm_us))
         if not _finite(*s):
             valid = False  # never happens with finite inputs; kept so a NaN can never pass
         cov = np.array([P[0][:3], P[1][:3], P[2][:3]])

@@ -283,7 +283,9 @@ class Track:
         self.reset_counter = 0
         self.accepted = 0
         self.gated = 0
-        self.confirmed = 0  # accepted updates since the last (re)start
+        self.confirmed = 0  # accepted position fixes since the last (re)start
+        self.t_start_us: int | None = None  # time of the last (re)start
+        self.sources: set[int] = set()  # observers whose fixes were accepted since then
         self.blind_path_m = 0.0  # odometry path travelled while the heading is unknown
         self._rejected: list[tuple[int, float, float, float]] = []  # (t, x, y, var) gated-out
 
@@ -293,7 +295,8 @@ class Track:
         return self.t_us is not None
 
     def initialise(self, t_us: int, x: float, y: float, cov_xy: Sequence[Sequence[float]],
-                   phi: float | None = None, var_phi: float = HEADING_UNKNOWN_VAR) -> None:
+                   phi: float | None = None, var_phi: float = HEADING_UNKNOWN_VAR,
+                   source: int | None = None) -> None:
         """(Re)start the filter at a position fix; heading unknown unless ``phi`` is given.
         A restart of an already running filter bumps ``reset_counter``."""
         if self.t_us is not None:
@@ -309,6 +312,8 @@ class Track:
         self.blind_path_m = 0.0
         self.t_us = self.t_update_us = t_us
         self.confirmed = 0
+        self.t_start_us = t_us
+        self.sources = set() if source is None else {source}
         self._rejected.clear()
 
     def set_heading(self, phi: float, var_phi: float) -> None:
@@ -348,31 +353,54 @@ class Track:
             self._propagate(s, P, self.t_us, t_us)
         return s, P
 
+    def is_confirmed(self, count: int, span_us: int) -> bool:
+        """A (re)start is trusted once fixes from two different observers agreed with it, or
+        ``count`` fixes from one observer over at least ``span_us`` (a barcode mis-read can
+        repeat for a few frames of one camera; two cameras rarely share it)."""
+        if self.confirmed >= 1 and len(self.sources) >= 2:
+            return True
+        return (self.confirmed >= count and self.t_update_us is not None
+                and self.t_update_us - self.t_start_us >= span_us)
+
     def lost(self, t_us: int) -> bool:
         return self.t_update_us is None or t_us - self.t_update_us > self.loss_us
 
     # --- updates ------------------------------------------------------------------------------
     def fuse(self, t_us: int, nu0: float, nu1: float, h, r00: float, r01: float, r11: float,
-             fix: tuple[float, float, float] | None = None) -> bool:
+             fix: tuple[float, float, float] | None = None, source: int | None = None,
+             ci: bool = False) -> bool:
         """Advance to ``t_us`` and apply one range/bearing update (see ``update_rb``).
+
+        ``ci``: the measurement noise includes another estimated unit's covariance whose
+        correlation with this track is unknown: fuse by covariance intersection instead.
 
         ``fix`` is the position this observation alone implies, (x, y, variance), used to
         detect a jump: ``jump_count`` consecutive gated-out observations whose fixes agree
-        re-initialise the filter there. Returns True when the update was accepted."""
+        re-initialise the filter there. ``source`` names the observer (for confirmation).
+        Returns True when the update was accepted."""
         self.advance(t_us)
-        d2 = update_rb(self.s, self.P, nu0, nu1, h, r00, r01, r11, self.gate)
+        if ci:
+            d2 = _ci_update(self, nu0, nu1, h, r00, r01, r11)
+        else:
+            d2 = update_rb(self.s, self.P, nu0, nu1, h, r00, r01, r11, self.gate)
         if d2 <= self.gate:
             self.accepted += 1
-            self.confirmed += 1
+            if fix is not None:  # only a direct position fix confirms a (re)start
+                self.confirmed += 1
+                self.sources.add(source)
             self.blind_path_m = 0.0  # the fix bounds what the blind path had displaced
             self.t_update_us = t_us
-            self._rejected.clear()
+            if fix is not None:
+                # a jump shows as a run of refused fixes: only an accepted fix breaks the run
+                # (the unit's own observations of others can agree with a wrong position)
+                self._rejected.clear()
             return True
         self.gated += 1
         if fix is not None:
             if self.confirmed == 0:
                 # an unconfirmed start disagrees with the next fix: it was likely the outlier
-                self.initialise(t_us, fix[0], fix[1], ((fix[2], 0.0), (0.0, fix[2])))
+                self.initialise(t_us, fix[0], fix[1], ((fix[2], 0.0), (0.0, fix[2])),
+                                source=source)
                 return False
             self._note_rejected(t_us, fix)
         return False
@@ -391,3 +419,29 @@ class Track:
                 return
         t, x, y, var = rej[-1]
         self.initialise(t, x, y, ((var, 0.0), (0.0, var)))
+
+
+_CI_OMEGAS = (0.2, 0.35, 0.5, 0.65, 0.8)
+
+
+def _ci_update(trk: Track, nu0, nu1, h, r00, r01, r11) -> float:
+    """Covariance intersection of the track with one measurement of unknown correlation:
+    P^-1 = w P^-1 + (1 - w) H^T R^-1 H, i.e. the Kalman update of the prior P / w with the
+    noise R / (1 - w); w from a small grid (and w = 1, the prior itself), minimising the
+    position determinant, so the track never ends up less certain than before. The gate is
+    tested on the plain innovation. Returns d2 (state changed only when d2 <= gate)."""
+    s0, p0 = trk.s, trk.P
+    d2 = update_rb(list(s0), [list(r) for r in p0], nu0, nu1, h, r00, r01, r11, -1.0)
+    if d2 > trk.gate:
+        return d2
+    best = (p0[0][0] * p0[1][1] - p0[0][1] * p0[1][0], s0, p0)  # w = 1: keep the prior
+    for w in _CI_OMEGAS:
+        s = list(s0)
+        P = [[v / w for v in row] for row in p0]
+        f = 1.0 / (1.0 - w)
+        update_rb(s, P, nu0, nu1, h, r00 * f, r01 * f, r11 * f, math.inf)
+        det = P[0][0] * P[1][1] - P[0][1] * P[1][0]
+        if det < best[0]:
+            best = (det, s, P)
+    trk.s, trk.P = best[1], best[2]
+    return d2

@@ -3,6 +3,7 @@ odometry-driven tracking and its consistency on a simulated unicycle."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import random
 from types import SimpleNamespace
@@ -278,21 +279,24 @@ def test_mutual_observation_between_estimated_units():
     rng = np.random.default_rng(9)
     p4, p5 = (3.0, 2.0, 0.4), (5.0, 4.0, -2.0)
     t = 0
-    for k in range(40):  # place both units and their headings from the anchors
+    for k in range(40):  # unit 4 well placed (and its heading known) from all three anchors
         t = k * 100_000
-        for uid, p in ((4, p4), (5, p5)):
-            eng.add_observation(_obs_of(p, t, rng, 1 + k % 3, target=uid))
-            eng.add_observation(_obs_of(p, t + 10, rng, 1 + (k + 1) % 3, target=uid,
-                                        toward=True))
-    before = [eng.estimate(u, t + 100).cov[0, 0] for u in (4, 5)]
+        eng.add_observation(_obs_of(p4, t, rng, 1 + k % 3, target=4))
+        eng.add_observation(_obs_of(p4, t + 10, rng, 1 + (k + 1) % 3, target=4, toward=True))
+    for k in range(3):  # unit 5 only glimpsed by the far anchor 1, through a poor sensor
+        glimpse = _obs_of(p5, t + 20 + k, rng, 1, target=5)
+        eng.add_observation(dataclasses.replace(glimpse, var_range_m2=0.3**2,
+                                                var_bearing_rad2=0.05**2))
+    det = [np.linalg.det(eng.estimate(u, t + 100).cov[:2, :2]) for u in (4, 5)]
     dx, dy = p5[0] - p4[0], p5[1] - p4[1]
     obs = Observation(4, 5, t + 100, math.hypot(dx, dy),
                       wrap_angle(math.atan2(dy, dx) - p4[2]), VAR_R, VAR_B)
     acc = eng.counters["accepted"]
     assert eng.add_observation(obs)
     assert eng.counters["accepted"] == acc + 1  # the pair counts once
-    after = [eng.estimate(u, t + 100).cov[0, 0] for u in (4, 5)]
-    assert after[0] < before[0] and after[1] < before[1]
+    after = [np.linalg.det(eng.estimate(u, t + 100).cov[:2, :2]) for u in (4, 5)]
+    assert after[1] < 0.5 * det[1]  # the poorly placed unit gains from its well placed peer
+    assert after[0] <= det[0] * (1 + 1e-12)  # covariance intersection never loses certainty
     for u, p in ((4, p4), (5, p5)):
         est = eng.estimate(u, t + 100)
-        assert math.hypot(est.pose.x_m - p[0], est.pose.y_m - p[1]) < 0.05
+        assert math.hypot(est.pose.x_m - p[0], est.pose.y_m - p[1]) < 0.1
