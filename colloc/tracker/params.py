@@ -19,15 +19,17 @@ STATE_ROWS = ("x", "y", "vx", "vy", "s")
 class PFParams:
     """Tunables of the filter; pixels and frames are the units."""
 
-    # Tuned on colloc.tracker.testvideo (5 seeds, N = 4096, weight_hi = 4096): median error
-    # 1.1-1.4 px, 96-98 % of visible frames detected, no false detection, recovery in 1 frame.
+    # Tuned on colloc.tracker.testvideo (10 seeds, N = 4096, weight_hi = 4096): median error
+    # 1.1-1.9 px, >= 96 % of visible frames detected, no false detection, recovery <= 2 frames.
     sigma_pos_px: float = 4.0  # fills the landmark's valid region, so the mean is its centre
     sigma_pos_lost_px: float = 8.0
     sigma_vel_px: float = 1.0
     velocity_damping: float = 0.95  # near-constant velocity: no lag behind a moving landmark
     sigma_scale_rel: float = 0.05
     scale_min_px: float = 3.0
-    scale_max_px: float = 120.0
+    # any s that fits inside the landmark tests it, so a big landmark needs no big s; a smaller
+    # range makes more of the uniform (re)seeds fit a small, far landmark (faster acquisition)
+    scale_max_px: float = 60.0
     reseed_fraction: float = 0.05
     # the spread of a locked cloud is about (landmark half-width) / sqrt(3); a lost one ~185 px
     spread_threshold_px: float = 25.0
