@@ -232,3 +232,26 @@ def test_bad_input_is_rejected(scene):
         WarpBackend(0, 64, device="cpu")
     with pytest.raises(ValueError):
         resample_sources(np.zeros((1, 4), np.int32), 0, device="cpu")
+
+
+@needs_cpu
+def test_facade_warp_equals_c_on_rendered_video():
+    # Through the public Tracker on the project's rendered test video (occlusion, absence,
+    # brightness changes): Warp-cpu and C give the same detections frame by frame.
+    from colloc.tracker import Tracker
+    from colloc.tracker.testvideo import TestVideo
+
+    if _native_backend() is None:
+        pytest.skip("C backend not built")
+    video = TestVideo(n_frames=40, seed=3)
+    warp_t = Tracker(pairs=[("green", "red")], particles=1024, backend="warp", device="cpu")
+    c_t = Tracker(pairs=[("green", "red")], particles=1024, backend="c")
+    found = 0
+    for i in range(len(video)):
+        frame, _ = video.frame(i)
+        (dw,), (dc,) = warp_t.step(frame), c_t.step(frame)
+        assert dw.detected == dc.detected
+        np.testing.assert_allclose([dw.u, dw.v, dw.spread_px, dw.scale_px],
+                                   [dc.u, dc.v, dc.spread_px, dc.scale_px], rtol=1e-6, atol=1e-5)
+        found += dw.detected
+    assert found > 10  # the landmark is tracked through most of the clip
