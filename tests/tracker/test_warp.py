@@ -238,6 +238,7 @@ def test_bad_input_is_rejected(scene):
 def test_facade_warp_equals_c_on_rendered_video():
     # Through the public Tracker on the project's rendered test video (occlusion, absence,
     # brightness changes): Warp-cpu and C give the same detections frame by frame.
+    pytest.importorskip("skimage")
     from colloc.tracker import Tracker
     from colloc.tracker.testvideo import TestVideo
 
