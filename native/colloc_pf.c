@@ -219,6 +219,24 @@ static void cumulate(const colloc_pf_params *p, uint32_t n, uint32_t *cum)
  * with no data-dependent branch (a merge walk mispredicts on every irregular step). e_j is
  * estimated in double and made exact by integer checks (a < 2^62 and the quotient is <= N, so
  * the estimate is within 1 of it). mark: n + 1 uint32; on return mark[0..n) holds src. */
+#define QCHUNK 256u
+
+/* e_j = ceil(max(cum[j] n - r, 0) / total) for m sources, in doubles; exact while n * total <
+ * 2^53 (all products are exact integers; the estimate is within 1 of the floor). */
+COLLOC_CLONES
+static void quotients_f64(const uint32_t *restrict cum, uint32_t m, double nd, double rd,
+                          double td, double inv_total, uint32_t *restrict q_out)
+{
+    for (uint32_t k = 0; k < m; ++k) {
+        double a = (double)cum[k] * nd - rd;
+        a = a > 0.0 ? a : 0.0;
+        double q = (double)(int32_t)(a * inv_total); /* q <= n < 2^31; trunc = floor here */
+        q += q * td < a ? 1.0 : 0.0;
+        q += q * td < a ? 1.0 : 0.0;
+        q_out[k] = (uint32_t)(int32_t)q;
+    }
+}
+
 static void resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t *restrict cum,
                            uint32_t *restrict mark)
 {
@@ -227,15 +245,27 @@ static void resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t
     const uint64_t r = ((uint64_t)hkey * total) >> 32;
     const double inv_total = 1.0 / (double)total;
     memset(mark, 0, sizeof(uint32_t) * ((size_t)n + 1));
-    for (uint32_t j = 0; j < n; ++j) {
-        const uint64_t cn = (uint64_t)cum[j] * n;
-        const uint64_t a = cn > r ? cn - r : 0; /* e_j = ceil(a / total) */
-        /* through int64 (a < 2^62): unsigned 64-bit <-> double conversions cost a branch */
-        uint64_t q = (uint64_t)(int64_t)((double)(int64_t)a * inv_total);
-        /* q is floor(a / total) - 1, + 0 or + 1; two steps reach the ceiling in every case */
-        q += q * total < a;
-        q += q * total < a;
-        mark[q] = j + 1;
+    if ((uint64_t)n * total < (1ULL << 53)) {
+        /* every product is an exact double: a vector loop computes the quotients */
+        uint32_t q[QCHUNK];
+        for (uint32_t j0 = 0; j0 < n; j0 += QCHUNK) {
+            const uint32_t m = n - j0 < QCHUNK ? n - j0 : QCHUNK;
+            quotients_f64(cum + j0, m, (double)n, (double)r, (double)total, inv_total, q);
+            for (uint32_t k = 0; k < m; ++k) {
+                mark[q[k]] = j0 + k + 1;
+            }
+        }
+    } else {
+        for (uint32_t j = 0; j < n; ++j) {
+            const uint64_t cn = (uint64_t)cum[j] * n;
+            const uint64_t a = cn > r ? cn - r : 0; /* e_j = ceil(a / total) */
+            /* through int64 (a < 2^62): unsigned 64-bit <-> double conversions cost a branch */
+            uint64_t qj = (uint64_t)(int64_t)((double)(int64_t)a * inv_total);
+            /* qj is floor(a / total) - 1, + 0 or + 1; two steps reach the ceiling in every case */
+            qj += qj * total < a;
+            qj += qj * total < a;
+            mark[qj] = j + 1;
+        }
     }
     uint32_t m = 0;
     for (uint32_t i = 0; i < n; ++i) {

@@ -31,7 +31,8 @@ def python_resample(weights, total_key_h):
 
 
 def resample_numpy(weights, seed=5, frame=3):
-    b = NumpyBackend(len(weights), weights.shape[1], seed=seed)
+    # weight_hi only bounds N here: the weights are given directly
+    b = NumpyBackend(len(weights), weights.shape[1], seed=seed, params=PFParams(weight_hi=1))
     return b._resample(weights, rng.frame_key(seed, frame))
 
 
@@ -150,3 +151,13 @@ def test_c_resampling_refuses_bad_weights():
     assert lib.colloc_pf_resample_indices(0, 0, 0, 3, *args) == lib.COLLOC_ERR_PARAM
     w[:] = 2**30
     assert lib.colloc_pf_resample_indices(0, 0, 0, 3, *args) == lib.COLLOC_ERR_PARAM
+
+
+def test_c_resampling_exact_beyond_double_precision():
+    # n * total >= 2^53 takes the C kernel's 64-bit integer path instead of the double one
+    n = 1 << 23
+    w = np.random.default_rng(9).integers(128, 192, n).astype(np.uint32)
+    assert n * int(w.sum(dtype=np.uint64)) >= 2**53
+    seed, frame = 3, 5
+    expect = resample_numpy(w[None, :], seed, frame)[0]
+    np.testing.assert_array_equal(c_resample(w, seed, frame, 0), expect)
