@@ -19,6 +19,8 @@ from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 from colloc.drivers.camera import EndOfStream, FrameMonitor
 from colloc.drivers.interfaces import FrameSource, PanServo, Rangefinder
 from colloc.errors import (
@@ -57,6 +59,14 @@ def _pinhole(intrinsics) -> tuple[float, float, float, float]:
     if not (fx > 0 and fy > 0 and math.isfinite(cx) and math.isfinite(cy)):
         raise ValueError(f"bad intrinsics fx={fx} fy={fy} cx={cx} cy={cy}")
     return fx, fy, cx, cy
+
+
+def _run_centre(on: np.ndarray, c: int) -> float:
+    """Centre (pixel i spans [i, i+1)) of the run of True around index ``c`` of ``on``."""
+    back, ahead = on[c::-1], on[c:]
+    n_left = int(np.argmin(back)) if not back.all() else back.size  # run length leftwards
+    n_right = int(np.argmin(ahead)) if not ahead.all() else ahead.size
+    return ((c - n_left + 1) + (c + n_right)) / 2.0
 
 
 @dataclass
@@ -112,7 +122,8 @@ class UnitController:
                  bearing_table: NoiseTable = PAPER_BEARING[1],
                  clock: Callable[[], int] = _unix_us, *, landmark_radius_m: float = 0.053,
                  centre_tolerance_rad: float = 0.004, sweep_step_rad: float = 0.5,
-                 settle_frames: int = 6, measurements_per_visit: int = 3,
+                 settle_frames: int = 6, first_look_frames: int = 15,
+                 measurements_per_visit: int = 3,
                  max_attempts_per_visit: int = 30, visit_timeout_s: float = 15.0,
                  retry_lost_after_s: float = 5.0, memory_s: float = 3.0, frozen_limit: int = 5,
                  lidar_samples: int = 1, uncertainty: Callable[[int], float | None] | None = None,
@@ -140,6 +151,7 @@ class UnitController:
         self.centre_tolerance_rad = centre_tolerance_rad
         self.sweep_step_rad = sweep_step_rad
         self.settle_frames = settle_frames
+        self.first_look_frames = first_look_frames
         self.measurements_per_visit = measurements_per_visit
         self.max_attempts_per_visit = max_attempts_per_visit
         self.visit_timeout_us = int(visit_timeout_s * 1e6)
@@ -159,7 +171,7 @@ class UnitController:
             "frames", "frozen_frames", "camera_frozen", "camera_errors", "camera_reopened",
             "servo_timeouts", "servo_errors", "lidar_bus_errors", "lidar_no_signal",
             "lidar_timeouts", "measure_failures", "false_detections", "ambiguous",
-            "range_mismatch", "visits",
+            "range_mismatch", "lidar_outliers", "mixed_returns", "visits",
             "visits_failed",
             "targets_lost",
             "observations"), 0)
@@ -247,6 +259,7 @@ class UnitController:
         self._reached = {1.0: False, -1.0: False}
         self._settled = 0
         self._rejected_rad: list[float] = []  # bearings where the target proved false
+        self._swept = False  # the sweep has left the visit's first view
 
     def _score(self, state: TargetState, now_us: int) -> float:
         if state.last_measured_us is None:
@@ -301,6 +314,28 @@ class UnitController:
             return "ambiguous"
         return None
 
+    def _landmark_returns(self, surface: list[float]) -> list[float]:
+        """The readings that came off the landmark. Where the beam spills past the cylinder
+        (off-centre, or wider than it far away) some readings come from the background behind:
+        longer, and far outside the sensor's noise. Readings are clustered (a gap wider than
+        4 sigma or 3 cm starts a new cluster); the landmark is the nearest cluster, and it must
+        hold at least half of the readings."""
+        if len(surface) < 3:
+            return surface
+        ordered = sorted(surface)
+        clusters = [[ordered[0]]]
+        for x in ordered[1:]:
+            gap = max(4.0 * float(self.range_table.sigma_at(x)), 0.03)
+            if x - clusters[-1][-1] > gap:
+                clusters.append([])
+            clusters[-1].append(x)
+        nearest = next((c for c in clusters if len(c) >= 2), clusters[0])
+        self.counters["lidar_outliers"] += len(surface) - len(nearest)
+        if len(nearest) < max(2, (len(surface) + 1) // 2):
+            self.counters["mixed_returns"] += 1
+            return []  # mostly background: no trustworthy range this time
+        return nearest
+
     def _measure(self, state: TargetState, bearing_rad: float, t_capture_us: int,
                  v_px: float | None = None, rivals_v: list[float] = ()):
         surface = []
@@ -310,6 +345,8 @@ class UnitController:
             except tuple(_LIDAR_ERRORS) as exc:
                 key = next(v for k, v in _LIDAR_ERRORS.items() if isinstance(exc, k))
                 self.counters[key] += 1
+        if surface:
+            surface = self._landmark_returns(surface)
         if not surface:
             self.counters["measure_failures"] += 1
             return None
@@ -358,8 +395,12 @@ class UnitController:
         if not ok or moving:
             return
         self._settled += 1
-        if self._settled <= self.settle_frames * (4 if forming else 1):
-            return  # give the tracker a few still frames to lock on
+        # a few still frames for the tracker to lock on; longer at the visit's first view
+        # (where the target was: it may have moved only a little) and while hits are forming
+        wait = self.first_look_frames if not self._swept else self.settle_frames
+        if self._settled <= wait * (4 if forming else 1):
+            return
+        self._swept = True
         if abs(angle - self._sweep_dir * SWEEP_LIMIT_RAD) < 0.01:
             self._reached[self._sweep_dir] = True
             if all(self._reached.values()):
@@ -383,7 +424,8 @@ class UnitController:
         t_us = frame.t_capture_us
         detections = self.tracker.step(frame.image_bgr)
         angle, fresh = self._angle_at(t_us)
-        detected, ambiguous, offsets = self._locate(detections, angle, fresh, t_us)
+        detected, ambiguous, offsets = self._locate(detections, angle, fresh, t_us,
+                                                    frame.image_bgr)
 
         if self.current is None:
             self.current = self._choose(t_us)
@@ -418,7 +460,36 @@ class UnitController:
                 self.counters["camera_frozen"] += 1
                 self.events.append((t_us, -1, "camera frozen"))
 
-    def _locate(self, detections, angle, fresh: bool, t_us: int):
+    def _axis_u(self, image, tid: int, det) -> float:
+        """Column of the landmark's axis. The particles settle anywhere along the colour
+        transition of a near landmark (a flat ridge of the likelihood), so their mean can sit
+        off the axis by up to half the landmark's width; the silhouette is symmetric about the
+        axis whatever the shading, so the middle of the colour runs either side of the
+        transition row is taken instead, when the tracker exposes its colour table."""
+        u = float(det.u)
+        lut = getattr(self.tracker, "lut", None)
+        if image is None or lut is None:
+            return u
+        k = self.order.index(tid)
+        h, w = image.shape[:2]
+        half = max(2, int(round(0.5 * float(getattr(det, "scale_px", 4.0)))))
+        centres = []
+        for dv, mask in ((-half, self.tracker.top_mask[k]), (half, self.tracker.bottom_mask[k])):
+            row = int(float(det.v) + dv)
+            if not 0 <= row < h:
+                continue
+            px = image[row].astype(np.uint32)
+            bits = lut[((px[:, 0] >> 3) << 10) | ((px[:, 1] >> 3) << 5) | (px[:, 2] >> 3)]
+            on = (bits & mask) != 0
+            c = min(w - 1, max(0, int(u)))
+            if on[c]:
+                centres.append(_run_centre(on, c))
+        if not centres:
+            return u
+        axis = float(np.mean(centres))
+        return axis if abs(axis - u) <= 4 * half else u
+
+    def _locate(self, detections, angle, fresh: bool, t_us: int, image=None):
         """(plausible detections, ambiguous ids, pixel offset angles) of this frame; remembers
         where each unambiguous target was seen."""
         detected = {tid: det for tid, det in zip(self.order, detections, strict=True)
@@ -428,7 +499,7 @@ class UnitController:
             self.counters["false_detections"] += len(false)
             detected = {t: d for t, d in detected.items() if t not in false}
         # pixel right of centre = clockwise = negative angle
-        offsets = {tid: math.atan2(self.cx - float(det.u), self.fx)
+        offsets = {tid: math.atan2(self.cx - self._axis_u(image, tid, det), self.fx)
                    for tid, det in detected.items()}
         for tid in offsets:
             if fresh and tid not in ambiguous:

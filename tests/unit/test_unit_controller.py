@@ -105,7 +105,7 @@ ABSENT = '''
 [[fault]]
 kind = "unit_absent"
 unit = 3
-t_s = [0.0, 8.0]
+t_s = [0.0, 10.0]
 '''
 
 
@@ -113,7 +113,7 @@ def test_a_vanished_target_is_marked_lost_then_recovered(scene):
     controller, clock = build_sim_unit(str(scene(ABSENT)), 1, stepped=True,
                                        tracker=StandinTracker(PAIRS))
     controller.retry_lost_us = 1_000_000
-    early = _run(controller, clock, 240)  # 8 s: unit 3 is gone
+    early = _run(controller, clock, 300)  # 10 s: unit 3 is gone
     assert {o.target_id for o in early} == {2}  # the other target is still measured
     assert controller.counters["targets_lost"] >= 1
     assert controller.targets[3].status == "lost"
