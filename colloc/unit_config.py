@@ -94,6 +94,7 @@ class ControlConfig:
     centre_tolerance_rad: float = 0.004
     sweep_step_rad: float = 0.5
     settle_frames: int = 6
+    first_look_frames: int = 15
     measurements_per_visit: int = 3
     max_attempts_per_visit: int = 30
     visit_timeout_s: float = 15.0
@@ -315,6 +316,8 @@ def from_dict(data: dict, path: str | Path = "<unit config>") -> UnitConfig:
         sweep_step_rad=ctl.get("sweep_step_rad", float, 0.5, lambda v: 0 < v <= 3.1416,
                                "must be in (0, pi]"),
         settle_frames=ctl.get("settle_frames", int, 6, lambda v: v >= 0, "must be >= 0"),
+        first_look_frames=ctl.get("first_look_frames", int, 15, lambda v: v >= 0,
+                                  "must be >= 0"),
         measurements_per_visit=ctl.get("measurements_per_visit", int, 3, _positive,
                                        "must be >= 1"),
         max_attempts_per_visit=ctl.get("max_attempts_per_visit", int, 30, _positive,

@@ -360,3 +360,43 @@ def test_status_summarises_health_for_the_unit_status_message(scene):
     assert health["servo_faults"] == c["servo_timeouts"] > 0
     assert health["state"] in (1, 2, 3, 4)
     assert 1 <= health["targets_tracked"] <= 2
+
+
+class _SeqLidar:
+    def __init__(self, ranges):
+        self.ranges = list(ranges)
+
+    def read(self):
+        from colloc.drivers.interfaces import RangeReading
+
+        return RangeReading(self.ranges.pop(0), 0)
+
+
+def test_background_echoes_are_dropped_from_the_average():
+    ctl, _ = _scripted_controller()
+    ctl.lidar_samples = 5
+    ctl.lidar = _SeqLidar([3.00, 3.01, 5.50, 3.005, 5.60])  # two readings off the wall behind
+    obs = ctl._measure(ctl.targets[2], 0.0, 0)
+    assert obs.range_m == pytest.approx(3.005)
+    assert obs.var_range_m2 == pytest.approx(PAPER_RANGE[1].sigma_at(3.005) ** 2 / 3)
+    assert ctl.counters["lidar_outliers"] == 2
+    ctl.lidar = _SeqLidar([3.0, 5.5, 5.6, 5.7, 8.0])  # mostly background: no range
+    assert ctl._measure(ctl.targets[2], 0.0, 0) is None
+    assert ctl.counters["mixed_returns"] == 1
+
+
+def test_bearing_comes_from_the_landmarks_silhouette_not_the_particle_mean():
+    import cv2
+
+    from colloc.tracker import Tracker
+
+    tracker = Tracker(pairs=[("blue", "yellow")], particles=64)
+    image = np.zeros((120, 200, 3), np.uint8)
+    cv2.rectangle(image, (100, 30), (139, 59), (200, 40, 0), -1)  # blue top half, x 100..139
+    cv2.rectangle(image, (100, 60), (139, 89), (0, 220, 220), -1)  # yellow bottom half
+    ctl = UnitController(1, tracker, _Still(), None, _BlankCamera(), {2: ("blue", "yellow")},
+                         (100.0, 100.0, 100.0, 60.0), clock=lambda: 0)
+    off_axis = Detection(True, 108.3, 60.0, 1.0, 12.0, 0.2)  # particles settled left of centre
+    assert ctl._axis_u(image, 2, off_axis) == pytest.approx(120.0)  # pixels [100, 140)
+    nowhere = Detection(True, 20.0, 60.0, 1.0, 12.0, 0.2)  # no colour run there: keep u
+    assert ctl._axis_u(image, 2, nowhere) == pytest.approx(20.0)
