@@ -3,7 +3,7 @@
 Rows: C vs the NumPy reference at N = 4096, ns per particle per frame at N = 65536 (landmark
 present and absent), one pair at N = 4096 vs OpenCV's full-frame detector (cvtColor + two
 inRange + a transition search) on 640x480, and cost vs frame size; a Warp-cpu column when
-colloc.tracker.warp imports. Per-frame wall times, one thread: the best of three medians.
+colloc.tracker.warp imports. Per-frame wall times, one thread: the best of five medians.
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ class OpenCvDetector:
 
 
 def median_step_s(step, min_time_s: float, min_reps: int = 5, max_reps: int = 2000,
-                  rounds: int = 3) -> float:
+                  rounds: int = 5) -> float:
     """Wall time of ``step()``: the lowest of ``rounds`` medians (after 3 warm-up calls).
 
     The best of several medians keeps a burst of load from other processes on a shared
@@ -167,7 +167,7 @@ def measure(min_time_s: float = 0.6, warp: bool = True) -> dict:
 
 def format_table(r: dict) -> str:
     ns = {n: r[f"c_{n}"] / n * 1e9 for n in (1024, 4096, 16384, 65536)}
-    lines = [f"colloc tracker benchmark (one thread, best of 3 medians; CPU {_cpu_name()}; "
+    lines = [f"colloc tracker benchmark (one thread, best of 5 medians; CPU {_cpu_name()}; "
              f"C pixel tests {('portable', 'AVX2', 'AVX-512F')[r['simd']]})", ""]
     wc = r.get("warp_cpu", {})
 
