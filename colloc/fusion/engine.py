@@ -60,6 +60,13 @@ DEFAULTS = {
     "odo_w0_radps": 0.01,  # ... plus this floor
     "odo_hold_s": 1.0,  # an odometry sample older than this is not trusted
     "odo_tau_s": 1.0,  # correlation time of the odometry errors (variance ~ sigma^2 tau dt)
+    # time-correlated measurement errors of one observer-target pair: rho(dt) =
+    # corr * exp(-dt / corr_s) between successive fused measurements; each is de-weighted by
+    # the AR(1) factor (1 + rho) / (1 - rho) so a burst counts about as one (0: white noise)
+    "range_corr": 0.0,
+    "range_corr_s": 1.0,
+    "bearing_corr": 0.0,
+    "bearing_corr_s": 1.0,
 }
 
 _COUNTERS = (
@@ -177,6 +184,11 @@ class FusionEngine:
                 self._odo[uid] = odo
             self._tracks[uid] = tk.Track(cfg["q_acc"], cfg["q_phi"], self._gate, cfg["loss_s"],
                                          int(cfg["jump_count"]), cfg["init_speed_var"], odo)
+        self._corr = (float(cfg["range_corr"]), max(float(cfg["range_corr_s"]), 1e-9) * 1e6,
+                      float(cfg["bearing_corr"]), max(float(cfg["bearing_corr_s"]), 1e-9) * 1e6)
+        if not (self._corr[0] < 1.0 and self._corr[2] < 1.0):
+            raise ConfigError("FusionEngine: range_corr and bearing_corr must be < 1")
+        self._last_pair: dict[tuple[int, int], int] = {}
         self._heap: list = []
         self._seq = 0
         self._newest_us: int | None = None
@@ -289,6 +301,21 @@ class FusionEngine:
 
     def _fuse(self, t_us: int, item) -> bool:
         o, t, rng, brg, vr, vb = item
+        pair = (o, t)
+        last = self._last_pair.get(pair)
+        if last is not None and t_us >= last and (self._corr[0] > 0.0 or self._corr[2] > 0.0):
+            cr, tr, cb, tb = self._corr
+            dt = t_us - last
+            rho = cr * math.exp(-dt / tr)
+            vr *= (1.0 + rho) / (1.0 - rho)
+            rho = cb * math.exp(-dt / tb)
+            vb *= (1.0 + rho) / (1.0 - rho)
+        ok = self._fuse_one(t_us, o, t, rng, brg, vr, vb)
+        if ok:
+            self._last_pair[pair] = t_us
+        return ok
+
+    def _fuse_one(self, t_us, o, t, rng, brg, vr, vb) -> bool:
         c = self.counters
         o_known, t_known = o in self._anchors, t in self._anchors
         if o_known and t_known:

@@ -84,6 +84,58 @@ def characterise_noise(ds: mrclam.Dataset, bins: int = 6) -> tuple[NoiseTable, N
             NoiseTable("bearing", d[keep], sb[keep], bb[keep], n[keep], "mrclam-landmarks"))
 
 
+def characterise_correlation(ds: mrclam.Dataset, max_lag: int = 8) -> dict[str, float]:
+    """Time correlation of the range and bearing errors, from the landmark measurements.
+
+    Successive measurements of one landmark by one robot (up to ``max_lag`` apart) give
+    residual pairs; their correlation, binned by the time between them, is fitted by
+    rho(dt) = c exp(-dt / tau) (log-linear least squares over the bins). Returns FusionEngine
+    options {range_corr, range_corr_s, bearing_corr, bearing_corr_s}."""
+    edges = np.array([0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0])
+    dts, res = [], {"range": [], "bearing": []}
+    for rid in ds.robots:
+        m = ds.measurements[rid]
+        oxy, ophi, inside = ds.groundtruth[rid].at(m.t_us)
+        for lid, lxy in ds.landmarks.items():
+            idx = np.flatnonzero((m.target == lid) & inside)
+            if len(idx) < 3:
+                continue
+            d = np.asarray(lxy) - oxy[idx]
+            er = m.range_m[idx] - np.hypot(d[:, 0], d[:, 1])
+            eb = wrap_angle(m.bearing_rad[idx] - (np.arctan2(d[:, 1], d[:, 0]) - ophi[idx]))
+            t = m.t_us[idx] * 1e-6
+            for lag in range(1, min(max_lag, len(idx) - 1) + 1):
+                dts.append(t[lag:] - t[:-lag])
+                res["range"].append(np.column_stack([er[:-lag], er[lag:]]))
+                res["bearing"].append(np.column_stack([eb[:-lag], eb[lag:]]))
+    out = {}
+    if not dts:
+        return {"range_corr": 0.0, "range_corr_s": 1.0, "bearing_corr": 0.0,
+                "bearing_corr_s": 1.0}
+    dt = np.concatenate(dts)
+    for name in ("range", "bearing"):
+        z = np.concatenate(res[name])
+        med = np.median(z)
+        ok = np.all(np.abs(z - med) <= 3.0 * _mad(z[:, 0]), axis=1)  # drop mis-reads
+        xs, ys = [], []
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+            sel = ok & (dt > lo) & (dt <= hi)
+            if sel.sum() < 50:
+                continue
+            rho = np.corrcoef(z[sel, 0], z[sel, 1])[0, 1]
+            if rho > 0.05:
+                xs.append(float(np.median(dt[sel])))
+                ys.append(math.log(rho))
+        if len(xs) >= 2:
+            slope, icpt = np.polyfit(xs, ys, 1)
+            c = float(min(math.exp(icpt), 0.99))
+            tau = float(-1.0 / slope) if slope < 0 else 1e3
+        else:
+            c, tau = 0.0, 1.0
+        out[f"{name}_corr"], out[f"{name}_corr_s"] = round(c, 4), round(min(tau, 1e3), 3)
+    return out
+
+
 def _mad(x: np.ndarray) -> float:
     return max(1.4826 * float(np.median(np.abs(x - np.median(x)))), 1e-6)
 
@@ -202,10 +254,11 @@ def _gt_pose(ds, rid: int, t_us: int) -> PoseEstimate:
 
 
 def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[int], motion: str,
-               hz: float, landmark_obs: list[Observation] = ()):
+               hz: float, landmark_obs: list[Observation] = (), config: dict | None = None):
     """Replay observations (and odometry) through one FusionEngine in time order; query every
     estimated robot on its grid. Anchor poses come from truth at each observation's time.
     ``landmark_obs`` (robot -> fixed landmark) are fused with the landmarks as static anchors.
+    ``config``: further FusionEngine options (e.g. the characterised error correlation).
 
     Returns {rid: (grid_t (M,), est_xy (M, 2), est_phi (M,), valid (M,) bool)} and counters."""
     static = {}
@@ -213,7 +266,7 @@ def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[in
         for lid, (x, y) in ds.landmarks.items():
             static[lid] = PoseEstimate(lid, 0, Pose2(x, y, 0.0), np.diag([VICON_VAR, VICON_VAR,
                                                                           0.0]))
-    eng = FusionEngine(tuple(ds.robots) + tuple(static), static, motion=motion)
+    eng = FusionEngine(tuple(ds.robots) + tuple(static), static, motion=motion, **(config or {}))
     keep = [o for o in obs if o.target_id in estimated or o.observer_id in estimated]
     keep += [o for o in landmark_obs if o.observer_id in estimated]
     # events: (t_us, order, kind, payload); order puts inputs before queries at equal times
@@ -274,15 +327,18 @@ def _score_tracks(ds, tracks: dict, with_heading: bool):
 
 
 def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float = 0.25,
-             anchors=(1, 2), robots=None, landmarks: bool = False):
+             anchors=(1, 2), robots=None, landmarks: bool = False, correlated: bool = True):
     """All four modes on one MRCLAM folder. Returns (summary dict, details for plots).
 
     ``landmarks``: also fuse the robots' measurements of the fixed landmarks (static anchors)
-    in the filtered and anchored modes (individual/collaborative never use them)."""
+    in the filtered and anchored modes (individual/collaborative never use them).
+    ``correlated``: give the engine the error correlation characterised from the landmarks
+    (``characterise_correlation``); False treats successive measurements as independent."""
     ds = mrclam.load(path, robots)
     tables = characterise_noise(ds)
     obs = robot_observations(ds, tables)
     lm_obs = robot_observations(ds, tables, landmarks=True) if landmarks else []
+    config = characterise_correlation(ds) if correlated else {}
     if not obs:
         raise ConfigError(f"{path}: no robot-to-robot measurements")
     ind = individual(ds, obs)
@@ -297,17 +353,18 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
     filtered, counters_f = {}, {}
     for rid in observed:
         others = set(ds.robots) - {rid}
-        tr, cnt = run_engine(ds, obs, others, [rid], motion, hz, lm_obs)
+        tr, cnt = run_engine(ds, obs, others, [rid], motion, hz, lm_obs, config)
         filtered.update(tr)
         for k, v in cnt.items():
             counters_f[k] = counters_f.get(k, 0) + v
     summary["filtered"] = _score_tracks(ds, filtered, False)
     anchor_set = {a for a in anchors if a in ds.robots}
     estimated = [r for r in ds.robots if r not in anchor_set]
-    anchored, counters_a = run_engine(ds, obs, anchor_set, estimated, motion, hz, lm_obs)
+    anchored, counters_a = run_engine(ds, obs, anchor_set, estimated, motion, hz, lm_obs,
+                                      config)
     summary["anchored"] = _score_tracks(ds, anchored, True)
-    details = {"ds": ds, "tables": tables, "individual": ind, "collaborative": col,
-               "filtered": filtered, "anchored": anchored,
+    details = {"ds": ds, "tables": tables, "config": config, "individual": ind,
+               "collaborative": col, "filtered": filtered, "anchored": anchored,
                "counters": {"filtered": counters_f, "anchored": counters_a}}
     return summary, details
 
@@ -366,6 +423,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grid-hz", type=float, default=10.0)
     parser.add_argument("--window", type=float, default=0.25, help="collaborative window, s")
     parser.add_argument("--anchors", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--white", action="store_true",
+                        help="treat successive measurements' errors as independent (do not use "
+                             "the correlation characterised from the landmarks)")
     parser.add_argument("--landmarks", action="store_true",
                         help="also fuse robot-to-fixed-landmark measurements (static anchors) in "
                              "the filtered and anchored modes")
@@ -373,7 +433,8 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.grid_hz > 0 and math.isfinite(args.grid_hz) and args.window > 0):
         raise ConfigError("--grid-hz and --window must be > 0")
     summary, details = evaluate(args.dir, args.motion, args.grid_hz, args.window,
-                                tuple(args.anchors), landmarks=args.landmarks)
+                                tuple(args.anchors), landmarks=args.landmarks,
+                                correlated=not args.white)
     if args.plots:
         for p in _plots(details, args.plots):
             print(f"wrote {p}", file=sys.stderr)
@@ -381,6 +442,13 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(summary))
         return 0
     print(f"{args.dir} (motion={args.motion}, grid {args.grid_hz:g} Hz)")
+    rt, bt = details["tables"]
+    print("noise from landmarks: range sigma " + " ".join(
+        f"{d:.1f}m:{s:.3f}" for d, s in zip(rt.distance_m, rt.sigma, strict=True))
+        + f"; bearing sigma median {float(np.median(bt.sigma)):.4f} rad")
+    if details["config"]:
+        print("error correlation from landmarks: " + ", ".join(
+            f"{k}={v}" for k, v in details["config"].items()))
     print(f"{'mode':<14}{'count':>7}{'median_m':>10}{'p95_m':>9}{'max_m':>9}{'coverage':>10}")
     for mode, s in summary.items():
         print(f"{mode:<14}{s['count']:>7}{_f(s['median_m']):>10}{_f(s['p95_m']):>9}"

@@ -184,6 +184,21 @@ def test_odometry_nees_in_band():
     assert mean.mean() < hi
 
 
+def test_correlated_errors_deweight_a_burst():
+    """Ten readings of one pair 0.1 s apart carry about one reading's worth of information when
+    the errors are correlated; fused as independent they would shrink the variance ~10x."""
+    covs = {}
+    for corr in (0.0, 0.9):
+        eng = FusionEngine([1, 2, 3, 4], _anchor_estimates(), range_corr=corr, range_corr_s=5.0,
+                           bearing_corr=corr, bearing_corr_s=5.0)
+        for k in range(10):
+            eng.add_observation(Observation(1, 4, k * 100_000, 6.0, 0.7, VAR_R, VAR_B))
+        covs[corr] = np.linalg.det(eng.estimate(4, 900_000).cov[:2, :2])
+    assert covs[0.9] > 5.0 * covs[0.0]
+    with pytest.raises(ConfigError):
+        FusionEngine([1, 4], range_corr=1.0)
+
+
 def test_outlier_is_gated_not_fused():
     items, pose = _stream(n=120)
     eng = FusionEngine([1, 2, 3, 4], _anchor_estimates())
