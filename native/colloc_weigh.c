@@ -78,7 +78,7 @@ static uint32_t weigh_scalar(const colloc_image *img, const uint16_t *lut, uint1
 
 /* Per-frame constants of the vector test. */
 typedef struct {
-    const uint8_t *pix_m1;  /* pixels - 1: a 4-byte read ending at a pixel's red byte */
+    const uint8_t *pix;     /* reads are 4 bytes at offset - 1: they end at the red byte */
     const int *lut;
     __m256i w, h, stride, minus1, lut_last_idx;
     __m256i pixel0;         /* pixel 0 as that read would see it (the read would start before) */
@@ -96,14 +96,15 @@ __attribute__((target("avx2"))) static inline __m256i vin(const vctx *c, __m256i
     return _mm256_and_si256(_mm256_cmpgt_epi32(lim, i), _mm256_cmpgt_epi32(i, c->minus1));
 }
 
-/* 8 lanes: all-ones where the pixel at byte offset `off` (valid where `inside`) carries a bit of
- * mask. Outside lanes have off = 0 and are masked out of both gathers. */
+/* 8 lanes: all-ones where the pixel whose bytes end at offm1 + 3 (valid where `inside`) carries
+ * a bit of mask. Outside lanes are masked out of both gathers; pixel 0 (offm1 = -1) would read
+ * before the image, so its lanes take the pixel read once per frame instead. */
 __attribute__((target("avx2"))) static inline __m256i vbits(const vctx *c, __m256i off,
                                                             __m256i inside, __m256i mask)
 {
     const __m256i zero = _mm256_setzero_si256();
-    const __m256i at0 = _mm256_cmpeq_epi32(off, zero);  /* pixel 0, or outside */
-    __m256i v = _mm256_mask_i32gather_epi32(zero, (const int *)(const void *)c->pix_m1, off,
+    const __m256i at0 = _mm256_cmpeq_epi32(off, c->minus1); /* pixel 0 */
+    __m256i v = _mm256_mask_i32gather_epi32(zero, (const int *)(const void *)c->pix, off,
                                             _mm256_andnot_si256(at0, inside), 1);
     v = _mm256_blendv_epi8(v, c->pixel0, at0);
     /* bytes (prev, b, g, r): idx = (b >> 3) << 10 | (g >> 3) << 5 | (r >> 3) */
@@ -119,7 +120,8 @@ __attribute__((target("avx2"))) static inline __m256i vbits(const vctx *c, __m25
     return _mm256_cmpgt_epi32(_mm256_and_si256(_mm256_and_si256(e, mask), inside), zero);
 }
 
-/* Byte offset and inside flag of pixel (column ix, row floor(fy)); off is 0 when outside. */
+/* Read offset (pixel offset - 1) and inside flag of pixel (column ix, row floor(fy)); the
+ * offset is 0 (and unused) when outside. col3 is 3 * ix - 1. */
 __attribute__((target("avx2"))) static inline __m256i voff(const vctx *c, __m256i col3,
                                                            __m256i in_x, __m256 fy,
                                                            __m256i *inside)
@@ -142,7 +144,7 @@ __attribute__((target("avx2"))) static inline __m256i vpair(const vctx *c, __m25
 
 __attribute__((target("avx2"))) static inline __m256i vcol3(__m256i ix)
 {
-    return _mm256_add_epi32(_mm256_add_epi32(ix, ix), ix);
+    return _mm256_add_epi32(_mm256_add_epi32(ix, ix), _mm256_add_epi32(ix, _mm256_set1_epi32(-1)));
 }
 
 __attribute__((target("avx2"))) static uint32_t weigh_avx2(const colloc_image *img,
@@ -153,7 +155,7 @@ __attribute__((target("avx2"))) static uint32_t weigh_avx2(const colloc_image *i
                                                            const float *s, uint32_t *hit)
 {
     vctx c;
-    c.pix_m1 = img->pixels - 1;
+    c.pix = img->pixels;
     c.lut = (const int *)(const void *)lut;
     c.w = _mm256_set1_epi32((int)img->width);
     c.h = _mm256_set1_epi32((int)img->height);
@@ -207,11 +209,11 @@ __attribute__((target("avx2"))) static uint32_t weigh_avx2(const colloc_image *i
 /* 16 lanes with AVX-512F: compares give lane masks directly, and masked gathers keep a
  * per-lane default (pixel 0, the last LUT entry), so no blends are needed. */
 __attribute__((target("avx512f"))) static inline __mmask16 zbits(
-    const uint8_t *pix_m1, const int *lut, __m512i off, __mmask16 inside, __m512i pixel0,
+    const uint8_t *pix, const int *lut, __m512i off, __mmask16 inside, __m512i pixel0,
     __m512i lut_last, __m512i mask)
 {
-    const __mmask16 gather = _mm512_mask_cmpneq_epi32_mask(inside, off, _mm512_setzero_si512());
-    const __m512i v = _mm512_mask_i32gather_epi32(pixel0, gather, off, pix_m1, 1);
+    const __mmask16 gather = _mm512_mask_cmpneq_epi32_mask(inside, off, _mm512_set1_epi32(-1));
+    const __m512i v = _mm512_mask_i32gather_epi32(pixel0, gather, off, pix, 1);
     const __m512i idx = _mm512_or_si512(
         _mm512_or_si512(_mm512_and_si512(_mm512_srli_epi32(v, 1), _mm512_set1_epi32(0x7c00)),
                         _mm512_and_si512(_mm512_srli_epi32(v, 14), _mm512_set1_epi32(0x3e0))),
@@ -223,7 +225,7 @@ __attribute__((target("avx512f"))) static inline __mmask16 zbits(
 }
 
 typedef struct {
-    const uint8_t *pix_m1;
+    const uint8_t *pix;
     const int *lut;
     __m512i w, h, stride, pixel0, lut_last, top, bottom;
 } zctx;
@@ -232,15 +234,16 @@ __attribute__((target("avx512f"))) static inline __mmask16 zpair(const zctx *c, 
                                                                   __m512 ya, __m512 yb)
 {
     const __mmask16 in_x = _mm512_cmplt_epu32_mask(ix, c->w);
-    const __m512i col3 = _mm512_add_epi32(_mm512_add_epi32(ix, ix), ix);
+    const __m512i col3 = _mm512_add_epi32(_mm512_add_epi32(ix, ix),
+                                          _mm512_add_epi32(ix, _mm512_set1_epi32(-1)));
     const __m512i iya = _mm512_cvttps_epi32(_mm512_floor_ps(ya));
     const __m512i iyb = _mm512_cvttps_epi32(_mm512_floor_ps(yb));
     const __mmask16 in_a = in_x & _mm512_cmplt_epu32_mask(iya, c->h);
     const __mmask16 in_b = in_x & _mm512_cmplt_epu32_mask(iyb, c->h);
     const __m512i off_a = _mm512_maskz_add_epi32(in_a, _mm512_mullo_epi32(iya, c->stride), col3);
     const __m512i off_b = _mm512_maskz_add_epi32(in_b, _mm512_mullo_epi32(iyb, c->stride), col3);
-    return zbits(c->pix_m1, c->lut, off_a, in_a, c->pixel0, c->lut_last, c->top)
-           & zbits(c->pix_m1, c->lut, off_b, in_b, c->pixel0, c->lut_last, c->bottom);
+    return zbits(c->pix, c->lut, off_a, in_a, c->pixel0, c->lut_last, c->top)
+           & zbits(c->pix, c->lut, off_b, in_b, c->pixel0, c->lut_last, c->bottom);
 }
 
 __attribute__((target("avx512f"))) static uint32_t weigh_avx512(const colloc_image *img,
@@ -252,7 +255,7 @@ __attribute__((target("avx512f"))) static uint32_t weigh_avx512(const colloc_ima
 {
     const uint8_t *p0 = img->pixels;
     zctx c;
-    c.pix_m1 = img->pixels - 1;
+    c.pix = img->pixels;
     c.lut = (const int *)(const void *)lut;
     c.w = _mm512_set1_epi32((int)img->width);
     c.h = _mm512_set1_epi32((int)img->height);

@@ -161,3 +161,38 @@ def test_c_resampling_exact_beyond_double_precision():
     seed, frame = 3, 5
     expect = resample_numpy(w[None, :], seed, frame)[0]
     np.testing.assert_array_equal(c_resample(w, seed, frame, 0), expect)
+
+
+@pytest.mark.parametrize("simd", [0, 1, 2], ids=["portable", "avx2", "avx512"])
+def test_pixel_zero_is_tested_like_any_other(simd):
+    # the SIMD paths cannot read pixel (0, 0) with their 4-byte read; they take it from a
+    # per-frame copy. A particle whose above pixels are all (0, 0) must still hit.
+    if lib.colloc_pf_simd(-1) < simd and simd > 0:
+        pytest.skip("this CPU lacks that instruction set")
+    frame, lut = block_scene(width=40, height=30, seed=2, centre=(20, 15))
+    frame[0, 0] = (40, 200, 40)  # green above ...
+    frame[1, 0] = (30, 30, 210)  # ... red below
+    params = PFParams(sigma_pos_px=0.0, sigma_vel_px=0.0, sigma_scale_rel=0.0,
+                      reseed_fraction=0.0, scale_min_px=0.5)
+    n = 37  # SIMD blocks plus a scalar tail
+    state = np.zeros((1, 5, n), np.float32)
+    state[0, 0], state[0, 1], state[0, 4] = 0.5, 1.0, 1.0
+    dets = []
+    had = lib.colloc_pf_simd(-1)
+    try:
+        lib.colloc_pf_simd(simd)
+        for cls in (NativeBackend, NumpyBackend):
+            b = cls(1, n, seed=1, params=params)
+            b.init(40, 30)
+            b.set_state(state)
+            b.set_lost([0])
+            dets.append(b.step(frame, lut, [1], [2], 0))
+    finally:
+        lib.colloc_pf_simd(had)
+    assert dets[0][0, 4] == 1.0 and dets[1][0, 4] == 1.0  # every particle hit
+    frame[0, 0] = (0, 0, 0)
+    b = NativeBackend(1, n, seed=1, params=params)
+    b.init(40, 30)
+    b.set_state(state)
+    b.set_lost([0])
+    assert b.step(frame, lut, [1], [2], 0)[0, 4] == 0.0
