@@ -196,3 +196,30 @@ def test_pixel_zero_is_tested_like_any_other(simd):
     b.set_state(state)
     b.set_lost([0])
     assert b.step(frame, lut, [1], [2], 0)[0, 4] == 0.0
+
+
+@pytest.mark.parametrize("simd", [0, 1, 2], ids=["portable", "avx2", "avx512"])
+def test_last_lut_entry_is_read_like_any_other(simd):
+    # white (255, 255, 255) is LUT entry 32767, whose 4-byte SIMD read would pass the table's
+    # end; the SIMD paths take it from a per-frame copy
+    if lib.colloc_pf_simd(-1) < simd and simd > 0:
+        pytest.skip("this CPU lacks that instruction set")
+    from colloc.tracker.colours import NAMED, build_lut, lut_index
+
+    lut = build_lut([NAMED["white"], NAMED["red"]])
+    assert lut[lut_index(np.array([255, 255, 255]))] == 1
+    frame = np.zeros((60, 80, 3), np.uint8)
+    frame[10:30, 30:50] = 255
+    frame[30:50, 30:50] = (30, 30, 210)
+    had = lib.colloc_pf_simd(-1)
+    try:
+        lib.colloc_pf_simd(simd)
+        backends = [NativeBackend(1, 3001, seed=4), NumpyBackend(1, 3001, seed=4)]
+        for b in backends:
+            b.init(80, 60)
+        for f in range(8):
+            dets = [b.step(frame, lut, [1], [2], f) for b in backends]
+            np.testing.assert_array_equal(backends[0].state, backends[1].state)
+    finally:
+        lib.colloc_pf_simd(had)
+    assert dets[0][0, 5] == 1.0 and abs(dets[0][0, 0] - 40) < 3 and abs(dets[0][0, 1] - 30) < 3
