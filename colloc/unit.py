@@ -112,8 +112,9 @@ class UnitController:
         Height of the landmarks' colour transition above the camera's optical centre (m).
         With it a range is kept only if the detection lies on the row a landmark at that range
         would (``_row_check``); without it, targets sharing an image column are not measured.
-    max_bearing_jump_rad : float
-        A detection this far from the target's bearing measured moments ago is taken as false.
+    max_bearing_jump_rad, max_bearing_rate_rad_s : float
+        A detection farther than jump + rate x (time since) from the target's last measured
+        bearing is taken as false (targets move, the robot turns).
     """
 
     def __init__(self, unit_id: int, tracker, servo: PanServo, lidar: Rangefinder,
@@ -128,6 +129,7 @@ class UnitController:
                  retry_lost_after_s: float = 5.0, memory_s: float = 3.0, frozen_limit: int = 5,
                  lidar_samples: int = 1, uncertainty: Callable[[int], float | None] | None = None,
                  uncertainty_weight: float = 10.0, max_bearing_jump_rad: float = 0.3,
+                 max_bearing_rate_rad_s: float = 0.2,
                  transition_dz_m: float | None = None,
                  camera_factory: Callable[[], FrameSource] | None = None,
                  reopen_interval_s: float = 1.0):
@@ -162,6 +164,7 @@ class UnitController:
         self.uncertainty = uncertainty
         self.uncertainty_weight = uncertainty_weight
         self.max_bearing_jump_rad = max_bearing_jump_rad
+        self.max_bearing_rate_rad_s = max_bearing_rate_rad_s
         self.transition_dz_m = transition_dz_m
         self.camera_factory = camera_factory
         self.reopen_interval_us = int(reopen_interval_s * 1e6)
@@ -554,15 +557,16 @@ class UnitController:
         }
 
     def _implausible(self, tid: int, bearing_rad: float | None, now_us: int) -> bool:
-        """A detection far from where that target was measured moments ago is a false one
-        (units move slowly; a background stripe above another landmark does not)."""
+        """A detection farther from where that target was measured moments ago than it can have
+        moved is a false one (a background stripe above another landmark). The bound grows
+        with the time since: targets move and this unit's robot turns (``max_bearing_rate``)."""
         state = self.targets[tid]
         if bearing_rad is None or state.last_measured_us is None \
                 or state.measured_bearing_rad is None:
             return False
-        recent = now_us - state.last_measured_us < 3 * self.memory_us
-        return recent and abs(wrap_angle(bearing_rad - state.measured_bearing_rad)) > \
-            self.max_bearing_jump_rad
+        dt_s = max(0.0, (now_us - state.last_measured_us) / 1e6)
+        bound = self.max_bearing_jump_rad + self.max_bearing_rate_rad_s * dt_s
+        return abs(wrap_angle(bearing_rad - state.measured_bearing_rad)) > bound
 
     def _screen(self, detected: dict, angle: float | None, now_us: int) -> tuple[set, set]:
         """(false, ambiguous) target ids. False: implausible given a recent measurement.
@@ -668,6 +672,8 @@ def build_hardware_unit(config_path: str, *, i2c_bus=None):
         max_attempts_per_visit=ctl.max_attempts_per_visit, visit_timeout_s=ctl.visit_timeout_s,
         retry_lost_after_s=ctl.retry_lost_after_s, memory_s=ctl.memory_s,
         frozen_limit=ctl.frozen_limit, lidar_samples=cfg.lidar.samples,
+        max_bearing_jump_rad=ctl.max_bearing_jump_rad,
+        max_bearing_rate_rad_s=ctl.max_bearing_rate_rad_s,
         transition_dz_m=cfg.transition_above_camera_m, camera_factory=reopen)
     return controller, publisher
 

@@ -101,6 +101,8 @@ class ControlConfig:
     retry_lost_after_s: float = 5.0
     memory_s: float = 3.0
     frozen_limit: int = 5
+    max_bearing_jump_rad: float = 0.3
+    max_bearing_rate_rad_s: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -327,6 +329,10 @@ def from_dict(data: dict, path: str | Path = "<unit config>") -> UnitConfig:
                                    "must be >= 0"),
         memory_s=ctl.get("memory_s", float, 3.0, lambda v: v >= 0, "must be >= 0"),
         frozen_limit=ctl.get("frozen_limit", int, 5, _positive, "must be >= 1"),
+        max_bearing_jump_rad=ctl.get("max_bearing_jump_rad", float, 0.3, _positive,
+                                     "must be > 0"),
+        max_bearing_rate_rad_s=ctl.get("max_bearing_rate_rad_s", float, 0.2,
+                                       lambda v: v >= 0, "must be >= 0"),
     )
     ctl.finish()
     root.finish()
