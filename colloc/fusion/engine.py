@@ -49,6 +49,8 @@ DEFAULTS = {
     "reinit_pos_std_m": 1.0,  # a track this uncertain is restarted by the next direct fix
     "confirm_count": 3,  # a (re)start is valid after fixes from 2 observers, or this many
     "confirm_span_s": 2.0,  # ... from one observer spanning this long (mis-reads repeat)
+    "resect_window_s": 0.25,  # an unplaced unit seeing two known units this close in time is
+    # placed from those two observations alone (position and heading, 2-point resection)
     "reorder_lag_s": 0.0,  # hold inputs this long to put them in time order (0: no buffer)
     "anchor_hold_s": 1.0,  # a moving anchor's pose is used this far beyond its history
     "q_acc": 0.05,  # cv model: white acceleration density, m^2/s^3
@@ -189,6 +191,8 @@ class FusionEngine:
         if not (self._corr[0] < 1.0 and self._corr[2] < 1.0):
             raise ConfigError("FusionEngine: range_corr and bearing_corr must be < 1")
         self._last_pair: dict[tuple[int, int], int] = {}
+        self._resect_us = int(cfg["resect_window_s"] * 1e6)
+        self._pending: dict[int, list] = {}  # unplaced unit -> its recent sightings of anchors
         self._heap: list = []
         self._seq = 0
         self._newest_us: int | None = None
@@ -332,7 +336,7 @@ class FusionEngine:
             if a is None:
                 c["rejected_anchor_stale"] += 1
                 return False
-            return self._observer_update(self._tracks[o], t_us, a, rng, brg, vr, vb, False)
+            return self._observer_update(self._tracks[o], t_us, a, rng, brg, vr, vb, False, t, o)
         return self._mutual_update(t_us, o, t, rng, brg, vr, vb)
 
     def _resets(self, trk: tk.Track, before: int) -> None:
@@ -374,7 +378,8 @@ class FusionEngine:
         nu1 = tk.wrap(brg - (direction - ophi))
         fix = (fx, fy, vr + vperp + oc[0][0] + oc[1][1])
         # a fix relayed by an estimated unit neither confirms a start nor signals a jump
-        ok = trk.fuse(t_us, rng - r, nu1, h, r00, r01, r11, None if ci else fix, obs_id, ci)
+        ok = trk.fuse(t_us, rng - r, nu1, h, r00, r01, r11, None if ci else fix,
+                      None if ci else obs_id, ci)
         self._resets(trk, before)
         if ok:
             c["accepted"] += 1
@@ -382,11 +387,15 @@ class FusionEngine:
             c["gated"] += 1
         return ok
 
-    def _observer_update(self, trk: tk.Track, t_us, tgt_pose, rng, brg, vr, vb, ci: bool) -> bool:
+    def _observer_update(self, trk: tk.Track, t_us, tgt_pose, rng, brg, vr, vb, ci: bool,
+                         tgt_id: int | None = None, obs_id: int | None = None) -> bool:
         """The target's position is given (x, y, _, cov3); update the observer's track,
         position and heading (the unit's own bearing to a known unit fixes its heading)."""
         c = self.counters
         if trk.t_us is None or trk.lost(t_us):
+            if obs_id is not None and self._resect(trk, obs_id, t_us, tgt_id, tgt_pose, rng, brg,
+                                                   vr, vb):
+                return True
             c["uninitialised"] += 1  # one range/bearing cannot place an unseen unit
             return False
         if t_us < trk.t_us:
@@ -408,13 +417,51 @@ class FusionEngine:
         r00, r01, r11 = _fold2(h_tgt, tc, vr, vb)
         before = trk.reset_counter
         ok = trk.fuse(t_us, rng - r, tk.wrap(brg - (direction - s[2])), h_obs, r00, r01, r11,
-                      ci=ci)
+                      source=None if ci else tgt_id, ci=ci)
         self._resets(trk, before)
         if ok:
             c["accepted"] += 1
         else:
             c["gated"] += 1
         return ok
+
+    def _resect(self, trk: tk.Track, uid: int, t_us, tgt_id, tgt_pose, rng, brg, vr, vb) -> bool:
+        """Place an unplaced unit from its sightings of two different known units within
+        ``resect_window_s``: the rigid motion taking the two points as seen in the unit's frame
+        onto their known positions gives (x, y, phi). False (sighting kept) if no pair yet."""
+        tx, ty, _, tc = tgt_pose
+        mine = (t_us, tgt_id, tx, ty, tc[0][0] + tc[1][1], rng, brg, vr, vb)
+        pend = [e for e in self._pending.get(uid, ()) if t_us - e[0] <= self._resect_us]
+        other = next((e for e in reversed(pend) if e[1] != tgt_id), None)
+        pend.append(mine)
+        self._pending[uid] = pend[-8:]
+        if other is None:
+            return False
+        (_, ida, ax, ay, va, ra, ba, vra, vba), (_, idb, bx, by, vb_, rb, bb, vrb, vbb) = \
+            other, mine
+        lax, lay = ra * math.cos(ba), ra * math.sin(ba)  # the two known units, unit frame
+        lbx, lby = rb * math.cos(bb), rb * math.sin(bb)
+        d_loc = math.hypot(lbx - lax, lby - lay)
+        d_world = math.hypot(bx - ax, by - ay)
+        # each sighting's position error (range along, bearing across) plus the anchor's own
+        e2a = vra + ra * ra * vba + va
+        e2b = vrb + rb * rb * vbb + vb_
+        if d_loc < 0.5 or abs(d_loc - d_world) > 3.0 * math.sqrt(e2a + e2b) + 0.05:
+            return False  # too close to tell the heading, or the two sightings disagree
+        phi = tk.wrap(math.atan2(by - ay, bx - ax) - math.atan2(lby - lay, lbx - lax))
+        c, s = math.cos(phi), math.sin(phi)
+        px = 0.5 * ((ax - (c * lax - s * lay)) + (bx - (c * lbx - s * lby)))
+        py = 0.5 * ((ay - (s * lax + c * lay)) + (by - (s * lbx + c * lby)))
+        var_phi = (e2a + e2b) / (d_world * d_world)
+        dt_s = (mine[0] - other[0]) * 1e-6
+        var_p = max(e2a + ra * ra * var_phi, e2b + rb * rb * var_phi) \
+            + self.config["init_speed_var"] * dt_s * dt_s  # it may have moved in between
+        before = trk.reset_counter
+        trk.initialise(t_us, px, py, ((var_p, 0.0), (0.0, var_p)), phi, var_phi, (ida, idb))
+        self._resets(trk, before)
+        self._pending.pop(uid, None)
+        self.counters["initialised"] += 1
+        return True
 
     def _mutual_update(self, t_us, o_id: int, t_id: int, rng, brg, vr, vb) -> bool:
         c = self.counters

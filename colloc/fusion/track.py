@@ -284,8 +284,9 @@ class Track:
         self.accepted = 0
         self.gated = 0
         self.confirmed = 0  # accepted position fixes since the last (re)start
+        self.agreed = 0  # accepted updates of any kind since then
         self.t_start_us: int | None = None  # time of the last (re)start
-        self.sources: set[int] = set()  # observers whose fixes were accepted since then
+        self.sources: set[int] = set()  # known units whose observations agreed since then
         self.blind_path_m = 0.0  # odometry path travelled while the heading is unknown
         self._rejected: list[tuple[int, float, float, float]] = []  # (t, x, y, var) gated-out
 
@@ -296,7 +297,7 @@ class Track:
 
     def initialise(self, t_us: int, x: float, y: float, cov_xy: Sequence[Sequence[float]],
                    phi: float | None = None, var_phi: float = HEADING_UNKNOWN_VAR,
-                   source: int | None = None) -> None:
+                   source: int | tuple[int, ...] | None = None) -> None:
         """(Re)start the filter at a position fix; heading unknown unless ``phi`` is given.
         A restart of an already running filter bumps ``reset_counter``."""
         if self.t_us is not None:
@@ -311,9 +312,10 @@ class Track:
         self.heading_known = phi is not None
         self.blind_path_m = 0.0
         self.t_us = self.t_update_us = t_us
-        self.confirmed = 0
+        self.confirmed = self.agreed = 0
         self.t_start_us = t_us
-        self.sources = set() if source is None else {source}
+        self.sources = set() if source is None else set(
+            source if isinstance(source, tuple) else (source,))
         self._rejected.clear()
 
     def set_heading(self, phi: float, var_phi: float) -> None:
@@ -354,10 +356,11 @@ class Track:
         return s, P
 
     def is_confirmed(self, count: int, span_us: int) -> bool:
-        """A (re)start is trusted once fixes from two different observers agreed with it, or
-        ``count`` fixes from one observer over at least ``span_us`` (a barcode mis-read can
-        repeat for a few frames of one camera; two cameras rarely share it)."""
-        if self.confirmed >= 1 and len(self.sources) >= 2:
+        """A (re)start is trusted once observations involving two different known units agreed
+        with it (an update after the start included), or ``count`` position fixes over at
+        least ``span_us`` (a barcode mis-read can repeat for a few frames of one camera; two
+        units rarely share it)."""
+        if self.agreed >= 1 and len(self.sources) >= 2:
             return True
         return (self.confirmed >= count and self.t_update_us is not None
                 and self.t_update_us - self.t_start_us >= span_us)
@@ -376,7 +379,8 @@ class Track:
 
         ``fix`` is the position this observation alone implies, (x, y, variance), used to
         detect a jump: ``jump_count`` consecutive gated-out observations whose fixes agree
-        re-initialise the filter there. ``source`` names the observer (for confirmation).
+        re-initialise the filter there. ``source`` names the known unit involved (for
+        confirmation; None when the other side is itself estimated).
         Returns True when the update was accepted."""
         self.advance(t_us)
         if ci:
@@ -385,9 +389,11 @@ class Track:
             d2 = update_rb(self.s, self.P, nu0, nu1, h, r00, r01, r11, self.gate)
         if d2 <= self.gate:
             self.accepted += 1
-            if fix is not None:  # only a direct position fix confirms a (re)start
-                self.confirmed += 1
+            self.agreed += 1
+            if source is not None:
                 self.sources.add(source)
+            if fix is not None:  # only direct position fixes count towards the span rule
+                self.confirmed += 1
             self.blind_path_m = 0.0  # the fix bounds what the blind path had displaced
             self.t_update_us = t_us
             if fix is not None:

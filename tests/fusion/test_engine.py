@@ -117,6 +117,35 @@ def test_anchor_pair_and_uninitialised_are_counted():
     assert eng.counters["uninitialised"] == 1
 
 
+def test_unit_seeing_two_anchors_is_placed_by_resection():
+    """A unit that nobody observes but that sees two known units is placed, heading included."""
+    eng = FusionEngine([1, 2, 3, 4], _anchor_estimates())
+    rng = np.random.default_rng(4)
+    pose = (3.0, 2.0, 0.4)
+    assert not eng.add_observation(_obs_of(pose, 0, rng, 1, toward=True))  # one: a circle
+    assert eng.add_observation(_obs_of(pose, 50_000, rng, 2, toward=True))  # two: a pose
+    est = eng.estimate(4, 50_000)
+    assert math.hypot(est.pose.x_m - pose[0], est.pose.y_m - pose[1]) < 0.1
+    assert abs(wrap_angle(est.pose.phi_rad - pose[2])) < 0.02
+    assert eng.heading_known(4) and not est.valid  # placed, not yet confirmed
+    assert eng.add_observation(_obs_of(pose, 100_000, rng, 3, toward=True))
+    est = eng.estimate(4, 100_000)
+    assert est.valid and eng.counters["initialised"] == 1
+    e = np.array([est.pose.x_m - pose[0], est.pose.y_m - pose[1],
+                  wrap_angle(est.pose.phi_rad - pose[2])])
+    assert e @ np.linalg.solve(est.cov, e) < chi2.ppf(0.999, 3)  # its covariance covers it
+
+
+def test_resection_refuses_disagreeing_sightings():
+    eng = FusionEngine([1, 2, 3, 4], _anchor_estimates())
+    rng = np.random.default_rng(4)
+    pose = (3.0, 2.0, 0.4)
+    eng.add_observation(_obs_of(pose, 0, rng, 1, toward=True))
+    wrong = dataclasses.replace(_obs_of(pose, 50_000, rng, 2, toward=True), range_m=1.0)
+    assert not eng.add_observation(wrong)  # anchors 1 and 2 cannot both fit these ranges
+    assert eng.estimate(4, 50_000) is None and eng.counters["uninitialised"] == 2
+
+
 def test_unknown_option_is_a_config_error():
     with pytest.raises(ConfigError):
         FusionEngine([1, 2], bogus=3)
