@@ -69,13 +69,13 @@ class NativeBackend:
         # every per-frame buffer is allocated once, here
         self._state = np.zeros((t, 5, n), dtype=np.float32)
         self._scratch = np.zeros((5, n), dtype=np.float32)
-        self._cum = np.zeros(2 * n + 1, dtype=np.uint32)  # cumulative weights, then indices
+        self._work = np.zeros(2 * n + 1, dtype=np.uint32)  # cumulative weights, then indices
         self._lost = np.ones(t, dtype=np.uint8)
         self._det = np.zeros((t, 9), dtype=np.float64)
         self._image = ffi.new("colloc_image *")
         self._p_state = _ptr("float *", self._state)
         self._p_scratch = _ptr("float *", self._scratch)
-        self._p_cum = _ptr("uint32_t *", self._cum)
+        self._p_work = _ptr("uint32_t *", self._work)
         self._p_lost = _ptr("uint8_t *", self._lost)
         self._p_det = _ptr("double *", self._det)
         self._ptrs: dict = {}
@@ -148,7 +148,7 @@ class NativeBackend:
         img.width, img.height, img.row_stride = self.width, self.height, frame.strides[0]
         check("colloc_pf_step", lib.colloc_pf_step(
             self._cp, self.seed, int(frame_index) & 0xFFFFFFFF, self.targets, self.particles,
-            img, p_lut, p_top, p_bottom, self._p_state, self._p_scratch, self._p_cum,
+            img, p_lut, p_top, p_bottom, self._p_state, self._p_scratch, self._p_work,
             self._p_lost, self._p_det))
         del lut_a, top_a, bot_a
         return self._det.copy()
