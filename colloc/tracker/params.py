@@ -57,6 +57,8 @@ class PFParams:
             raise ValueError("min_hit_fraction must be in [0, 1]")
         if not 0 <= self.reseed_fraction <= 1:
             raise ValueError("reseed_fraction must be in [0, 1]")
+        if not all(isinstance(w, (int, np.integer)) for w in (self.weight_hi, self.weight_lo)):
+            raise ValueError("weight_hi and weight_lo must be integers (exact resampling)")
         if not 0 < self.weight_lo <= self.weight_hi:
             raise ValueError("need 0 < weight_lo <= weight_hi")
         if particles * self.weight_hi >= 2**31:
