@@ -5,7 +5,7 @@ VPY := $(VENV)/bin/python
 MAVPROXY_VENV ?= .venv-mavproxy
 
 .PHONY: setup demo test test-fast lint ctest ctest-asan ctest-aarch64 mavlink-c bench mavproxy-venv \
-	emulate-xl430 test-hardware clean
+	emulate-xl430 test-hardware native bench-tracker clean
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -41,6 +41,13 @@ ctest-asan:
 
 ctest-aarch64:
 	$(MAKE) -C native aarch64
+
+# host, ASan/UBSan and aarch64-under-qemu builds of the C kernel's tests
+native:
+	$(MAKE) -C native test asan aarch64
+
+bench-tracker: setup
+	$(VENV)/bin/colloc bench tracker
 
 mavlink-c: setup
 	$(VPY) -m colloc.mavlink.dialect --c-out build/mavlink-c
