@@ -42,7 +42,9 @@ from colloc.types import Pose2, PoseEstimate
 DEFAULTS = {
     "motion": "cv",  # "cv" | "odometry"
     "gate": tk.CHI2_2DOF_999,  # squared Mahalanobis distance, 2 dof
-    "loss_s": 10.0,  # no accepted update this long -> re-initialise on the next fix
+    # no accepted update this long -> re-initialise on the next fix (default: 10 s with the
+    # cv model; with odometry the covariance decides, via reinit_pos_std_m and max_coast_s)
+    "loss_s": -1.0,
     "jump_count": 4,  # consecutive agreeing gated-out fixes -> re-initialise there
     "max_coast_s": 60.0,  # an estimate this long after the last accepted update is invalid
     "max_pos_std_m": 0.15,  # ... and one whose position std (major axis) exceeds this
@@ -62,6 +64,7 @@ DEFAULTS = {
     "odo_w0_radps": 0.01,  # ... plus this floor
     "odo_hold_s": 1.0,  # an odometry sample older than this is not trusted
     "odo_tau_s": 1.0,  # correlation time of the odometry errors (variance ~ sigma^2 tau dt)
+    "odo_k_sys": 0.03,  # systematic odometry error, fraction of the path coasted (std)
     # time-correlated measurement errors of one observer-target pair: rho(dt) =
     # corr * exp(-dt / corr_s) between successive fused measurements; each is de-weighted by
     # the AR(1) factor (1 + rho) / (1 - rho) so a burst counts about as one (0: white noise)
@@ -156,6 +159,8 @@ class FusionEngine:
         if cfg["motion"] not in ("cv", "odometry"):
             raise ConfigError(f"FusionEngine: motion must be 'cv' or 'odometry', "
                               f"got {cfg['motion']!r}")
+        if cfg["loss_s"] < 0:
+            cfg["loss_s"] = 10.0 if cfg["motion"] == "cv" else cfg["max_coast_s"]
         for key, val in cfg.items():
             if key != "motion" and not (isinstance(val, int | float) and math.isfinite(val)
                                         and val >= 0):
@@ -182,7 +187,7 @@ class FusionEngine:
             if cfg["motion"] == "odometry":
                 odo = tk.OdometryLog(cfg["odo_k_v"], cfg["odo_v0_mps"], cfg["odo_k_w"],
                                      cfg["odo_w0_radps"], tau_s=cfg["odo_tau_s"],
-                                     hold_s=cfg["odo_hold_s"])
+                                     hold_s=cfg["odo_hold_s"], k_sys=cfg["odo_k_sys"])
                 self._odo[uid] = odo
             self._tracks[uid] = tk.Track(cfg["q_acc"], cfg["q_phi"], self._gate, cfg["loss_s"],
                                          int(cfg["jump_count"]), cfg["init_speed_var"], odo)

@@ -247,8 +247,11 @@ def _point_coverage(ds, times, tgts, robots, hz, window_s) -> float:
     return hit / total if total else 0.0
 
 
-def _gt_pose(ds, rid: int, t_us: int) -> PoseEstimate:
-    xy, phi, _ = ds.groundtruth[rid].at([t_us])
+def _gt_pose(ds, rid: int, t_us: int) -> PoseEstimate | None:
+    """A robot's true pose as a known (anchor) pose, or None where there is no truth."""
+    xy, phi, inside = ds.groundtruth[rid].at([t_us])
+    if not inside[0]:
+        return None
     return PoseEstimate(rid, int(t_us), Pose2(float(xy[0, 0]), float(xy[0, 1]), float(phi[0])),
                         np.eye(3) * VICON_VAR)
 
@@ -292,7 +295,9 @@ def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[in
         if kind == 0:
             for uid in (payload.observer_id, payload.target_id):
                 if uid in anchors:
-                    eng.set_anchor(_gt_pose(ds, uid, t_us))
+                    gt = _gt_pose(ds, uid, t_us)
+                    if gt is not None:  # no truth: the anchor's history goes stale
+                        eng.set_anchor(gt)
             eng.add_observation(payload)
         elif kind == 1:
             eng.add_odometry(payload[0], t_us, payload[1], payload[2])

@@ -187,8 +187,10 @@ class OdometryLog:
     ``increment(t0_us, t1_us)`` integrates it (midpoint heading per segment) into the motion
     in the frame at t0 and the process variances of that motion."""
 
-    def __init__(self, k_v=0.1, v0_mps=0.01, k_w=0.1, w0_radps=0.01, tau_s=1.0, hold_s=1.0):
+    def __init__(self, k_v=0.1, v0_mps=0.01, k_w=0.1, w0_radps=0.01, tau_s=1.0, hold_s=1.0,
+                 k_sys=0.0):
         self.k_v, self.v0, self.k_w, self.w0 = k_v, v0_mps, k_w, w0_radps
+        self.k_sys = k_sys  # systematic position error per metre of path (used by Track)
         self.tau_s = tau_s
         self.hold_us = int(hold_s * 1e6)
         self.t: list[int] = []
@@ -288,6 +290,7 @@ class Track:
         self.t_start_us: int | None = None  # time of the last (re)start
         self.sources: set[int] = set()  # known units whose observations agreed since then
         self.blind_path_m = 0.0  # odometry path travelled while the heading is unknown
+        self.coast_path_m = 0.0  # odometry path travelled since the last accepted update
         self._rejected: list[tuple[int, float, float, float]] = []  # (t, x, y, var) gated-out
 
     # --- state management -------------------------------------------------------------------
@@ -310,7 +313,7 @@ class Track:
         P[3][3] = P[4][4] = self.init_speed_var
         self.P = P
         self.heading_known = phi is not None
-        self.blind_path_m = 0.0
+        self.blind_path_m = self.coast_path_m = 0.0
         self.t_us = self.t_update_us = t_us
         self.confirmed = self.agreed = 0
         self.t_start_us = t_us
@@ -333,8 +336,15 @@ class Track:
             return predict_cv(s, P, (t1_us - t0_us) * 1e-6, self.q_acc, self.q_phi)
         dx, dy, dphi, v_end, q_xy, q_phi, q_v = self.odometry.increment(t0_us, t1_us)
         blind = self.blind_path_m
-        if not self.heading_known and s is self.s:
-            self.blind_path_m += math.hypot(dx, dy)
+        d = math.hypot(dx, dy)
+        # a systematic error (wheel radius, track width) grows with the path, not its root:
+        # (k (L + d))^2 - (k L)^2 with L the path already coasted since the last update
+        k, path = self.odometry.k_sys, self.coast_path_m
+        q_xy += k * k * ((path + d) ** 2 - path * path)
+        if s is self.s:
+            self.coast_path_m += d
+            if not self.heading_known:
+                self.blind_path_m += d
         return predict_odometry(s, P, dx, dy, dphi, v_end, q_xy, q_phi, q_v, self.heading_known,
                                 blind)
 
@@ -395,6 +405,7 @@ class Track:
             if fix is not None:  # only direct position fixes count towards the span rule
                 self.confirmed += 1
             self.blind_path_m = 0.0  # the fix bounds what the blind path had displaced
+            self.coast_path_m = 0.0
             self.t_update_us = t_us
             if fix is not None:
                 # a jump shows as a run of refused fixes: only an accepted fix breaks the run

@@ -129,11 +129,11 @@ def test_filtered_gates_outliers_and_improves(report):
     f, ind = report[0]["filtered"], report[0]["individual"]
     assert f["median_m"] < 0.85 * ind["median_m"]
     assert f["max_m"] < 0.1 * ind["max_m"]  # the 7.4 m mis-reads never reach an output
-    assert f["coverage"] > 0.6
+    assert f["coverage"] > 0.8
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "measured on Dataset 6: filtered median 0.060 m, p95 0.26 m, max 0.59 m at coverage 0.65; "
+    "measured on Dataset 6: filtered median 0.062 m, p95 0.24 m, max 0.52 m at coverage 0.88; "
     "the range errors of one robot pair are strongly time-correlated (rho ~0.93 exp(-dt/8 s), "
     "per-pair biases up to 0.13 m), so filtering over time averages little out"))
 def test_filtered_meets_targets(report):
@@ -146,7 +146,7 @@ def test_anchored_meets_target(report):
     a = report[0]["anchored"]
     assert a["median_m"] <= 0.15
     assert a["heading_median_rad"] < 0.1
-    assert a["max_m"] < 1.0
+    assert a["max_m"] < 1.0 and a["coverage"] > 0.6
 
 
 @needs_data
