@@ -56,7 +56,7 @@ DEFAULTS = {
     "reorder_lag_s": 0.0,  # hold inputs this long to put them in time order (0: no buffer)
     "anchor_hold_s": 1.0,  # a moving anchor's pose is used this far beyond its history
     "q_acc": 0.05,  # cv model: white acceleration density, m^2/s^3
-    "q_phi": 0.01,  # cv model: heading random walk, rad^2/s
+    "q_phi": 0.3,  # cv model: heading random walk, rad^2/s (no odometry: it may turn at will)
     "init_speed_var": 0.25,  # velocity variance at (re)initialisation, m^2/s^2
     "odo_k_v": 0.1,  # odometry speed error, fraction of |v|
     "odo_v0_mps": 0.01,  # ... plus this floor
