@@ -12,9 +12,15 @@ unit's pose (x, y, phi) with a 3x3 covariance, predicted to any time, comes out.
   estimated units both sides take the measurement (plus the other side's covariance) by
   covariance intersection, since their correlation is unknown; such relayed fixes never
   confirm a (re)start on their own.
-- A (re)started track is valid only once confirmed: fixes from two different known observers,
-  or several from one over ``confirm_span_s`` (a camera can mis-read a barcode a few frames
-  running); and while its position std is below ``max_pos_std_m``.
+- A unit nobody observes is placed when it sees two known units within ``resect_window_s``
+  (two-point resection: position and heading at once).
+- A (re)started track is valid only once confirmed: observations involving two different
+  known units agree with it, or several fixes from one over ``confirm_span_s`` (a camera can
+  mis-read a barcode a few frames running); and while its position std is below
+  ``max_pos_std_m`` and it has coasted less than ``max_coast_s``.
+- Time-correlated sensor errors (``range_corr``/``bearing_corr``): successive measurements of
+  one pair are de-weighted by the AR(1) factor, so a burst of near-copies is not taken as
+  independent evidence (MRCLAM's camera ranges: rho ~0.93 exp(-dt / 8 s)).
 - Out-of-order input: with ``reorder_lag_s`` > 0 inputs wait in a time-ordered buffer until
   they are that much older than the newest input seen; anything that still arrives older than
   a track's filter time is rejected and counted (``rejected_out_of_order``). No retrodiction.
