@@ -40,6 +40,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="ground truth of the first pair (from --demo): score the run")
     p.add_argument("--demo", metavar="OUT.avi", help="render a test video and its truth CSV")
     p.add_argument("--frames", type=int, default=300, help="--demo: number of frames")
+    p.add_argument("--save-frame", metavar="PNG",
+                   help="write the last frame read to this image (for colloc colours calibrate)")
     return p
 
 
@@ -69,7 +71,32 @@ def make_demo(path: str, frames: int, seed: int, pair: tuple[str, str], colours)
     return 0
 
 
-def open_source(source: str) -> cv2.VideoCapture:
+STILL_FRAMES = 30  # a still image is tracked as a static scene this many frames long
+_IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+class _Still:
+    """A still image as a capture that yields it STILL_FRAMES times (the filter needs frames)."""
+
+    def __init__(self, image):
+        self.image, self.left = image, STILL_FRAMES
+
+    def read(self):
+        if self.left <= 0:
+            return False, None
+        self.left -= 1
+        return True, self.image
+
+    def release(self) -> None:
+        self.left = 0
+
+
+def open_source(source: str):
+    if source.lower().endswith(_IMAGE_SUFFIXES):
+        image = cv2.imread(source, cv2.IMREAD_COLOR)
+        if image is None:
+            raise CameraError(f"cannot read image {source!r}")
+        return _Still(image)
     cap = cv2.VideoCapture(int(source)) if source.isdigit() else cv2.VideoCapture(source)
     if not cap.isOpened():
         kind = "camera" if source.isdigit() else "video file"
@@ -117,12 +144,13 @@ def main(argv: list[str] | None = None) -> int:
     truth = load_truth(args.truth) if args.truth else None
     cap = open_source(args.source)
     per_pair: list[list[dict]] = [[] for _ in pairs]
-    frames, t0 = 0, time.perf_counter()
+    frames, t0, last = 0, time.perf_counter(), None
     try:
         while args.max_frames is None or frames < args.max_frames:
             ok, frame = cap.read()
             if not ok:
                 break
+            last = frame
             for k, det in enumerate(tracker.step(frame)):
                 row = {"frame": frames, "pair": f"{det.pair[0]}/{det.pair[1]}",
                        "detected": det.detected, "u": round(det.u, 2), "v": round(det.v, 2),
@@ -135,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
         cap.release()
     if frames == 0:
         raise CameraError(f"no frames could be read from {args.source!r}")
+    if args.save_frame and not cv2.imwrite(args.save_frame, last):
+        raise CameraError(f"cannot write {args.save_frame!r}")
     if not args.jsonl:
         print(_summary(pairs, per_pair, time.perf_counter() - t0, frames, truth))
     return 0

@@ -72,3 +72,16 @@ def test_testvideo_is_deterministic_and_written_exactly(tmp_path):
     assert write_avi(a, tmp_path / "v.avi") == 12
     with pytest.raises(IndexError):
         a.frame(12)
+
+
+def test_still_image_and_save_frame(demo, tmp_path, capsys):
+    """A saved frame (for colloc colours calibrate) tracks as a static scene."""
+    saved = tmp_path / "last.png"
+    assert cli.main([str(demo), "--max-frames", "20", "--save-frame", str(saved)]) == 0
+    capsys.readouterr()
+    assert cv2.imread(str(saved)).shape == (480, 640, 3)
+    assert cli.main([str(saved), "--jsonl"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert len(rows) == cli.STILL_FRAMES and rows[-1]["detected"]
+    with pytest.raises(CameraError, match="cannot read image"):
+        cli.main([str(tmp_path / "missing.png")])
