@@ -25,6 +25,7 @@ estimate.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -54,6 +55,38 @@ def _landmark_residual_frame(ds: mrclam.Dataset, rid: int):
     c, s = np.cos(ophi), np.sin(ophi)
     local = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
     return m.range_m[sel][inside], m.bearing_rad[sel][inside], local[inside]
+
+
+def characterise_latency(ds: mrclam.Dataset, span_s: float = 0.3, step_s: float = 0.01) -> int:
+    """The measurements' time-stamp offset (us), from the landmark measurements: the shift of
+    their stamps that minimises the robust spread (MAD) of the bearing residuals, which a
+    stamp error inflates whenever the observer turns. Add it to the measurement stamps."""
+    rows = []
+    for rid in ds.robots:
+        m = ds.measurements[rid]
+        sel = np.array([t in ds.landmarks for t in m.target.tolist()], dtype=bool)
+        if sel.any():
+            lm = np.array([ds.landmarks[t] for t in m.target[sel].tolist()])
+            rows.append((rid, m.t_us[sel], lm, m.bearing_rad[sel]))
+    if not rows:
+        return 0
+    best = (math.inf, 0)
+    for shift_us in np.round(np.arange(-span_s, span_s + 1e-9, step_s) * 1e6).astype(np.int64):
+        res = []
+        for rid, t, lm, b in rows:
+            oxy, ophi, inside = ds.groundtruth[rid].at(t + shift_us)
+            d = lm - oxy
+            res.append(wrap_angle(b - (np.arctan2(d[:, 1], d[:, 0]) - ophi))[inside])
+        spread = _mad(np.concatenate(res))
+        if spread < best[0]:
+            best = (spread, int(shift_us))
+    return best[1]
+
+
+def shift_measurements(ds: mrclam.Dataset, shift_us: int) -> mrclam.Dataset:
+    """A copy of the dataset with every measurement stamp moved by ``shift_us``."""
+    meas = {r: dataclasses.replace(m, t_us=m.t_us + shift_us) for r, m in ds.measurements.items()}
+    return dataclasses.replace(ds, measurements=meas)
 
 
 def characterise_noise(ds: mrclam.Dataset, bins: int = 6) -> tuple[NoiseTable, NoiseTable]:
@@ -332,14 +365,18 @@ def _score_tracks(ds, tracks: dict, with_heading: bool):
 
 
 def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float = 0.25,
-             anchors=(1, 2), robots=None, landmarks: bool = False, correlated: bool = True):
+             anchors=(1, 2), robots=None, landmarks: bool = False, correlated: bool = True,
+             calibrate_time: bool = False):
     """All four modes on one MRCLAM folder. Returns (summary dict, details for plots).
 
     ``landmarks``: also fuse the robots' measurements of the fixed landmarks (static anchors)
     in the filtered and anchored modes (individual/collaborative never use them).
     ``correlated``: give the engine the error correlation characterised from the landmarks
-    (``characterise_correlation``); False treats successive measurements as independent."""
+    (``characterise_correlation``); False treats successive measurements as independent.
+    ``calibrate_time``: correct the measurement stamps by ``characterise_latency`` first."""
     ds = mrclam.load(path, robots)
+    latency_us = characterise_latency(ds) if calibrate_time else 0
+    ds = shift_measurements(ds, latency_us)
     tables = characterise_noise(ds)
     obs = robot_observations(ds, tables)
     lm_obs = robot_observations(ds, tables, landmarks=True) if landmarks else []
@@ -368,8 +405,8 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
     anchored, counters_a = run_engine(ds, obs, anchor_set, estimated, motion, hz, lm_obs,
                                       config)
     summary["anchored"] = _score_tracks(ds, anchored, True)
-    details = {"ds": ds, "tables": tables, "config": config, "individual": ind,
-               "collaborative": col, "filtered": filtered, "anchored": anchored,
+    details = {"ds": ds, "tables": tables, "config": config, "latency_us": latency_us,
+               "individual": ind, "collaborative": col, "filtered": filtered, "anchored": anchored,
                "counters": {"filtered": counters_f, "anchored": counters_a}}
     return summary, details
 
@@ -428,6 +465,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grid-hz", type=float, default=10.0)
     parser.add_argument("--window", type=float, default=0.25, help="collaborative window, s")
     parser.add_argument("--anchors", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--calibrate-time", action="store_true",
+                        help="shift the measurement stamps by the camera latency estimated from "
+                             "the landmark measurements (Dataset 6: -40 ms)")
     parser.add_argument("--white", action="store_true",
                         help="treat successive measurements' errors as independent (do not use "
                              "the correlation characterised from the landmarks)")
@@ -439,7 +479,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--grid-hz and --window must be > 0")
     summary, details = evaluate(args.dir, args.motion, args.grid_hz, args.window,
                                 tuple(args.anchors), landmarks=args.landmarks,
-                                correlated=not args.white)
+                                correlated=not args.white, calibrate_time=args.calibrate_time)
     if args.plots:
         for p in _plots(details, args.plots):
             print(f"wrote {p}", file=sys.stderr)
@@ -451,6 +491,9 @@ def main(argv: list[str] | None = None) -> int:
     print("noise from landmarks: range sigma " + " ".join(
         f"{d:.1f}m:{s:.3f}" for d, s in zip(rt.distance_m, rt.sigma, strict=True))
         + f"; bearing sigma median {float(np.median(bt.sigma)):.4f} rad")
+    if details["latency_us"]:
+        print(f"measurement stamps shifted by {details['latency_us'] / 1e3:+.0f} ms "
+              "(latency from the landmarks)")
     if details["config"]:
         print("error correlation from landmarks: " + ", ".join(
             f"{k}={v}" for k, v in details["config"].items()))

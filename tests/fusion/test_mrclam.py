@@ -158,6 +158,19 @@ def test_error_correlation_characterised_from_landmarks():
 
 
 @needs_data
+def test_latency_from_landmarks_improves_the_fixes():
+    ds = mrclam.load(DATA)
+    lat = evaluate.characterise_latency(ds)
+    assert -100_000 <= lat < 0  # camera stamps a little late against Vicon
+    shifted = evaluate.shift_measurements(ds, lat)
+    assert np.array_equal(shifted.measurements[3].t_us, ds.measurements[3].t_us + lat)
+    tables = evaluate.characterise_noise(ds)
+    before = evaluate.individual(ds, evaluate.robot_observations(ds, tables))[0]
+    after = evaluate.individual(shifted, evaluate.robot_observations(shifted, tables))[0]
+    assert np.median(after) < np.median(before)
+
+
+@needs_data
 def test_noise_characterised_from_landmarks_grows_with_range():
     ds = mrclam.load(DATA)
     rng_t, brg_t = evaluate.characterise_noise(ds)
