@@ -403,17 +403,22 @@ class FusionEngine:
         """The target's position is given (x, y, _, cov3); update the observer's track,
         position and heading (the unit's own bearing to a known unit fixes its heading)."""
         c = self.counters
-        if trk.t_us is None or trk.lost(t_us):
+        running = trk.t_us is not None and not trk.lost(t_us)
+        if running:
+            if t_us < trk.t_us:
+                c["rejected_out_of_order"] += 1
+                return False
+            trk.advance(t_us)
+        if not running or _major_var(trk.P) > self._reinit_var:
+            # unplaced, lost, or too uncertain to linearise about: place it afresh if it has
+            # now seen two known units; one range/bearing alone only says "on this circle"
             if obs_id is not None and self._resect(trk, obs_id, t_us, tgt_id, tgt_pose, rng, brg,
                                                    vr, vb):
                 return True
-            c["uninitialised"] += 1  # one range/bearing cannot place an unseen unit
-            return False
-        if t_us < trk.t_us:
-            c["rejected_out_of_order"] += 1
-            return False
+            if not running:
+                c["uninitialised"] += 1
+                return False
         tx, ty, _, tc = tgt_pose
-        trk.advance(t_us)
         s, P = trk.s, trk.P
         r, direction, h_obs, h_tgt = tk.rb_jacobian(s[0], s[1], tx, ty)
         if r < 1e-6:
