@@ -53,7 +53,9 @@ DEFAULTS = {
     "loss_s": -1.0,
     "jump_count": 4,  # consecutive agreeing gated-out fixes -> re-initialise there
     "max_coast_s": 60.0,  # an estimate this long after the last accepted update is invalid
-    "max_pos_std_m": 0.15,  # ... and one whose position std (major axis) exceeds this
+    # ... and one whose position std (major axis) exceeds this: 4 sigma within 0.5 m, so an
+    # estimate marked valid is off by more than half a metre about once in 3000
+    "max_pos_std_m": 0.125,
     "reinit_pos_std_m": 1.0,  # a track this uncertain is restarted by the next direct fix
     "confirm_count": 3,  # a (re)start is valid after fixes from 2 observers, or this many
     "confirm_span_s": 2.0,  # ... from one observer spanning this long (mis-reads repeat)

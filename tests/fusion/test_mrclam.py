@@ -127,19 +127,24 @@ def test_collaborative_beats_individual(report):
 
 def test_filtered_gates_outliers_and_improves(report):
     f, ind = report[0]["filtered"], report[0]["individual"]
-    assert f["median_m"] < 0.85 * ind["median_m"]
-    assert f["max_m"] < 0.1 * ind["max_m"]  # the 7.4 m mis-reads never reach an output
-    assert f["coverage"] > 0.8
+    assert f["median_m"] < 0.8 * ind["median_m"]
+    assert f["p95_m"] < ind["p95_m"]
+
+
+def test_filtered_meets_max_and_coverage_targets(report):
+    f = report[0]["filtered"]
+    assert f["max_m"] <= 0.5  # the 7.4 m mis-reads never reach an output, nor do divergences
+    assert f["coverage"] >= 0.8
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "measured on Dataset 6: filtered median 0.062 m, p95 0.24 m, max 0.52 m at coverage 0.88; "
-    "the range errors of one robot pair are strongly time-correlated (rho ~0.93 exp(-dt/8 s), "
-    "per-pair biases up to 0.13 m), so filtering over time averages little out"))
-def test_filtered_meets_targets(report):
+    "measured on Dataset 6: filtered median 0.060 m, p95 0.22 m (max 0.44 m, coverage 0.83 "
+    "met); the range errors of one robot pair are strongly time-correlated (rho ~0.93 "
+    "exp(-dt/8 s), per-pair biases up to 0.13 m), so filtering over time averages little out "
+    "and the honest covariance keeps p95 near 2.45 x the 0.08 m typical std"))
+def test_filtered_meets_accuracy_targets(report):
     f = report[0]["filtered"]
     assert f["median_m"] <= 0.05 and f["p95_m"] <= 0.12
-    assert f["max_m"] <= 0.5 and f["coverage"] >= 0.8
 
 
 def test_anchored_meets_target(report):
