@@ -17,7 +17,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -61,12 +61,13 @@ def _pinhole(intrinsics) -> tuple[float, float, float, float]:
     return fx, fy, cx, cy
 
 
-def _run_centre(on: np.ndarray, c: int) -> float:
-    """Centre (pixel i spans [i, i+1)) of the run of True around index ``c`` of ``on``."""
+def _run(on: np.ndarray, c: int) -> tuple[int, int]:
+    """[start, stop) of the run of True around index ``c`` of ``on`` (pixel i spans
+    [i, i+1), so the run's centre is (start + stop) / 2 and its width stop - start)."""
     back, ahead = on[c::-1], on[c:]
     n_left = int(np.argmin(back)) if not back.all() else back.size  # run length leftwards
     n_right = int(np.argmin(ahead)) if not ahead.all() else ahead.size
-    return ((c - n_left + 1) + (c + n_right)) / 2.0
+    return c - n_left + 1, c + n_right
 
 
 @dataclass
@@ -84,6 +85,9 @@ class TargetState:
     observations: int = 0
     failed_visits: int = 0
     retry_after_us: int = 0
+    # sweep ends reached while searching for it since it was last seen (kept across visits,
+    # so a search interrupted to measure another target resumes instead of starting over)
+    swept_ends: dict = field(default_factory=lambda: {1.0: False, -1.0: False})
 
 
 class UnitController:
@@ -111,7 +115,7 @@ class UnitController:
     transition_dz_m : float, optional
         Height of the landmarks' colour transition above the camera's optical centre (m).
         With it a range is kept only if the detection lies on the row a landmark at that range
-        would (``_row_check``); without it, targets sharing an image column are not measured.
+        would (``_consistency``); without it, targets sharing an image column are not measured.
     max_bearing_jump_rad, max_bearing_rate_rad_s : float
         A detection farther than jump + rate x (time since) from the target's last measured
         bearing is taken as false (targets move, the robot turns).
@@ -129,7 +133,7 @@ class UnitController:
                  retry_lost_after_s: float = 5.0, memory_s: float = 3.0, frozen_limit: int = 5,
                  lidar_samples: int = 1, uncertainty: Callable[[int], float | None] | None = None,
                  uncertainty_weight: float = 10.0, max_bearing_jump_rad: float = 0.3,
-                 max_bearing_rate_rad_s: float = 0.2,
+                 max_bearing_rate_rad_s: float = 0.2, opportunity_s: float = 2.0,
                  transition_dz_m: float | None = None,
                  camera_factory: Callable[[], FrameSource] | None = None,
                  reopen_interval_s: float = 1.0):
@@ -165,6 +169,7 @@ class UnitController:
         self.uncertainty_weight = uncertainty_weight
         self.max_bearing_jump_rad = max_bearing_jump_rad
         self.max_bearing_rate_rad_s = max_bearing_rate_rad_s
+        self.opportunity_us = int(opportunity_s * 1e6)
         self.transition_dz_m = transition_dz_m
         self.camera_factory = camera_factory
         self.reopen_interval_us = int(reopen_interval_s * 1e6)
@@ -174,10 +179,8 @@ class UnitController:
             "frames", "frozen_frames", "camera_frozen", "camera_errors", "camera_reopened",
             "servo_timeouts", "servo_errors", "lidar_bus_errors", "lidar_no_signal",
             "lidar_timeouts", "measure_failures", "false_detections", "ambiguous",
-            "range_mismatch", "lidar_outliers", "mixed_returns", "visits",
-            "visits_failed",
-            "targets_lost",
-            "observations"), 0)
+            "range_mismatch", "size_mismatch", "unconfirmed", "lidar_outliers", "mixed_returns",
+            "switches", "visits", "visits_failed", "targets_lost", "observations"), 0)
         self.latencies_us: deque[int] = deque(maxlen=100_000)
         self.events: deque[tuple[int, int, str]] = deque(maxlen=1000)  # (t_us, target, why)
         self.current: int | None = None
@@ -186,6 +189,7 @@ class UnitController:
         self._angle_history: deque[tuple[int, float]] = deque(maxlen=16)
         self._goal_rad: float | None = None
         self._frozen_episode = False
+        self._widths: dict[int, float | None] = {}  # silhouette widths of this frame
         self._reset_visit(0)
 
     # -- devices, fault-tolerant ------------------------------------------------------------
@@ -259,7 +263,6 @@ class UnitController:
         self._visit_attempts = 0
         self._used_memory = False
         self._sweep_dir = 1.0
-        self._reached = {1.0: False, -1.0: False}
         self._settled = 0
         self._rejected_rad: list[float] = []  # bearings where the target proved false
         self._swept = False  # the sweep has left the visit's first view
@@ -296,6 +299,7 @@ class UnitController:
             if why == "not found":
                 self.counters["targets_lost"] += 1
                 state.status = "lost"
+                state.swept_ends = {1.0: False, -1.0: False}
             self.events.append((now_us, state.target_id, why))
         self._last_visited = self.current
         self.current = None
@@ -303,10 +307,19 @@ class UnitController:
 
     # -- measuring --------------------------------------------------------------------------
 
-    def _row_check(self, range_m: float, v_px: float, rivals_v: list[float]) -> str | None:
-        """Why the range does not belong to this detection, or None. A landmark at range d has
-        its colour transition on row cy - fy * dz / d; a beam that hit the background, or a
-        false pair just above/below another landmark, lands on another row."""
+    def _consistency(self, range_m: float, v_px: float, width_px: float | None,
+                     rivals_v: list[float]) -> str | None:
+        """Why the range does not belong to this detection, or None. A landmark at range d
+        looks 2 r fx / d wide, and its colour transition lies on row cy - fy * dz / d; a beam
+        that hit the background, a false pair on a flag stripe or where two landmarks overlap,
+        or just above/below another landmark, fails one or the other."""
+        if width_px is not None and math.isnan(width_px):
+            return "unconfirmed"
+        if width_px is not None and range_m > self.landmark_radius_m > 0:
+            expected = 2.0 * self.fx * self.landmark_radius_m / math.sqrt(
+                range_m**2 - self.landmark_radius_m**2)
+            if abs(width_px - expected) > max(3.0, 0.35 * expected):
+                return "size_mismatch"
         if self.transition_dz_m is None:
             return None
         v_pred = self.cy - self.fy * self.transition_dz_m / range_m
@@ -340,7 +353,8 @@ class UnitController:
         return nearest
 
     def _measure(self, state: TargetState, bearing_rad: float, t_capture_us: int,
-                 v_px: float | None = None, rivals_v: list[float] = ()):
+                 v_px: float | None = None, rivals_v: list[float] = (),
+                 width_px: float | None = None):
         surface = []
         for _ in range(self.lidar_samples):
             try:
@@ -357,8 +371,8 @@ class UnitController:
         mean_m, var_m2 = self.range_table.mean_and_variance(surface)
         mean_m -= float(self.range_table.bias_at(mean_m))
         range_m = max(0.0, mean_m) + self.landmark_radius_m
-        why = None if v_px is None or range_m <= 0 else self._row_check(range_m, v_px,
-                                                                        list(rivals_v))
+        why = None if v_px is None or range_m <= 0 else \
+            self._consistency(range_m, v_px, width_px, list(rivals_v))
         if why is not None:
             self.counters[why] += 1
             self.counters["measure_failures"] += 1
@@ -404,9 +418,11 @@ class UnitController:
         if self._settled <= wait * (4 if forming else 1):
             return
         self._swept = True
+        if state.swept_ends[self._sweep_dir] and not state.swept_ends[-self._sweep_dir]:
+            self._sweep_dir = -self._sweep_dir  # resume an interrupted search: the other end
         if abs(angle - self._sweep_dir * SWEEP_LIMIT_RAD) < 0.01:
-            self._reached[self._sweep_dir] = True
-            if all(self._reached.values()):
+            state.swept_ends[self._sweep_dir] = True
+            if all(state.swept_ends.values()):
                 return  # both ends seen: step() ends the visit
             self._sweep_dir = -self._sweep_dir
         goal = angle + self._sweep_dir * self.sweep_step_rad
@@ -447,12 +463,32 @@ class UnitController:
                 return []
             return self._aim_and_measure(state, detected, ambiguous, offsets[self.current],
                                          angle, fresh, t_us)
+        other = self._opportunity(offsets, ambiguous, fresh, t_us)
+        if other is not None:  # searching, and another due target is in view: measure it
+            self.counters["switches"] += 1
+            self.current = other
+            self._reset_visit(t_us)
+            return []
         det = detections[self.order.index(self.current)]
         self._search(state, angle, t_us, float(getattr(det, "hit_fraction", 0.0)) > 0.0)
-        if all(self._reached.values()):
+        if all(state.swept_ends.values()):
             self._end_visit(t_us, False, "not found")
             self.mode = "lost"
         return []
+
+    def _opportunity(self, offsets: dict, ambiguous: set, fresh: bool, t_us: int) -> int | None:
+        """While the current target is searched for, a target in view that has not been
+        measured for ``opportunity_s`` (or never) is worth measuring first: the sweep then
+        pays for itself. The target searched for stays due."""
+        if not fresh or self.opportunity_us <= 0:
+            return None
+        due = [t for t in offsets if t != self.current and t not in ambiguous
+               and self.targets[t].retry_after_us <= t_us
+               and (self.targets[t].last_measured_us is None
+                    or t_us - self.targets[t].last_measured_us > self.opportunity_us)]
+        if not due:
+            return None
+        return max(due, key=lambda t: self._score(self.targets[t], t_us))
 
     def _frozen(self, t_us: int) -> None:
         self.counters["frozen_frames"] += 1
@@ -463,20 +499,24 @@ class UnitController:
                 self.counters["camera_frozen"] += 1
                 self.events.append((t_us, -1, "camera frozen"))
 
-    def _axis_u(self, image, tid: int, det) -> float:
-        """Column of the landmark's axis. The particles settle anywhere along the colour
-        transition of a near landmark (a flat ridge of the likelihood), so their mean can sit
-        off the axis by up to half the landmark's width; the silhouette is symmetric about the
-        axis whatever the shading, so the middle of the colour runs either side of the
-        transition row is taken instead, when the tracker exposes its colour table."""
+    def _silhouette(self, image, tid: int, det) -> tuple[float, float | None]:
+        """(column of the landmark's axis, silhouette width in px or None). The particles
+        settle anywhere along the colour transition of a near landmark (a flat ridge of the
+        likelihood), so their mean can sit off the axis by up to half the landmark's width;
+        the silhouette is symmetric about the axis whatever the shading, so the middle of the
+        colour runs just above and below the transition row is taken instead, when the tracker
+        exposes its colour table. Its width tells the range (``_consistency``). Width None:
+        no colour table to look with; NaN: the two runs do not make one cylinder (one
+        missing, or of different widths: a false pair on a background of one of the colours,
+        or a landmark partly hidden)."""
         u = float(det.u)
         lut = getattr(self.tracker, "lut", None)
         if image is None or lut is None:
-            return u
+            return u, None
         k = self.order.index(tid)
         h, w = image.shape[:2]
         half = max(2, int(round(0.5 * float(getattr(det, "scale_px", 4.0)))))
-        centres = []
+        runs = []
         for dv, mask in ((-half, self.tracker.top_mask[k]), (half, self.tracker.bottom_mask[k])):
             row = int(float(det.v) + dv)
             if not 0 <= row < h:
@@ -486,11 +526,15 @@ class UnitController:
             on = (bits & mask) != 0
             c = min(w - 1, max(0, int(u)))
             if on[c]:
-                centres.append(_run_centre(on, c))
-        if not centres:
-            return u
-        axis = float(np.mean(centres))
-        return axis if abs(axis - u) <= 4 * half else u
+                runs.append(_run(on, c))
+        if not runs:
+            return u, math.nan
+        axis = float(np.mean([(a + b) / 2.0 for a, b in runs]))
+        if abs(axis - u) > 4 * half:
+            return u, math.nan
+        widths = [b - a for a, b in runs]
+        agree = len(widths) == 2 and abs(widths[0] - widths[1]) <= max(2, 0.3 * max(widths))
+        return axis, float(np.mean(widths)) if agree else math.nan
 
     def _locate(self, detections, angle, fresh: bool, t_us: int, image=None):
         """(plausible detections, ambiguous ids, pixel offset angles) of this frame; remembers
@@ -502,13 +546,17 @@ class UnitController:
             self.counters["false_detections"] += len(false)
             detected = {t: d for t, d in detected.items() if t not in false}
         # pixel right of centre = clockwise = negative angle
-        offsets = {tid: math.atan2(self.cx - self._axis_u(image, tid, det), self.fx)
-                   for tid, det in detected.items()}
+        offsets = {}
+        self._widths = {}
+        for tid, det in detected.items():
+            axis_u, self._widths[tid] = self._silhouette(image, tid, det)
+            offsets[tid] = math.atan2(self.cx - axis_u, self.fx)
         for tid in offsets:
             if fresh and tid not in ambiguous:
                 state = self.targets[tid]
                 state.last_seen_us = t_us
                 state.last_bearing_rad = wrap_angle(angle + offsets[tid])
+                state.swept_ends = {1.0: False, -1.0: False}
                 if state.status in ("unseen", "lost"):
                     state.status = "seen"
         return detected, ambiguous, offsets
@@ -530,7 +578,7 @@ class UnitController:
                 self._end_visit(t_us, False, "ambiguous: another pair in the same column")
             return []
         obs = self._measure(state, angle + alpha, t_us, float(detected[self.current].v),
-                            rivals_v)
+                            rivals_v, self._widths.get(self.current))
         if obs is None:
             if self._visit_attempts >= self.max_attempts_per_visit:
                 self._end_visit(t_us, False, "lidar gave no valid range")

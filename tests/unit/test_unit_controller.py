@@ -397,6 +397,11 @@ def test_bearing_comes_from_the_landmarks_silhouette_not_the_particle_mean():
     ctl = UnitController(1, tracker, _Still(), None, _BlankCamera(), {2: ("blue", "yellow")},
                          (100.0, 100.0, 100.0, 60.0), clock=lambda: 0)
     off_axis = Detection(True, 108.3, 60.0, 1.0, 12.0, 0.2)  # particles settled left of centre
-    assert ctl._axis_u(image, 2, off_axis) == pytest.approx(120.0)  # pixels [100, 140)
+    axis, width = ctl._silhouette(image, 2, off_axis)
+    assert axis == pytest.approx(120.0) and width == 40.0  # pixels [100, 140)
     nowhere = Detection(True, 20.0, 60.0, 1.0, 12.0, 0.2)  # no colour run there: keep u
-    assert ctl._axis_u(image, 2, nowhere) == pytest.approx(20.0)
+    axis, unconfirmed = ctl._silhouette(image, 2, nowhere)
+    assert axis == pytest.approx(20.0) and math.isnan(unconfirmed)
+    # 40 px wide at fx = 100 px: a 53 mm landmark 0.27 m away, not 3 m
+    assert ctl._consistency(0.27, 60.0, width, []) is None
+    assert ctl._consistency(3.0, 60.0, width, []) == "size_mismatch"
