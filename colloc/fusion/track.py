@@ -4,17 +4,21 @@ State ``s = [x_m, y_m, phi_rad, vx_mps, vy_mps]`` with covariance ``P`` (5x5), h
 Python floats (a list and a list of 5 lists): at this size tiny numpy calls cost more than the
 arithmetic, and fusing one observation must stay within ~20 us through the Python API.
 
-Pure functions do the Kalman algebra (``predict_cv``, ``predict_odometry``, ``update_rb``);
-``Track`` is the thin stateful layer: initialisation, Mahalanobis gating with counters, and
-re-initialisation (``reset_counter``) after a jump (several consecutive, mutually consistent
-gated-out observations) or a long loss (no accepted update for ``loss_s``).
+Pure functions do the Kalman algebra (``predict_cv``, ``predict_odometry``, ``update_rb``, and
+covariance intersection for measurements relayed by another estimated unit); ``Track`` is the
+thin stateful layer: initialisation, Mahalanobis gating with counters, re-initialisation
+(``reset_counter``) after a jump (several consecutive, mutually consistent gated-out fixes) or
+a long loss (no accepted update for ``loss_s``), and confirmation of a (re)start (``sources``).
 
 Motion models
 - constant velocity: x += vx dt, white acceleration of spectral density ``q_acc`` (m^2/s^3);
   heading is a random walk of density ``q_phi`` (rad^2/s).
 - wheel odometry (unicycle): the unit's own forward speed v and yaw rate omega drive the pose;
   their errors are modelled as white noise of std ``k_v |v| + v0`` and ``k_w |omega| + w0``
-  over a 1 s correlation time (so the variance added is independent of the sample rate).
+  over a 1 s correlation time (so the variance added is independent of the sample rate), plus
+  a systematic part ``k_sys`` per metre of path coasted since the last update (wheel radius and
+  track width errors add up linearly). Without a known heading the position variance grows as
+  the square of the path travelled blind.
 """
 
 from __future__ import annotations
