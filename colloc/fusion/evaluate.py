@@ -2,18 +2,23 @@
 
 Noise model: characterised the paper's way (IV.C: measurements of targets at known positions)
 from the robots' own measurements of the *fixed landmarks* (Landmark_Groundtruth.dat, observer
-pose from Vicon), robust statistics (median / MAD) per range bin. The robot-to-robot measurements
-that are scored are not used for it, so nothing is fitted to the scored data.
+pose from Vicon), robust statistics (median / MAD) per range bin; from the same data the time
+correlation of the errors (rho(dt) = c exp(-dt / tau), given to the engine) and, with
+``--calibrate-time``, the camera's stamp latency. The robot-to-robot measurements that are
+scored are not used for any of it, so nothing is fitted to the scored data.
 
 Modes, each scored against Vicon ground truth of the observed robot:
 - individual: each robot-to-robot measurement on its own (eq. 3-7), observer pose from truth.
 - collaborative: measurements of one robot by >= 2 different robots within ``--window`` s,
   fused with eq. 8-9; scored at the cluster's mean time.
 - filtered: one FusionEngine per robot with every other robot as a (moving) anchor from truth;
+  it fuses the others' observations of the robot and the robot's own observations of them;
   the robot's own wheel odometry drives the prediction (``--motion``); scored on a fixed grid.
 - anchored: robots 1 and 2 known (truth), all others estimated from the robot-to-robot
   observations alone (plus their own odometry with ``--motion odometry``); positions and
   headings scored on the grid.
+With ``--landmarks`` the filtered and anchored modes also fuse the robots' sightings of the
+fixed landmarks (static anchors): no longer robot-to-robot only, reported separately.
 
 Coverage (filtered, anchored): on a fixed output grid (``--grid-hz``, from the first to the last
 ground-truth sample of each estimated robot, gaps > 0.5 s of truth excluded), the share of grid
