@@ -44,6 +44,10 @@ from colloc.mavlink.bus import DEFAULT_BIND
 from colloc.mavlink.pose_out import MESSAGES
 from colloc.types import Pose2, PoseEstimate
 
+# UDP delivers observations from several units slightly out of capture order: a short reorder
+# buffer puts them back in order instead of rejecting them (saved with the tlog, so replay agrees).
+HUB_FUSION_DEFAULTS = {"reorder_lag_s": 0.2}
+
 
 @dataclass
 class UnitOut:
@@ -128,7 +132,8 @@ def from_dict(data: dict, source: str = "swarm config", base: Path | None = None
         key_file = None if key_file is None else str(base / key_file)
         tlog = None if tlog is None else str(base / tlog)
     return SwarmConfig(
-        units=units, anchors=anchors, fusion=dict(data.get("fusion", {})), key_file=key_file,
+        units=units, anchors=anchors, fusion={**HUB_FUSION_DEFAULTS, **data.get("fusion", {})},
+        key_file=key_file,
         listen=swarm.get("listen", DEFAULT_BIND), tlog=tlog,
         status_period_s=_num(swarm, "status_period_s", 1.0, source),
     )
