@@ -5,7 +5,7 @@ VPY := $(VENV)/bin/python
 MAVPROXY_VENV ?= .venv-mavproxy
 
 .PHONY: setup demo test test-fast lint ctest ctest-asan ctest-aarch64 mavlink-c bench mavproxy-venv \
-	emulate-xl430 test-hardware native bench-tracker clean
+	emulate-xl430 test-hardware native bench-tracker eval-mrclam clean
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -45,6 +45,11 @@ ctest-aarch64:
 # host, ASan/UBSan and aarch64-under-qemu builds of the C kernel's tests
 native:
 	$(MAKE) -C native test asan aarch64
+
+# Fusion on real robot-to-robot data (UTIAS MRCLAM Dataset 6, beside the checkout in ../shared)
+MRCLAM ?= ../shared/data/mrclam/MRCLAM_Dataset6
+eval-mrclam: setup
+	$(VENV)/bin/colloc eval mrclam $(MRCLAM) --json --plots out/mrclam
 
 bench-tracker: setup
 	$(VENV)/bin/colloc bench tracker
