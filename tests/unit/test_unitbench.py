@@ -14,7 +14,7 @@ def test_ring_scenario_has_the_peers_around_unit_1(tmp_path):
 
 
 def test_run_reports_rates_latency_and_counters(capsys):
-    result = run(frames=150, targets=2, particles=4096)
+    result = run(frames=150, targets=8, particles=4096)
     assert result["frames"] == 150 and result["loop_fps"] > 0 and result["unit_fps"] > 0
     assert result["observations"] > 0
     assert 0 < result["latency_median_ms"] <= result["latency_p99_ms"]
