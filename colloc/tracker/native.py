@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from colloc.tracker.backend import StateAccess
 from colloc.tracker.params import LUT_SIZE, PFParams
 
 try:
@@ -48,7 +49,7 @@ def _ptr(ctype: str, arr: np.ndarray):
     return ffi.cast(ctype, ffi.from_buffer(arr))
 
 
-class NativeBackend:
+class NativeBackend(StateAccess):
     """T targets x N particles in C, one thread; the interface of the NumPy reference."""
 
     name = "c"
@@ -82,27 +83,6 @@ class NativeBackend:
         self.width = 0
         self.height = 0
 
-    @property
-    def state(self) -> np.ndarray:
-        """(T, 5, N) float32 copy; rows x, y, vx, vy, s."""
-        return self._state.copy()
-
-    def set_state(self, arr) -> None:
-        arr = np.asarray(arr)
-        if arr.shape != self._state.shape:
-            raise ValueError(f"state must have shape {self._state.shape}, got {arr.shape}")
-        self._state[...] = arr.astype(np.float32, copy=False)
-
-    @property
-    def lost(self) -> np.ndarray:
-        """(T,) uint8 copy: 1 where the target was not detected on the last frame."""
-        return self._lost.copy()
-
-    def set_lost(self, arr) -> None:
-        arr = np.asarray(arr)
-        if arr.shape != self._lost.shape:
-            raise ValueError(f"lost must have shape {self._lost.shape}, got {arr.shape}")
-        self._lost[...] = (arr != 0)
 
     def _cached(self, slot: str, arr, shape, ctype: str):
         """A C pointer to ``arr`` as contiguous uint16 of ``shape``; reused while the caller

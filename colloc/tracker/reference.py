@@ -10,13 +10,14 @@ from __future__ import annotations
 import numpy as np
 
 from colloc.tracker import rng
-from colloc.tracker.params import INIT_FRAME, LUT_SIZE, PATTERN, PFParams
+from colloc.tracker.backend import StateAccess, checked_step_inputs
+from colloc.tracker.params import INIT_FRAME, PATTERN, PFParams
 
 F32 = np.float32
 _RESAMPLE_G = 0xFFFFFFFF  # resampling offset of target t uses g = 0xffffffff - t
 
 
-class NumpyBackend:
+class NumpyBackend(StateAccess):
     """The reference particle filter; same interface as the C and Warp backends.
 
     Parameters
@@ -53,29 +54,6 @@ class NumpyBackend:
         g = (np.arange(self.targets, dtype=np.uint64)[:, None] * self.particles
              + np.arange(self.particles, dtype=np.uint64)[None, :])
         self._g = (g & 0xFFFFFFFF).astype(np.uint32)  # (T, N) global particle index
-
-    # --- state access -------------------------------------------------------------------
-    @property
-    def state(self) -> np.ndarray:
-        """(T, 5, N) float32 copy; rows x, y, vx, vy, s."""
-        return self._state.copy()
-
-    def set_state(self, arr) -> None:
-        arr = np.asarray(arr)
-        if arr.shape != self._state.shape:
-            raise ValueError(f"state must have shape {self._state.shape}, got {arr.shape}")
-        self._state[...] = arr.astype(np.float32, copy=False)
-
-    @property
-    def lost(self) -> np.ndarray:
-        """(T,) uint8 copy: 1 where the target was not detected on the last frame."""
-        return self._lost.copy()
-
-    def set_lost(self, arr) -> None:
-        arr = np.asarray(arr)
-        if arr.shape != self._lost.shape:
-            raise ValueError(f"lost must have shape {self._lost.shape}, got {arr.shape}")
-        self._lost[...] = (arr != 0)
 
     # --- kernel -------------------------------------------------------------------------
     def _uniform_reseed(self, keys):
@@ -178,17 +156,8 @@ class NumpyBackend:
         -------
         (T, 9) float64, columns ``params.DET_FIELDS``.
         """
-        if self.width == 0:
-            raise RuntimeError("call init(width, height) before step()")
-        frame = np.asarray(frame_bgr)
-        if frame.shape != (self.height, self.width, 3) or frame.dtype != np.uint8:
-            raise ValueError(f"frame must be ({self.height}, {self.width}, 3) uint8, "
-                             f"got {frame.shape} {frame.dtype}")
-        lut = np.asarray(lut)
-        if lut.shape != (LUT_SIZE,) or lut.dtype != np.uint16:
-            raise ValueError(f"lut must be ({LUT_SIZE},) uint16")
-        top_mask = np.asarray(top_mask, dtype=np.uint16).reshape(self.targets)
-        bottom_mask = np.asarray(bottom_mask, dtype=np.uint16).reshape(self.targets)
+        frame, lut, top_mask, bottom_mask = checked_step_inputs(
+            self, frame_bgr, lut, top_mask, bottom_mask)
         fkey = rng.frame_key(self.seed, int(frame_index))
         keys = rng.particle_key(fkey, self._g)
         self._predict(keys)
