@@ -193,3 +193,44 @@ def test_real_camera():
     assert frames[0].image_bgr.ndim == 3
     assert all(b.t_capture_us > a.t_capture_us for a, b in zip(frames, frames[1:], strict=False))
     assert source.counters["frozen"] < 5
+
+
+class _V4L2Capture:
+    """Stands in for cv2.VideoCapture on a V4L2 camera that refuses manual white balance."""
+
+    refused = {cv2.CAP_PROP_AUTO_WB, cv2.CAP_PROP_WB_TEMPERATURE}
+
+    def __init__(self, device, backend):
+        self.device, self.backend = device, backend
+        self.props = {}
+
+    def isOpened(self):  # noqa: N802 - OpenCV's name
+        return True
+
+    def set(self, prop, value):
+        if prop in self.refused:
+            return False
+        self.props[prop] = value
+        return True
+
+    def read(self):
+        return True, _scene(len(self.props))
+
+    def release(self):
+        pass
+
+
+def test_open_device_locks_what_the_camera_allows(monkeypatch):
+    monkeypatch.setattr("colloc.drivers.camera.cv2.VideoCapture", _V4L2Capture)
+    source = open_device("/dev/video7", width=640, height=480, fps=30, exposure=120,
+                         white_balance_k=4600)
+    cap = source.capture
+    assert (cap.device, cap.backend) == ("/dev/video7", cv2.CAP_V4L2)
+    assert cap.props[cv2.CAP_PROP_FOURCC] == cv2.VideoWriter_fourcc(*"MJPG")
+    assert cap.props[cv2.CAP_PROP_FRAME_WIDTH] == 640
+    assert cap.props[cv2.CAP_PROP_AUTO_EXPOSURE] == 1  # V4L2 manual exposure
+    assert cap.props[cv2.CAP_PROP_EXPOSURE] == 120
+    assert source.settings == {"fourcc": True, "width": True, "height": True, "fps": True,
+                               "auto_exposure": True, "exposure": True, "auto_wb": False,
+                               "wb_temperature": False}
+    assert source.read().image_bgr.shape == (H, W, 3)

@@ -192,3 +192,8 @@ def test_real_lidar_lite():
     assert all(0.05 <= r.range_m <= 40.0 for r in readings)
     stamps = [r.t_capture_us for r in readings]
     assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+
+
+def test_open_on_a_missing_bus_is_a_bus_error():
+    with pytest.raises(BusError, match="cannot open I2C bus"):
+        LidarLite.open(bus=250)

@@ -405,3 +405,16 @@ def test_bearing_comes_from_the_landmarks_silhouette_not_the_particle_mean():
     # 40 px wide at fx = 100 px: a 53 mm landmark 0.27 m away, not 3 m
     assert ctl._consistency(0.27, 60.0, width, []) is None
     assert ctl._consistency(3.0, 60.0, width, []) == "size_mismatch"
+
+
+def test_searching_switches_to_a_due_target_in_view():
+    ctl, tracker = _scripted_controller(range_m=3.0, dz=0.15)
+    ctl.targets[3].last_measured_us = None  # never measured
+    tracker.now = {3: (300.0, 215.0)}  # 2 (current) not in view, 3 is
+    ctl.step()
+    assert ctl.current == 3 and ctl.counters["switches"] == 1
+    ctl.targets[2].last_measured_us = 0
+    ctl.current, ctl.targets[3].last_measured_us = 2, ctl.clock()  # 3 just measured: not due
+    ctl._reset_visit(0)
+    ctl.step()
+    assert ctl.current == 2 and ctl.counters["switches"] == 1
