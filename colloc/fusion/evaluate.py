@@ -49,27 +49,111 @@ from colloc.types import Observation, Pose2, PoseEstimate, wrap_angle
 VICON_VAR = 1e-4  # Vicon ~1 cm: variance given to ground-truth anchor poses (m^2, rad^2)
 
 
-def _landmark_residual_frame(ds: mrclam.Dataset, rid: int):
+def _landmark_residual_frame(ds: mrclam.Dataset, rid: int, until_us: int | None = None,
+                             range_model: RangeModel | None = None):
     """The robot's landmark measurements with the landmark's true position in the robot's
-    frame (observer pose from truth): (range (N,), bearing (N,), local (N, 2))."""
+    frame (observer pose from truth): (range (N,), bearing (N,), local (N, 2)). Only sightings
+    before ``until_us`` (all when None); ranges corrected by ``range_model`` when given."""
     m = ds.measurements[rid]
     sel = np.array([t in ds.landmarks for t in m.target.tolist()], dtype=bool)
+    if until_us is not None:
+        sel &= m.t_us < until_us
     oxy, ophi, inside = ds.groundtruth[rid].at(m.t_us[sel])
     lm = np.array([ds.landmarks[t] for t in m.target[sel].tolist()]).reshape(-1, 2)
     d = lm - oxy
     c, s = np.cos(ophi), np.sin(ophi)
     local = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
-    return m.range_m[sel][inside], m.bearing_rad[sel][inside], local[inside]
+    r, b = m.range_m[sel][inside], m.bearing_rad[sel][inside]
+    if range_model is not None:
+        r = range_model.correct(rid, r, b)
+        b = range_model.correct_bearing(rid, b)
+    return r, b, local[inside]
 
 
-def characterise_latency(ds: mrclam.Dataset, span_s: float = 0.3, step_s: float = 0.01) -> int:
-    """The measurements' time-stamp offset (us), from the landmark measurements: the shift of
-    their stamps that minimises the robust spread (MAD) of the bearing residuals, which a
-    stamp error inflates whenever the observer turns. Add it to the measurement stamps."""
+@dataclasses.dataclass(frozen=True)
+class RangeModel:
+    """How each robot's camera range relates to the true centre-to-centre range, calibrated
+    from its sightings of the fixed landmarks (known positions, observer pose from Vicon).
+
+    A range read from the apparent size of a barcode in a pinhole image is the *depth* along
+    the optical axis, ``z = rho cos(bearing)``, not the range ``rho``; ``depth`` says whether
+    the landmark residuals are better explained that way (chosen, not assumed). On top, per
+    observer, ``reported = offset + scale * rho`` (lens focal-length and barcode-size errors:
+    a scale; the cylinder radius and detection: an offset), fitted robustly. ``correct``
+    inverts it. Nothing here sees a robot-to-robot measurement."""
+
+    depth: bool
+    offset_m: dict
+    scale: dict
+    bearing_offset_rad: dict = dataclasses.field(default_factory=dict)
+
+    def correct(self, observer: int, range_m, bearing_rad):
+        r = np.asarray(range_m, dtype=float)
+        if self.depth:
+            r = r / np.maximum(np.cos(bearing_rad), 0.2)  # |bearing| < 1.37 rad always here
+        return (r - self.offset_m.get(observer, 0.0)) / self.scale.get(observer, 1.0)
+
+    def correct_bearing(self, observer: int, bearing_rad):
+        """The bearing less the camera's mounting yaw offset (median landmark residual)."""
+        return wrap_angle(np.asarray(bearing_rad, dtype=float)
+                          - self.bearing_offset_rad.get(observer, 0.0))
+
+
+def _robust_affine(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """y ~ a + b x by least squares with iterated 4-MAD outlier rejection (mis-read barcodes);
+    returns (a, b, robust sigma of the residuals)."""
+    keep = np.ones(len(x), dtype=bool)
+    a, b = float(np.median(y - x)), 1.0
+    for _ in range(5):
+        res = y - (a + b * x)
+        keep = np.abs(res - np.median(res[keep])) <= 4.0 * _mad(res[keep])
+        if keep.sum() < 10:
+            break
+        b, a = np.polyfit(x[keep], y[keep], 1)
+        a, b = float(a), float(b)
+    return a, b, _mad((y - (a + b * x))[keep])
+
+
+def characterise_range(ds: mrclam.Dataset, until_us: int | None = None) -> RangeModel:
+    """Per-observer range calibration (``RangeModel``) from the landmark sightings before
+    ``until_us``: the depth-vs-range choice by the smaller pooled robust spread of the affine
+    fit residuals, then each observer's offset and scale under that choice."""
+    rows, boff = {}, {}
+    for rid in ds.robots:
+        r, b, local = _landmark_residual_frame(ds, rid, until_us)
+        if len(r) >= 30:
+            rows[rid] = (r, b, np.hypot(local[:, 0], local[:, 1]))
+            boff[rid] = round(float(np.median(wrap_angle(b - np.arctan2(local[:, 1],
+                                                                         local[:, 0])))), 5)
+    if not rows:
+        return RangeModel(False, {}, {})
+    fits = {}
+    for depth in (False, True):
+        fit, spread = {}, []
+        for rid, (r, b, true_r) in rows.items():
+            y = r / np.cos(b) if depth else r
+            a, k, sig = _robust_affine(true_r, y)
+            fit[rid] = (a, k)
+            spread.append(sig)
+        fits[depth] = (float(np.median(spread)), fit)
+    depth = fits[True][0] < fits[False][0]
+    fit = fits[depth][1]
+    return RangeModel(bool(depth), {r: round(a, 4) for r, (a, _) in fit.items()},
+                      {r: round(k, 4) for r, (_, k) in fit.items()}, boff)
+
+
+def characterise_latency(ds: mrclam.Dataset, span_s: float = 0.3, step_s: float = 0.01,
+                         until_us: int | None = None) -> int:
+    """The measurements' time-stamp offset (us), from the landmark measurements (before
+    ``until_us``): the shift of their stamps that minimises the robust spread (MAD) of the
+    bearing residuals, which a stamp error inflates whenever the observer turns. Add it to the
+    measurement stamps."""
     rows = []
     for rid in ds.robots:
         m = ds.measurements[rid]
         sel = np.array([t in ds.landmarks for t in m.target.tolist()], dtype=bool)
+        if until_us is not None:
+            sel &= m.t_us < until_us
         if sel.any():
             lm = np.array([ds.landmarks[t] for t in m.target[sel].tolist()])
             rows.append((rid, m.t_us[sel], lm, m.bearing_rad[sel]))
@@ -94,15 +178,17 @@ def shift_measurements(ds: mrclam.Dataset, shift_us: int) -> mrclam.Dataset:
     return dataclasses.replace(ds, measurements=meas)
 
 
-def characterise_noise(ds: mrclam.Dataset, bins: int = 6) -> tuple[NoiseTable, NoiseTable]:
-    """Range and bearing noise tables from the measurements of the fixed landmarks.
+def characterise_noise(ds: mrclam.Dataset, bins: int = 6, until_us: int | None = None,
+                       range_model: RangeModel | None = None) -> tuple[NoiseTable, NoiseTable]:
+    """Range and bearing noise tables from the measurements of the fixed landmarks (before
+    ``until_us``; ranges corrected by ``range_model`` when given).
 
     Residual = measured - true (observer pose from
     truth), binned by true range at equal-count quantiles; sigma = 1.4826 MAD (robust to
     mis-read barcodes), bias = median."""
     rng_true, res_r, res_b = [], [], []
     for rid in ds.robots:
-        r, b, local = _landmark_residual_frame(ds, rid)
+        r, b, local = _landmark_residual_frame(ds, rid, until_us, range_model)
         true_r = np.hypot(local[:, 0], local[:, 1])
         rng_true.append(true_r)
         res_r.append(r - true_r)
@@ -122,7 +208,8 @@ def characterise_noise(ds: mrclam.Dataset, bins: int = 6) -> tuple[NoiseTable, N
             NoiseTable("bearing", d[keep], sb[keep], bb[keep], n[keep], "mrclam-landmarks"))
 
 
-def characterise_correlation(ds: mrclam.Dataset, max_lag: int = 8) -> dict[str, float]:
+def characterise_correlation(ds: mrclam.Dataset, max_lag: int = 8, until_us: int | None = None,
+                             range_model: RangeModel | None = None) -> dict[str, float]:
     """Time correlation of the range and bearing errors, from the landmark measurements.
 
     Successive measurements of one landmark by one robot (up to ``max_lag`` apart) give
@@ -134,13 +221,19 @@ def characterise_correlation(ds: mrclam.Dataset, max_lag: int = 8) -> dict[str, 
     for rid in ds.robots:
         m = ds.measurements[rid]
         oxy, ophi, inside = ds.groundtruth[rid].at(m.t_us)
+        if until_us is not None:
+            inside = inside & (m.t_us < until_us)
+        rng = m.range_m if range_model is None else range_model.correct(rid, m.range_m,
+                                                                        m.bearing_rad)
+        brg = m.bearing_rad if range_model is None else range_model.correct_bearing(
+            rid, m.bearing_rad)
         for lid, lxy in ds.landmarks.items():
             idx = np.flatnonzero((m.target == lid) & inside)
             if len(idx) < 3:
                 continue
             d = np.asarray(lxy) - oxy[idx]
-            er = m.range_m[idx] - np.hypot(d[:, 0], d[:, 1])
-            eb = wrap_angle(m.bearing_rad[idx] - (np.arctan2(d[:, 1], d[:, 0]) - ophi[idx]))
+            er = rng[idx] - np.hypot(d[:, 0], d[:, 1])
+            eb = wrap_angle(brg[idx] - (np.arctan2(d[:, 1], d[:, 0]) - ophi[idx]))
             t = m.t_us[idx] * 1e-6
             for lag in range(1, min(max_lag, len(idx) - 1) + 1):
                 dts.append(t[lag:] - t[:-lag])
@@ -178,16 +271,22 @@ def _mad(x: np.ndarray) -> float:
     return max(1.4826 * float(np.median(np.abs(x - np.median(x)))), 1e-6)
 
 
-def robot_observations(ds: mrclam.Dataset, tables, landmarks: bool = False) -> list[Observation]:
+def robot_observations(ds: mrclam.Dataset, tables, landmarks: bool = False,
+                       range_model: RangeModel | None = None) -> list[Observation]:
     """Every robot-to-robot measurement (robot-to-landmark with ``landmarks``) as an
-    Observation (noise from the tables), time-sorted (stable by observer)."""
+    Observation (noise from the tables; range corrected by ``range_model`` when given),
+    time-sorted (stable by observer)."""
     rt, bt = tables
     out = []
     targets = set(ds.landmarks) if landmarks else set(ds.robots)
     for rid in ds.robots:
         m = ds.measurements[rid]
-        for t_us, tgt, r, b in zip(m.t_us.tolist(), m.target.tolist(), m.range_m.tolist(),
-                                   m.bearing_rad.tolist(), strict=True):
+        rng, brg = m.range_m, m.bearing_rad
+        if range_model is not None:
+            rng = range_model.correct(rid, m.range_m, m.bearing_rad)
+            brg = range_model.correct_bearing(rid, m.bearing_rad)
+        for t_us, tgt, r, b in zip(m.t_us.tolist(), m.target.tolist(), rng.tolist(),
+                                   brg.tolist(), strict=True):
             if tgt in targets and tgt != rid and r >= 0.0:
                 out.append(Observation(rid, tgt, int(t_us), r, b, float(rt.sigma_at(r)) ** 2,
                                        float(bt.sigma_at(r)) ** 2))
@@ -270,11 +369,13 @@ def collaborative(ds, obs: list[Observation], window_s: float):
     return np.array(errs), np.array(rngs), np.array(times, dtype=np.int64), np.array(tgts)
 
 
-def _point_coverage(ds, times, tgts, robots, hz, window_s) -> float:
-    """Share of grid times (of the given robots) within window_s of a scored estimate."""
+def _point_coverage(ds, times, tgts, robots, hz, window_s, from_us: int = 0) -> float:
+    """Share of grid times (of the given robots, from ``from_us`` on) within window_s of a
+    scored estimate."""
     total = hit = 0
     for rid in robots:
         grid, _ = _grid(ds, rid, hz)
+        grid = grid[grid >= from_us]
         total += len(grid)
         t = np.sort(times[tgts == rid])
         if t.size == 0:
@@ -350,6 +451,14 @@ def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[in
     return out, dict(eng.counters)
 
 
+def _from(tracks: dict, t_from: int) -> dict:
+    """The tracks' grid entries at or after ``t_from`` (all when 0)."""
+    if t_from <= 0:
+        return tracks
+    return {rid: tuple(a[g >= t_from] for a in (g, xy, phi, v))
+            for rid, (g, xy, phi, v) in tracks.items()}
+
+
 def _score_tracks(ds, tracks: dict, with_heading: bool):
     errs, herrs, valid_n, total_n = [], [], 0, 0
     for rid, (grid, xy, phi, valid) in tracks.items():
@@ -371,31 +480,44 @@ def _score_tracks(ds, tracks: dict, with_heading: bool):
 
 def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float = 0.25,
              anchors=(1, 2), robots=None, landmarks: bool = False, correlated: bool = True,
-             calibrate_time: bool = False):
+             calibrate_time: bool = False, range_calibration: bool = True,
+             holdout: bool = False):
     """All four modes on one MRCLAM folder. Returns (summary dict, details for plots).
 
     ``landmarks``: also fuse the robots' measurements of the fixed landmarks (static anchors)
     in the filtered and anchored modes (individual/collaborative never use them).
     ``correlated``: give the engine the error correlation characterised from the landmarks
     (``characterise_correlation``); False treats successive measurements as independent.
-    ``calibrate_time``: correct the measurement stamps by ``characterise_latency`` first."""
+    ``calibrate_time``: correct the measurement stamps by ``characterise_latency`` first.
+    ``range_calibration``: correct every range by the per-observer ``RangeModel`` calibrated
+    from the landmark sightings (``characterise_range``); False uses the raw ranges.
+    ``holdout``: characterise everything (latency, range model, noise, correlation) from the
+    landmark sightings of the first half of the recording only, and score every mode on the
+    second half only (the filters still run from the start)."""
     ds = mrclam.load(path, robots)
-    latency_us = characterise_latency(ds) if calibrate_time else 0
+    t_end = max(int(g.t_us[-1]) for g in ds.groundtruth.values())
+    until = t_end // 2 if holdout else None
+    latency_us = characterise_latency(ds, until_us=until) if calibrate_time else 0
     ds = shift_measurements(ds, latency_us)
-    tables = characterise_noise(ds)
-    obs = robot_observations(ds, tables)
-    lm_obs = robot_observations(ds, tables, landmarks=True) if landmarks else []
-    config = characterise_correlation(ds) if correlated else {}
+    rmodel = characterise_range(ds, until) if range_calibration else None
+    tables = characterise_noise(ds, until_us=until, range_model=rmodel)
+    obs = robot_observations(ds, tables, range_model=rmodel)
+    lm_obs = robot_observations(ds, tables, landmarks=True, range_model=rmodel) \
+        if landmarks else []
+    config = characterise_correlation(ds, until_us=until, range_model=rmodel) \
+        if correlated else {}
     if not obs:
         raise ConfigError(f"{path}: no robot-to-robot measurements")
     ind = individual(ds, obs)
     col = collaborative(ds, obs, window_s)
     observed = sorted({o.target_id for o in obs})
+    t_from = 0 if until is None else until
+    ind_s, col_s = (tuple(a[r[2] >= t_from] for a in r) for r in (ind, col))
     summary = {
-        "individual": _stats(ind[0], _point_coverage(ds, ind[2], ind[3], observed, hz,
-                                                     window_s)),
-        "collaborative": _stats(col[0], _point_coverage(ds, col[2], col[3], observed, hz,
-                                                        window_s)),
+        "individual": _stats(ind_s[0], _point_coverage(ds, ind_s[2], ind_s[3], observed, hz,
+                                                       window_s, t_from)),
+        "collaborative": _stats(col_s[0], _point_coverage(ds, col_s[2], col_s[3], observed, hz,
+                                                          window_s, t_from)),
     }
     filtered, counters_f = {}, {}
     for rid in observed:
@@ -404,13 +526,14 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
         filtered.update(tr)
         for k, v in cnt.items():
             counters_f[k] = counters_f.get(k, 0) + v
-    summary["filtered"] = _score_tracks(ds, filtered, False)
+    summary["filtered"] = _score_tracks(ds, _from(filtered, t_from), False)
     anchor_set = {a for a in anchors if a in ds.robots}
     estimated = [r for r in ds.robots if r not in anchor_set]
     anchored, counters_a = run_engine(ds, obs, anchor_set, estimated, motion, hz, lm_obs,
                                       config)
-    summary["anchored"] = _score_tracks(ds, anchored, True)
+    summary["anchored"] = _score_tracks(ds, _from(anchored, t_from), True)
     details = {"ds": ds, "tables": tables, "config": config, "latency_us": latency_us,
+               "range_model": rmodel, "scored_from_us": t_from,
                "individual": ind, "collaborative": col, "filtered": filtered, "anchored": anchored,
                "counters": {"filtered": counters_f, "anchored": counters_a}}
     return summary, details
@@ -476,6 +599,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--white", action="store_true",
                         help="treat successive measurements' errors as independent (do not use "
                              "the correlation characterised from the landmarks)")
+    parser.add_argument("--raw-range", action="store_true",
+                        help="use the ranges as reported (no per-observer range calibration "
+                             "from the landmark sightings)")
+    parser.add_argument("--holdout", action="store_true",
+                        help="characterise from the landmark sightings of the first half of "
+                             "the recording only; score the second half only")
     parser.add_argument("--landmarks", action="store_true",
                         help="also fuse robot-to-fixed-landmark measurements (static anchors) in "
                              "the filtered and anchored modes")
@@ -484,7 +613,8 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--grid-hz and --window must be > 0")
     summary, details = evaluate(args.dir, args.motion, args.grid_hz, args.window,
                                 tuple(args.anchors), landmarks=args.landmarks,
-                                correlated=not args.white, calibrate_time=args.calibrate_time)
+                                correlated=not args.white, calibrate_time=args.calibrate_time,
+                                range_calibration=not args.raw_range, holdout=args.holdout)
     if args.plots:
         for p in _plots(details, args.plots):
             print(f"wrote {p}", file=sys.stderr)
@@ -496,6 +626,15 @@ def main(argv: list[str] | None = None) -> int:
     print("noise from landmarks: range sigma " + " ".join(
         f"{d:.1f}m:{s:.3f}" for d, s in zip(rt.distance_m, rt.sigma, strict=True))
         + f"; bearing sigma median {float(np.median(bt.sigma)):.4f} rad")
+    rm = details["range_model"]
+    if rm is not None:
+        kind = "depth (range = reported / cos bearing)" if rm.depth else "range as reported"
+        print(f"range model from landmarks: {kind}; per observer offset_m/scale/bearing_rad "
+              + " ".join(f"{r}:{rm.offset_m[r]:+.3f}/{rm.scale[r]:.3f}/"
+                         f"{rm.bearing_offset_rad[r]:+.4f}" for r in sorted(rm.offset_m)))
+    if details["scored_from_us"]:
+        print(f"hold-out: characterised before t = {details['scored_from_us'] / 1e6:.0f} s, "
+              "scored after")
     if details["latency_us"]:
         print(f"measurement stamps shifted by {details['latency_us'] / 1e3:+.0f} ms "
               "(latency from the landmarks)")

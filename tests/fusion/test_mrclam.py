@@ -111,24 +111,62 @@ def test_json_shape_and_plots(report):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
 
 
-def test_individual_matches_the_published_figure(report):
-    ind = report[0]["individual"]
+@needs_data
+def test_individual_raw_ranges_match_the_published_figure():
+    ds = mrclam.load(DATA)
+    obs = evaluate.robot_observations(ds, evaluate.characterise_noise(ds))
+    err = evaluate.individual(ds, obs)[0]
     # README: median 0.083 m, p95 0.237 m, max 7.4 m (mis-read barcodes) for eq. 3-7 alone
-    assert ind["median_m"] == pytest.approx(0.083, abs=0.005)
-    assert ind["p95_m"] == pytest.approx(0.237, abs=0.015)
-    assert ind["max_m"] > 5.0
+    assert np.median(err) == pytest.approx(0.083, abs=0.005)
+    assert np.percentile(err, 95) == pytest.approx(0.237, abs=0.015)
+    assert err.max() > 5.0
+
+
+def test_range_calibration_from_landmarks_improves_the_fixes(report):
+    ind = report[0]["individual"]
+    # the camera reports depth, not range; per-observer offset/scale from the landmarks
+    assert ind["median_m"] < 0.05 and ind["p95_m"] < 0.15
+    assert ind["max_m"] > 5.0  # the mis-reads are still there: gating is the filter's job
+
+
+@needs_data
+def test_range_model_characterised_from_landmarks():
+    ds = mrclam.load(DATA)
+    model = evaluate.characterise_range(ds)
+    assert model.depth  # a size-based camera range is the depth along the optical axis
+    assert set(model.offset_m) == set(ds.robots)
+    for rid in ds.robots:
+        assert -0.05 < model.offset_m[rid] < 0.2 and 0.95 < model.scale[rid] < 1.1
+    # the same model from the first half of the sightings alone (hold-out)
+    half = evaluate.characterise_range(ds, until_us=int(ds.groundtruth[1].t_us[-1]) // 2)
+    assert half.depth
+    for rid in ds.robots:
+        at4 = model.offset_m[rid] + 4.0 * model.scale[rid]
+        assert abs(half.offset_m[rid] + 4.0 * half.scale[rid] - at4) < 0.03
+    # correcting removes the bearing-dependent shortfall: landmark residual spread shrinks
+    raw = evaluate.characterise_noise(ds)[0]
+    cal = evaluate.characterise_noise(ds, range_model=model)[0]
+    assert np.all(cal.sigma < 0.5 * raw.sigma)
 
 
 def test_collaborative_beats_individual(report):
     s = report[0]
-    assert s["collaborative"]["median_m"] < 0.8 * s["individual"]["median_m"]
+    # with calibrated ranges the typical fix is already ~3 cm; fusing two observers mainly
+    # removes the tail (a residual range offset common to both does not average out)
+    assert s["collaborative"]["p95_m"] < 0.85 * s["individual"]["p95_m"]
+    assert s["collaborative"]["median_m"] < 1.15 * s["individual"]["median_m"]
     assert s["collaborative"]["max_m"] < 1.0
 
 
 def test_filtered_gates_outliers_and_improves(report):
     f, ind = report[0]["filtered"], report[0]["individual"]
-    assert f["median_m"] < 0.8 * ind["median_m"]
-    assert f["p95_m"] < ind["p95_m"]
+    # the filter gives an estimate most of the time (not only at a measurement), at about the
+    # single fix's accuracy, and none of the barcode mis-reads gets through
+    assert f["coverage"] > 3.0 * ind["coverage"]
+    assert f["median_m"] < 1.5 * ind["median_m"]
+    assert ind["max_m"] > 5.0 and f["max_m"] < 0.5
+    # and better than the raw-range fixes' published figures (median 0.083 m, p95 0.237 m)
+    assert f["median_m"] < 0.8 * 0.083 and f["p95_m"] < 0.237
 
 
 def test_filtered_meets_max_and_coverage_targets(report):
@@ -138,10 +176,10 @@ def test_filtered_meets_max_and_coverage_targets(report):
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "measured on Dataset 6: filtered median 0.060 m, p95 0.22 m (max 0.44 m, coverage 0.83 "
-    "met); the range errors of one robot pair are strongly time-correlated (rho ~0.93 "
-    "exp(-dt/8 s), per-pair biases up to 0.13 m), so filtering over time averages little out "
-    "and the honest covariance keeps p95 near 2.45 x the 0.08 m typical std"))
+    "measured on Dataset 6 (2 Hz grid): filtered median 0.043 m (met), p95 0.139 m (target "
+    "0.12), max 0.49 m, coverage 0.86; with the landmark-calibrated range model the fixes "
+    "are good to ~3 cm, and the tail comes from coasting on wheel odometry between sightings "
+    "(error p95 0.08 m within 0.5 s of a sighting, 0.14 m at 5-10 s, 0.2 m at 10-20 s)"))
 def test_filtered_meets_accuracy_targets(report):
     f = report[0]["filtered"]
     assert f["median_m"] <= 0.05 and f["p95_m"] <= 0.12
