@@ -17,7 +17,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -782,6 +782,50 @@ def _summary(controller: UnitController) -> str:
     return f"unit {controller.unit_id}: {faults}"
 
 
+class _MountedEngine:
+    """The fusion engine seen from the robot: this unit's heading minus its mount yaw, so the
+    pose streamer's lever arm and the autopilot's yaw refer to the robot's body, not the unit's."""
+
+    def __init__(self, engine, unit_id: int, mount_yaw_rad: float):
+        self._engine, self._unit_id, self._yaw = engine, unit_id, mount_yaw_rad
+
+    def __getattr__(self, name):
+        return getattr(self._engine, name)
+
+    def estimate(self, unit_id: int, t_us: int):
+        est = self._engine.estimate(unit_id, t_us)
+        if est is None or unit_id != self._unit_id:
+            return est
+        pose = est.pose
+        return replace(est, pose=type(pose)(pose.x_m, pose.y_m,
+                                            wrap_angle(pose.phi_rad - self._yaw)))
+
+
+def build_local_fusion(unit_id: int, pose_out: str, fusion_path, key: bytes | None,
+                       mount_m=(0.0, 0.0, 0.0), mount_yaw_rad: float = 0.0):
+    """A fusion node inside the unit (decentralised: no hub needed for this robot's pose).
+
+    It listens to the swarm's observations (``[swarm] listen`` of ``fusion_path``, the units'
+    broadcast port by default: this unit's own broadcasts arrive there too), fuses them with the
+    anchors of that swarm.toml, and streams this robot's pose to ``pose_out`` (its autopilot).
+    Returns a ``colloc.hub.Hub`` whose ``step(0.0)`` the unit's loop calls every frame.
+    """
+    from colloc.fusion.engine import FusionEngine
+    from colloc.hub import Hub
+    from colloc.mavlink import swarm
+
+    cfg = swarm.load(fusion_path)
+    unit_ids = sorted(set(cfg.unit_ids) | {unit_id})  # fuse what the peers see of each other too
+    own = swarm.UnitOut(unit_id=unit_id, autopilot=pose_out, mount_offset_m=tuple(mount_m),
+                        z_m=float(mount_m[2]), sign_autopilot=key is not None)
+    cfg.units = [own]
+    cfg.tlog = None
+    engine = FusionEngine(unit_ids, cfg.anchors, **cfg.fusion)
+    if mount_yaw_rad:
+        engine = _MountedEngine(engine, unit_id, mount_yaw_rad)
+    return Hub(cfg, engine=engine, key=key, out=None)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``colloc-unit --config unit.toml`` or ``colloc-unit --sim SCENARIO --id K``."""
     parser = argparse.ArgumentParser(prog="colloc-unit", description=__doc__.splitlines()[0])
@@ -802,10 +846,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backend", default="c", choices=("c", "numpy", "warp"))
     parser.add_argument("--status-every", type=float, default=5.0,
                         help="print counters every this many seconds")
+    parser.add_argument("--pose-out", metavar="URL",
+                        help="with --sim: fuse on this unit and stream its pose there")
+    parser.add_argument("--fusion", metavar="SWARM.toml",
+                        help="with --pose-out: anchors and fusion options")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    fusion_node = None
     try:
         if args.config:
+            from colloc import unit_config
+            from colloc.mavlink.keys import load_key
+
             controller, publisher = build_hardware_unit(args.config)
+            cfg = unit_config.load(args.config)
+            if cfg.mavlink.pose_out:
+                m = cfg.mount
+                fusion_node = build_local_fusion(
+                    cfg.unit_id, cfg.mavlink.pose_out, cfg.mavlink.fusion,
+                    load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None,
+                    (m.x_m, m.y_m, m.z_m), m.yaw_rad)
         else:
             if args.id is None:
                 parser.error("--sim needs --id")
@@ -821,6 +880,10 @@ def main(argv: list[str] | None = None) -> int:
                                            epoch_us=args.epoch_us)
             key = load_key(args.key) if args.key else None
             publisher = ObservationPublisher(args.endpoint or None, key, args.id)
+            if args.pose_out:
+                if not args.fusion:
+                    parser.error("--pose-out needs --fusion SWARM.toml")
+                fusion_node = build_local_fusion(args.id, args.pose_out, args.fusion, key)
     except CollocError as exc:
         print(f"colloc-unit: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
@@ -834,6 +897,8 @@ def main(argv: list[str] | None = None) -> int:
                     publisher.send(obs)
             except EndOfStream:
                 break
+            if fusion_node is not None:
+                fusion_node.step(0.0)
             now = time.monotonic()
             if now >= next_health:  # COLLOC_UNIT_STATUS at 1 Hz, with rates since the last
                 health = controller.status()
@@ -850,6 +915,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         publisher.close()
         controller.camera.close()
+        if fusion_node is not None:
+            fusion_node.close()
     print(_summary(controller), flush=True)
     return 0
 

@@ -80,6 +80,7 @@ class MavlinkConfig:
     key_file: Path | None = None
     system_id: int | None = None  # None = the unit id
     pose_out: str | None = None  # autopilot link for this robot's pose, e.g. udpout:...:14550
+    fusion: Path | None = None  # swarm.toml (anchors, fusion options) for fusing on this unit
 
 
 @dataclass(frozen=True)
@@ -300,7 +301,10 @@ def from_dict(data: dict, path: str | Path = "<unit config>") -> UnitConfig:
         key_file=mav.path_value("key_file"),
         system_id=mav.get("system_id", int, None, lambda v: 1 <= v <= 255, "must be 1..255"),
         pose_out=mav.get("pose_out", str, None, lambda v: ":" in v, "must be an endpoint URL"),
+        fusion=mav.path_value("fusion"),
     )
+    if mavlink.pose_out and mavlink.fusion is None:
+        raise mav.error("pose_out", "needs fusion = \"swarm.toml\" (the anchors to fuse with)")
     mav.finish()
 
     nse = root.sub("noise")
