@@ -335,7 +335,8 @@ class Dynamixel:
 
 
 def _now_us() -> int:
-    return time.monotonic_ns() // 1000
+    # Unix-epoch us like every stamp that leaves a process (docs/CONTRACTS.md, time base)
+    return time.time_ns() // 1000
 
 
 class DynamixelPanServo:

@@ -29,7 +29,7 @@ def _parser():
     p.add_argument("--measure", choices=MEASURE_MODES, default="oracle")
     p.add_argument("--trials", type=int, help="placements per position (stationary, intercal)")
     p.add_argument("--samples", type=int, help="lidar/bearing readings per observation")
-    p.add_argument("--particles", type=int, default=1024, help="--measure unit: per target")
+    p.add_argument("--particles", type=int, default=4096, help="--measure unit: per target")
     p.add_argument("--mavlink-out", metavar="URL",
                    help="stream the estimates as MAVLink (udpout:HOST:PORT), paced on sim time")
     return p

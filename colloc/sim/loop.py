@@ -46,9 +46,13 @@ def _controller(world, rig, targets, clock, seed, particles, samples):
     sc = world.scenario
     peers = {t: (world.units[t].top, world.units[t].bottom) for t in targets}
     tracker = build_tracker(list(peers.values()), particles, "c", seed * 1000 + rig.unit_id)
+    # height of the landmarks' colour transition above this camera: lets the unit check that a
+    # detection sits on the image row a landmark at the measured range would
+    transition_dz_m = sc.landmark.base_m + sc.landmark.height_m / 2 - sc.camera.height_m
     return UnitController(rig.unit_id, tracker, rig.servo, rig.lidar, rig.camera, peers,
                           rig.camera.intrinsics, rig.range_table, rig.bearing_table, clock,
-                          landmark_radius_m=sc.landmark.radius_m, lidar_samples=samples)
+                          landmark_radius_m=sc.landmark.radius_m, lidar_samples=samples,
+                          transition_dz_m=transition_dz_m)
 
 
 def run_ticks(units: dict, clock: SimClock, dt_s: float, until_s: float, on_obs=None,
