@@ -52,7 +52,7 @@ def scene(width: int = 640, height: int = 480):
 
 
 def _backend(kind: str, targets: int, particles: int, device: str | None, graph: bool | None,
-             blocking=None):
+             blocking=None, classify=None):
     if kind == "c":
         from colloc.tracker.native import NativeBackend
 
@@ -60,7 +60,7 @@ def _backend(kind: str, targets: int, particles: int, device: str | None, graph:
     from colloc.tracker.warp import WarpBackend
 
     return WarpBackend(targets, particles, seed=1, device=device, graph=graph,
-                       blocking=blocking)
+                       blocking=blocking, classify_frame=classify)
 
 
 def _median_step(backend, frame, lut, top, bottom, min_time_s: float, max_reps: int):
@@ -185,6 +185,8 @@ def main(argv=None) -> int:
     parser.add_argument("--blocking", nargs="*", default=[], metavar="THREADSxPER",
                         help="extra CUDA rows with these resampling blockings, e.g. 128x16")
     parser.add_argument("--gpu-only", action="store_true", help="leave out the CPU rows")
+    parser.add_argument("--classify-rows", action="store_true",
+                        help="extra CUDA rows with the frame classification forced on and off")
     args = parser.parse_args(argv)
     if args.save_scene:
         frame, lut, top, bottom = scene()
@@ -204,6 +206,9 @@ def main(argv=None) -> int:
         for spec in args.blocking:
             threads, per = (int(v) for v in spec.lower().split("x"))
             configs.append((f"{gpu} {spec}", "warp", gpu, True, (threads, per)))
+        if args.classify_rows:
+            configs += [(f"{gpu} cls", "warp", gpu, True, None, True),
+                        (f"{gpu} nocls", "warp", gpu, True, None, False)]
         name = wp.get_device(gpu).name
         title += f"; GPU {name}, D2D copy {copy_bandwidth_gbs(gpu):.0f} GB/s (read+write)"
     if not args.gpu_only:

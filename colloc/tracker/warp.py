@@ -25,7 +25,15 @@ from colloc.tracker.params import INIT_FRAME, LUT_SIZE, PATTERN, PFParams
 
 # Resample + reduce: threads per block and outputs per thread (a block owns block*per_thread
 # contiguous outputs). Warp runs CPU blocks as one thread (block_dim 1): long runs there.
-_BLOCKING = {"cuda": (256, 8), "cpu": (1, 1024)}
+# On CUDA more outputs per thread pay once N fills the GPU (H100, dev G/s at 256 threads:
+# per-thread 4/8/16 gave 0.81/0.72/0.60 at N=64K, 6.96/7.61/6.39 at 1M, 8.94/10.28/11.32 at 4M).
+_CUDA_THREADS = 256
+_CUDA_PER_THREAD = ((1 << 17, 4), (1 << 21, 8), (1 << 62, 16))  # (N up to, outputs/thread)
+_CPU_PER_THREAD = 1024
+
+
+def _cuda_per_thread(n: int) -> int:
+    return next(per for limit, per in _CUDA_PER_THREAD if n <= limit)
 _PARTIALS = 7  # per block: sum x, sum y, sum xx, sum xy, sum yy, sum s, hits
 
 
@@ -191,7 +199,10 @@ def _kernels() -> types.SimpleNamespace:
         s = wp.min(wp.max(s, s_min), s_max)
         fw = float(width)
         fh = float(height)
-        if is_lost and uniform(draw(key, wp.uint32(5))) < reseed_fraction:
+        reseed = False
+        if is_lost:  # the reseed draws are needed only while the target is lost
+            reseed = uniform(draw(key, wp.uint32(5))) < reseed_fraction
+        if reseed:
             x = uniform(draw(key, wp.uint32(6))) * fw
             y = uniform(draw(key, wp.uint32(7))) * fh
             vx = 0.0
@@ -466,8 +477,9 @@ class WarpBackend:
     graph : bool or None
         Capture the whole step into a CUDA graph (default: on for CUDA devices).
     classify_frame : bool or None
-        Classify every pixel through the LUT once per frame before the particle tests (default:
-        on for CUDA, where it turns three scattered byte loads and a LUT load per test into one).
+        Classify every pixel through the LUT once per frame before the particle tests, turning
+        three byte loads and a LUT load per test into one 2-byte load. Default: on CUDA when the
+        tests outnumber the pixels (8 * T * N >= width * height), never on the CPU.
     blocking : (int, int) or None
         Resampling blocks: (threads per block, outputs per thread); a tuning knob for benchmarks.
     """
@@ -492,7 +504,8 @@ class WarpBackend:
         self.device = wp.get_device(device or default_device())
         cuda = self.device.is_cuda
         self.graph_enabled = cuda if graph is None else bool(graph)
-        self.classify_frame = cuda if classify_frame is None else bool(classify_frame)
+        self._classify_option = classify_frame
+        self.classify_frame = bool(classify_frame)  # settled in init(), once the size is known
         self.width = 0
         self.height = 0
         self._graph = None
@@ -509,7 +522,9 @@ class WarpBackend:
         self._top = wp.zeros(t, dtype=wp.uint16, device=d)
         self._bottom = wp.zeros(t, dtype=wp.uint16, device=d)
         self._pattern = wp.array(PATTERN, dtype=wp.vec2, device=d)
-        self._block, per_thread = blocking or _BLOCKING["cuda" if cuda else "cpu"]
+        if blocking is None:
+            blocking = (_CUDA_THREADS, _cuda_per_thread(n)) if cuda else (1, _CPU_PER_THREAD)
+        self._block, per_thread = blocking
         if not cuda:
             self._block = 1  # Warp's CPU blocks are one thread
         if self._block < 1 or per_thread < 1:
@@ -569,7 +584,11 @@ class WarpBackend:
         if int(width) < 1 or int(height) < 1:
             raise ValueError(f"image size must be positive, got {width}x{height}")
         width, height = int(width), int(height)
-        if (width, height) != (self.width, self.height):
+        classify = self._classify_option
+        if classify is None:
+            classify = self.device.is_cuda and 8 * self.targets * self.particles >= width * height
+        if (width, height) != (self.width, self.height) or bool(classify) != self.classify_frame:
+            self.classify_frame = bool(classify)
             d = self.device
             self._frame = wp.zeros((height, width, 3), dtype=wp.uint8, device=d)
             self._frame_host = self._host_twin(self._frame)
