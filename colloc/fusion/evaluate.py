@@ -172,6 +172,60 @@ def characterise_latency(ds: mrclam.Dataset, span_s: float = 0.3, step_s: float 
     return best[1]
 
 
+def characterise_odometry_lag(ds: mrclam.Dataset, span_s: float = 0.5, step_s: float = 0.01,
+                              until_us: int | None = None) -> int:
+    """How late the wheel odometry acts against the camera's stamps (us), from the robots' own
+    sensors alone: between two sightings of one fixed landmark less than 0.5 s apart, the
+    bearing changes by -(yaw turned) + (distance driven) sin(bearing) / range, both integrated
+    from the odometry. The shift of the odometry stamps that best predicts those bearing
+    changes (smallest robust spread, MAD, of the misfit: mis-reads do not count) is the lag;
+    add it to the odometry stamps. No ground truth is used: a deployed unit can do the same."""
+    rows = []
+    for rid in ds.robots:
+        od = ds.odometry.get(rid)
+        m = ds.measurements[rid]
+        if od is None or len(od.t_us) < 2:
+            continue
+        dt = np.diff(od.t_us) * 1e-6
+        c_yaw = np.concatenate([[0.0], np.cumsum(od.omega_radps[:-1] * dt)])
+        c_path = np.concatenate([[0.0], np.cumsum(od.v_mps[:-1] * dt)])
+        for lid in ds.landmarks:
+            idx = np.flatnonzero(m.target == lid)
+            if until_us is not None:
+                idx = idx[m.t_us[idx] < until_us]
+            if len(idx) < 2:
+                continue
+            t, b, r = m.t_us[idx], m.bearing_rad[idx], m.range_m[idx]
+            ok = (np.diff(t) > 0) & (np.diff(t) <= 500_000)
+            if ok.any():
+                rows.append((od.t_us, c_yaw, c_path, t[:-1][ok], t[1:][ok],
+                             wrap_angle(b[1:][ok] - b[:-1][ok]),
+                             0.5 * (b[1:][ok] + b[:-1][ok]), 0.5 * (r[1:][ok] + r[:-1][ok])))
+    if not rows:
+        return 0
+
+    def residuals(shift_us):
+        out = []
+        for ot, cy, cp, t1, t2, db, bm, rm in rows:
+            yaw = np.interp(t2 - shift_us, ot, cy) - np.interp(t1 - shift_us, ot, cy)
+            path = np.interp(t2 - shift_us, ot, cp) - np.interp(t1 - shift_us, ot, cp)
+            out.append(db - (-yaw + path * np.sin(bm) / np.maximum(rm, 0.1)))
+        return np.concatenate(out)
+
+    best = (math.inf, 0)
+    for shift_us in np.round(np.arange(-span_s, span_s + 1e-9, step_s) * 1e6).astype(np.int64):
+        cost = _mad(residuals(int(shift_us)))
+        if cost < best[0]:
+            best = (cost, int(shift_us))
+    return best[1]
+
+
+def shift_odometry(ds: mrclam.Dataset, shift_us: int) -> mrclam.Dataset:
+    """A copy of the dataset with every odometry stamp moved by ``shift_us``."""
+    odo = {r: dataclasses.replace(o, t_us=o.t_us + shift_us) for r, o in ds.odometry.items()}
+    return dataclasses.replace(ds, odometry=odo)
+
+
 def shift_measurements(ds: mrclam.Dataset, shift_us: int) -> mrclam.Dataset:
     """A copy of the dataset with every measurement stamp moved by ``shift_us``."""
     meas = {r: dataclasses.replace(m, t_us=m.t_us + shift_us) for r, m in ds.measurements.items()}
@@ -481,7 +535,7 @@ def _score_tracks(ds, tracks: dict, with_heading: bool):
 def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float = 0.25,
              anchors=(1, 2), robots=None, landmarks: bool = False, correlated: bool = True,
              calibrate_time: bool = False, range_calibration: bool = True,
-             holdout: bool = False):
+             holdout: bool = False, odometry_lag: bool = True):
     """All four modes on one MRCLAM folder. Returns (summary dict, details for plots).
 
     ``landmarks``: also fuse the robots' measurements of the fixed landmarks (static anchors)
@@ -491,6 +545,8 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
     ``calibrate_time``: correct the measurement stamps by ``characterise_latency`` first.
     ``range_calibration``: correct every range by the per-observer ``RangeModel`` calibrated
     from the landmark sightings (``characterise_range``); False uses the raw ranges.
+    ``odometry_lag``: shift the odometry stamps by ``characterise_odometry_lag`` (motion
+    "odometry" only).
     ``holdout``: characterise everything (latency, range model, noise, correlation) from the
     landmark sightings of the first half of the recording only, and score every mode on the
     second half only (the filters still run from the start)."""
@@ -499,6 +555,9 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
     until = t_end // 2 if holdout else None
     latency_us = characterise_latency(ds, until_us=until) if calibrate_time else 0
     ds = shift_measurements(ds, latency_us)
+    odo_lag_us = characterise_odometry_lag(ds, until_us=until) \
+        if odometry_lag and motion == "odometry" else 0
+    ds = shift_odometry(ds, odo_lag_us)
     rmodel = characterise_range(ds, until) if range_calibration else None
     tables = characterise_noise(ds, until_us=until, range_model=rmodel)
     obs = robot_observations(ds, tables, range_model=rmodel)
@@ -533,7 +592,7 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
                                       config)
     summary["anchored"] = _score_tracks(ds, _from(anchored, t_from), True)
     details = {"ds": ds, "tables": tables, "config": config, "latency_us": latency_us,
-               "range_model": rmodel, "scored_from_us": t_from,
+               "range_model": rmodel, "scored_from_us": t_from, "odometry_lag_us": odo_lag_us,
                "individual": ind, "collaborative": col, "filtered": filtered, "anchored": anchored,
                "counters": {"filtered": counters_f, "anchored": counters_a}}
     return summary, details
@@ -602,6 +661,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--raw-range", action="store_true",
                         help="use the ranges as reported (no per-observer range calibration "
                              "from the landmark sightings)")
+    parser.add_argument("--raw-odometry-time", action="store_true",
+                        help="use the odometry stamps as logged (no lag estimated from the "
+                             "landmark bearings)")
     parser.add_argument("--holdout", action="store_true",
                         help="characterise from the landmark sightings of the first half of "
                              "the recording only; score the second half only")
@@ -614,7 +676,8 @@ def main(argv: list[str] | None = None) -> int:
     summary, details = evaluate(args.dir, args.motion, args.grid_hz, args.window,
                                 tuple(args.anchors), landmarks=args.landmarks,
                                 correlated=not args.white, calibrate_time=args.calibrate_time,
-                                range_calibration=not args.raw_range, holdout=args.holdout)
+                                range_calibration=not args.raw_range, holdout=args.holdout,
+                                odometry_lag=not args.raw_odometry_time)
     if args.plots:
         for p in _plots(details, args.plots):
             print(f"wrote {p}", file=sys.stderr)
@@ -635,6 +698,9 @@ def main(argv: list[str] | None = None) -> int:
     if details["scored_from_us"]:
         print(f"hold-out: characterised before t = {details['scored_from_us'] / 1e6:.0f} s, "
               "scored after")
+    if details["odometry_lag_us"]:
+        print(f"odometry stamps shifted by {details['odometry_lag_us'] / 1e3:+.0f} ms "
+              "(its lag behind the camera, from landmark bearings and odometry alone)")
     if details["latency_us"]:
         print(f"measurement stamps shifted by {details['latency_us'] / 1e3:+.0f} ms "
               "(latency from the landmarks)")

@@ -464,5 +464,14 @@ def _ci_update(trk: Track, nu0, nu1, h, r00, r01, r11) -> float:
         det = P[0][0] * P[1][1] - P[0][1] * P[1][0]
         if det < best[0]:
             best = (det, s, P)
-    trk.s, trk.P = best[1], best[2]
+    P = best[2]
+    if P[2][2] > HEADING_UNKNOWN_VAR:
+        # CI inflates what the measurement does not see (P / w): repeated, it would blow the
+        # heading variance up without bound; no heading is less known than "unknown"
+        f = math.sqrt(HEADING_UNKNOWN_VAR / P[2][2])
+        for i in range(5):
+            P[2][i] *= f
+            P[i][2] = P[2][i]
+        P[2][2] = HEADING_UNKNOWN_VAR
+    trk.s, trk.P = best[1], P
     return d2

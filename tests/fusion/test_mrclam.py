@@ -214,6 +214,18 @@ def test_latency_from_landmarks_improves_the_fixes():
 
 
 @needs_data
+def test_odometry_lag_from_landmark_bearings():
+    ds = mrclam.load(DATA)
+    lag = evaluate.characterise_odometry_lag(ds)
+    # the logged wheel speeds act a little later than their stamps (no ground truth used)
+    assert 50_000 <= lag <= 400_000
+    half = evaluate.characterise_odometry_lag(ds, until_us=int(ds.groundtruth[1].t_us[-1]) // 2)
+    assert abs(half - lag) <= 100_000
+    shifted = evaluate.shift_odometry(ds, lag)
+    assert np.array_equal(shifted.odometry[2].t_us, ds.odometry[2].t_us + lag)
+
+
+@needs_data
 def test_noise_characterised_from_landmarks_grows_with_range():
     ds = mrclam.load(DATA)
     rng_t, brg_t = evaluate.characterise_noise(ds)

@@ -264,3 +264,19 @@ def test_nees_in_95_percent_band_cv():
     inside = np.mean((mean >= lo) & (mean <= hi))
     assert inside >= 0.85, (inside, mean.min(), mean.max())
     assert lo < nees[:, 5:].mean() < hi
+
+
+def test_covariance_intersection_never_makes_the_heading_less_known_than_unknown():
+    # CI fuses P / w: whatever the measurement does not see (here the heading: a position fix)
+    # is inflated by 1 / w each time; repeated, it must stop at "unknown", finite
+    trk = tk.Track()
+    trk.initialise(0, 3.0, 1.0, ((1e-2, 0.0), (0.0, 1e-2)), phi=0.3, var_phi=0.5)
+    for k in range(1, 200):
+        trk.advance(k * 10_000)
+        r, direction, _, h_tgt = tk.rb_jacobian(0.0, 0.0, trk.s[0], trk.s[1])
+        h = ((h_tgt[0][0], h_tgt[0][1], 0.0), (h_tgt[1][0], h_tgt[1][1], 0.0))
+        assert trk.fuse(k * 10_000, math.hypot(3.0, 1.0) - r,
+                        tk.wrap(math.atan2(1.0, 3.0) - direction), h, 1e-3, 0.0, 1e-4, ci=True)
+        assert trk.P[2][2] <= tk.HEADING_UNKNOWN_VAR
+    P = np.array(trk.P)
+    assert np.all(np.isfinite(P)) and np.all(np.linalg.eigvalsh(P) > -1e-12)
