@@ -49,6 +49,7 @@ class PoseSample:
     east_m: float
     yaw_rad: float
     cov_ne: np.ndarray  # 2x2 over (north, east)
+    yaw_sigma_rad: float
     quality: int
     reset_counter: int
 
@@ -98,9 +99,11 @@ def _pose_sample(msg) -> PoseSample:
     w, x, y, z = msg.q
     yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     c = msg.pose_covariance  # upper triangle of the 6x6 over (x, y, z, roll, pitch, yaw)
-    cov = np.array([[c[0], c[1]], [c[1], c[6]]]) if math.isfinite(c[0]) else np.full((2, 2), np.nan)
+    known = math.isfinite(c[0])
+    cov = np.array([[c[0], c[1]], [c[1], c[6]]]) if known else np.full((2, 2), np.nan)
+    yaw_sigma = math.sqrt(max(c[20], 0.0)) if known else math.inf
     return PoseSample(time.time_ns() // 1000, int(msg.time_usec), float(msg.x), float(msg.y),
-                      yaw, cov, int(msg.quality), int(msg.reset_counter))
+                      yaw, cov, yaw_sigma, int(msg.quality), int(msg.reset_counter))
 
 
 def _swarm_toml(scn, key_path: Path, hub_port: int, ap_port: int, tlog: Path) -> str:
@@ -108,7 +111,10 @@ def _swarm_toml(scn, key_path: Path, hub_port: int, ap_port: int, tlog: Path) ->
 
     world = World(scn, 0)
     lines = ["[swarm]", f'key_file = "{key_path}"', f'listen = "udpin:127.0.0.1:{hub_port}"',
-             f'tlog = "{tlog}"', "status_period_s = 5.0", ""]
+             f'tlog = "{tlog}"', "status_period_s = 5.0", "",
+             # the demo's robots drive at <= 0.25 m/s with a few stops: velocity changes of
+             # ~0.2 m/s every ~10 s are an acceleration density of ~0.004 m^2/s^3
+             "[fusion]", "q_acc = 0.005", ""]
     for u in scn.units:
         lines += ["[[unit]]", f"id = {u.id}", f'autopilot = "udpout:127.0.0.1:{ap_port}"',
                   "rate_hz = 30.0", 'messages = ["odometry"]', "sign_autopilot = true", ""]
@@ -155,12 +161,13 @@ def analyse(stats: SinkStats, scn, epoch_us: int, seed: int, tlog: Path) -> dict
                 continue
             truth = world.pose(u.id, t_s)
             # NED: north = y, east = x, yaw_ned = pi/2 - phi
-            err_m = math.hypot(s.north_m - truth.y_m, s.east_m - truth.x_m)
+            err_ne = np.array([s.north_m - truth.y_m, s.east_m - truth.x_m])
             err_yaw = abs(wrap_angle(s.yaw_rad - (math.pi / 2 - truth.phi_rad)))
-            rows.append((t_s, err_m, err_yaw, s))
+            rows.append((t_s, float(np.hypot(*err_ne)), err_yaw, s, err_ne))
         span_s = ((samples[-1].t_rx_us - samples[0].t_rx_us) / 1e6) if len(samples) > 1 else 0.0
         errs = np.array([r[1] for r in rows])
         yaws = np.array([r[2] for r in rows])
+        yaw_sigmas = np.array([r[3].yaw_sigma_rad for r in rows])
         report["robots"][u.id] = {
             "anchor": bool(u.anchor),
             "messages": len(samples),
@@ -171,10 +178,25 @@ def analyse(stats: SinkStats, scn, epoch_us: int, seed: int, tlog: Path) -> dict
             "heartbeats": stats.heartbeats.get(u.id, 0),
             "position_error_m": _percentiles(errs),
             "heading_error_rad": _percentiles(yaws),
+            "yaw_sigma_rad": _percentiles(yaw_sigmas),
+            # consistency of the reported covariance: ~95% inside the 95% region when honest
+            "yaw_in_95": float(np.mean(yaws <= 1.96 * yaw_sigmas)) if rows else None,
+            "position_in_95": float(np.mean([_in_95(r[4], r[3].cov_ne) for r in rows]))
+            if rows else None,
             "resets": max((s.reset_counter for s in samples), default=0),
             "_rows": rows,
         }
     return report
+
+
+def _in_95(err_ne: np.ndarray, cov_ne: np.ndarray) -> bool:
+    """Inside the 95% ellipse of the reported covariance (chi-square, 2 dof: 5.991)."""
+    if not np.all(np.isfinite(cov_ne)):
+        return False
+    try:
+        return float(err_ne @ np.linalg.solve(cov_ne, err_ne)) <= 5.991
+    except np.linalg.LinAlgError:
+        return False
 
 
 def _percentiles(x: np.ndarray) -> dict:
@@ -189,17 +211,28 @@ def _fmt(value, scale=1.0, digits=3) -> str:
     return "-" if value is None else f"{value * scale:.{digits}f}"
 
 
+def _share(x) -> str:
+    return "-" if x is None else f"{x:.0%}"
+
+
 def print_table(report: dict, out=sys.stdout) -> None:
     head = (f"{'robot':>5} {'role':<7} {'poses':>6} {'tracked':>7} {'pos err med':>11} "
-            f"{'p95 [m]':>8} {'yaw err med':>11} {'p95 [deg]':>9} {'rate [Hz]':>9}")
+            f"{'p95 [m]':>7} {'in95':>5} {'yaw err med':>11} {'p95':>6} {'sig med':>7} "
+            f"{'in95':>5} {'rate [Hz]':>9}")
     print(head, file=out)
     print("-" * len(head), file=out)
     for uid, r in report["robots"].items():
-        pe, he = r["position_error_m"], r["heading_error_rad"]
+        pe, he, hs = r["position_error_m"], r["heading_error_rad"], r["yaw_sigma_rad"]
+        deg = 180 / math.pi
         print(f"{uid:>5} {'anchor' if r['anchor'] else 'robot':<7} {r['messages']:>6} "
-              f"{r['tracked_share']:>7.0%} {_fmt(pe['median']):>11} {_fmt(pe['p95']):>8} "
-              f"{_fmt(he['median'], 180 / math.pi, 2):>11} {_fmt(he['p95'], 180 / math.pi, 2):>9} "
-              f"{r['rate_hz']:>9.1f}", file=out)
+              f"{r['tracked_share']:>7.0%} {_fmt(pe['median']):>11} {_fmt(pe['p95']):>7} "
+              f"{_share(r['position_in_95']):>5} {_fmt(he['median'], deg, 1):>11} "
+              f"{_fmt(he['p95'], deg, 1):>6} {_fmt(hs['median'], deg, 1):>7} "
+              f"{_share(r['yaw_in_95']):>5} {r['rate_hz']:>9.1f}", file=out)
+    print("tracked: share of the poses after the warm-up that the hub marked valid (quality >= 0);"
+          " yaw in degrees; sig med: the yaw sigma the poses report; in95: share of errors inside "
+          "the reported covariance's 95% region (about 95% when the covariance is honest)",
+          file=out)
     lat = report["observation_latency_ms"]
     print(f"capture-to-hub latency of {lat['count']} observations: median "
           f"{_fmt(lat['median'], digits=1)} ms, p99 {_fmt(lat['p99'], digits=1)} ms; "
