@@ -294,10 +294,31 @@ def _kernels() -> types.SimpleNamespace:
                                      inv_n, 0, n - 1)
 
     @wp.kernel
+    def k_block_bounds(cum: wp.array(dtype=wp.int32), ctrl: wp.array(dtype=wp.uint32), n: int,
+                       chunk: int, bounds: wp.array2d(dtype=wp.int32)):
+        # bounds[t, b] = source of block b's first output; bounds[t, nblocks] = N - 1. Sources
+        # are monotone in the output index, so block b's sources lie in [bounds[b], bounds[b+1]].
+        tid = wp.tid()
+        nb1 = bounds.shape[1]
+        t = tid // nb1
+        b = tid - t * nb1
+        base = t * n
+        start = b * chunk
+        j = n - 1
+        if start < n:
+            off = target_offset(cum, base)
+            total = target_cum(cum, base, n - 1, off)
+            inv_n = wp.float64(1.0) / wp.float64(n)
+            j = systematic_source(cum, base, off, total, resample_r(ctrl[0], t, total), start,
+                                  n, inv_n, 0, n - 1)
+        bounds[t, b] = j
+
+    @wp.kernel
     def k_resample_reduce(state_in: wp.array3d(dtype=wp.float32),
                           state_out: wp.array3d(dtype=wp.float32),
                           cum: wp.array(dtype=wp.int32), hit: wp.array(dtype=wp.uint8),
                           ctrl: wp.array(dtype=wp.uint32), n: int, chunk: int,
+                          bounds: wp.array2d(dtype=wp.int32),
                           partials: wp.array3d(dtype=wp.float64)):
         t, b, lane = wp.tid()
         bd = wp.block_dim()
@@ -312,17 +333,13 @@ def _kernels() -> types.SimpleNamespace:
         syy = wp.float64(0.0)
         ss = wp.float64(0.0)
         hits = wp.float64(0.0)
-        # Each block owns the contiguous outputs [start, end). The sources are monotone in i,
-        # so two full searches bound the block's sources and each output searches only that
-        # narrow range (cache-resident) instead of all N.
+        # Each block owns the contiguous outputs [start, end); k_block_bounds found the range of
+        # their sources, so each output searches only that narrow (cache-resident) range.
         start = b * chunk
         end = wp.min(start + chunk, n)
-        j_lo = int(0)  # noqa: UP018
-        j_hi = int(0)  # noqa: UP018
+        j_lo = bounds[t, b]
+        j_hi = bounds[t, b + 1]
         inv_n = wp.float64(1.0) / wp.float64(n)
-        if start < end:
-            j_lo = systematic_source(cum, base, off, total, r, start, n, inv_n, 0, n - 1)
-            j_hi = systematic_source(cum, base, off, total, r, end - 1, n, inv_n, j_lo, n - 1)
         i = start + lane
         while i < end:
             j = systematic_source(cum, base, off, total, r, i, n, inv_n, j_lo, j_hi)
@@ -420,7 +437,8 @@ def _kernels() -> types.SimpleNamespace:
 
     return types.SimpleNamespace(
         k_rng=k_rng, k_init=k_init, k_classify=k_classify, k_predict_weight=k_predict_weight,
-        k_sources=k_sources, k_resample_reduce=k_resample_reduce, k_finalise=k_finalise)
+        k_sources=k_sources, k_block_bounds=k_block_bounds, k_resample_reduce=k_resample_reduce,
+        k_finalise=k_finalise)
 
 
 def rng_fill(seed: int, frame: int, g0: int, count: int, k: int, device=None):
@@ -479,7 +497,8 @@ class WarpBackend:
     classify_frame : bool or None
         Classify every pixel through the LUT once per frame before the particle tests, turning
         three byte loads and a LUT load per test into one 2-byte load. Default: on CUDA when the
-        tests outnumber the pixels (8 * T * N >= width * height), never on the CPU.
+        particles outnumber the pixels (T * N >= width * height; measured crossover on an H100
+        between 64 K and 1 M particles at 640x480), never on the CPU.
     blocking : (int, int) or None
         Resampling blocks: (threads per block, outputs per thread); a tuning knob for benchmarks.
     """
@@ -532,6 +551,7 @@ class WarpBackend:
         self._chunk = self._block * per_thread
         self._nblocks = math.ceil(n / self._chunk)
         self._partials = wp.zeros((t, self._nblocks, _PARTIALS), dtype=wp.float64, device=d)
+        self._bounds = wp.zeros((t, self._nblocks + 1), dtype=wp.int32, device=d)
         self._det = wp.zeros((t, 9), dtype=wp.float64, device=d)
         self._ctrl = wp.zeros(1, dtype=wp.uint32, device=d)  # [frame key] read by the kernels
         # Host side of the transfers: pinned memory on CUDA (graph-capturable async copies),
@@ -586,7 +606,7 @@ class WarpBackend:
         width, height = int(width), int(height)
         classify = self._classify_option
         if classify is None:
-            classify = self.device.is_cuda and 8 * self.targets * self.particles >= width * height
+            classify = self.device.is_cuda and self.targets * self.particles >= width * height
         if (width, height) != (self.width, self.height) or bool(classify) != self.classify_frame:
             self.classify_frame = bool(classify)
             d = self.device
@@ -643,9 +663,12 @@ class WarpBackend:
         wp.utils.array_scan(self._weight, self._cum, inclusive=True)
         mark("scan")
         bd = self._block
+        wp.launch(k.k_block_bounds, dim=t * (self._nblocks + 1), device=d,
+                  inputs=[self._cum, self._ctrl, n, self._chunk, self._bounds])
+        mark("block_bounds")
         wp.launch(k.k_resample_reduce, dim=(t, self._nblocks, bd), block_dim=bd, device=d,
                   inputs=[self._state_a, self._state_b, self._cum, self._hit, self._ctrl, n,
-                          self._chunk, self._partials])
+                          self._chunk, self._bounds, self._partials])
         mark("resample_reduce")
         wp.launch(k.k_finalise, dim=(t, bd), block_dim=bd, device=d,
                   inputs=[self._partials, n, float(p.spread_threshold_px),
