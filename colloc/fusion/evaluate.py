@@ -262,6 +262,22 @@ def characterise_noise(ds: mrclam.Dataset, bins: int = 6, until_us: int | None =
             NoiseTable("bearing", d[keep], sb[keep], bb[keep], n[keep], "mrclam-landmarks"))
 
 
+def characterise_noise_per_observer(ds: mrclam.Dataset, until_us: int | None = None,
+                                    range_model: RangeModel | None = None) -> dict:
+    """``characterise_noise`` for each observer on its own (cameras differ: after the range
+    model one robot's residual spread is twice another's); an observer with too few landmark
+    sightings gets the pooled tables. Returns {robot: (range table, bearing table)}."""
+    pooled = characterise_noise(ds, until_us=until_us, range_model=range_model)
+    out = {}
+    for rid in ds.robots:
+        try:
+            out[rid] = characterise_noise(dataclasses.replace(ds, robots=(rid,)),
+                                          until_us=until_us, range_model=range_model)
+        except ConfigError:
+            out[rid] = pooled
+    return out
+
+
 def characterise_correlation(ds: mrclam.Dataset, max_lag: int = 8, until_us: int | None = None,
                              range_model: RangeModel | None = None) -> dict[str, float]:
     """Time correlation of the range and bearing errors, from the landmark measurements.
@@ -329,11 +345,12 @@ def robot_observations(ds: mrclam.Dataset, tables, landmarks: bool = False,
                        range_model: RangeModel | None = None) -> list[Observation]:
     """Every robot-to-robot measurement (robot-to-landmark with ``landmarks``) as an
     Observation (noise from the tables; range corrected by ``range_model`` when given),
-    time-sorted (stable by observer)."""
-    rt, bt = tables
+    time-sorted (stable by observer). ``tables``: one (range, bearing) pair for every
+    observer, or a dict observer -> pair (``characterise_noise_per_observer``)."""
     out = []
     targets = set(ds.landmarks) if landmarks else set(ds.robots)
     for rid in ds.robots:
+        rt, bt = tables[rid] if isinstance(tables, dict) else tables
         m = ds.measurements[rid]
         rng, brg = m.range_m, m.bearing_rad
         if range_model is not None:
@@ -560,8 +577,10 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
     ds = shift_odometry(ds, odo_lag_us)
     rmodel = characterise_range(ds, until) if range_calibration else None
     tables = characterise_noise(ds, until_us=until, range_model=rmodel)
-    obs = robot_observations(ds, tables, range_model=rmodel)
-    lm_obs = robot_observations(ds, tables, landmarks=True, range_model=rmodel) \
+    per_observer = characterise_noise_per_observer(ds, until, rmodel) if range_calibration \
+        else tables
+    obs = robot_observations(ds, per_observer, range_model=rmodel)
+    lm_obs = robot_observations(ds, per_observer, landmarks=True, range_model=rmodel) \
         if landmarks else []
     config = characterise_correlation(ds, until_us=until, range_model=rmodel) \
         if correlated else {}

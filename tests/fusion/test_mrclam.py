@@ -176,10 +176,12 @@ def test_filtered_meets_max_and_coverage_targets(report):
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "measured on Dataset 6 (2 Hz grid): filtered median 0.043 m (met), p95 0.139 m (target "
-    "0.12), max 0.49 m, coverage 0.86; with the landmark-calibrated range model the fixes "
-    "are good to ~3 cm, and the tail comes from coasting on wheel odometry between sightings "
-    "(error p95 0.08 m within 0.5 s of a sighting, 0.14 m at 5-10 s, 0.2 m at 10-20 s)"))
+    "measured on Dataset 6 (2 Hz grid): filtered median 0.041 m (target 0.05: met), p95 "
+    "0.135 m (target 0.12: missed), max 0.35 m, coverage 0.87. With the landmark-calibrated "
+    "range model a single fix is good to ~3 cm (p95 0.09 m); the tail is dead reckoning on "
+    "wheel odometry between sightings (p95 0.09 m within 0.5 s of a sighting, 0.15 m at 5-10 s, "
+    "0.2 m at 10-20 s), and the odometry error model is consistent with the landmark "
+    "dead-reckoning check, so no honest covariance shrinks it"))
 def test_filtered_meets_accuracy_targets(report):
     f = report[0]["filtered"]
     assert f["median_m"] <= 0.05 and f["p95_m"] <= 0.12
@@ -211,6 +213,20 @@ def test_latency_from_landmarks_improves_the_fixes():
     before = evaluate.individual(ds, evaluate.robot_observations(ds, tables))[0]
     after = evaluate.individual(shifted, evaluate.robot_observations(shifted, tables))[0]
     assert np.median(after) < np.median(before)
+
+
+@needs_data
+def test_noise_per_observer_from_landmarks():
+    ds = mrclam.load(DATA)
+    model = evaluate.characterise_range(ds)
+    per = evaluate.characterise_noise_per_observer(ds, range_model=model)
+    assert set(per) == set(ds.robots)
+    at3 = {r: float(per[r][0].sigma_at(3.0)) for r in ds.robots}
+    assert all(0.005 < v < 0.1 for v in at3.values())
+    assert max(at3.values()) > 1.3 * min(at3.values())  # the cameras do differ
+    obs = evaluate.robot_observations(ds, per, range_model=model)
+    o = next(o for o in obs if o.observer_id == 5)
+    assert o.var_range_m2 == pytest.approx(float(per[5][0].sigma_at(o.range_m)) ** 2)
 
 
 @needs_data
