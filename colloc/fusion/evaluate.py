@@ -1,11 +1,21 @@
 """``colloc eval mrclam DIR [--json] [--plots OUTDIR]``: fusion on real MRCLAM data.
 
-Noise model: characterised the paper's way (IV.C: measurements of targets at known positions)
-from the robots' own measurements of the *fixed landmarks* (Landmark_Groundtruth.dat, observer
-pose from Vicon), robust statistics (median / MAD) per range bin; from the same data the time
-correlation of the errors (rho(dt) = c exp(-dt / tau), given to the engine) and, with
-``--calibrate-time``, the camera's stamp latency. The robot-to-robot measurements that are
-scored are not used for any of it, so nothing is fitted to the scored data.
+Sensor model: characterised the paper's way (IV.C: measurements of targets at known
+positions) from the robots' own measurements of the *fixed landmarks* (Landmark_Groundtruth.dat,
+observer pose from Vicon):
+- range model (``characterise_range``): the camera's "range" is the depth along its optical
+  axis (rho cos bearing; chosen over plain range because it explains the landmark residuals
+  better), then per observer an offset and a scale, and a bearing (mounting yaw) offset. This
+  is what a deployed unit does when it self-calibrates on landmarks of known position; it is
+  applied to every measurement before anything else (``--raw-range``: off);
+- noise per observer and range bin, robust statistics (median / MAD), after that model;
+- the time correlation of the errors (rho(dt) = c exp(-dt / tau), given to the engine);
+- the odometry's lag behind the camera stamps (``characterise_odometry_lag``), from landmark
+  bearings and the odometry alone (no ground truth; ``--raw-odometry-time``: off);
+- with ``--calibrate-time``, the camera's stamp latency.
+The robot-to-robot measurements that are scored are not used for any of it, so nothing is
+fitted to the scored data. ``--holdout`` characterises on the first half of the recording's
+landmark sightings only and scores the second half only.
 
 Modes, each scored against Vicon ground truth of the observed robot:
 - individual: each robot-to-robot measurement on its own (eq. 3-7), observer pose from truth.
