@@ -1,12 +1,13 @@
 """Warp backend of the colour-pair particle filter (docs/tracker-kernel.md), on "cpu" or "cuda".
 
-One step is five stages over all T x N particles at once: (classify the frame through the LUT,
-GPU only), predict + weight, an int32 prefix sum (``wp.utils.array_scan``), resample + block
-partial sums of the estimate, and a per-target finalise. The estimate uses tile reductions (one
-partial per block, then a tree over the partials), never atomics on one address, so results are
-deterministic run to run. On CUDA the whole step, frame upload and detection download included, is
-captured once into a CUDA graph; a step is then one host copy into pinned memory, one graph
-launch and one synchronise. Buffers are allocated in ``__init__``/``init``, never per frame.
+One step runs each stage over all T x N particles in one launch: (classify the frame through the
+LUT, CUDA only), predict + weight, an int32 prefix sum (``wp.utils.array_scan``), per-block
+source bounds, resample + block partial sums of the estimate, and a per-target finalise. The
+estimate uses tile reductions (one partial per block, then a tree over the partials), never
+atomics on one address, so results are deterministic run to run. On CUDA the whole step, frame
+upload and detection download included, is captured once into a CUDA graph; a step is then one
+host copy into pinned memory, one graph launch and one synchronise. Buffers are allocated in
+``__init__``/``init``, never per frame.
 
 Float arithmetic follows the spec's operation order with FMA contraction off (module option
 ``fuse_fp=False``), so states match the C and NumPy backends to float rounding and random draws
@@ -26,15 +27,15 @@ from colloc.tracker.params import INIT_FRAME, LUT_SIZE, PATTERN, PFParams
 # Resample + reduce: threads per block and outputs per thread (a block owns block*per_thread
 # contiguous outputs). Warp runs CPU blocks as one thread (block_dim 1): long runs there.
 # On CUDA more outputs per thread pay once N fills the GPU (H100, dev G/s at 256 threads:
-# per-thread 4/8/16 gave 0.81/0.72/0.60 at N=64K, 6.96/7.61/6.39 at 1M, 8.94/10.28/11.32 at 4M).
+# per-thread 4/8/16 gave 0.83/0.78/0.62 at N=64K, 7.38/7.67/6.46 at 1M, 10.6/11.2/11.5 at 4M).
 _CUDA_THREADS = 256
 _CUDA_PER_THREAD = ((1 << 17, 4), (1 << 21, 8), (1 << 62, 16))  # (N up to, outputs/thread)
 _CPU_PER_THREAD = 1024
+_PARTIALS = 7  # per block: sum x, sum y, sum xx, sum xy, sum yy, sum s, hits
 
 
 def _cuda_per_thread(n: int) -> int:
     return next(per for limit, per in _CUDA_PER_THREAD if n <= limit)
-_PARTIALS = 7  # per block: sum x, sum y, sum xx, sum xy, sum yy, sum s, hits
 
 
 def _import_warp():
