@@ -7,7 +7,7 @@ set -u
 source .wb/unpack.sh
 [ -f ~/w/warp-clang.so.xz ] && xz -dc ~/w/warp-clang.so.xz > ~/site/warp/bin/warp-clang.so
 export PYTHONPATH=$PWD:$PYTHONPATH PYTHONUNBUFFERED=1
-export COLLOC_TEST_SCENE_NPZ=$PWD/.wb/test_scene.npz COLLOC_SCENE_NPZ=$PWD/.wb/bench_scene.npz
+export COLLOC_SCENE_NPZ=$PWD/.wb/bench_scene.npz
 out=${OUT:-/tmp/out}; mkdir -p "$out"
 python3 colloc/tracker/_build.py > "$out/build.log" 2>&1 || echo "C BUILD FAILED (see build.log)"
 nvidia-smi --query-gpu=name,driver_version,clocks.sm,clocks.mem,power.draw --format=csv

@@ -36,13 +36,14 @@ def _native_backend():
 def scene():
     """A real photograph with a green-over-red cylinder, and a LUT with green=1, red=2.
 
-    A bare GPU machine without OpenCV/scikit-image reads the same arrays from the ``.npz``
-    named by ``$COLLOC_TEST_SCENE_NPZ`` (see docs/gpu.md).
+    A bare GPU machine without OpenCV/scikit-image reads the same frame and LUT from the
+    ``.npz`` named by ``$COLLOC_SCENE_NPZ`` (``bench/warp_table.py --save-scene``).
     """
-    path = os.environ.get("COLLOC_TEST_SCENE_NPZ")
+    masks = np.array([1, 2], np.uint16), np.array([2, 1], np.uint16)
+    path = os.environ.get("COLLOC_SCENE_NPZ")
     if path:
         z = np.load(path)
-        return z["frame"], z["lut"], z["top"], z["bottom"]
+        return (z["frame"], z["lut"], *masks)
     cv2 = pytest.importorskip("cv2")
     data = pytest.importorskip("skimage.data")
 
@@ -57,7 +58,7 @@ def scene():
     lut[vivid & (hsv[:, 0] >= 40) & (hsv[:, 0] <= 80)] |= 1
     lut[vivid & ((hsv[:, 0] <= 10) | (hsv[:, 0] >= 170))] |= 2
     # target 0: the cylinder (green over red); target 1: red over green, absent from the image
-    return frame, lut, np.array([1, 2], np.uint16), np.array([2, 1], np.uint16)
+    return (frame, lut, *masks)
 
 
 def test_default_device_is_cuda_when_present():
