@@ -60,7 +60,8 @@ class NoiseTable:
     def to_dict(self) -> dict:
         rows = [
             {"distance_m": float(d), "sigma": float(s), "bias": float(b), "samples": int(n)}
-            for d, s, b, n in zip(self.distance_m, self.sigma, self.bias, self.samples)
+            for d, s, b, n in zip(self.distance_m, self.sigma, self.bias, self.samples,
+                                  strict=True)
         ]
         return {"kind": self.kind, "unit": _UNITS[self.kind], "sensor": self.sensor, "rows": rows}
 
