@@ -5,7 +5,7 @@ VPY := $(VENV)/bin/python
 MAVPROXY_VENV ?= .venv-mavproxy
 
 .PHONY: setup demo test test-fast lint ctest ctest-asan ctest-aarch64 mavlink-c bench mavproxy-venv \
-	emulate-xl430 test-hardware native bench-tracker eval-mrclam clean
+	emulate-xl430 test-hardware native bench-tracker bench-warp eval-mrclam clean
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -53,6 +53,10 @@ eval-mrclam: setup
 
 bench-tracker: setup
 	$(VENV)/bin/colloc bench tracker
+
+# C vs Warp-cpu vs Warp-cuda (docs/gpu.md); on a GPU machine: make bench-warp WARP_ARGS=--device=cuda:0
+bench-warp: setup
+	$(VPY) bench/warp_table.py $(WARP_ARGS)
 
 mavlink-c: setup
 	$(VPY) -m colloc.mavlink.dialect --c-out build/mavlink-c

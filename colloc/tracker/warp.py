@@ -22,6 +22,7 @@ import types
 import numpy as np
 
 from colloc.tracker import rng
+from colloc.tracker.backend import checked_step_inputs
 from colloc.tracker.params import INIT_FRAME, LUT_SIZE, PATTERN, PFParams
 
 # Resample + reduce: threads per block and outputs per thread (a block owns block*per_thread
@@ -704,17 +705,8 @@ class WarpBackend:
         -------
         (T, 9) float64, columns ``params.DET_FIELDS``.
         """
-        if self.width == 0:
-            raise RuntimeError("call init(width, height) before step()")
-        frame = np.asarray(frame_bgr)
-        if frame.shape != (self.height, self.width, 3) or frame.dtype != np.uint8:
-            raise ValueError(f"frame must be ({self.height}, {self.width}, 3) uint8, "
-                             f"got {frame.shape} {frame.dtype}")
-        lut = np.asarray(lut)
-        if lut.shape != (LUT_SIZE,) or lut.dtype != np.uint16:
-            raise ValueError(f"lut must be ({LUT_SIZE},) uint16")
-        top_mask = np.asarray(top_mask, dtype=np.uint16).reshape(self.targets)
-        bottom_mask = np.asarray(bottom_mask, dtype=np.uint16).reshape(self.targets)
+        frame, lut, top_mask, bottom_mask = checked_step_inputs(
+            self, frame_bgr, lut, top_mask, bottom_mask)
         self._upload_config(lut, top_mask, bottom_mask)
         # The one per-frame host copy: into pinned memory (CUDA) or the device array (CPU).
         np.copyto(self._frame_np, frame)
