@@ -14,9 +14,10 @@ unit's pose (x, y, phi) with a 3x3 covariance, predicted to any time, comes out.
   confirm a (re)start on their own.
 - A unit nobody observes is placed when it sees two known units within ``resect_window_s``
   (two-point resection: position and heading at once).
-- A (re)started track is valid only once confirmed: observations involving two different
-  known units agree with it, or several fixes from one over ``confirm_span_s`` (a camera can
-  mis-read a barcode a few frames running); and while its position std is below
+- A (re)started track is valid only once confirmed: position fixes by two different known
+  units (or a two-point resection) agree with it, or several fixes from one over
+  ``confirm_span_s`` (a camera can mis-read a barcode a few frames running); the unit's own
+  sightings never confirm (its heading came from them); and while its position std is below
   ``max_pos_std_m`` and it has coasted less than ``max_coast_s``.
 - Time-correlated sensor errors (``range_corr``/``bearing_corr``): successive measurements of
   one pair are de-weighted by the AR(1) factor, so a burst of near-copies is not taken as
@@ -434,8 +435,11 @@ class FusionEngine:
             return True
         r00, r01, r11 = _fold2(h_tgt, tc, vr, vb)
         before = trk.reset_counter
+        # the unit's own sighting never confirms a (re)start: its heading was derived from its
+        # own sightings about the (possibly mis-read) start position, so a bearing agrees by
+        # construction and only the range is tested (a mis-read "confirmed" itself that way)
         ok = trk.fuse(t_us, rng - r, tk.wrap(brg - (direction - s[2])), h_obs, r00, r01, r11,
-                      source=None if ci else tgt_id, ci=ci)
+                      source=None, ci=ci)
         self._resets(trk, before)
         if ok:
             c["accepted"] += 1

@@ -344,3 +344,20 @@ def test_mutual_observation_between_estimated_units():
     for u, p in ((4, p4), (5, p5)):
         est = eng.estimate(u, t + 100)
         assert math.hypot(est.pose.x_m - p[0], est.pose.y_m - p[1]) < 0.1
+
+
+def test_own_sightings_do_not_confirm_a_misread_start():
+    # anchor 1 mis-reads a barcode: "unit 4 at (2, 0)"; unit 4 (really at (5, 3), heading 0)
+    # then sees anchor 2 at (5, 0) at a range that (2, 0) also fits. Its heading is derived
+    # from those sightings about the wrong start, so its bearings agree by construction: they
+    # must not confirm the start (before the fix they did: a 3.6 m error was marked valid)
+    anchors = {1: PoseEstimate(1, 0, Pose2(0.0, 0.0, 0.0), np.eye(3) * 1e-6),
+               2: PoseEstimate(2, 0, Pose2(5.0, 0.0, 0.0), np.eye(3) * 1e-6)}
+    eng = FusionEngine([1, 2, 4], anchors)
+    assert eng.add_observation(Observation(1, 4, 0, 2.0, 0.0, 1e-4, 1e-5))
+    for k in range(1, 4):
+        assert eng.add_observation(Observation(4, 2, k * 50_000, 3.0, -math.pi / 2, 1e-4, 1e-5))
+    est = eng.estimate(4, 150_000)
+    assert math.hypot(est.pose.x_m - 2.0, est.pose.y_m) < 0.05  # still at the mis-read
+    assert math.sqrt(est.cov[1, 1]) < 0.125  # precise enough to pass the std test ...
+    assert not est.valid  # ... but not confirmed
