@@ -68,7 +68,10 @@ class AutopilotSink(threading.Thread):
         super().__init__(daemon=True)
         from pymavlink import mavutil
 
-        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}",
+        # MAVLink 2 from the start: a mavutil link that begins as MAVLink 1 builds a new parser
+        # on the first v2 frame and forgets the signing key (then it accepts anything)
+        os.environ["MAVLINK20"] = "1"
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="common",
                                                source_system=AUTOPILOT_SYSTEM_ID)
         self.conn.setup_signing(key, sign_outgoing=False)  # unsigned input is now rejected
         self.stats = SinkStats()
@@ -84,13 +87,12 @@ class AutopilotSink(threading.Thread):
                 self.stats.poses.setdefault(sysid, []).append(_pose_sample(msg))
             elif kind == "HEARTBEAT":
                 self.stats.heartbeats[sysid] = self.stats.heartbeats.get(sysid, 0) + 1
+            elif kind == "BAD_DATA":  # unsigned or wrongly signed (pymavlink: Invalid signature)
+                self.stats.unsigned_or_bad += 1
 
     def stop(self) -> SinkStats:
         self._halt.set()
         self.join(timeout=2.0)
-        signing = self.conn.mav.signing
-        self.stats.unsigned_or_bad = int(getattr(signing, "badsig_count", 0)
-                                         + getattr(signing, "unsigned_count", 0))
         self.conn.close()
         return self.stats
 
@@ -104,6 +106,60 @@ def _pose_sample(msg) -> PoseSample:
     yaw_sigma = math.sqrt(max(c[20], 0.0)) if known else math.inf
     return PoseSample(time.time_ns() // 1000, int(msg.time_usec), float(msg.x), float(msg.y),
                       yaw, cov, yaw_sigma, int(msg.quality), int(msg.reset_counter))
+
+
+class Forger(threading.Thread):
+    """An attacker on the loopback network: it spoofs robot 3, sending unsigned and wrongly
+    signed ODOMETRY (a pose 50 m off) to the autopilot and observations to the hub. Signing must
+    drop every one of them; the report counts what was sent."""
+
+    SPOOFED_ID = 3
+
+    def __init__(self, hub_port: int, ap_port: int, rate_hz: float = 5.0):
+        super().__init__(daemon=True)
+        from colloc.mavlink import dialect
+        from colloc.mavlink.signing import setup_signing
+
+        mod = dialect.load()
+        self._plain = mod.MAVLink(None, srcSystem=self.SPOOFED_ID, srcComponent=191)
+        self._forged = mod.MAVLink(None, srcSystem=self.SPOOFED_ID, srcComponent=191)
+        setup_signing(self._forged, bytes(range(32)), link_id=1)  # not the swarm's key
+        self._targets = (("127.0.0.1", hub_port), ("127.0.0.1", ap_port))
+        self._period_s, self.sent = 1.0 / rate_hz, 0
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._halt = threading.Event()
+
+    def _frames(self):
+        from colloc.mavlink.bus import pack
+        from colloc.mavlink.codec import observation_message
+        from colloc.types import Observation
+
+        now_us = time.time_ns() // 1000
+        obs = Observation(self.SPOOFED_ID, 1, now_us, 7.5, 0.3, 1e-4, 1e-6)
+        for mav in (self._plain, self._forged):
+            odo = mav.odometry_encode(now_us, 1, 8, 50.0, 50.0, 0.0, [1.0, 0.0, 0.0, 0.0],
+                                      0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0.0] * 21, [0.0] * 21,
+                                      0, 0, 100)
+            yield self._targets[0], pack(mav, observation_message(mav, obs))
+            yield self._targets[1], pack(mav, odo)
+
+    def run(self) -> None:
+        while not self._halt.wait(self._period_s):
+            for address, frame in self._frames():
+                self._sock.sendto(frame, address)
+                self.sent += 1
+
+    def stop(self) -> int:
+        self._halt.set()
+        self.join(timeout=2.0)
+        self._sock.close()
+        return self.sent
+
+
+def _hub_bus_counters(hub_log: Path) -> str:
+    """The hub's last 'bus:' status line (accepted / unsigned / bad_sig / replayed / malformed)."""
+    lines = [ln for ln in hub_log.read_text().splitlines() if ln.startswith("bus:")]
+    return lines[-1] if lines else "bus: (no status line)"
 
 
 def _swarm_toml(scn, key_path: Path, hub_port: int, ap_port: int, tlog: Path) -> str:
@@ -235,9 +291,10 @@ def print_table(report: dict, out=sys.stdout) -> None:
           file=out)
     lat = report["observation_latency_ms"]
     print(f"capture-to-hub latency of {lat['count']} observations: median "
-          f"{_fmt(lat['median'], digits=1)} ms, p99 {_fmt(lat['p99'], digits=1)} ms; "
-          f"unsigned/forged packets dropped at the autopilot: {report['rejected_at_autopilot']}",
-          file=out)
+          f"{_fmt(lat['median'], digits=1)} ms, p99 {_fmt(lat['p99'], digits=1)} ms", file=out)
+    print(f"spoofing robot {Forger.SPOOFED_ID}: {report.get('forged_sent', 0)} unsigned or "
+          f"wrongly signed packets sent; dropped at the autopilot: "
+          f"{report['rejected_at_autopilot']}; hub {report.get('hub_bus', '-')}", file=out)
 
 
 def write_plots(report: dict, scn, seed: int, epoch_us: int, out_dir: Path) -> list[Path]:
@@ -317,6 +374,8 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
     swarm_path.write_text(_swarm_toml(scn, key_path, hub_port, ap_port, tlog))
     sink = AutopilotSink(ap_port, key)
     sink.start()
+    forger = Forger(hub_port, ap_port)
+    forger.start()
     epoch_us = time.time_ns() // 1000 + 2_000_000  # world time 0, once every process is up
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{EPOCH_ENV: str(epoch_us)})
     procs = []
@@ -350,8 +409,11 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
                 _stop(p)
             time.sleep(1.0)  # the hub drains what is in flight
             _stop(hub)
+    forged_sent = forger.stop()
     stats = sink.stop()
     report = analyse(stats, scn, epoch_us, seed, tlog)
+    report["forged_sent"] = forged_sent
+    report["hub_bus"] = _hub_bus_counters(out_dir / "hub.log")
     report["plots"] = [str(p) for p in write_plots(report, scn, seed, epoch_us, out_dir)]
     return report
 
