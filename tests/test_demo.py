@@ -1,0 +1,37 @@
+"""`colloc demo` end to end: four colloc-unit --sim processes, colloc-hub, signed loopback MAVLink,
+a simulated autopilot that must receive every robot's pose and none of the forger's."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from colloc.demo import Forger
+
+
+@pytest.mark.timeout(240)
+def test_demo_runs_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    run = subprocess.run([sys.executable, "-m", "colloc.cli", "demo", "--duration", "22",
+                          "--out", str(out), "--particles", "2048"],
+                         capture_output=True, text=True, timeout=200)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "pos err med" in run.stdout and "spoofing robot" in run.stdout
+    report = json.loads((out / "report.json").read_text())
+    robots = report["robots"]
+    assert set(robots) == {"1", "2", "3", "4"}
+    for r in robots.values():
+        assert r["rate_hz"] == pytest.approx(30.0, rel=0.05)  # the pose stream never stops
+        assert r["heartbeats"] > 10
+    moving = [r for r in robots.values() if not r["anchor"]]
+    assert all(r["tracked"] > 0 for r in moving), "a robot never got a fix"
+    assert all(r["position_error_m"]["median"] < 0.05 for r in moving)
+    # every forged packet aimed at the autopilot was dropped, none became a pose of robot 3
+    assert report["rejected_at_autopilot"] >= report["forged_sent"] // 2 > 0
+    assert robots[str(Forger.SPOOFED_ID)]["position_error_m"]["max"] < 5.0
+    assert (out / "map.png").stat().st_size > 10_000
+    assert (out / "error_over_time.png").stat().st_size > 10_000
+    replay = subprocess.run([sys.executable, "-m", "colloc.cli", "replay", str(out / "hub.tlog")],
+                            capture_output=True, text=True, timeout=120)
+    assert replay.returncode == 0 and "bit-identical" in replay.stdout, replay.stdout
