@@ -661,12 +661,14 @@ def unit_pf_params():
                     reseed_fraction=0.6)
 
 
-def build_tracker(pairs: list[tuple[str, str]], particles: int, backend: str, seed: int):
-    """One batched ``colloc.tracker.Tracker`` over every pair, with the unit's tunables."""
+def build_tracker(pairs: list[tuple[str, str]], particles: int, backend: str, seed: int,
+                  colours=None):
+    """One batched ``colloc.tracker.Tracker`` over every pair, with the unit's tunables;
+    ``colours`` overrides or adds named HSV ranges (unit.toml's [colours])."""
     from colloc.tracker import Tracker
 
     return Tracker(pairs=pairs, particles=particles, backend=backend, seed=seed,
-                   params=unit_pf_params())
+                   params=unit_pf_params(), colours=colours)
 
 
 def build_hardware_unit(config_path: str, *, i2c_bus=None):
@@ -712,7 +714,7 @@ def build_hardware_unit(config_path: str, *, i2c_bus=None):
     publisher = ObservationPublisher(list(cfg.mavlink.endpoints) or None, key,
                                      cfg.mavlink.system_id or cfg.unit_id)
     tracker = build_tracker(list(cfg.peers.values()), cfg.tracker.particles,
-                            cfg.tracker.backend, cfg.tracker.seed)
+                            cfg.tracker.backend, cfg.tracker.seed, colours=cfg.colours)
     ctl = cfg.control
     controller = UnitController(
         cfg.unit_id, tracker, servo, lidar, camera, cfg.peers, cam.intrinsics, range_table,

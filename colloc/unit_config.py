@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from colloc.errors import ConfigError
+from colloc.tracker.colours import NAMED, as_range
 
 _MISSING = object()
 
@@ -122,6 +123,7 @@ class UnitConfig:
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
+    colours: dict = field(default_factory=dict)  # name -> colloc.tracker.colours.HsvRange
 
 
 class _Table:
@@ -180,6 +182,19 @@ def _pair(table: _Table) -> tuple[str, str]:
     if top == bottom:
         raise table.error("bottom", f"must differ from top ({top!r})")
     return top, bottom
+
+
+def _colours(table: _Table) -> dict:
+    """[colours] name = { h_lo, h_hi, s_lo, s_hi, v_lo, v_hi } (OpenCV HSV; what
+    `colloc colours calibrate` prints), or name = [h_lo, h_hi(, s_lo, s_hi(, v_lo, v_hi))]."""
+    out = {}
+    for name in list(table.data):
+        spec = table.get(name, (dict, list))
+        try:
+            out[name] = as_range(name, spec)
+        except (ConfigError, TypeError, ValueError) as exc:
+            raise table.error(name, str(exc)) from None
+    return out
 
 
 def _unit_id(v) -> bool:
@@ -339,13 +354,20 @@ def from_dict(data: dict, path: str | Path = "<unit config>") -> UnitConfig:
                                        lambda v: v >= 0, "must be >= 0"),
     )
     ctl.finish()
+    colours = _colours(root.sub("colours"))
+    known = set(NAMED) | set(colours)
+    for where, names in [("unit", pair)] + [(f"peers.{k}", v) for k, v in peers.items()]:
+        for side, name in zip(("top", "bottom"), names, strict=True):
+            if name not in known:
+                raise ConfigError(f"{path}: [{where}] {side}: unknown colour {name!r}; define it "
+                                  f"in [colours] or use one of {sorted(NAMED)}")
     root.finish()
 
     return UnitConfig(path=path, unit_id=unit_id, pair=pair, peers=peers,
                       landmark_radius_m=radius, transition_above_camera_m=transition_dz,
                       camera=camera, servo=servo, lidar=lidar,
                       tracker=tracker, mount=mount, mavlink=mavlink, noise=noise,
-                      control=control)
+                      control=control, colours=colours)
 
 
 def noise_tables(config: UnitConfig):

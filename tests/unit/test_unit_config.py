@@ -108,3 +108,29 @@ def test_noise_table_paths(tmp_path):
     cfg = load(_write(tmp_path, MINIMAL + '[noise]\nrange_table = "bad.json"\n'))
     with pytest.raises(ConfigError, match=r"\[noise\] range_table"):
         noise_tables(cfg)
+
+
+def test_colours_table_from_colloc_colours_calibrate(tmp_path):
+    """What `colloc colours calibrate` prints pastes into unit.toml and reaches the tracker."""
+    from colloc import unit_config
+    from colloc.unit import build_tracker
+
+    path = tmp_path / "unit.toml"
+    path.write_text('[unit]\nid = 1\ntop = "mygreen"\nbottom = "red"\n'
+                    '[peers]\n2 = { top = "teal", bottom = "wine" }\n'
+                    '[camera.intrinsics]\nfx = 500.0\nfy = 500.0\n'
+                    '[colours]\nmygreen = { h_lo = 45, h_hi = 80, s_lo = 90, s_hi = 255, '
+                    'v_lo = 50, v_hi = 255 }\nteal = [86, 99]\n'
+                    'wine = { h_lo = 172, h_hi = 5, s_lo = 120, s_hi = 255, v_lo = 60, '
+                    'v_hi = 255 }\n')
+    cfg = unit_config.load(path)
+    assert cfg.colours["wine"].h_lo == 172 and cfg.colours["teal"].h_hi == 99
+    tracker = build_tracker(list(cfg.peers.values()), 256, "numpy", 0, colours=cfg.colours)
+    assert [c.name for c in tracker.colours] == ["teal", "wine"]
+    path.write_text(path.read_text().replace("teal = [86, 99]", "teal = [86, 999]"))
+    with pytest.raises(ConfigError, match=r"unit.toml: \[colours\] teal"):
+        unit_config.load(path)
+    path.write_text(path.read_text().replace("teal = [86, 999]", "teal = [86, 99]")
+                    .replace('top = "teal"', 'top = "pink"'))
+    with pytest.raises(ConfigError, match=r"\[peers.2\] top: unknown colour 'pink'"):
+        unit_config.load(path)
