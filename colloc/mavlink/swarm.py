@@ -95,11 +95,34 @@ def _unit_id(table: dict, where: str) -> int:
     return uid
 
 
+_KEYS = {
+    "": {"swarm", "fusion", "unit", "anchor"},
+    "swarm": {"key_file", "listen", "tlog", "status_period_s"},
+    "unit": {"id", "autopilot", "rate_hz", "messages", "mount_offset_m", "z_m", "sign_autopilot"},
+    "anchor": {"id", "x_m", "y_m", "phi_rad", "sigma_xy_m", "sigma_phi_rad"},
+}
+
+
+def _known_keys(table, kind: str, where: str) -> dict:
+    """A typo must not fall back to a default silently (e.g. [[anchors]] = no anchors)."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: must be a table")
+    extra = sorted(set(table) - _KEYS[kind])
+    if extra:
+        raise ConfigError(f"{where}: unknown key {extra[0]!r} (known: {sorted(_KEYS[kind])})")
+    return table
+
+
 def from_dict(data: dict, source: str = "swarm config", base: Path | None = None) -> SwarmConfig:
-    swarm = data.get("swarm", {})
+    _known_keys(data, "", source)
+    swarm = _known_keys(data.get("swarm", {}), "swarm", f"{source}: [swarm]")
     units = []
     for i, t in enumerate(data.get("unit", [])):
         where = f"{source}: unit[{i}]"
+        _known_keys(t, "unit", where)
+        sign = t.get("sign_autopilot", False)
+        if not isinstance(sign, bool):
+            raise ConfigError(f"{where}: sign_autopilot must be true or false, got {sign!r}")
         messages = tuple(t.get("messages", ["odometry"]))
         if not messages or set(messages) - set(MESSAGES):
             raise ConfigError(f"{where}: messages must be a non-empty subset of {MESSAGES}")
@@ -112,11 +135,12 @@ def from_dict(data: dict, source: str = "swarm config", base: Path | None = None
         units.append(UnitOut(
             unit_id=_unit_id(t, where), autopilot=t.get("autopilot"), rate_hz=rate,
             messages=messages, mount_offset_m=tuple(float(v) for v in offset),
-            z_m=_num(t, "z_m", 0.0, where), sign_autopilot=bool(t.get("sign_autopilot", False)),
+            z_m=_num(t, "z_m", 0.0, where), sign_autopilot=sign,
         ))
     anchors = {}
     for i, t in enumerate(data.get("anchor", [])):
         where = f"{source}: anchor[{i}]"
+        _known_keys(t, "anchor", where)
         uid = _unit_id(t, where)
         anchors[uid] = anchor_estimate(
             uid, _num(t, "x_m", None, where), _num(t, "y_m", None, where),
@@ -131,8 +155,15 @@ def from_dict(data: dict, source: str = "swarm config", base: Path | None = None
     if base is not None:
         key_file = None if key_file is None else str(base / key_file)
         tlog = None if tlog is None else str(base / tlog)
+    fusion = {**HUB_FUSION_DEFAULTS, **data.get("fusion", {})}
+    from colloc.fusion.engine import DEFAULTS as ENGINE_DEFAULTS
+
+    unknown = sorted(set(fusion) - set(ENGINE_DEFAULTS))
+    if unknown:
+        raise ConfigError(f"{source}: [fusion] unknown key {unknown[0]!r} "
+                          f"(see colloc.fusion.engine.DEFAULTS)")
     return SwarmConfig(
-        units=units, anchors=anchors, fusion={**HUB_FUSION_DEFAULTS, **data.get("fusion", {})},
+        units=units, anchors=anchors, fusion=fusion,
         key_file=key_file,
         listen=swarm.get("listen", DEFAULT_BIND), tlog=tlog,
         status_period_s=_num(swarm, "status_period_s", 1.0, source),
