@@ -17,7 +17,7 @@ import time
 from collections import deque
 from pathlib import Path
 
-from colloc.errors import ConfigError
+from colloc.errors import CollocError, ConfigError
 from colloc.mavlink import dialect, swarm
 from colloc.mavlink.bus import ObservationListener, pack
 from colloc.mavlink.keys import load_key
@@ -203,15 +203,31 @@ class Hub:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="colloc-hub", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", help="swarm.toml (default: listen on the broadcast port, "
-                                         "fuse, no pose out)")
+    parser.add_argument("--config", required=True,
+                        help="swarm.toml: anchors, units, autopilot links "
+                             "(docs/swarm.example.toml)")
     parser.add_argument("--listen", help="override [swarm] listen (udpin:HOST:PORT)")
     parser.add_argument("--tlog", help="override [swarm] tlog")
     parser.add_argument("--key-file", help="override [swarm] key_file")
     parser.add_argument("--duration", type=float, help="stop after this many seconds")
     parser.add_argument("--quiet", action="store_true", help="no status lines")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    cfg = swarm.load(args.config) if args.config else swarm.SwarmConfig(units=[])
+    try:
+        hub = _build(args)
+    except CollocError as exc:
+        print(f"colloc-hub: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    try:
+        hub.run(args.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        hub.close()
+    return 0
+
+
+def _build(args) -> Hub:
+    cfg = swarm.load(args.config)
     if args.listen:
         cfg.listen = args.listen
     if args.key_file:
@@ -221,14 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     key = load_key(cfg.key_file) if cfg.key_file else None
     if key is None:
         print("colloc-hub: no key_file: accepting UNSIGNED observations", file=sys.stderr)
-    hub = Hub(cfg, key=key, out=None if args.quiet else sys.stdout, tlog_path=args.tlog)
-    try:
-        hub.run(args.duration)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        hub.close()
-    return 0
+    return Hub(cfg, key=key, out=None if args.quiet else sys.stdout, tlog_path=args.tlog)
 
 
 if __name__ == "__main__":

@@ -190,9 +190,15 @@ def test_hub_main_with_the_real_engine_then_colloc_replay_json(setup, key, capsy
     assert "bit-identical" in capsys.readouterr().out
 
 
-def test_hub_without_units_is_a_config_error():
-    with pytest.raises(ConfigError):
+def test_hub_config_errors_are_one_line_and_exit_1(tmp_path, capsys):
+    with pytest.raises(SystemExit):  # --config is required
         hub_main(["--listen", "udpin:127.0.0.1:0", "--duration", "0"])
+    empty = tmp_path / "swarm.toml"
+    empty.write_text("[swarm]\n")
+    assert hub_main(["--config", str(empty), "--duration", "0"]) == 1
+    err = capsys.readouterr().err
+    assert "ConfigError: no units" in err and "Traceback" not in err
+    assert hub_main(["--config", str(tmp_path / "missing.toml")]) == 1
 
 
 class _Tty(io.StringIO):
