@@ -25,7 +25,8 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="colloc track", description=__doc__.splitlines()[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="\n".join(__doc__.splitlines()[1:]))
-    p.add_argument("source", nargs="?", help="video file, or a camera index (0, 1, ...)")
+    p.add_argument("source", nargs="?",
+                   help="video file, image file, or a camera index (0, 1, ...)")
     p.add_argument("--pair", action="append", metavar="TOP/BOTTOM",
                    help="colour pair, top over bottom (repeat for several; default green/red)")
     p.add_argument("--particles", type=int, default=4096, help="particles per pair")
@@ -145,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     cap = open_source(args.source)
     per_pair: list[list[dict]] = [[] for _ in pairs]
     frames, t0, last = 0, time.perf_counter(), None
+    stopped = False
     try:
         while args.max_frames is None or frames < args.max_frames:
             ok, frame = cap.read()
@@ -159,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
                 if args.jsonl:
                     sys.stdout.write(json.dumps(row) + "\n")
             frames += 1
+    except KeyboardInterrupt:  # a camera never ends: Ctrl-C stops it, the summary still prints
+        stopped = True
     finally:
         cap.release()
     if frames == 0:
@@ -167,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         raise CameraError(f"cannot write {args.save_frame!r}")
     if not args.jsonl:
         print(_summary(pairs, per_pair, time.perf_counter() - t0, frames, truth))
-    return 0
+    return 130 if stopped else 0
 
 
 if __name__ == "__main__":
