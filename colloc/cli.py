@@ -25,7 +25,8 @@ COMMANDS = {
 
 def _usage() -> str:
     lines = ["usage: colloc COMMAND [options]", "", "commands:"]
-    lines += [f"  {name:<13} {text}" for name, (_, text) in COMMANDS.items()]
+    width = max(map(len, COMMANDS))
+    lines += [f"  {name:<{width}}  {text}" for name, (_, text) in COMMANDS.items()]
     lines += ["", "colloc COMMAND --help for a command's options"]
     return "\n".join(lines)
 
