@@ -33,6 +33,9 @@ from colloc.types import wrap_angle
 DEMO_SCENARIO = Path(__file__).with_name("demo_swarm.toml")
 AUTOPILOT_SYSTEM_ID = 250
 WARMUP_S = 8.0  # first fixes come once every unit has searched and measured its peers
+# a pose whose yaw sigma is below this claims a heading (above it the heading is not yet known:
+# the engine sends yaw 0 with a variance near pi^2, which an autopilot must not use)
+HEADING_CLAIMED_RAD = math.radians(45.0)
 
 
 def _free_udp_port() -> int:
@@ -222,8 +225,9 @@ def analyse(stats: SinkStats, scn, epoch_us: int, seed: int, tlog: Path) -> dict
             rows.append((t_s, float(np.hypot(*err_ne)), err_yaw, s, err_ne))
         span_s = ((samples[-1].t_rx_us - samples[0].t_rx_us) / 1e6) if len(samples) > 1 else 0.0
         errs = np.array([r[1] for r in rows])
-        yaws = np.array([r[2] for r in rows])
-        yaw_sigmas = np.array([r[3].yaw_sigma_rad for r in rows])
+        claimed = [r for r in rows if r[3].yaw_sigma_rad < HEADING_CLAIMED_RAD]
+        yaws = np.array([r[2] for r in claimed])
+        yaw_sigmas = np.array([r[3].yaw_sigma_rad for r in claimed])
         report["robots"][u.id] = {
             "anchor": bool(u.anchor),
             "messages": len(samples),
@@ -234,9 +238,10 @@ def analyse(stats: SinkStats, scn, epoch_us: int, seed: int, tlog: Path) -> dict
             "heartbeats": stats.heartbeats.get(u.id, 0),
             "position_error_m": _percentiles(errs),
             "heading_error_rad": _percentiles(yaws),
+            "heading_claimed_share": len(claimed) / max(1, len(rows)),
             "yaw_sigma_rad": _percentiles(yaw_sigmas),
             # consistency of the reported covariance: ~95% inside the 95% region when honest
-            "yaw_in_95": float(np.mean(yaws <= 1.96 * yaw_sigmas)) if rows else None,
+            "yaw_in_95": float(np.mean(yaws <= 1.96 * yaw_sigmas)) if claimed else None,
             "position_in_95": float(np.mean([_in_95(r[4], r[3].cov_ne) for r in rows]))
             if rows else None,
             "resets": max((s.reset_counter for s in samples), default=0),
@@ -273,8 +278,8 @@ def _share(x) -> str:
 
 def print_table(report: dict, out=sys.stdout) -> None:
     head = (f"{'robot':>5} {'role':<7} {'poses':>6} {'tracked':>7} {'pos err med':>11} "
-            f"{'p95 [m]':>7} {'in95':>5} {'yaw err med':>11} {'p95':>6} {'sig med':>7} "
-            f"{'in95':>5} {'rate [Hz]':>9}")
+            f"{'p95 [m]':>7} {'in95':>5} {'yaw known':>9} {'err med':>7} {'p95':>6} "
+            f"{'sig med':>7} {'in95':>5} {'rate [Hz]':>9}")
     print(head, file=out)
     print("-" * len(head), file=out)
     for uid, r in report["robots"].items():
@@ -282,13 +287,14 @@ def print_table(report: dict, out=sys.stdout) -> None:
         deg = 180 / math.pi
         print(f"{uid:>5} {'anchor' if r['anchor'] else 'robot':<7} {r['messages']:>6} "
               f"{r['tracked_share']:>7.0%} {_fmt(pe['median']):>11} {_fmt(pe['p95']):>7} "
-              f"{_share(r['position_in_95']):>5} {_fmt(he['median'], deg, 1):>11} "
+              f"{_share(r['position_in_95']):>5} {_share(r['heading_claimed_share']):>9} "
+              f"{_fmt(he['median'], deg, 1):>7} "
               f"{_fmt(he['p95'], deg, 1):>6} {_fmt(hs['median'], deg, 1):>7} "
               f"{_share(r['yaw_in_95']):>5} {r['rate_hz']:>9.1f}", file=out)
     print("tracked: share of the poses after the warm-up that the hub marked valid (quality >= 0);"
-          " yaw in degrees; sig med: the yaw sigma the poses report; in95: share of errors inside "
-          "the reported covariance's 95% region (about 95% when the covariance is honest)",
-          file=out)
+          " yaw known: share of those whose yaw sigma is under 45 deg (yaw error, in degrees, over"
+          " these); sig med: the sigma they report; in95: share of errors inside the reported "
+          "covariance's 95% region (about 95% when the covariance is honest)", file=out)
     lat = report["observation_latency_ms"]
     print(f"capture-to-hub latency of {lat['count']} observations: median "
           f"{_fmt(lat['median'], digits=1)} ms, p99 {_fmt(lat['p99'], digits=1)} ms", file=out)
