@@ -171,9 +171,8 @@ def _swarm_toml(scn, key_path: Path, hub_port: int, ap_port: int, tlog: Path) ->
     world = World(scn, 0)
     lines = ["[swarm]", f'key_file = "{key_path}"', f'listen = "udpin:127.0.0.1:{hub_port}"',
              f'tlog = "{tlog}"', "status_period_s = 5.0", "",
-             # the demo's robots drive at <= 0.25 m/s with a few stops: velocity changes of
-             # ~0.2 m/s every ~10 s are an acceleration density of ~0.004 m^2/s^3
-             "[fusion]", "q_acc = 0.005", ""]
+             # every unit publishes its robot's wheel odometry (COLLOC_ODOMETRY, 20 Hz)
+             "[fusion]", 'motion = "odometry"', ""]
     for u in scn.units:
         lines += ["[[unit]]", f"id = {u.id}", f'autopilot = "udpout:127.0.0.1:{ap_port}"',
                   "rate_hz = 30.0", 'messages = ["odometry"]', "sign_autopilot = true", ""]

@@ -23,7 +23,7 @@ from colloc.mavlink.bus import ObservationListener, pack
 from colloc.mavlink.keys import load_key
 from colloc.mavlink.pose_out import PoseStreamer
 from colloc.mavlink.tlog import TlogWriter
-from colloc.types import PoseEstimate
+from colloc.types import Observation, PoseEstimate
 
 HUB_SYSTEM_ID = 245  # records of the hub's own estimates in the tlog
 HUB_COMPONENT_ID = 191
@@ -61,6 +61,11 @@ class _Rate:
         while self._t and self._t[0] < now - self.window_s:
             self._t.popleft()
         return len(self._t) / self.window_s
+
+
+def feed_odometry(engine, msg) -> bool:
+    """A unit's COLLOC_ODOMETRY into the engine (used by the hub and by replay alike)."""
+    return engine.add_odometry(msg.unit_id, msg.t_us, msg.v_mps, msg.omega_radps)
 
 
 class Hub:
@@ -120,11 +125,12 @@ class Hub:
         now = time.monotonic()
         wait = max(0.0, min([max_wait_s, *(d - now for d in deadlines)]))
         fused = 0
-        observations = self.listener.poll(wait)
-        for msg in self.listener.messages:
-            if msg.get_type() == "COLLOC_UNIT_STATUS" and msg.unit_id == msg.get_srcSystem():
-                self.unit_status[msg.unit_id] = msg
-        for obs in observations:
+        self.listener.poll(wait)
+        # in arrival order, which is the tlog's: replay feeds the engine the same sequence
+        for obs in self.listener.arrivals:
+            if not isinstance(obs, Observation):
+                self._message(obs)
+                continue
             self.observations += 1
             now = time.monotonic()
             if obs.observer_id in self._obs_rate:
@@ -143,6 +149,13 @@ class Hub:
             self._next_status = now + self.cfg.status_period_s
             self.print_status(now)
         return fused
+
+    def _message(self, msg) -> None:
+        kind, sender = msg.get_type(), msg.get_srcSystem()
+        if kind == "COLLOC_UNIT_STATUS" and msg.unit_id == sender:
+            self.unit_status[msg.unit_id] = msg
+        elif kind == "COLLOC_ODOMETRY" and msg.unit_id == sender:
+            feed_odometry(self.engine, msg)
 
     def status_lines(self, now: float) -> list[str]:
         t_us = self.clock_us()

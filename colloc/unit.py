@@ -171,6 +171,9 @@ class UnitController:
         self.max_bearing_rate_rad_s = max_bearing_rate_rad_s
         self.opportunity_us = int(opportunity_s * 1e6)
         self.transition_dz_m = transition_dz_m
+        # () -> (t_us, v_mps, omega_radps): the robot's own wheel odometry where it is wired
+        # (the simulator's; on hardware it comes from the robot, not from colloc's sensors)
+        self.wheel_odometry: Callable[[], tuple[int, float, float]] | None = None
         self.camera_factory = camera_factory
         self.reopen_interval_us = int(reopen_interval_s * 1e6)
         self._next_reopen_us = 0
@@ -776,6 +779,7 @@ def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, stepped: 
                                 landmark_radius_m=scn.landmark.radius_m,
                                 lidar_samples=scn.lidar.samples,
                                 transition_dz_m=transition_dz)
+    controller.wheel_odometry = lambda: (clock(), *world.twist(unit_id, clock.now_s()))
     return controller, clock
 
 
@@ -892,6 +896,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.monotonic()
     next_status = start + args.status_every
     next_health, last = start + 1.0, (start, 0, 0)
+    next_odometry = start
     try:
         while not args.duration or time.monotonic() - start < args.duration:
             try:
@@ -901,6 +906,9 @@ def main(argv: list[str] | None = None) -> int:
                 break
             if fusion_node is not None:
                 fusion_node.step(0.0)
+            if controller.wheel_odometry is not None and time.monotonic() >= next_odometry:
+                next_odometry += 0.05  # 20 Hz, for fusion nodes with the odometry motion model
+                publisher.send_odometry(*controller.wheel_odometry())
             now = time.monotonic()
             if now >= next_health:  # COLLOC_UNIT_STATUS at 1 Hz, with rates since the last
                 health = controller.status()

@@ -27,6 +27,10 @@ def test_demo_runs_end_to_end(tmp_path):
     moving = [r for r in robots.values() if not r["anchor"]]
     assert all(r["tracked"] > 0 for r in moving), "a robot never got a fix"
     assert all(r["position_error_m"]["median"] < 0.05 for r in moving)
+    # with each robot's wheel odometry (COLLOC_ODOMETRY) the heading is known and consistent
+    assert all(r["heading_claimed_share"] > 0.5 for r in moving)
+    assert all(r["heading_error_rad"]["median"] < 0.05 for r in moving)
+    assert all(r["position_in_95"] > 0.8 for r in moving)
     # every forged packet aimed at the autopilot was dropped, none became a pose of robot 3
     assert report["rejected_at_autopilot"] >= report["forged_sent"] // 2 > 0
     assert robots[str(Forger.SPOOFED_ID)]["position_error_m"]["max"] < 5.0

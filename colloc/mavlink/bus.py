@@ -13,6 +13,7 @@ is counted and forgotten, never returned and never able to poison replay state.
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import time
@@ -130,6 +131,14 @@ class ObservationPublisher:
     def send(self, obs: Observation, flags: int = codec.FLAGS_MEASURED) -> None:
         self._send_frame(self.encode(obs, flags))
 
+    def send_odometry(self, t_us: int, v_mps: float, omega_radps: float) -> None:
+        """Send COLLOC_ODOMETRY: this robot's wheel odometry (forward speed, yaw rate)."""
+        if not (math.isfinite(v_mps) and math.isfinite(omega_radps)):
+            raise PacketError(f"odometry must be finite, got {v_mps}, {omega_radps}")
+        msg = self._mav.colloc_odometry_encode(int(t_us), float(v_mps), float(omega_radps),
+                                               self._mav.srcSystem)
+        self._send_frame(pack(self._mav, msg))
+
     def send_status(
         self,
         *,
@@ -216,6 +225,7 @@ class ObservationListener:
         self._tlog = tlog
         self.counters: Counter = Counter({name: 0 for name in COUNTER_NAMES})
         self.messages: list = []  # genuine non-observation messages since the last poll
+        self.arrivals: list = []  # observations and those messages, in arrival (= tlog) order
         self.last_rx: dict[int, float] = {}  # system id -> monotonic time of last genuine frame
 
     def _handle(self, frame: bytes, out: list[Observation]) -> None:
@@ -240,14 +250,17 @@ class ObservationListener:
         if obs is None:
             self.counters["other"] += 1
             self.messages.append(msg)
+            self.arrivals.append(msg)
         else:
             self.counters["accepted"] += 1
             out.append(obs)
+            self.arrivals.append(obs)
 
     def poll(self, timeout_s: float = 0.0) -> list[Observation]:
         """Read what has arrived (waiting up to ``timeout_s`` for the first datagram)."""
         out: list[Observation] = []
         self.messages = []
+        self.arrivals = []
         if timeout_s > 0.0:
             select.select([self._sock], [], [], timeout_s)
         recv = self._sock.recv

@@ -81,5 +81,12 @@
       <field type="uint8_t" name="reset_counter">Bumped on every jump of the estimate.</field>
       <field type="uint8_t" name="valid">1 while tracked, 0 when lost.</field>
     </message>
+    <message id="42743" name="COLLOC_ODOMETRY">
+      <description>A unit's own robot's wheel odometry (forward speed and yaw rate), for fusion nodes that run the odometry motion model.</description>
+      <field type="uint64_t" name="t_us" units="us">Time of the sample (UNIX epoch).</field>
+      <field type="float" name="v_mps" units="m/s">Forward speed of the robot.</field>
+      <field type="float" name="omega_radps" units="rad/s">Yaw rate, counter-clockwise.</field>
+      <field type="uint8_t" name="unit_id">Unit (robot) the odometry is of; equals the sender's system id.</field>
+    </message>
   </messages>
 </mavlink>

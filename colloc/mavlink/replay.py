@@ -127,7 +127,7 @@ def load_record(log: Path, config: str | None) -> dict:
 
 def replay(log: str | Path, record: dict, engine_factory=None) -> ReplayResult:
     """Re-run fusion over ``log`` with the engine described by ``record``."""
-    from colloc.hub import HUB_COMPONENT_ID, HUB_SYSTEM_ID, fused_pose_message
+    from colloc.hub import HUB_COMPONENT_ID, HUB_SYSTEM_ID, feed_odometry, fused_pose_message
 
     if engine_factory is None:
         from colloc.fusion.engine import FusionEngine as engine_factory
@@ -146,6 +146,8 @@ def replay(log: str | Path, record: dict, engine_factory=None) -> ReplayResult:
             res.observations += 1
             if not engine.add_observation(obs):
                 res.rejected += 1
+        elif mid == mod.MAVLINK_MSG_ID_COLLOC_ODOMETRY and msg.unit_id == sysid:
+            feed_odometry(engine, msg)
         elif mid == mod.MAVLINK_MSG_ID_COLLOC_FUSED_POSE and sysid == HUB_SYSTEM_ID:
             recorded = _fields(msg)
             est = engine.estimate(msg.unit_id, msg.t_request_us)

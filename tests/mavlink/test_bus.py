@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from colloc.errors import ConfigError
+from colloc.errors import ConfigError, PacketError
 from colloc.mavlink import codec
 from colloc.mavlink.bus import ObservationListener, ObservationPublisher, parse_endpoint
 from colloc.mavlink.signing import SignatureVerifier, Verdict, signing_timestamp
@@ -216,3 +216,23 @@ def test_multicast_endpoint_round_trip(key):
         assert [g.t_capture_us for g in got] == [obs().t_capture_us]
     finally:
         lst.close()
+
+
+def test_odometry_arrives_signed_and_in_arrival_order_with_observations(listener, key):
+    with publisher(listener, key) as pub, publisher(listener, bytes(32), system_id=4) as forger:
+        pub.send(obs(0))
+        pub.send_odometry(1_000_500, 0.2, -0.05)
+        forger.send_odometry(1_000_600, 9.0, 9.0)  # wrong key: dropped
+        pub.send(obs(1))
+        with pytest.raises(PacketError):
+            pub.send_odometry(1_000_700, float("nan"), 0.0)
+        arrivals, end = [], time.monotonic() + 2
+        while len(arrivals) < 3 and time.monotonic() < end:
+            listener.poll(0.05)
+            arrivals += listener.arrivals
+    kinds = [type(a).__name__ if isinstance(a, Observation) else a.get_type() for a in arrivals]
+    assert kinds == ["Observation", "COLLOC_ODOMETRY", "Observation"]
+    odo = arrivals[1]
+    assert (odo.unit_id, odo.get_srcSystem(), odo.t_us) == (3, 3, 1_000_500)
+    assert odo.v_mps == pytest.approx(0.2) and odo.omega_radps == pytest.approx(-0.05)
+    assert listener.counters["bad_signature"] == 1
