@@ -917,7 +917,8 @@ def main(argv: list[str] | None = None) -> int:
                                       obs_rate_hz=(health["observations"] - last[2]) / dt,
                                       **health)
                 next_health, last = now + 1.0, (now, health["frames"], health["observations"])
-            if args.status_every and time.monotonic() >= next_status:
+            ending = args.duration and time.monotonic() - start >= args.duration
+            if args.status_every and time.monotonic() >= next_status and not ending:
                 next_status += args.status_every
                 print(_summary(controller), flush=True)
     except KeyboardInterrupt:
