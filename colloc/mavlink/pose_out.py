@@ -149,7 +149,7 @@ class PoseStreamer:
     Parameters
     ----------
     url : str
-        ``udpout:HOST:PORT`` or ``serial:/dev/ttyXXX:BAUD``.
+        ``udpout:HOST:PORT`` or ``serial:/dev/ttyTHS1:921600``.
     system_id : int
         The robot's MAVLink system id (= its colloc unit id).
     rate_hz : float
