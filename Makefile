@@ -4,7 +4,7 @@ VENV ?= .venv
 VPY := $(VENV)/bin/python
 MAVPROXY_VENV ?= .venv-mavproxy
 
-.PHONY: setup demo test test-fast lint ctest ctest-asan ctest-aarch64 mavlink-c bench mavproxy-venv \
+.PHONY: setup setup-run demo test test-fast lint ctest ctest-asan ctest-aarch64 mavlink-c bench mavproxy-venv \
 	emulate-xl430 test-hardware native bench-tracker bench-warp eval-mrclam clean
 
 $(VPY):
@@ -14,7 +14,11 @@ $(VPY):
 setup: $(VPY)
 	$(VPY) -m pip install -q -e '.[test]'
 
-demo: setup
+# the demo needs only the package itself (no test tools, no Warp)
+setup-run: $(VPY)
+	$(VPY) -m pip install -q -e .
+
+demo: setup-run
 	$(VENV)/bin/colloc demo
 
 # A venv of its own: MAVProxy pulls opencv-python, which clobbers the headless build.
