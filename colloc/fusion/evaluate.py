@@ -12,6 +12,9 @@ observer pose from Vicon):
 - the time correlation of the errors (rho(dt) = c exp(-dt / tau), given to the engine);
 - the odometry's lag behind the camera stamps (``characterise_odometry_lag``), from landmark
   bearings and the odometry alone (no ground truth; ``--raw-odometry-time``: off);
+- the odometry's error rates (``characterise_odometry_noise``: speed and yaw-rate error per
+  metre driven and radian turned, against the robot's own Vicon track, as the range model is;
+  ``--default-odometry-noise``: the engine's defaults instead);
 - with ``--calibrate-time``, the camera's stamp latency.
 The robot-to-robot measurements that are scored are not used for any of it, so nothing is
 fitted to the scored data. ``--holdout`` characterises on the first half of the recording's
@@ -228,6 +231,53 @@ def characterise_odometry_lag(ds: mrclam.Dataset, span_s: float = 0.5, step_s: f
         if cost < best[0]:
             best = (cost, int(shift_us))
     return best[1]
+
+
+def characterise_odometry_noise(ds: mrclam.Dataset, until_us: int | None = None,
+                                window_s: float = 1.0, substeps: int = 40) -> dict[str, float]:
+    """The wheel odometry's error rates, the paper's way (IV.C: the sensor against a known
+    reference): over windows of ``window_s`` (the engine's odometry correlation time, so the
+    engine's model says "std = k x the amount moved in the window"), the odometry integrated
+    from the Vicon pose at the window's start is compared with the Vicon pose at its end.
+    k_v = RMS-robust (median of squares / 0.455, the chi-square(1) median) of the along-track
+    error per metre driven; k_w likewise of the heading error per radian turned. Windows that
+    barely move (< 5 cm, < 0.1 rad) do not count; systematic (scale) errors are included.
+    Only windows ending before ``until_us``. Returns FusionEngine options {odo_k_v, odo_k_w};
+    the engine's defaults where too few windows qualify."""
+    step_us = int(round(window_s * 1e6))
+    along, turn_err = [], []
+    for rid in ds.robots:
+        od, gt = ds.odometry.get(rid), ds.groundtruth[rid]
+        if od is None or len(od.t_us) < 2:
+            continue
+        end = od.t_us[-1] if until_us is None else min(int(od.t_us[-1]), until_us)
+        t0 = np.arange(od.t_us[0], end - step_us, step_us, dtype=np.int64)
+        if t0.size == 0:
+            continue
+        ts = t0[:, None] + np.round(np.linspace(0, step_us, substeps + 1)).astype(np.int64)
+        xy, phi, inside = gt.at(ts.ravel())
+        xy, phi = xy.reshape(*ts.shape, 2), phi.reshape(ts.shape)
+        ok = inside.reshape(ts.shape).all(axis=1)
+        i = np.clip(np.searchsorted(od.t_us, ts[:, :-1], "right") - 1, 0, None)
+        v, w, dt = od.v_mps[i], od.omega_radps[i], np.diff(ts, axis=1) * 1e-6
+        yaw = np.cumsum(w * dt, axis=1)
+        mid = phi[:, :1] + yaw - 0.5 * w * dt
+        odo_xy = np.stack([np.sum(v * dt * np.cos(mid), axis=1),
+                           np.sum(v * dt * np.sin(mid), axis=1)], axis=1)
+        heading0 = np.stack([np.cos(phi[:, 0]), np.sin(phi[:, 0])], axis=1)
+        e_along = np.sum((xy[:, -1] - xy[:, 0] - odo_xy) * heading0, axis=1)
+        e_yaw = wrap_angle(phi[:, -1] - phi[:, 0] - yaw[:, -1])
+        path, turned = np.sum(np.abs(v) * dt, axis=1), np.sum(np.abs(w) * dt, axis=1)
+        sel = ok & (path > 0.05)
+        along.append(e_along[sel] / path[sel])
+        sel = ok & (turned > 0.1)
+        turn_err.append(e_yaw[sel] / turned[sel])
+    out = {}
+    for key, parts in (("odo_k_v", along), ("odo_k_w", turn_err)):
+        r = np.concatenate(parts) if parts else np.zeros(0)
+        if r.size >= 100:
+            out[key] = round(float(np.sqrt(np.median(r * r) / 0.455)), 4)
+    return out
 
 
 def shift_odometry(ds: mrclam.Dataset, shift_us: int) -> mrclam.Dataset:
@@ -562,7 +612,7 @@ def _score_tracks(ds, tracks: dict, with_heading: bool):
 def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float = 0.25,
              anchors=(1, 2), robots=None, landmarks: bool = False, correlated: bool = True,
              calibrate_time: bool = False, range_calibration: bool = True,
-             holdout: bool = False, odometry_lag: bool = True):
+             holdout: bool = False, odometry_lag: bool = True, odometry_noise: bool = True):
     """All four modes on one MRCLAM folder. Returns (summary dict, details for plots).
 
     ``landmarks``: also fuse the robots' measurements of the fixed landmarks (static anchors)
@@ -574,6 +624,8 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
     from the landmark sightings (``characterise_range``); False uses the raw ranges.
     ``odometry_lag``: shift the odometry stamps by ``characterise_odometry_lag`` (motion
     "odometry" only).
+    ``odometry_noise``: give the engine the odometry error rates of
+    ``characterise_odometry_noise`` (motion "odometry" only; False: the engine's defaults).
     ``holdout``: characterise everything (latency, range model, noise, correlation) from the
     landmark sightings of the first half of the recording only, and score every mode on the
     second half only (the filters still run from the start)."""
@@ -594,6 +646,8 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
         if landmarks else []
     config = characterise_correlation(ds, until_us=until, range_model=rmodel) \
         if correlated else {}
+    if odometry_noise and motion == "odometry":
+        config.update(characterise_odometry_noise(ds, until_us=until))
     if not obs:
         raise ConfigError(f"{path}: no robot-to-robot measurements")
     ind = individual(ds, obs)
@@ -693,6 +747,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--raw-odometry-time", action="store_true",
                         help="use the odometry stamps as logged (no lag estimated from the "
                              "landmark bearings)")
+    parser.add_argument("--default-odometry-noise", action="store_true",
+                        help="use the engine's default odometry error rates (not those "
+                             "characterised against the robots' Vicon tracks)")
     parser.add_argument("--holdout", action="store_true",
                         help="characterise from the landmark sightings of the first half of "
                              "the recording only; score the second half only")
@@ -706,7 +763,8 @@ def main(argv: list[str] | None = None) -> int:
                                 tuple(args.anchors), landmarks=args.landmarks,
                                 correlated=not args.white, calibrate_time=args.calibrate_time,
                                 range_calibration=not args.raw_range, holdout=args.holdout,
-                                odometry_lag=not args.raw_odometry_time)
+                                odometry_lag=not args.raw_odometry_time,
+                                odometry_noise=not args.default_odometry_noise)
     if args.plots:
         for p in _plots(details, args.plots):
             print(f"wrote {p}", file=sys.stderr)
@@ -734,8 +792,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"measurement stamps shifted by {details['latency_us'] / 1e3:+.0f} ms "
               "(latency from the landmarks)")
     if details["config"]:
-        print("error correlation from landmarks: " + ", ".join(
-            f"{k}={v}" for k, v in details["config"].items()))
+        print("engine options characterised (error correlation from landmarks, odometry "
+              "error rates against Vicon): "
+              + ", ".join(f"{k}={v}" for k, v in details["config"].items()))
     print(f"{'mode':<14}{'count':>7}{'median_m':>10}{'p95_m':>9}{'max_m':>9}{'coverage':>10}")
     for mode, s in summary.items():
         print(f"{mode:<14}{s['count']:>7}{_f(s['median_m']):>10}{_f(s['p95_m']):>9}"

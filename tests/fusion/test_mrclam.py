@@ -13,6 +13,7 @@ import pytest
 
 from colloc.errors import ConfigError
 from colloc.fusion import evaluate, mrclam
+from colloc.types import wrap_angle
 
 DATA = Path(__file__).resolve().parents[2] / "../shared/data/mrclam/MRCLAM_Dataset6"
 if not DATA.is_dir():
@@ -175,14 +176,9 @@ def test_filtered_meets_max_and_coverage_targets(report):
     assert f["coverage"] >= 0.8
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "measured on Dataset 6 (2 Hz grid): filtered median 0.041 m (target 0.05: met), p95 "
-    "0.135 m (target 0.12: missed), max 0.35 m, coverage 0.87. With the landmark-calibrated "
-    "range model a single fix is good to ~3 cm (p95 0.09 m); the tail is dead reckoning on "
-    "wheel odometry between sightings (p95 0.09 m within 0.5 s of a sighting, 0.15 m at 5-10 s, "
-    "0.2 m at 10-20 s), and the odometry error model is consistent with the landmark "
-    "dead-reckoning check, so no honest covariance shrinks it"))
 def test_filtered_meets_accuracy_targets(report):
+    # the tail is dead reckoning between sightings: it is held to the target because the
+    # odometry's error rates are characterised, so the covariance marks the drifted stretches
     f = report[0]["filtered"]
     assert f["median_m"] <= 0.05 and f["p95_m"] <= 0.12
 
@@ -248,3 +244,44 @@ def test_noise_characterised_from_landmarks_grows_with_range():
     assert rng_t.kind == "range" and brg_t.kind == "bearing"
     assert rng_t.sigma[-1] > 2 * rng_t.sigma[0]  # camera range error grows with distance
     assert np.all(brg_t.sigma < 0.02)  # bearings are good to about half a degree
+
+
+def _drive(k_v: float, k_w: float, seconds: int = 600, seed: int = 3):
+    """One robot driving arcs: Vicon truth from the true speeds, odometry off by a constant
+    fraction per 1 s window (std k_v of the speed, k_w of the yaw rate)."""
+    rng = np.random.default_rng(seed)
+    hz = 50
+    t_us = np.arange(seconds * hz + 1, dtype=np.int64) * (1_000_000 // hz)
+    v = np.repeat(rng.uniform(0.1, 0.3, seconds), hz)
+    w = np.repeat(rng.uniform(-0.6, 0.6, seconds), hz)
+    ev, ew = (np.repeat(rng.normal(0.0, k, seconds), hz) for k in (k_v, k_w))
+    phi = np.concatenate([[0.0], np.cumsum(w / hz)])
+    mid = phi[:-1] + 0.5 * w / hz
+    xy = np.vstack([[0.0, 0.0], np.cumsum(np.column_stack([v * np.cos(mid), v * np.sin(mid)])
+                                          / hz, axis=0)])
+    truth = mrclam.Trajectory(t_us, xy, wrap_angle(phi))
+    odo = mrclam.Odometry(t_us[:-1], v * (1 - ev), w * (1 - ew))
+    return mrclam.Dataset(Path("synthetic"), 0.0, (1,), {1: truth}, {}, {1: odo}, {})
+
+
+def test_odometry_noise_recovers_the_error_rates():
+    for k_v, k_w in ((0.05, 0.2), (0.15, 0.08)):
+        got = evaluate.characterise_odometry_noise(_drive(k_v, k_w))
+        assert got["odo_k_v"] == pytest.approx(k_v, rel=0.15)
+        assert got["odo_k_w"] == pytest.approx(k_w, rel=0.15)
+    exact = evaluate.characterise_odometry_noise(_drive(0.0, 0.0))
+    assert exact["odo_k_v"] < 1e-3 and exact["odo_k_w"] < 1e-3
+    # windows after the cut-off do not count; too few windows: the engine's defaults
+    assert evaluate.characterise_odometry_noise(_drive(0.1, 0.1), until_us=50_000_000) == {}
+
+
+@needs_data
+def test_odometry_noise_characterised_against_vicon():
+    ds = mrclam.load(DATA)
+    ds = evaluate.shift_odometry(ds, evaluate.characterise_odometry_lag(ds))
+    full = evaluate.characterise_odometry_noise(ds)
+    # iRobot Create wheel odometry: ~10 % on distance, ~20 % on heading (no gyro)
+    assert 0.05 < full["odo_k_v"] < 0.2 and 0.1 < full["odo_k_w"] < 0.35
+    half = evaluate.characterise_odometry_noise(ds, until_us=int(ds.groundtruth[1].t_us[-1]) // 2)
+    for key, val in full.items():
+        assert half[key] == pytest.approx(val, rel=0.15)
