@@ -128,7 +128,8 @@ class Forger(threading.Thread):
         self._forged = mod.MAVLink(None, srcSystem=self.SPOOFED_ID, srcComponent=191)
         setup_signing(self._forged, bytes(range(32)), link_id=1)  # not the swarm's key
         self._targets = (("127.0.0.1", hub_port), ("127.0.0.1", ap_port))
-        self._period_s, self.sent = 1.0 / rate_hz, 0
+        self._period_s = 1.0 / rate_hz
+        self.sent = {"hub": 0, "autopilot": 0}
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._halt = threading.Event()
 
@@ -143,20 +144,22 @@ class Forger(threading.Thread):
             odo = mav.odometry_encode(now_us, 1, 8, 50.0, 50.0, 0.0, [1.0, 0.0, 0.0, 0.0],
                                       0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0.0] * 21, [0.0] * 21,
                                       0, 0, 100)
-            yield self._targets[0], pack(mav, observation_message(mav, obs))
-            yield self._targets[1], pack(mav, odo)
+            yield "hub", pack(mav, observation_message(mav, obs))
+            yield "autopilot", pack(mav, odo)
 
     def run(self) -> None:
+        address = dict(zip(("hub", "autopilot"), self._targets, strict=True))
         while not self._halt.wait(self._period_s):
-            for address, frame in self._frames():
-                self._sock.sendto(frame, address)
-                self.sent += 1
+            for dest, frame in self._frames():
+                self._sock.sendto(frame, address[dest])
+                self.sent[dest] += 1
 
-    def stop(self) -> int:
+    def stop(self) -> dict[str, int]:
+        """Stop; returns the packets sent, per destination."""
         self._halt.set()
         self.join(timeout=2.0)
         self._sock.close()
-        return self.sent
+        return dict(self.sent)
 
 
 def _hub_bus_counters(hub_log: Path) -> str:
@@ -297,9 +300,10 @@ def print_table(report: dict, out=sys.stdout) -> None:
     lat = report["observation_latency_ms"]
     print(f"capture-to-hub latency of {lat['count']} observations: median "
           f"{_fmt(lat['median'], digits=1)} ms, p99 {_fmt(lat['p99'], digits=1)} ms", file=out)
-    print(f"spoofing robot {Forger.SPOOFED_ID}: {report.get('forged_sent', 0)} unsigned or "
-          f"wrongly signed packets sent; dropped at the autopilot: "
-          f"{report['rejected_at_autopilot']}; hub {report.get('hub_bus', '-')}", file=out)
+    sent = report.get("forged_sent", {})
+    print(f"spoofing robot {Forger.SPOOFED_ID}: unsigned or wrongly signed packets sent to the "
+          f"autopilot {sent.get('autopilot', 0)}, dropped there {report['rejected_at_autopilot']};"
+          f" sent to the hub {sent.get('hub', 0)}, hub {report.get('hub_bus', '-')}", file=out)
 
 
 def write_plots(report: dict, scn, seed: int, epoch_us: int, out_dir: Path) -> list[Path]:
@@ -380,7 +384,6 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
     sink = AutopilotSink(ap_port, key)
     sink.start()
     forger = Forger(hub_port, ap_port)
-    forger.start()
     epoch_us = time.time_ns() // 1000 + 2_000_000  # world time 0, once every process is up
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{EPOCH_ENV: str(epoch_us)})
     procs = []
@@ -400,6 +403,10 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
             unit_log.close()
         try:
             end = time.monotonic() + duration_s + 2.0
+            # the attack starts once the hub streams poses (so it listens): every packet counts
+            while not sink.stats.poses and time.monotonic() < end:
+                time.sleep(0.05)
+            forger.start()
             while time.monotonic() < end:
                 time.sleep(min(10.0, max(0.0, end - time.monotonic())))
                 counts = {uid: len(v) for uid, v in sorted(sink.stats.poses.items())}
@@ -410,11 +417,11 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
                     raise CollocError(f"a demo process exited with {dead[0].returncode}: "
                                       f"see the logs in {out_dir}")
         finally:
+            forged_sent = forger.stop() if forger.is_alive() else dict(forger.sent)
             for p in procs[1:]:
                 _stop(p)
             time.sleep(1.0)  # the hub drains what is in flight
             _stop(hub)
-    forged_sent = forger.stop()
     stats = sink.stop()
     report = analyse(stats, scn, epoch_us, seed, tlog)
     report["forged_sent"] = forged_sent

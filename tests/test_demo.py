@@ -31,8 +31,12 @@ def test_demo_runs_end_to_end(tmp_path):
     assert all(r["heading_claimed_share"] > 0.5 for r in moving)
     assert all(r["heading_error_rad"]["median"] < 0.05 for r in moving)
     assert all(r["position_in_95"] > 0.8 for r in moving)
-    # every forged packet aimed at the autopilot was dropped, none became a pose of robot 3
-    assert report["rejected_at_autopilot"] >= report["forged_sent"] // 2 > 0
+    # every forged packet was dropped, at the autopilot and at the hub; none became a pose
+    sent = report["forged_sent"]
+    assert report["rejected_at_autopilot"] == sent["autopilot"] > 0
+    hub = dict(zip(*[iter(report["hub_bus"].removeprefix("bus:").split()[:10])] * 2,
+                   strict=True))
+    assert int(hub["unsigned"]) + int(hub["bad_sig"]) == sent["hub"] > 0
     assert robots[str(Forger.SPOOFED_ID)]["position_error_m"]["max"] < 5.0
     assert (out / "map.png").stat().st_size > 10_000
     assert (out / "error_over_time.png").stat().st_size > 10_000

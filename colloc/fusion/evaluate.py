@@ -533,7 +533,8 @@ def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[in
     ``landmark_obs`` (robot -> fixed landmark) are fused with the landmarks as static anchors.
     ``config``: further FusionEngine options (e.g. the characterised error correlation).
 
-    Returns {rid: (grid_t (M,), est_xy (M, 2), est_phi (M,), valid (M,) bool)} and counters."""
+    Returns {rid: (grid_t (M,), est_xy (M, 2), est_phi (M,), valid (M,) bool, est_cov_xy
+    (M, 2, 2))} and counters."""
     static = {}
     if landmark_obs:
         for lid, (x, y) in ds.landmarks.items():
@@ -559,7 +560,8 @@ def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[in
         events += [(t, 1, 2, (rid, i)) for i, t in enumerate(grid.tolist())]
     events.sort(key=lambda e: (e[0], e[1], e[2]))
     out = {rid: (grids[rid], np.full((len(grids[rid]), 2), np.nan),
-                 np.full(len(grids[rid]), np.nan), np.zeros(len(grids[rid]), bool))
+                 np.full(len(grids[rid]), np.nan), np.zeros(len(grids[rid]), bool),
+                 np.full((len(grids[rid]), 2, 2), np.nan))
            for rid in estimated}
     for t_us, _, kind, payload in events:
         if kind == 0:
@@ -579,6 +581,7 @@ def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[in
                 # heading scored only once observed (before that its variance says "unknown")
                 out[rid][2][i] = est.pose.phi_rad if eng.heading_known(rid) else np.nan
                 out[rid][3][i] = True
+                out[rid][4][i] = np.asarray(est.cov)[:2, :2]
     return out, dict(eng.counters)
 
 
@@ -586,13 +589,12 @@ def _from(tracks: dict, t_from: int) -> dict:
     """The tracks' grid entries at or after ``t_from`` (all when 0)."""
     if t_from <= 0:
         return tracks
-    return {rid: tuple(a[g >= t_from] for a in (g, xy, phi, v))
-            for rid, (g, xy, phi, v) in tracks.items()}
+    return {rid: tuple(a[track[0] >= t_from] for a in track) for rid, track in tracks.items()}
 
 
 def _score_tracks(ds, tracks: dict, with_heading: bool):
     errs, herrs, valid_n, total_n = [], [], 0, 0
-    for rid, (grid, xy, phi, valid) in tracks.items():
+    for rid, (grid, xy, phi, valid, _) in tracks.items():
         total_n += len(grid)
         valid_n += int(valid.sum())
         if not valid.any():
@@ -608,6 +610,24 @@ def _score_tracks(ds, tracks: dict, with_heading: bool):
         s["heading_median_rad"] = round(float(np.median(h)), 4) if h.size else None
     return s
 
+
+def consistency(ds, tracks: dict) -> dict:
+    """How honest the valid estimates' position covariances are against Vicon: NEES = e^T
+    (P + Vicon) e per estimate (2 dof: mean 2, 95 % of them below 5.99 when honest).
+    Returns {"nees_mean", "within_95"}."""
+    nees = []
+    for rid, (grid, xy, _, valid, cov) in tracks.items():
+        if not valid.any():
+            continue
+        gxy, _, _ = ds.groundtruth[rid].at(grid[valid])
+        e = xy[valid] - gxy
+        p = cov[valid] + np.eye(2) * VICON_VAR
+        nees.append(np.einsum("ni,ni->n", e, np.linalg.solve(p, e[:, :, None])[:, :, 0]))
+    n = np.concatenate(nees) if nees else np.zeros(0)
+    if n.size == 0:
+        return {"nees_mean": None, "within_95": None}
+    return {"nees_mean": round(float(n.mean()), 3),
+            "within_95": round(float(np.mean(n <= 5.991)), 4)}
 
 def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float = 0.25,
              anchors=(1, 2), robots=None, landmarks: bool = False, correlated: bool = True,
@@ -674,7 +694,10 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
     anchored, counters_a = run_engine(ds, obs, anchor_set, estimated, motion, hz, lm_obs,
                                       config)
     summary["anchored"] = _score_tracks(ds, _from(anchored, t_from), True)
-    details = {"ds": ds, "tables": tables, "config": config, "latency_us": latency_us,
+    details = {"ds": ds, "tables": tables,
+               "consistency": {"filtered": consistency(ds, _from(filtered, t_from)),
+                               "anchored": consistency(ds, _from(anchored, t_from))},
+               "config": config, "latency_us": latency_us,
                "range_model": rmodel, "scored_from_us": t_from, "odometry_lag_us": odo_lag_us,
                "individual": ind, "collaborative": col, "filtered": filtered, "anchored": anchored,
                "counters": {"filtered": counters_f, "anchored": counters_a}}
@@ -707,7 +730,7 @@ def _plots(details, outdir: Path) -> list[Path]:
     for mode in ("filtered", "anchored"):
         tracks = details[mode]
         fig, ax = plt.subplots(figsize=(8, 6))
-        for k, (rid, (grid, xy, _, valid)) in enumerate(sorted(tracks.items())):
+        for k, (rid, (grid, xy, _, valid, _)) in enumerate(sorted(tracks.items())):
             gxy, _, _ = ds.groundtruth[rid].at(grid)
             colour = f"C{k}"
             ax.plot(gxy[:, 0], gxy[:, 1], color=colour, lw=0.6, alpha=0.5)
@@ -801,6 +824,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{_f(s['max_m']):>9}{_f(s['coverage']):>10}"
               + (f"   heading median {_f(s['heading_median_rad'])} rad"
                  if "heading_median_rad" in s else ""))
+    for mode, c in details["consistency"].items():
+        if c["nees_mean"] is not None:
+            print(f"{mode} consistency vs Vicon: mean NEES {c['nees_mean']:.2f} (2 when honest), "
+                  f"{100 * c['within_95']:.1f} % inside the 95 % bound")
     for mode, cnt in details["counters"].items():
         print(f"{mode} counters: " + ", ".join(f"{k}={v}" for k, v in cnt.items() if v))
     return 0

@@ -285,3 +285,29 @@ def test_odometry_noise_characterised_against_vicon():
     half = evaluate.characterise_odometry_noise(ds, until_us=int(ds.groundtruth[1].t_us[-1]) // 2)
     for key, val in full.items():
         assert half[key] == pytest.approx(val, rel=0.15)
+
+
+def test_consistency_is_nees_against_vicon():
+    ds = _drive(0.0, 0.0, seconds=20)
+    grid = ds.groundtruth[1].t_us
+    truth, _, _ = ds.groundtruth[1].at(grid)
+    rng = np.random.default_rng(0)
+    std = 0.05
+    cov = np.tile(np.eye(2) * (std**2 - evaluate.VICON_VAR), (len(grid), 1, 1))
+    for scale, lo, hi in ((1.0, 1.6, 2.4), (2.0, 6.4, 9.6)):  # honest, then 2x optimistic
+        err = rng.normal(0.0, scale * std, (len(grid), 2))
+        track = (grid, truth + err, np.zeros(len(grid)), np.ones(len(grid), bool), cov)
+        got = evaluate.consistency(ds, {1: track})
+        assert lo < got["nees_mean"] < hi
+    assert got["within_95"] < 0.6
+    none_valid = track[:3] + (np.zeros(len(grid), bool), cov)
+    assert evaluate.consistency(ds, {1: none_valid}) == {"nees_mean": None, "within_95": None}
+
+
+@needs_data
+def test_filtered_covariance_is_about_honest_on_real_data():
+    _, details = evaluate.evaluate(DATA, hz=2.0)
+    for mode in ("filtered", "anchored"):
+        c = details["consistency"][mode]
+        # measured: mean NEES 2.2, 93 % inside the 95 % bound (2 and 95 % when exactly honest)
+        assert 1.5 < c["nees_mean"] < 3.0 and c["within_95"] > 0.88, mode
