@@ -31,6 +31,15 @@ const float colloc_pf_max_scale_px = 65536.0f;
 #endif
 
 static int use_simd = 2; /* the highest level the CPU has */
+static int use_map = 1;
+
+int colloc_pf_classmap(int enable)
+{
+    if (enable >= 0) {
+        use_map = enable != 0;
+    }
+    return use_map;
+}
 
 int colloc_pf_simd(int level)
 {
@@ -416,8 +425,11 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
     for (uint32_t t = 0; t < targets; ++t) {
         float *tstate = state + (size_t)t * 5 * n;
         predict(params, fkey, t * particles, particles, lost[t] != 0, w, h, tstate, scratch);
+        /* the resampling indices' half of work is free until resampling: the class map */
         const uint32_t hits = colloc_weigh(image, lut, top_mask[t], bottom_mask[t], particles,
-                                           scratch, scratch + n, scratch + 4 * n, cum, use_simd);
+                                           scratch, scratch + n, scratch + 4 * n, cum, use_simd,
+                                           use_map ? (uint8_t *)(void *)src : NULL,
+                                           sizeof(uint32_t) * (n + 1));
         cumulate(params, particles, cum);
         double *d = det + (size_t)t * COLLOC_DET_FIELDS;
         if (hits == 0 || hits == particles) {

@@ -69,6 +69,11 @@ colloc_status colloc_rng_fill(uint32_t seed, uint32_t frame, uint32_t g0, uint32
  * CPU). Process-wide; for tests and benchmarks. */
 int colloc_pf_simd(int level);
 
+/* The class map of the weight step (a tracked target's box classified once per frame; same
+ * results): 1 on (the default), 0 off (direct tests only); -1 only queries. Returns the setting.
+ * Process-wide; for tests and benchmarks. */
+int colloc_pf_classmap(int enable);
+
 /* Step 3 alone, for tests: systematic resampling indices of target t on frame `frame` from
  * integer weights (each >= 1, sum < 2^31). work: 2 * n + 1 uint32; src: n uint32 out. */
 colloc_status colloc_pf_resample_indices(uint32_t seed, uint32_t frame, uint32_t t, uint32_t n,

@@ -1,13 +1,21 @@
 /* Step 2 of docs/tracker-kernel.md: the pixel-pattern test of every particle.
  *
- * Three implementations with identical results: a portable scalar loop, and (x86-64 with
+ * Direct tests read a pixel, then its LUT entry: a portable scalar loop, and (x86-64 with
  * GCC/Clang) AVX2 and AVX-512F loops that test 8 or 16 particles at once with gathers, chosen at
  * run time from the CPU. All read only bytes inside the image and the LUT (gathers are masked
  * at the two buffer ends).
+ *
+ * The class map: while a target is tracked, its particles and their test pixels sit in a small
+ * box. Classifying that box once per frame (a byte per pixel: bit 0 the top colour, bit 1 the
+ * bottom) turns each test into one read from a small cache-resident map instead of a pixel read
+ * and a dependent LUT read. The box must fit the caller's buffer (a few bytes per particle), so
+ * its cost follows the target's size in the image, never the frame's; a spread-out (lost)
+ * target keeps the direct tests. Results are identical either way.
  */
 #include "colloc_weigh.h"
 
 #include <stddef.h>
+#include <string.h>
 
 #if (defined(__x86_64__) || defined(_M_X64)) && (defined(__GNUC__) || defined(__clang__)) \
     && !defined(COLLOC_NO_SIMD)
@@ -74,7 +82,207 @@ static uint32_t weigh_scalar(const colloc_image *img, const uint16_t *lut, uint1
     return hits;
 }
 
+/* The class map of one target on one frame: rows of w bytes from pixel (x0, y0), then 3 zero
+ * bytes so that 4-byte reads at any map offset stay inside the buffer. */
+typedef struct {
+    const uint8_t *bits;
+    int32_t x0, y0;
+    uint32_t w, h;
+} classmap;
+
+enum { MAP_PAD = 3 };
+
+/* The box that holds every test pixel of the n particles, clipped to the image; builds the map
+ * into buf when it fits cap bytes (padding included). Returns 0 when it does not. The bounds
+ * use the tests' own float expressions: x + (-0.25 s) <= x <= x + 0.25 s and y - 0.75 s is the
+ * lowest row (rounding is monotonic), and floor of the extreme is the extreme of the floors. */
+static void box_scalar(uint32_t i0, uint32_t n, const float *x, const float *y, const float *s,
+                       float box[4])
+{
+    float xlo = box[0], xhi = box[1], ylo = box[2], yhi = box[3];
+    for (uint32_t i = i0; i < n; ++i) {
+        const float l = x[i] + -0.25f * s[i], r = x[i] + 0.25f * s[i];
+        const float d75 = 0.75f * s[i], a = y[i] - d75, b = y[i] + d75;
+        xlo = l < xlo ? l : xlo;
+        xhi = r > xhi ? r : xhi;
+        ylo = a < ylo ? a : ylo;
+        yhi = b > yhi ? b : yhi;
+    }
+    box[0] = xlo;
+    box[1] = xhi;
+    box[2] = ylo;
+    box[3] = yhi;
+}
+
 #ifdef COLLOC_HAVE_AVX2
+/* box_scalar 8 lanes at a time (min/max of finite floats: the same extremes). */
+__attribute__((target("avx2"))) static void box_avx2(uint32_t n, const float *x, const float *y,
+                                                     const float *s, float box[4])
+{
+    const __m256 q = _mm256_set1_ps(0.25f), mq = _mm256_set1_ps(-0.25f);
+    const __m256 h3 = _mm256_set1_ps(0.75f);
+    __m256 xlo = _mm256_set1_ps(box[0]), xhi = _mm256_set1_ps(box[1]);
+    __m256 ylo = _mm256_set1_ps(box[2]), yhi = _mm256_set1_ps(box[3]);
+    uint32_t i = 0;
+    for (; i + 8 <= n; i += 8) {
+        const __m256 xi = _mm256_loadu_ps(x + i), yi = _mm256_loadu_ps(y + i);
+        const __m256 si = _mm256_loadu_ps(s + i), d75 = _mm256_mul_ps(h3, si);
+        xlo = _mm256_min_ps(xlo, _mm256_add_ps(xi, _mm256_mul_ps(mq, si)));
+        xhi = _mm256_max_ps(xhi, _mm256_add_ps(xi, _mm256_mul_ps(q, si)));
+        ylo = _mm256_min_ps(ylo, _mm256_sub_ps(yi, d75));
+        yhi = _mm256_max_ps(yhi, _mm256_add_ps(yi, d75));
+    }
+    float lanes[4][8];
+    _mm256_storeu_ps(lanes[0], xlo);
+    _mm256_storeu_ps(lanes[1], xhi);
+    _mm256_storeu_ps(lanes[2], ylo);
+    _mm256_storeu_ps(lanes[3], yhi);
+    for (int k = 0; k < 8; ++k) {
+        box[0] = lanes[0][k] < box[0] ? lanes[0][k] : box[0];
+        box[1] = lanes[1][k] > box[1] ? lanes[1][k] : box[1];
+        box[2] = lanes[2][k] < box[2] ? lanes[2][k] : box[2];
+        box[3] = lanes[3][k] > box[3] ? lanes[3][k] : box[3];
+    }
+    box_scalar(i, n, x, y, s, box);
+}
+#endif
+
+static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
+                     uint16_t bottom, uint32_t n, const float *x, const float *y, const float *s,
+                     int level, uint8_t *buf, size_t cap, classmap *m)
+{
+    float box[4] = {x[0], x[0], y[0], y[0]};
+#ifdef COLLOC_HAVE_AVX2
+    if (level >= 1) {
+        box_avx2(n, x, y, s, box);
+    } else {
+        box_scalar(0, n, x, y, s, box);
+    }
+#else
+    (void)level;
+    box_scalar(0, n, x, y, s, box);
+#endif
+    const float xlo = box[0], xhi = box[1], ylo = box[2], yhi = box[3];
+    int32_t bx0 = floor_i(xlo), bx1 = floor_i(xhi), by0 = floor_i(ylo), by1 = floor_i(yhi);
+    bx0 = bx0 < 0 ? 0 : bx0;
+    by0 = by0 < 0 ? 0 : by0;
+    bx1 = bx1 > (int32_t)img->width - 1 ? (int32_t)img->width - 1 : bx1;
+    by1 = by1 > (int32_t)img->height - 1 ? (int32_t)img->height - 1 : by1;
+    const uint32_t w = bx1 >= bx0 ? (uint32_t)(bx1 - bx0 + 1) : 0;
+    const uint32_t h = by1 >= by0 && w ? (uint32_t)(by1 - by0 + 1) : 0;
+    if ((uint64_t)w * h + MAP_PAD > cap) {
+        return 0;
+    }
+    for (uint32_t r = 0; r < h; ++r) {
+        const uint8_t *px = img->pixels + (size_t)(by0 + (int32_t)r) * img->row_stride
+                            + 3 * (size_t)bx0;
+        uint8_t *out = buf + (size_t)r * w;
+        for (uint32_t c = 0; c < w; ++c) {
+            const uint32_t e = lut[lut_index(px + 3 * (size_t)c)];
+            out[c] = (uint8_t)((uint32_t)((e & top) != 0) | (uint32_t)((e & bottom) != 0) << 1);
+        }
+    }
+    memset(buf + (size_t)w * h, 0, MAP_PAD);
+    m->bits = buf;
+    m->x0 = bx0;
+    m->y0 = by0;
+    m->w = w;
+    m->h = h;
+    return 1;
+}
+
+/* The map byte of pixel (floor(fx), floor(fy)); 0 outside the box (which is outside the image,
+ * since every test pixel lies in the unclipped box). Branch-free like pixel_bits. */
+static inline uint32_t map_bits(const classmap *m, float fx, float fy)
+{
+    const uint32_t cx = (uint32_t)(floor_i(fx) - m->x0), cy = (uint32_t)(floor_i(fy) - m->y0);
+    const uint32_t inside = (cx < m->w) & (cy < m->h);
+    return m->bits[((size_t)cy * m->w + cx) & (0 - (size_t)inside)] & (0u - inside);
+}
+
+/* All eight map tests, branch-free (reads are cheap here; a branch would mispredict): above
+ * pixels need bit 0, below pixels bit 1. */
+static uint32_t weigh_map_scalar(const classmap *m, uint32_t i0, uint32_t n, const float *x,
+                                 const float *y, const float *s, uint32_t *hit)
+{
+    uint32_t hits = 0;
+    for (uint32_t i = i0; i < n; ++i) {
+        const float d25 = 0.25f * s[i], d75 = 0.75f * s[i], d50 = 0.5f * s[i];
+        const float xl = x[i] + -0.25f * s[i], xr = x[i] + d25;
+        const uint32_t above = map_bits(m, x[i], y[i] - d25) & map_bits(m, x[i], y[i] - d75)
+                               & map_bits(m, xl, y[i] - d50) & map_bits(m, xr, y[i] - d50);
+        const uint32_t below = map_bits(m, x[i], y[i] + d25) & map_bits(m, x[i], y[i] + d75)
+                               & map_bits(m, xl, y[i] + d50) & map_bits(m, xr, y[i] + d50);
+        hit[i] = above & (below >> 1) & 1u;
+        hits += hit[i];
+    }
+    return hits;
+}
+
+#ifdef COLLOC_HAVE_AVX2
+
+/* 8 lanes of map tests: one masked 4-byte gather per test from the map (the padding keeps every
+ * read inside it); outside lanes read nothing and give 0. */
+__attribute__((target("avx2"))) static inline __m256i mgather(const classmap *m, __m256i cx,
+                                                              __m256i in_x, __m256 fy,
+                                                              __m256i y0, __m256i h,
+                                                              __m256i w)
+{
+    const __m256i cy = _mm256_sub_epi32(_mm256_cvttps_epi32(_mm256_floor_ps(fy)), y0);
+    const __m256i in = _mm256_and_si256(in_x, _mm256_and_si256(
+        _mm256_cmpgt_epi32(h, cy), _mm256_cmpgt_epi32(cy, _mm256_set1_epi32(-1))));
+    const __m256i off = _mm256_and_si256(_mm256_add_epi32(_mm256_mullo_epi32(cy, w), cx), in);
+    return _mm256_mask_i32gather_epi32(_mm256_setzero_si256(),
+                                       (const int *)(const void *)m->bits, off, in, 1);
+}
+
+__attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m, uint32_t n,
+                                                               const float *x, const float *y,
+                                                               const float *s, uint32_t *hit)
+{
+    const __m256i x0 = _mm256_set1_epi32(m->x0), y0 = _mm256_set1_epi32(m->y0);
+    const __m256i w = _mm256_set1_epi32((int)m->w), h = _mm256_set1_epi32((int)m->h);
+    const __m256i minus1 = _mm256_set1_epi32(-1), one = _mm256_set1_epi32(1);
+    const __m256 q = _mm256_set1_ps(0.25f), h3 = _mm256_set1_ps(0.75f);
+    const __m256 half = _mm256_set1_ps(0.5f), mq = _mm256_set1_ps(-0.25f);
+    __m256i acc = _mm256_setzero_si256();
+    uint32_t i = 0;
+    for (; i + 8 <= n; i += 8) {
+        const __m256 xi = _mm256_loadu_ps(x + i), yi = _mm256_loadu_ps(y + i);
+        const __m256 si = _mm256_loadu_ps(s + i);
+        const __m256 d25 = _mm256_mul_ps(q, si), d75 = _mm256_mul_ps(h3, si);
+        const __m256 d50 = _mm256_mul_ps(half, si);
+        __m256i cx[3], inx[3];
+        const __m256 cols[3] = {xi, _mm256_add_ps(xi, _mm256_mul_ps(mq, si)),
+                                _mm256_add_ps(xi, d25)};
+        for (int k = 0; k < 3; ++k) {
+            cx[k] = _mm256_sub_epi32(_mm256_cvttps_epi32(_mm256_floor_ps(cols[k])), x0);
+            inx[k] = _mm256_and_si256(_mm256_cmpgt_epi32(w, cx[k]),
+                                      _mm256_cmpgt_epi32(cx[k], minus1));
+        }
+        const __m256i above = _mm256_and_si256(
+            _mm256_and_si256(mgather(m, cx[0], inx[0], _mm256_sub_ps(yi, d25), y0, h, w),
+                             mgather(m, cx[0], inx[0], _mm256_sub_ps(yi, d75), y0, h, w)),
+            _mm256_and_si256(mgather(m, cx[1], inx[1], _mm256_sub_ps(yi, d50), y0, h, w),
+                             mgather(m, cx[2], inx[2], _mm256_sub_ps(yi, d50), y0, h, w)));
+        const __m256i below = _mm256_and_si256(
+            _mm256_and_si256(mgather(m, cx[0], inx[0], _mm256_add_ps(yi, d25), y0, h, w),
+                             mgather(m, cx[0], inx[0], _mm256_add_ps(yi, d75), y0, h, w)),
+            _mm256_and_si256(mgather(m, cx[1], inx[1], _mm256_add_ps(yi, d50), y0, h, w),
+                             mgather(m, cx[2], inx[2], _mm256_add_ps(yi, d50), y0, h, w)));
+        const __m256i flag = _mm256_and_si256(_mm256_and_si256(above, _mm256_srli_epi32(below, 1)),
+                                              one);
+        _mm256_storeu_si256((__m256i *)(void *)(hit + i), flag);
+        acc = _mm256_add_epi32(acc, flag);
+    }
+    uint32_t lanes[8];
+    _mm256_storeu_si256((__m256i *)(void *)lanes, acc);
+    uint32_t hits = 0;
+    for (int k = 0; k < 8; ++k) {
+        hits += lanes[k];
+    }
+    return hits + weigh_map_scalar(m, i, n, x, y, s, hit);
+}
 
 /* Per-frame constants of the vector test. */
 typedef struct {
@@ -304,10 +512,22 @@ static int cpu_level(void)
 
 uint32_t colloc_weigh(const colloc_image *img, const uint16_t *lut, uint16_t top,
                       uint16_t bottom, uint32_t n, const float *x, const float *y,
-                      const float *s, uint32_t *hit, int max_level)
+                      const float *s, uint32_t *hit, int max_level, uint8_t *map_buf,
+                      size_t map_cap)
 {
+    classmap m;
 #ifdef COLLOC_HAVE_AVX2
     const int level = max_level < cpu_level() ? max_level : cpu_level();
+#else
+    const int level = 0;
+#endif
+    const int mapped = map_buf != NULL && map_build(img, lut, top, bottom, n, x, y, s, level,
+                                                    map_buf, map_cap, &m);
+#ifdef COLLOC_HAVE_AVX2
+    if (mapped) {
+        return level >= 1 ? weigh_map_avx2(&m, n, x, y, s, hit)
+                          : weigh_map_scalar(&m, 0, n, x, y, s, hit);
+    }
     if (level >= 2) {
         return weigh_avx512(img, lut, top, bottom, n, x, y, s, hit);
     }
@@ -316,6 +536,9 @@ uint32_t colloc_weigh(const colloc_image *img, const uint16_t *lut, uint16_t top
     }
 #else
     (void)max_level;
+    if (mapped) {
+        return weigh_map_scalar(&m, 0, n, x, y, s, hit);
+    }
 #endif
     return weigh_scalar(img, lut, top, bottom, 0, n, x, y, s, hit);
 }

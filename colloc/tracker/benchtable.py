@@ -129,6 +129,12 @@ def _simd(enable: int) -> int:
     return lib.colloc_pf_simd(enable)
 
 
+def _classmap(enable: int) -> int:
+    from colloc.tracker._colloc_pf import lib
+
+    return lib.colloc_pf_classmap(enable)
+
+
 def measure(min_time_s: float = 0.6, warp: bool = True) -> dict:
     """Every figure of the table, in one run (seconds per frame unless named otherwise)."""
     frame, lut = scene()
@@ -145,6 +151,12 @@ def measure(min_time_s: float = 0.6, warp: bool = True) -> dict:
         r["c_portable_4096"] = median_step_s(backend_stepper("c", 4096, frame, lut), min_time_s)
     finally:
         _simd(had)
+    _classmap(0)
+    try:
+        r["c_direct_65536"] = median_step_s(backend_stepper("c", 65536, frame, lut), min_time_s)
+        r["c_direct_4096"] = median_step_s(backend_stepper("c", 4096, frame, lut), min_time_s)
+    finally:
+        _classmap(1)
     r["c_4096_T4"] = median_step_s(backend_stepper("c", 4096, frame, lut, targets=4),
                                    min_time_s)
     r["numpy_4096"] = median_step_s(backend_stepper("numpy", 4096, frame, lut, warm=5),
@@ -189,6 +201,10 @@ def format_table(r: dict) -> str:
         ("C ns/particle/frame, N=65536", f"{ns[65536]:.2f}", "<= 12", ns[65536] <= 12),
         ("  same, landmark absent (lost)", f"{r['c_65536_absent'] / 65536 * 1e9:.2f}", "", None),
         ("  same, portable C (no SIMD)", f"{r['c_portable_65536'] / 65536 * 1e9:.2f}", "", None),
+        ("  same, class map off (direct tests)", f"{r['c_direct_65536'] / 65536 * 1e9:.2f}", "",
+         None),
+        ("C vs NumPy, N=4096, class map off", f"{r['numpy_4096'] / r['c_direct_4096']:.1f}x", "",
+         None),
         ("C N=4096 / OpenCV full frame 640x480", f"{r['c_4096'] / cv:.3f}", "<= 0.1",
          r["c_4096"] / cv <= 0.1),
         ("  portable C N=4096 / OpenCV", f"{r['c_portable_4096'] / cv:.3f}", "", None),

@@ -5,6 +5,7 @@
 #include <string.h>
 
 #include "colloc_pf.h"
+#include "colloc_weigh.h" /* internal: the class map is compared with the direct tests */
 
 static int failures = 0;
 
@@ -208,6 +209,92 @@ static void test_simd_matches_scalar(void)
     free_fixture(&ref);
 }
 
+/* The class map gives the direct tests' hits exactly, at every SIMD level: random pixels and
+ * colour masks, particles packed near each corner and the centre (test pixels off the image on
+ * two sides), scales small and large, and the fallback when the box does not fit. */
+static void test_classmap_matches_direct(void)
+{
+    enum { M = 1003 }; /* not a multiple of the vector width: the tails run too */
+    uint8_t *img = malloc((size_t)W * H * 3);
+    uint16_t *lut = malloc(sizeof(uint16_t) * COLLOC_LUT_SIZE);
+    float *x = malloc(sizeof(float) * M), *y = malloc(sizeof(float) * M);
+    float *s = malloc(sizeof(float) * M);
+    uint32_t *direct = malloc(sizeof(uint32_t) * M), *mapped = malloc(sizeof(uint32_t) * M);
+    uint8_t *buf = malloc((size_t)W * H + 3);
+    uint32_t h = 777u;
+#define NEXT() (h = h * 1664525u + 1013904223u, h >> 8)
+    for (size_t i = 0; i < (size_t)W * H * 3; ++i) {
+        img[i] = (uint8_t)(NEXT() & 0x60); /* few distinct colours: tests pass often */
+    }
+    for (uint32_t i = 0; i < COLLOC_LUT_SIZE; ++i) {
+        lut[i] = (uint16_t)(NEXT() % 8 ? 3 : NEXT() & 0x7); /* both bits, mostly: many hits */
+    }
+    const colloc_image im = {img, W, H, (size_t)W * 3};
+    const float cx[5] = {1.0f, W - 2.0f, 1.0f, W - 2.0f, W / 2.0f};
+    const float cy[5] = {1.0f, 1.0f, H - 2.0f, H - 2.0f, H / 2.0f};
+    const int best = colloc_pf_simd(-1);
+    int compared = 0, some_hits = 0;
+    for (int c = 0; c < 5; ++c) {
+        for (int big = 0; big < 2; ++big) {
+            for (uint32_t i = 0; i < M; ++i) {
+                x[i] = cx[c] + (float)(NEXT() % 2000) * 0.004f - 4.0f;
+                y[i] = cy[c] + (float)(NEXT() % 2000) * 0.004f - 4.0f;
+                x[i] = x[i] < 0.0f ? 0.0f : x[i] > W - 1.0f ? W - 1.0f : x[i];
+                y[i] = y[i] < 0.0f ? 0.0f : y[i] > H - 1.0f ? H - 1.0f : y[i];
+                s[i] = 3.0f + (float)(NEXT() % 1000) * (big ? 0.05f : 0.005f);
+            }
+            for (int level = 0; level <= best; ++level) {
+                /* too small (direct), sometimes enough, always enough (a box <= the image) */
+                const size_t caps[3] = {8, 300, (size_t)W * H + 3};
+                for (int k = 0; k < 3; ++k) {
+                    const size_t cap = caps[k];
+                    const uint32_t hd = colloc_weigh(&im, lut, 1, 2, M, x, y, s, direct, level,
+                                                     NULL, 0);
+                    const uint32_t hm = colloc_weigh(&im, lut, 1, 2, M, x, y, s, mapped, level,
+                                                     buf, cap);
+                    CHECK(hd == hm);
+                    CHECK(memcmp(direct, mapped, sizeof(uint32_t) * M) == 0);
+                    some_hits += hd > 0;
+                    ++compared;
+                }
+            }
+        }
+    }
+    CHECK(some_hits > compared / 2);
+    printf("class map vs direct tests: %d comparisons, %d with hits\n", compared, some_hits);
+#undef NEXT
+    free(img);
+    free(lut);
+    free(x);
+    free(y);
+    free(s);
+    free(direct);
+    free(mapped);
+    free(buf);
+}
+
+/* The filter's states are the same with the class map on and off. */
+static void test_classmap_step_parity(void)
+{
+    colloc_pf_params p = default_params();
+    fixture a = make_fixture(1), b = make_fixture(1);
+    CHECK(colloc_pf_init(&p, 13, 2, N, W, H, a.state, a.lost) == COLLOC_OK);
+    CHECK(colloc_pf_init(&p, 13, 2, N, W, H, b.state, b.lost) == COLLOC_OK);
+    const int had = colloc_pf_classmap(-1);
+    for (uint32_t frame = 0; frame < 20; ++frame) {
+        CHECK(colloc_pf_classmap(0) == 0);
+        CHECK(step(&a, &p, frame, 2) == COLLOC_OK);
+        CHECK(colloc_pf_classmap(1) == 1);
+        CHECK(step(&b, &p, frame, 2) == COLLOC_OK);
+        CHECK(memcmp(a.state, b.state, sizeof(float) * 2 * 5 * N) == 0);
+        CHECK(memcmp(a.det, b.det, sizeof a.det) == 0);
+    }
+    CHECK(a.lost[0] == 0); /* tracked: the map was in use */
+    colloc_pf_classmap(had);
+    free_fixture(&a);
+    free_fixture(&b);
+}
+
 /* Same seed, same result; another seed, another result. */
 static void test_determinism(void)
 {
@@ -232,6 +319,8 @@ int main(void)
     test_identity_on_equal_weights();
     test_tracks_transition();
     test_simd_matches_scalar();
+    test_classmap_matches_direct();
+    test_classmap_step_parity();
     test_determinism();
     if (failures) {
         fprintf(stderr, "%d check(s) failed\n", failures);
