@@ -147,9 +147,10 @@ __attribute__((target("avx2"))) static void box_avx2(uint32_t n, const float *x,
 }
 #endif
 
-static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
-                     uint16_t bottom, uint32_t n, const float *x, const float *y, const float *s,
-                     int level, uint8_t *buf, size_t cap, classmap *m)
+/* The box (clipped to the image) holding every test pixel of particles 0..n into m (bits not
+ * set); 0 when it would not fit cap bytes with the padding. */
+static int map_box(const colloc_image *img, uint32_t n, const float *x, const float *y,
+                   const float *s, int level, size_t cap, classmap *m)
 {
     float box[4] = {x[0], x[0], y[0], y[0]};
 #ifdef COLLOC_HAVE_AVX2
@@ -162,17 +163,33 @@ static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
     (void)level;
     box_scalar(0, n, x, y, s, box);
 #endif
-    const float xlo = box[0], xhi = box[1], ylo = box[2], yhi = box[3];
-    int32_t bx0 = floor_i(xlo), bx1 = floor_i(xhi), by0 = floor_i(ylo), by1 = floor_i(yhi);
+    int32_t bx0 = floor_i(box[0]), bx1 = floor_i(box[1]), by0 = floor_i(box[2]);
+    int32_t by1 = floor_i(box[3]);
     bx0 = bx0 < 0 ? 0 : bx0;
     by0 = by0 < 0 ? 0 : by0;
     bx1 = bx1 > (int32_t)img->width - 1 ? (int32_t)img->width - 1 : bx1;
     by1 = by1 > (int32_t)img->height - 1 ? (int32_t)img->height - 1 : by1;
     const uint32_t w = bx1 >= bx0 ? (uint32_t)(bx1 - bx0 + 1) : 0;
     const uint32_t h = by1 >= by0 && w ? (uint32_t)(by1 - by0 + 1) : 0;
-    if ((uint64_t)w * h + MAP_PAD > cap) {
+    m->x0 = bx0;
+    m->y0 = by0;
+    m->w = w;
+    m->h = h;
+    return (uint64_t)w * h + MAP_PAD <= cap;
+}
+
+static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
+                     uint16_t bottom, uint32_t n, const float *x, const float *y, const float *s,
+                     int level, uint8_t *buf, size_t cap, classmap *m)
+{
+    /* a sample's box is inside the whole box: a lost target's spread is seen from a few */
+    const uint32_t few = n < 64 ? n : 64;
+    if (!map_box(img, few, x, y, s, 0, cap, m)
+        || (few < n && !map_box(img, n, x, y, s, level, cap, m))) {
         return 0;
     }
+    const uint32_t w = m->w, h = m->h;
+    const int32_t bx0 = m->x0, by0 = m->y0;
     for (uint32_t r = 0; r < h; ++r) {
         const uint8_t *px = img->pixels + (size_t)(by0 + (int32_t)r) * img->row_stride
                             + 3 * (size_t)bx0;
@@ -184,10 +201,6 @@ static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
     }
     memset(buf + (size_t)w * h, 0, MAP_PAD);
     m->bits = buf;
-    m->x0 = bx0;
-    m->y0 = by0;
-    m->w = w;
-    m->h = h;
     return 1;
 }
 
