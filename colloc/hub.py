@@ -95,8 +95,8 @@ class Hub:
                 self.streamers[u.unit_id] = PoseStreamer(
                     u.autopilot, u.unit_id, rate_hz=u.rate_hz, messages=u.messages,
                     key=key if u.sign_autopilot else None, mount_offset_m=u.mount_offset_m,
-                    z_m=u.z_m, source=self._source(u.unit_id), clock_us=self.clock_us,
-                    tlog=self.tlog,
+                    mount_yaw_rad=u.mount_yaw_rad, z_m=u.z_m, source=self._source(u.unit_id),
+                    clock_us=self.clock_us, tlog=self.tlog,
                 )
         self.last_fix_us: dict[int, int] = {}
         self.last_est: dict[int, PoseEstimate | None] = {}

@@ -17,7 +17,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -788,25 +788,6 @@ def _summary(controller: UnitController) -> str:
     return f"unit {controller.unit_id}: {faults}"
 
 
-class _MountedEngine:
-    """The fusion engine seen from the robot: this unit's heading minus its mount yaw, so the
-    pose streamer's lever arm and the autopilot's yaw refer to the robot's body, not the unit's."""
-
-    def __init__(self, engine, unit_id: int, mount_yaw_rad: float):
-        self._engine, self._unit_id, self._yaw = engine, unit_id, mount_yaw_rad
-
-    def __getattr__(self, name):
-        return getattr(self._engine, name)
-
-    def estimate(self, unit_id: int, t_us: int):
-        est = self._engine.estimate(unit_id, t_us)
-        if est is None or unit_id != self._unit_id:
-            return est
-        pose = est.pose
-        return replace(est, pose=type(pose)(pose.x_m, pose.y_m,
-                                            wrap_angle(pose.phi_rad - self._yaw)))
-
-
 def build_local_fusion(unit_id: int, pose_out: str, fusion_path, key: bytes | None,
                        mount_m=(0.0, 0.0, 0.0), mount_yaw_rad: float = 0.0):
     """A fusion node inside the unit (decentralised: no hub needed for this robot's pose).
@@ -823,12 +804,11 @@ def build_local_fusion(unit_id: int, pose_out: str, fusion_path, key: bytes | No
     cfg = swarm.load(fusion_path)
     unit_ids = sorted(set(cfg.unit_ids) | {unit_id})  # fuse what the peers see of each other too
     own = swarm.UnitOut(unit_id=unit_id, autopilot=pose_out, mount_offset_m=tuple(mount_m),
-                        z_m=float(mount_m[2]), sign_autopilot=key is not None)
+                        z_m=float(mount_m[2]), sign_autopilot=key is not None,
+                        mount_yaw_rad=float(mount_yaw_rad))
     cfg.units = [own]
     cfg.tlog = None
     engine = FusionEngine(unit_ids, cfg.anchors, **cfg.fusion)
-    if mount_yaw_rad:
-        engine = _MountedEngine(engine, unit_id, mount_yaw_rad)
     return Hub(cfg, engine=engine, key=key, out=None)
 
 

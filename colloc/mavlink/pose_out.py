@@ -62,20 +62,24 @@ def upper_triangle_6x6(cov6: np.ndarray) -> list[float]:
     return [float(v) for v in np.asarray(cov6)[iu]]
 
 
-def robot_pose_from_sensor(est: PoseEstimate, mount_offset_m) -> tuple[Pose2, np.ndarray]:
-    """The robot's reference point from the sensor's fused pose.
+def robot_pose_from_sensor(est: PoseEstimate, mount_offset_m,
+                           mount_yaw_rad: float = 0.0) -> tuple[Pose2, np.ndarray]:
+    """The robot's reference point and heading from the sensor's fused pose.
 
     ``mount_offset_m`` = (forward, left, up) of the sensor's rotation axis in the robot body
-    frame. p_robot = p_sensor - R(phi) [fx, fy]; its covariance is J C J^T with
-    J = [[1, 0, dpx/dphi], [0, 1, dpy/dphi], [0, 0, 1]].
+    frame; ``mount_yaw_rad`` = the sensor's zero direction (encoder 0) relative to the robot's
+    forward axis, counter-clockwise. phi = phi_sensor - mount_yaw; p_robot = p_sensor -
+    R(phi) [fx, fy]; its covariance is J C J^T with J = [[1, 0, dpx/dphi], [0, 1, dpy/dphi],
+    [0, 0, 1]] (a constant yaw offset does not change the covariance).
     """
     fx, fy = float(mount_offset_m[0]), float(mount_offset_m[1])
-    c, s = math.cos(est.pose.phi_rad), math.sin(est.pose.phi_rad)
+    phi = wrap_angle(est.pose.phi_rad - float(mount_yaw_rad))
+    c, s = math.cos(phi), math.sin(phi)
     x = est.pose.x_m - (c * fx - s * fy)
     y = est.pose.y_m - (s * fx + c * fy)
     J = np.array([[1.0, 0.0, s * fx + c * fy], [0.0, 1.0, -(c * fx - s * fy)], [0.0, 0.0, 1.0]])
     cov = J @ np.asarray(est.cov, dtype=float) @ J.T
-    return Pose2(x, y, est.pose.phi_rad), cov
+    return Pose2(x, y, phi), cov
 
 
 def quality_from_sigma(sigma_m: float, scale_m: float = 0.5) -> int:
@@ -158,6 +162,8 @@ class PoseStreamer:
     key : bytes or None
         Signs the autopilot link when set (the autopilot must hold the same key).
     mount_offset_m : (3,) forward, left, up of the sensor axis on the robot [m].
+    mount_yaw_rad : float
+        The sensor's zero direction relative to the robot's forward axis (CCW) [rad].
     z_m : float
         Height of the robot's reference point (up) in the local frame [m]; sent as down = -z_m.
     var_z_m2, var_tilt_rad2 : float
@@ -180,6 +186,7 @@ class PoseStreamer:
         messages=("odometry",),
         key: bytes | None = None,
         mount_offset_m=(0.0, 0.0, 0.0),
+        mount_yaw_rad: float = 0.0,
         z_m: float = 0.0,
         var_z_m2: float = 1e-4,
         var_tilt_rad2: float = 1e-4,
@@ -214,6 +221,9 @@ class PoseStreamer:
         self.period_s = 1.0 / rate_hz
         self.messages = tuple(messages)
         self.mount_offset_m = tuple(float(v) for v in mount_offset_m)
+        if not math.isfinite(mount_yaw_rad):
+            raise ConfigError(f"mount_yaw_rad must be finite, got {mount_yaw_rad}")
+        self.mount_yaw_rad = float(mount_yaw_rad)
         self.z_m = float(z_m)
         self.var_z_m2 = float(var_z_m2)
         self.var_tilt_rad2 = float(var_tilt_rad2)
@@ -257,7 +267,7 @@ class PoseStreamer:
     # -- encoding ---------------------------------------------------------------------------
     def build_messages(self, est: PoseEstimate) -> list:
         """The pose messages for one estimate (pure apart from the reset counter state)."""
-        pose, cov3 = robot_pose_from_sensor(est, self.mount_offset_m)
+        pose, cov3 = robot_pose_from_sensor(est, self.mount_offset_m, self.mount_yaw_rad)
         north, east, down, yaw = enu_to_ned(pose.x_m, pose.y_m, self.z_m, pose.phi_rad)
         cov_ne_yaw = planar_cov_to_ned(cov3)
         cov6 = np.zeros((6, 6))

@@ -76,7 +76,7 @@ class _PoseCheck:
             u = int(uid)
             self._streamers[u] = pose_out.PoseStreamer(
                 "", u, messages=tuple(spec["messages"]), mount_offset_m=spec["mount_offset_m"],
-                z_m=spec["z_m"], link=_NullLink())
+                mount_yaw_rad=spec.get("mount_yaw_rad", 0.0), z_m=spec["z_m"], link=_NullLink())
             self._encoders[u] = mod.MAVLink(None, srcSystem=u, srcComponent=self._component)
         self._last: dict = {}
         self._pending: dict = {u: deque() for u in self._streamers}

@@ -16,6 +16,7 @@ autopilot = "udpout:127.0.0.1:14551"   # or "serial:/dev/ttyTHS1:921600"; absent
 rate_hz = 30.0
 messages = ["odometry"]                # and/or "vision_position_estimate"
 mount_offset_m = [0.10, 0.0, 0.25]     # forward, left, up of the sensor axis on the robot
+mount_yaw_rad = 0.0                    # the sensor's zero direction vs the robot's forward (CCW)
 z_m = 0.0
 sign_autopilot = false
 
@@ -58,6 +59,7 @@ class UnitOut:
     mount_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     z_m: float = 0.0
     sign_autopilot: bool = False
+    mount_yaw_rad: float = 0.0
 
 
 @dataclass
@@ -98,7 +100,8 @@ def _unit_id(table: dict, where: str) -> int:
 _KEYS = {
     "": {"swarm", "fusion", "unit", "anchor"},
     "swarm": {"key_file", "listen", "tlog", "status_period_s"},
-    "unit": {"id", "autopilot", "rate_hz", "messages", "mount_offset_m", "z_m", "sign_autopilot"},
+    "unit": {"id", "autopilot", "rate_hz", "messages", "mount_offset_m", "mount_yaw_rad", "z_m",
+             "sign_autopilot"},
     "anchor": {"id", "x_m", "y_m", "phi_rad", "sigma_xy_m", "sigma_phi_rad"},
 }
 
@@ -136,6 +139,7 @@ def from_dict(data: dict, source: str = "swarm config", base: Path | None = None
             unit_id=_unit_id(t, where), autopilot=t.get("autopilot"), rate_hz=rate,
             messages=messages, mount_offset_m=tuple(float(v) for v in offset),
             z_m=_num(t, "z_m", 0.0, where), sign_autopilot=sign,
+            mount_yaw_rad=_num(t, "mount_yaw_rad", 0.0, where),
         ))
     anchors = {}
     for i, t in enumerate(data.get("anchor", [])):
@@ -192,7 +196,7 @@ def to_record(cfg: SwarmConfig) -> dict:
         # how each streamed robot's pose messages were built (replay rebuilds them)
         "streams": {
             str(u.unit_id): {"messages": list(u.messages), "mount_offset_m": list(u.mount_offset_m),
-                             "z_m": u.z_m}
+                             "mount_yaw_rad": u.mount_yaw_rad, "z_m": u.z_m}
             for u in cfg.units if u.autopilot
         },
     }

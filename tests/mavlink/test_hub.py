@@ -36,6 +36,7 @@ autopilot = "udpout:127.0.0.1:{autopilot}"
 rate_hz = 40.0
 messages = ["odometry", "vision_position_estimate"]
 mount_offset_m = [0.0, 0.0, 0.2]
+mount_yaw_rad = 0.3
 z_m = 0.1
 
 [[anchor]]
@@ -81,10 +82,12 @@ def test_swarm_config_loads_and_rejects_bad_tables(setup):
     assert cfg.unit_ids == [1, 2]
     assert cfg.units[0].messages == ("odometry", "vision_position_estimate")
     assert cfg.anchors[1].pose.x_m == 1.0
+    assert cfg.units[0].mount_yaw_rad == 0.3
     assert cfg.key_file == str(tmp / "swarm.key")
     for bad in ({"unit": [{"id": 300}]}, {"unit": [{"id": 2, "messages": ["attitude"]}]},
                 {"unit": [{"id": 2}, {"id": 2}]}, {"anchor": [{"id": 1, "x_m": "a"}]},
-                {"unit": [{"id": 2, "rate_hz": 0}]}):
+                {"unit": [{"id": 2, "rate_hz": 0}]}, {"unit": [{"id": 2, "mount_yaw_rad": "x"}]},
+                {"unit": [{"id": 2, "mount_yaw": 0.1}]}):
         with pytest.raises(ConfigError):
             swarm.from_dict(bad)
     with pytest.raises(ConfigError):
@@ -139,6 +142,10 @@ def test_hub_fuses_streams_logs_and_replays_bit_for_bit(setup, key):
     other["streams"]["2"]["z_m"] = 0.5
     res_z = replay.replay(tmp / "hub.tlog", other, engine_factory=StandInEngine)
     assert res_z.mismatches == 0 and res_z.pose_mismatches == res_z.poses > 0
+    other = json.loads(json.dumps(record))  # ... and so with another mount yaw
+    other["streams"]["2"]["mount_yaw_rad"] = 0.0
+    res_yaw = replay.replay(tmp / "hub.tlog", other, engine_factory=StandInEngine)
+    assert res_yaw.mismatches == 0 and res_yaw.pose_mismatches == res_yaw.poses > 0
 
     # a replay against a different engine, or a tampered log, is caught
     class Shifted(StandInEngine):

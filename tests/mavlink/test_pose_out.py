@@ -109,6 +109,19 @@ def test_mount_offset_moves_the_reported_point_back_along_the_heading():
     assert odo.pose_covariance[6] > 0.01
 
 
+def test_mount_yaw_turns_the_sensor_heading_into_the_robot_heading():
+    # the sensor's zero direction points 0.4 rad left of the robot's forward axis
+    s = PoseStreamer("", 2, link=ListLink(), mount_offset_m=(0.5, 0.0, 0.3), mount_yaw_rad=0.4)
+    (odo,) = s.build_messages(est(x=1.0, y=2.0, phi=math.pi / 2 + 0.4))
+    w, qx, qy, qz = odo.q
+    yaw_ned = math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+    assert yaw_ned == pytest.approx(0.0, abs=1e-6)  # the robot faces north
+    # the lever arm is along the robot's forward axis, not the sensor's zero direction
+    assert odo.x == pytest.approx(1.5) and odo.y == pytest.approx(1.0)
+    with pytest.raises(ConfigError, match="mount_yaw_rad"):
+        PoseStreamer("", 2, link=ListLink(), mount_yaw_rad=math.nan)
+
+
 def test_quality_minus_one_when_lost_and_no_vision_estimate():
     s = PoseStreamer("", 2, link=ListLink(), messages=("odometry", "vision_position_estimate"))
     msgs = s.build_messages(est(valid=False))

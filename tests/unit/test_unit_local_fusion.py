@@ -10,15 +10,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 from pymavlink import mavutil
 
 from colloc.mavlink.keys import generate_key
 from colloc.sim import scenario as scenario_mod
 from colloc.sim.sensors import EPOCH_ENV
 from colloc.sim.world import World
-from colloc.types import Pose2, PoseEstimate
-from colloc.unit import _MountedEngine
 
 SCENARIO = Path(__file__).resolve().parents[2] / "colloc" / "demo_swarm.toml"
 
@@ -27,19 +24,6 @@ def _port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def test_mounted_engine_reports_the_robot_heading():
-    class Engine:
-        counters = {"accepted": 1}
-
-        def estimate(self, uid, t_us):
-            return PoseEstimate(uid, t_us, Pose2(1.0, 2.0, 3.0), np.eye(3))
-
-    eng = _MountedEngine(Engine(), 3, 0.5)
-    assert eng.estimate(3, 0).pose.phi_rad == pytest.approx(2.5)
-    assert eng.estimate(4, 0).pose.phi_rad == 3.0  # other units untouched
-    assert eng.counters == {"accepted": 1}
 
 
 def test_unit_streams_its_own_fused_pose_without_a_hub(tmp_path):
