@@ -171,7 +171,9 @@ class UnitController:
         self.max_bearing_rate_rad_s = max_bearing_rate_rad_s
         self.opportunity_us = int(opportunity_s * 1e6)
         self.transition_dz_m = transition_dz_m
-        # () -> (t_us, v_mps, omega_radps): the robot's own wheel odometry where it is wired
+        # () -> (t_us, v_mps, omega_radps) or None (none fresh): the robot's own wheel odometry
+        # where it is wired; odometry_in: its MAVLink input on hardware (counters, close)
+        self.odometry_in = None
         # (the simulator's; on hardware it comes from the robot, not from colloc's sensors)
         self.wheel_odometry: Callable[[], tuple[int, float, float]] | None = None
         self.camera_factory = camera_factory
@@ -731,6 +733,15 @@ def build_hardware_unit(config_path: str, *, i2c_bus=None):
         max_bearing_jump_rad=ctl.max_bearing_jump_rad,
         max_bearing_rate_rad_s=ctl.max_bearing_rate_rad_s,
         transition_dz_m=cfg.transition_above_camera_m, camera_factory=reopen)
+    odo = cfg.odometry
+    if odo.endpoint:
+        from colloc.drivers.odometry_in import MavlinkWheelOdometry
+
+        signed = odo.signed if odo.signed is not None else key is not None
+        controller.odometry_in = MavlinkWheelOdometry(
+            odo.endpoint, odo.system_id, component_id=odo.component_id,
+            key=key if signed else None, max_age_s=odo.max_age_s, clock_us=controller.clock)
+        controller.wheel_odometry = controller.odometry_in.poll
     return controller, publisher
 
 
@@ -785,7 +796,11 @@ def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, stepped: 
 
 def _summary(controller: UnitController) -> str:
     faults = {k: v for k, v in controller.counters.items() if v}
-    return f"unit {controller.unit_id}: {faults}"
+    text = f"unit {controller.unit_id}: {faults}"
+    if controller.odometry_in is not None:
+        odo = {**controller.odometry_in.counters, **controller.odometry_in.link_counters}
+        text += " odometry in: " + str({k: v for k, v in odo.items() if v})
+    return text
 
 
 def build_local_fusion(unit_id: int, pose_out: str, fusion_path, key: bytes | None,
@@ -888,7 +903,9 @@ def main(argv: list[str] | None = None) -> int:
                 fusion_node.step(0.0)
             if controller.wheel_odometry is not None and time.monotonic() >= next_odometry:
                 next_odometry += 0.05  # 20 Hz, for fusion nodes with the odometry motion model
-                publisher.send_odometry(*controller.wheel_odometry())
+                sample = controller.wheel_odometry()
+                if sample is not None:  # None: the robot base is quiet (counted as stale)
+                    publisher.send_odometry(*sample)
             now = time.monotonic()
             if now >= next_health:  # COLLOC_UNIT_STATUS at 1 Hz, with rates since the last
                 health = controller.status()
@@ -906,6 +923,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         publisher.close()
         controller.camera.close()
+        if controller.odometry_in is not None:
+            controller.odometry_in.close()
         if fusion_node is not None:
             fusion_node.close()
     print(_summary(controller), flush=True)

@@ -85,6 +85,17 @@ class MavlinkConfig:
 
 
 @dataclass(frozen=True)
+class OdometryConfig:
+    """The robot's wheel odometry in: MAVLink ODOMETRY from the base's driver (none: not read)."""
+
+    endpoint: str | None = None  # udpin:HOST:PORT
+    system_id: int = 1  # the sender (the robot base's driver), required with endpoint
+    component_id: int | None = None  # None: any component of that system
+    max_age_s: float = 0.5
+    signed: bool | None = None  # None: signed with [mavlink] key_file when there is one
+
+
+@dataclass(frozen=True)
 class NoiseConfig:
     range_table: Path | None = None  # JSON noise table; None = PAPER_RANGE[paper_sensor]
     bearing_table: Path | None = None
@@ -122,6 +133,7 @@ class UnitConfig:
     mount: MountConfig = field(default_factory=MountConfig)
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     colours: dict = field(default_factory=dict)  # name -> colloc.tracker.colours.HsvRange
 
@@ -322,6 +334,22 @@ def from_dict(data: dict, path: str | Path = "<unit config>") -> UnitConfig:
         raise mav.error("pose_out", "needs fusion = \"swarm.toml\" (the anchors to fuse with)")
     mav.finish()
 
+    odo = root.sub("odometry")
+    odo_endpoint = odo.get("endpoint", str, None, lambda v: v.startswith("udpin:"),
+                           "must be 'udpin:HOST:PORT'")
+    odometry = OdometryConfig(
+        endpoint=odo_endpoint,
+        system_id=odo.get("system_id", int, 1 if odo_endpoint is None else _MISSING,
+                          lambda v: 1 <= v <= 255, "must be 1..255"),
+        component_id=odo.get("component_id", int, None, lambda v: 0 <= v <= 255,
+                             "must be 0..255"),
+        max_age_s=odo.get("max_age_s", float, 0.5, _positive, "must be > 0"),
+        signed=odo.get("signed", bool, None),
+    )
+    if odometry.signed and mavlink.key_file is None:
+        raise odo.error("signed", "needs [mavlink] key_file (the key to check with)")
+    odo.finish()
+
     nse = root.sub("noise")
     noise = NoiseConfig(
         range_table=nse.path_value("range_table"),
@@ -367,7 +395,7 @@ def from_dict(data: dict, path: str | Path = "<unit config>") -> UnitConfig:
                       landmark_radius_m=radius, transition_above_camera_m=transition_dz,
                       camera=camera, servo=servo, lidar=lidar,
                       tracker=tracker, mount=mount, mavlink=mavlink, noise=noise,
-                      control=control, colours=colours)
+                      odometry=odometry, control=control, colours=colours)
 
 
 def noise_tables(config: UnitConfig):

@@ -67,6 +67,11 @@ def test_minimal_config_takes_the_documented_defaults(tmp_path):
     (("[peers]", "[tracker]\nbackend = 'gpu'\n[peers]"), "[tracker] backend"),
     (("[peers]", "[mavlink]\nendpoints = ['nowhere']\n[peers]"), "[mavlink] endpoints[0]"),
     (("[peers]", "[control]\nsweep_step_rad = 0\n[peers]"), "[control] sweep_step_rad"),
+    (("[peers]", "[odometry]\nendpoint = 'udpin:0.0.0.0:14580'\n[peers]"),
+     "[odometry] system_id"),
+    (("[peers]", "[odometry]\nendpoint = 'serial:/dev/ttyS0'\nsystem_id = 2\n[peers]"),
+     "[odometry] endpoint"),
+    (("[peers]", "[odometry]\nsigned = true\n[peers]"), "[odometry] signed"),
     (("[peers]", "[unit_typo]\n[peers]"), "unit_typo"),
 ])
 def test_errors_name_the_key_and_the_file(tmp_path, edit, key):
@@ -78,6 +83,15 @@ def test_errors_name_the_key_and_the_file(tmp_path, edit, key):
     message = str(err.value)
     assert str(path) in message
     assert key in message
+
+
+def test_odometry_input(tmp_path):
+    assert load(_write(tmp_path, MINIMAL)).odometry.endpoint is None  # default: not read
+    cfg = load(_write(tmp_path, MINIMAL + "[odometry]\nendpoint = 'udpin:0.0.0.0:14580'\n"
+                                          "system_id = 2\nmax_age_s = 0.2\n"))
+    odo = cfg.odometry
+    assert (odo.endpoint, odo.system_id, odo.component_id, odo.max_age_s, odo.signed) == (
+        "udpin:0.0.0.0:14580", 2, None, 0.2, None)
 
 
 def test_no_peers_and_shared_pairs_are_errors(tmp_path):

@@ -4,6 +4,9 @@ signed over real UDP."""
 
 from __future__ import annotations
 
+import socket
+import time
+
 import cv2
 import numpy as np
 import pytest
@@ -110,6 +113,65 @@ key_file = "swarm.key"
     assert controller.counters["lidar_no_signal"] == 1  # the status fault, counted
     assert controller.lidar.counters["bus_errors"] > 0  # the storm, absorbed by retries
     assert controller.counters["lidar_bus_errors"] == 0
+
+
+def test_config_path_reads_the_robot_bases_wheel_odometry(tmp_path, video, monkeypatch):
+    monkeypatch.setenv("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    clip, k = video
+    key = generate_key(tmp_path / "swarm.key")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with XL430Emulator(ids=(1,)) as emulator:
+        config = tmp_path / "unit.toml"
+        config.write_text(f"""
+[unit]
+id = 1
+top = "green"
+bottom = "red"
+[peers]
+2 = {{ top = "blue", bottom = "yellow" }}
+[camera]
+device = "{clip.name}"
+[camera.intrinsics]
+fx = {k.fx_px}
+fy = {k.fy_px}
+[servo]
+port = "{emulator.port_path}"
+[mavlink]
+endpoints = ["udpout:127.0.0.1:9"]
+key_file = "swarm.key"
+[odometry]
+endpoint = "udpin:127.0.0.1:{port}"
+system_id = 7
+""")
+        controller, publisher = build_hardware_unit(str(config), i2c_bus=FakeLidarBus(
+            lambda t_s: SURFACE_M))
+        base = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", dialect="common",
+                                          source_system=7, source_component=191)
+        try:
+            assert controller.wheel_odometry() is None  # nothing heard yet
+            nan21 = [float("nan")] + [0.0] * 20
+            for signed in (False, True):  # signed by default: the unit has a key
+                if signed:
+                    base.setup_signing(key, sign_outgoing=True)
+                base.mav.odometry_send(0, 1, 12, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.35, 0.0,
+                                       0.0, 0.0, 0.0, -0.2, nan21, nan21, 0, 0, 0)
+            sample = None
+            for _ in range(200):
+                sample = controller.wheel_odometry()
+                if sample is not None:
+                    break
+                time.sleep(0.01)
+            assert sample is not None
+            assert sample[1:] == (pytest.approx(0.35), pytest.approx(0.2))
+            assert controller.odometry_in.link_counters["unsigned"] == 1
+        finally:
+            base.close()
+            controller.odometry_in.close()
+            publisher.close()
 
 
 @pytest.mark.hardware
