@@ -268,6 +268,28 @@ class Dynamixel:
         self.sync_write(f.address, {i: f.encode(v) for i, v in values.items()})
 
     # the XL430 in words -----------------------------------------------------------------------
+    def change_id(self, old_id: int, new_id: int) -> PingInfo:
+        """Give servo ``old_id`` the ID ``new_id`` (EEPROM: torque is turned off first).
+
+        The servo's status reply to that write already carries the new ID, so it is awaited
+        from ``new_id``; a ping then confirms. An ID already answering on the bus is refused
+        (two servos with one ID garble every reply)."""
+        for v in (old_id, new_id):
+            if not 0 <= int(v) <= proto.MAX_ID:
+                raise ConfigError(f"servo id {v} out of range 0..{proto.MAX_ID}")
+        if old_id == new_id:
+            raise ConfigError(f"servo already has id {new_id}")
+        try:
+            self.ping(new_id)
+        except DeviceTimeout:
+            pass
+        else:
+            raise ConfigError(f"id {new_id} is already taken on this bus")
+        self.set_torque(old_id, False)
+        f = ct.field("id")
+        self.transact(proto.write_packet(old_id, f.address, f.encode(new_id)), [new_id], 0)
+        return self.ping(new_id)
+
     def model_number(self, dxl_id: int) -> int:
         return self.ping(dxl_id).model_number
 

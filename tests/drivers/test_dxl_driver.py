@@ -39,6 +39,19 @@ def test_ping_model_and_defaults(bus):
     assert bus.hardware_error_status(1) == HardwareError.NONE
 
 
+def test_change_id_answers_from_the_new_id(bus):
+    info = bus.change_id(1, 7)
+    assert (info.dxl_id, info.model_number) == (7, 1060)
+    assert bus.read_field(7, "id") == 7
+    with pytest.raises(DeviceTimeout):
+        bus.ping(1)  # the old id is gone
+    with pytest.raises(ConfigError, match="already taken"):
+        bus.change_id(7, 2)  # servo 2 is on the bus
+    with pytest.raises(ConfigError):
+        bus.change_id(7, 253)
+    assert bus.ping(2).dxl_id == 2 and bus.ping(7).dxl_id == 7
+
+
 def test_goal_profile_and_motion(bus, emu):
     bus.set_torque(1, True)
     assert bus.torque_enabled(1)

@@ -136,3 +136,16 @@ def test_reg_write_action_and_clear_multi_turn(sdk):
     position, result, error = ph.read4ByteTxRx(port, 1, ADDR_PRESENT_POSITION)
     ok(result, error)
     assert position == 2148
+
+
+def test_id_change_takes_effect_at_once(sdk):
+    # the status reply to the ID write already comes from the new ID, which the SDK (waiting
+    # for the old one) discards: a timeout, then the servo answers as the new ID
+    _, port, ph = sdk
+    result, _ = ph.write1ByteTxRx(port, 1, 7, 5)  # ID register (address 7), EEPROM
+    assert result == dxl.COMM_RX_TIMEOUT
+    model, result, error = ph.ping(port, 5)
+    ok(result, error)
+    assert model == 1060
+    _, result, _ = ph.ping(port, 1)
+    assert result == dxl.COMM_RX_TIMEOUT
