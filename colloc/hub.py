@@ -206,6 +206,15 @@ class Hub:
         while end is None or time.monotonic() < end:
             self.step()
 
+    def finish(self) -> None:
+        """Fuse what is still queued, then print a last status line (the final counts)."""
+        for _ in range(100):
+            before = sum(self.listener.counters.values())
+            self.step()
+            if sum(self.listener.counters.values()) == before:
+                break
+        self.print_status(time.monotonic())
+
     def close(self) -> None:
         for s in self.streamers.values():
             s.close()
@@ -232,6 +241,10 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     try:
         hub.run(args.duration)
+    except KeyboardInterrupt:
+        pass
+    try:
+        hub.finish()
     except KeyboardInterrupt:
         pass
     finally:

@@ -234,32 +234,39 @@ static uint32_t weigh_map_scalar(const classmap *m, uint32_t i0, uint32_t n, con
 
 #ifdef COLLOC_HAVE_AVX2
 
-/* 8 lanes of map tests: one masked 4-byte gather per test from the map (the padding keeps every
- * read inside it); outside lanes read nothing and give 0. */
-__attribute__((target("avx2"))) static inline __m256i mgather(const classmap *m, __m256i cx,
-                                                              __m256i in_x, __m256 fy,
-                                                              __m256i y0, __m256i h,
-                                                              __m256i w)
+/* Map offsets of one row band (cy * w, or the zero padding byte at w * h outside). */
+__attribute__((target("avx2"))) static inline __m256i mrow(__m256 fy, __m256i y0, __m256i h,
+                                                           __m256i w, __m256i *inside)
 {
     const __m256i cy = _mm256_sub_epi32(_mm256_cvttps_epi32(_mm256_floor_ps(fy)), y0);
-    const __m256i in = _mm256_and_si256(in_x, _mm256_and_si256(
-        _mm256_cmpgt_epi32(h, cy), _mm256_cmpgt_epi32(cy, _mm256_set1_epi32(-1))));
-    const __m256i off = _mm256_and_si256(_mm256_add_epi32(_mm256_mullo_epi32(cy, w), cx), in);
-    return _mm256_mask_i32gather_epi32(_mm256_setzero_si256(),
-                                       (const int *)(const void *)m->bits, off, in, 1);
+    *inside = _mm256_and_si256(_mm256_cmpgt_epi32(h, cy),
+                               _mm256_cmpgt_epi32(cy, _mm256_set1_epi32(-1)));
+    return _mm256_mullo_epi32(cy, w);
 }
 
+__attribute__((target("avx2"))) static inline __m256i moff(__m256i row, __m256i in_y,
+                                                           __m256i cx, __m256i in_x,
+                                                           __m256i zero_at)
+{
+    return _mm256_blendv_epi8(zero_at, _mm256_add_epi32(row, cx), _mm256_and_si256(in_x, in_y));
+}
+
+/* 8 particles at a time: the 8 map offsets of each (3 columns x 6 rows) in vector registers,
+ * then 64 byte loads from the cache-resident map. Loads, not gathers: on x86 cores a gather of
+ * 8 costs far more than 8 loads from L1. */
 __attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m, uint32_t n,
                                                                const float *x, const float *y,
                                                                const float *s, uint32_t *hit)
 {
     const __m256i x0 = _mm256_set1_epi32(m->x0), y0 = _mm256_set1_epi32(m->y0);
     const __m256i w = _mm256_set1_epi32((int)m->w), h = _mm256_set1_epi32((int)m->h);
-    const __m256i minus1 = _mm256_set1_epi32(-1), one = _mm256_set1_epi32(1);
+    const __m256i zero_at = _mm256_set1_epi32((int)(m->w * m->h)); /* a padding byte: 0 */
+    const __m256i minus1 = _mm256_set1_epi32(-1);
     const __m256 q = _mm256_set1_ps(0.25f), h3 = _mm256_set1_ps(0.75f);
     const __m256 half = _mm256_set1_ps(0.5f), mq = _mm256_set1_ps(-0.25f);
-    __m256i acc = _mm256_setzero_si256();
-    uint32_t i = 0;
+    const uint8_t *bits = m->bits;
+    uint32_t hits = 0, i = 0;
+    int32_t off[8][8] __attribute__((aligned(32)));
     for (; i + 8 <= n; i += 8) {
         const __m256 xi = _mm256_loadu_ps(x + i), yi = _mm256_loadu_ps(y + i);
         const __m256 si = _mm256_loadu_ps(s + i);
@@ -273,26 +280,31 @@ __attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m
             inx[k] = _mm256_and_si256(_mm256_cmpgt_epi32(w, cx[k]),
                                       _mm256_cmpgt_epi32(cx[k], minus1));
         }
-        const __m256i above = _mm256_and_si256(
-            _mm256_and_si256(mgather(m, cx[0], inx[0], _mm256_sub_ps(yi, d25), y0, h, w),
-                             mgather(m, cx[0], inx[0], _mm256_sub_ps(yi, d75), y0, h, w)),
-            _mm256_and_si256(mgather(m, cx[1], inx[1], _mm256_sub_ps(yi, d50), y0, h, w),
-                             mgather(m, cx[2], inx[2], _mm256_sub_ps(yi, d50), y0, h, w)));
-        const __m256i below = _mm256_and_si256(
-            _mm256_and_si256(mgather(m, cx[0], inx[0], _mm256_add_ps(yi, d25), y0, h, w),
-                             mgather(m, cx[0], inx[0], _mm256_add_ps(yi, d75), y0, h, w)),
-            _mm256_and_si256(mgather(m, cx[1], inx[1], _mm256_add_ps(yi, d50), y0, h, w),
-                             mgather(m, cx[2], inx[2], _mm256_add_ps(yi, d50), y0, h, w)));
-        const __m256i flag = _mm256_and_si256(_mm256_and_si256(above, _mm256_srli_epi32(below, 1)),
-                                              one);
-        _mm256_storeu_si256((__m256i *)(void *)(hit + i), flag);
-        acc = _mm256_add_epi32(acc, flag);
-    }
-    uint32_t lanes[8];
-    _mm256_storeu_si256((__m256i *)(void *)lanes, acc);
-    uint32_t hits = 0;
-    for (int k = 0; k < 8; ++k) {
-        hits += lanes[k];
+        __m256i in[6];
+        const __m256i r[6] = {mrow(_mm256_sub_ps(yi, d25), y0, h, w, &in[0]),
+                              mrow(_mm256_add_ps(yi, d25), y0, h, w, &in[1]),
+                              mrow(_mm256_sub_ps(yi, d75), y0, h, w, &in[2]),
+                              mrow(_mm256_add_ps(yi, d75), y0, h, w, &in[3]),
+                              mrow(_mm256_sub_ps(yi, d50), y0, h, w, &in[4]),
+                              mrow(_mm256_add_ps(yi, d50), y0, h, w, &in[5])};
+        /* even rows of off: above pixels (bit 0), odd rows: below pixels (bit 1) */
+        _mm256_store_si256((__m256i *)(void *)off[0], moff(r[0], in[0], cx[0], inx[0], zero_at));
+        _mm256_store_si256((__m256i *)(void *)off[1], moff(r[1], in[1], cx[0], inx[0], zero_at));
+        _mm256_store_si256((__m256i *)(void *)off[2], moff(r[2], in[2], cx[0], inx[0], zero_at));
+        _mm256_store_si256((__m256i *)(void *)off[3], moff(r[3], in[3], cx[0], inx[0], zero_at));
+        _mm256_store_si256((__m256i *)(void *)off[4], moff(r[4], in[4], cx[1], inx[1], zero_at));
+        _mm256_store_si256((__m256i *)(void *)off[5], moff(r[5], in[5], cx[1], inx[1], zero_at));
+        _mm256_store_si256((__m256i *)(void *)off[6], moff(r[4], in[4], cx[2], inx[2], zero_at));
+        _mm256_store_si256((__m256i *)(void *)off[7], moff(r[5], in[5], cx[2], inx[2], zero_at));
+        for (int l = 0; l < 8; ++l) {
+            const uint32_t above = (uint32_t)bits[off[0][l]] & bits[off[2][l]] & bits[off[4][l]]
+                                   & bits[off[6][l]];
+            const uint32_t below = (uint32_t)bits[off[1][l]] & bits[off[3][l]] & bits[off[5][l]]
+                                   & bits[off[7][l]];
+            const uint32_t flag = above & (below >> 1) & 1u;
+            hit[i + l] = flag;
+            hits += flag;
+        }
     }
     return hits + weigh_map_scalar(m, i, n, x, y, s, hit);
 }
