@@ -175,7 +175,8 @@ static int map_box(const colloc_image *img, uint32_t n, const float *x, const fl
     m->y0 = by0;
     m->w = w;
     m->h = h;
-    return (uint64_t)w * h + MAP_PAD <= cap;
+    /* offsets are int32 (vector lanes) */
+    return (uint64_t)w * h + MAP_PAD <= cap && (uint64_t)w * h < (1ULL << 31);
 }
 
 static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
@@ -204,30 +205,52 @@ static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
     return 1;
 }
 
-/* The map byte of pixel (floor(fx), floor(fy)); 0 outside the box (which is outside the image,
- * since every test pixel lies in the unclipped box). Branch-free like pixel_bits. */
-static inline uint32_t map_bits(const classmap *m, float fx, float fy)
+/* Map offset of box column cx, row cy; outside the box (= outside the image, since every test
+ * pixel lies in the unclipped box) the zero padding byte at w * h. */
+static inline int32_t map_off(int32_t cx, int32_t cy, int32_t w, int32_t h)
 {
-    const uint32_t cx = (uint32_t)(floor_i(fx) - m->x0), cy = (uint32_t)(floor_i(fy) - m->y0);
-    const uint32_t inside = (cx < m->w) & (cy < m->h);
-    return m->bits[((size_t)cy * m->w + cx) & (0 - (size_t)inside)] & (0u - inside);
+    const int32_t inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h);
+    return inside ? cy * w + cx : w * h;
 }
 
-/* All eight map tests, branch-free (reads are cheap here; a branch would mispredict): above
- * pixels need bit 0, below pixels bit 1. */
+enum { MAP_BLOCK = 64 };
+
+/* All eight map tests, branch-free, MAP_BLOCK particles at a time: first the 8 offsets of each
+ * (3 columns x 6 rows: a loop the compiler vectorises, NEON included), then the byte loads.
+ * Above pixels need bit 0, below pixels bit 1. */
 static uint32_t weigh_map_scalar(const classmap *m, uint32_t i0, uint32_t n, const float *x,
                                  const float *y, const float *s, uint32_t *hit)
 {
+    const int32_t x0 = m->x0, y0 = m->y0, w = (int32_t)m->w, h = (int32_t)m->h;
+    const uint8_t *bits = m->bits;
+    int32_t off[8][MAP_BLOCK];
     uint32_t hits = 0;
-    for (uint32_t i = i0; i < n; ++i) {
-        const float d25 = 0.25f * s[i], d75 = 0.75f * s[i], d50 = 0.5f * s[i];
-        const float xl = x[i] + -0.25f * s[i], xr = x[i] + d25;
-        const uint32_t above = map_bits(m, x[i], y[i] - d25) & map_bits(m, x[i], y[i] - d75)
-                               & map_bits(m, xl, y[i] - d50) & map_bits(m, xr, y[i] - d50);
-        const uint32_t below = map_bits(m, x[i], y[i] + d25) & map_bits(m, x[i], y[i] + d75)
-                               & map_bits(m, xl, y[i] + d50) & map_bits(m, xr, y[i] + d50);
-        hit[i] = above & (below >> 1) & 1u;
-        hits += hit[i];
+    for (uint32_t b = i0; b < n; b += MAP_BLOCK) {
+        const uint32_t len = n - b < MAP_BLOCK ? n - b : MAP_BLOCK;
+        for (uint32_t k = 0; k < len; ++k) {
+            const float xi = x[b + k], yi = y[b + k], si = s[b + k];
+            const float d25 = 0.25f * si, d75 = 0.75f * si, d50 = 0.5f * si;
+            const int32_t c0 = floor_i(xi) - x0, cl = floor_i(xi + -0.25f * si) - x0;
+            const int32_t cr = floor_i(xi + d25) - x0;
+            const int32_t a50 = floor_i(yi - d50) - y0, b50 = floor_i(yi + d50) - y0;
+            off[0][k] = map_off(c0, floor_i(yi - d25) - y0, w, h);
+            off[1][k] = map_off(c0, floor_i(yi + d25) - y0, w, h);
+            off[2][k] = map_off(c0, floor_i(yi - d75) - y0, w, h);
+            off[3][k] = map_off(c0, floor_i(yi + d75) - y0, w, h);
+            off[4][k] = map_off(cl, a50, w, h);
+            off[5][k] = map_off(cl, b50, w, h);
+            off[6][k] = map_off(cr, a50, w, h);
+            off[7][k] = map_off(cr, b50, w, h);
+        }
+        for (uint32_t k = 0; k < len; ++k) {
+            const uint32_t above = (uint32_t)bits[off[0][k]] & bits[off[2][k]] & bits[off[4][k]]
+                                   & bits[off[6][k]];
+            const uint32_t below = (uint32_t)bits[off[1][k]] & bits[off[3][k]] & bits[off[5][k]]
+                                   & bits[off[7][k]];
+            const uint32_t flag = above & (below >> 1) & 1u;
+            hit[b + k] = flag;
+            hits += flag;
+        }
     }
     return hits;
 }
