@@ -82,20 +82,20 @@ static uint32_t weigh_scalar(const colloc_image *img, const uint16_t *lut, uint1
     return hits;
 }
 
-/* The class map of one target on one frame: rows of w bytes from pixel (x0, y0), then 3 zero
- * bytes so that 4-byte reads at any map offset stay inside the buffer. */
+/* The class map of one target on one frame: rows of w bytes from pixel (x0, y0), then one zero
+ * byte (at w * h) that every test outside the box reads. */
 typedef struct {
     const uint8_t *bits;
     int32_t x0, y0;
     uint32_t w, h;
 } classmap;
 
-enum { MAP_PAD = 3 };
+enum { MAP_PAD = 1 };
 
-/* The box that holds every test pixel of the n particles, clipped to the image; builds the map
- * into buf when it fits cap bytes (padding included). Returns 0 when it does not. The bounds
- * use the tests' own float expressions: x + (-0.25 s) <= x <= x + 0.25 s and y - 0.75 s is the
- * lowest row (rounding is monotonic), and floor of the extreme is the extreme of the floors. */
+/* Extremes of the test pixels' coordinates over particles i0..n, folded into box (xlo, xhi,
+ * ylo, yhi). They use the tests' own float expressions: x + (-0.25 s) <= x <= x + 0.25 s and
+ * y - 0.75 s is the lowest row (rounding is monotonic), and floor of the extreme is the
+ * extreme of the floors. */
 static void box_scalar(uint32_t i0, uint32_t n, const float *x, const float *y, const float *s,
                        float box[4])
 {
@@ -179,6 +179,8 @@ static int map_box(const colloc_image *img, uint32_t n, const float *x, const fl
     return (uint64_t)w * h + MAP_PAD <= cap && (uint64_t)w * h < (1ULL << 31);
 }
 
+/* Classifies the box of the n particles' test pixels into buf (cap bytes); 0 when it does not
+ * fit (then the direct tests run). */
 static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
                      uint16_t bottom, uint32_t n, const float *x, const float *y, const float *s,
                      int level, uint8_t *buf, size_t cap, classmap *m)
@@ -275,8 +277,7 @@ __attribute__((target("avx2"))) static inline __m256i moff(__m256i row, __m256i 
 }
 
 /* 8 particles at a time: the 8 map offsets of each (3 columns x 6 rows) in vector registers,
- * then 64 byte loads from the cache-resident map. Loads, not gathers: on x86 cores a gather of
- * 8 costs far more than 8 loads from L1. */
+ * then 64 byte loads from the cache-resident map (a little faster than gathers on Zen 3). */
 __attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m, uint32_t n,
                                                                const float *x, const float *y,
                                                                const float *s, uint32_t *hit)
@@ -567,25 +568,24 @@ uint32_t colloc_weigh(const colloc_image *img, const uint16_t *lut, uint16_t top
 #ifdef COLLOC_HAVE_AVX2
     const int level = max_level < cpu_level() ? max_level : cpu_level();
 #else
+    (void)max_level;
     const int level = 0;
 #endif
-    const int mapped = map_buf != NULL && map_build(img, lut, top, bottom, n, x, y, s, level,
-                                                    map_buf, map_cap, &m);
+    if (map_buf != NULL && map_build(img, lut, top, bottom, n, x, y, s, level, map_buf, map_cap,
+                                     &m)) {
 #ifdef COLLOC_HAVE_AVX2
-    if (mapped) {
-        return level >= 1 ? weigh_map_avx2(&m, n, x, y, s, hit)
-                          : weigh_map_scalar(&m, 0, n, x, y, s, hit);
+        if (level >= 1) {
+            return weigh_map_avx2(&m, n, x, y, s, hit);
+        }
+#endif
+        return weigh_map_scalar(&m, 0, n, x, y, s, hit);
     }
+#ifdef COLLOC_HAVE_AVX2
     if (level >= 2) {
         return weigh_avx512(img, lut, top, bottom, n, x, y, s, hit);
     }
     if (level == 1) {
         return weigh_avx2(img, lut, top, bottom, 0, n, x, y, s, hit);
-    }
-#else
-    (void)max_level;
-    if (mapped) {
-        return weigh_map_scalar(&m, 0, n, x, y, s, hit);
     }
 #endif
     return weigh_scalar(img, lut, top, bottom, 0, n, x, y, s, hit);
