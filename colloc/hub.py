@@ -240,11 +240,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"colloc-hub: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     try:
-        hub.run(args.duration)
-    except KeyboardInterrupt:
-        pass
-    try:
-        hub.finish()
+        try:
+            hub.run(args.duration)
+        except KeyboardInterrupt:
+            pass
+        hub.finish()  # Ctrl-C (the demo's stop) ends the run; the last counts still print
     except KeyboardInterrupt:
         pass
     finally:

@@ -172,10 +172,9 @@ class UnitController:
         self.opportunity_us = int(opportunity_s * 1e6)
         self.transition_dz_m = transition_dz_m
         # () -> (t_us, v_mps, omega_radps) or None (none fresh): the robot's own wheel odometry
-        # where it is wired; odometry_in: its MAVLink input on hardware (counters, close)
-        self.odometry_in = None
-        # (the simulator's; on hardware it comes from the robot, not from colloc's sensors)
-        self.wheel_odometry: Callable[[], tuple[int, float, float]] | None = None
+        # where it is wired (the simulator's; on hardware the robot base's, not colloc's sensors)
+        self.wheel_odometry: Callable[[], tuple[int, float, float] | None] | None = None
+        self.odometry_in = None  # on hardware: the MAVLink input behind it (counters, close)
         self.camera_factory = camera_factory
         self.reopen_interval_us = int(reopen_interval_s * 1e6)
         self._next_reopen_us = 0
