@@ -41,11 +41,22 @@ def test_mavsdk_reads_odometry_position_quaternion_and_covariance(udp_port):
             streamers.append(s)
         assert _wait(lambda: len(m.get_systems()) == 2, 5.0), "MAVSDK discovered no stream"
         got: dict[int, list] = {7: [], 8: []}
-        for system in m.get_systems():
-            sid = system.get_system_id()
-            assert 191 in system.component_ids()
-            Telemetry(system).subscribe_odometry(lambda o, *_, s=sid: got[s].append(o))
-        assert _wait(lambda: len(got[7]) >= 3 and len(got[8]) >= 3, 5.0)
+
+        def subscribe():
+            for system in m.get_systems():
+                sid = system.get_system_id()
+                assert 191 in system.component_ids()
+                Telemetry(system).subscribe_odometry(lambda o, *_, s=sid: got[s].append(o))
+
+        def enough():
+            return len(got[7]) >= 3 and len(got[8]) >= 3
+
+        subscribe()
+        # once in a full CI run MAVSDK saw both systems but delivered no ODOMETRY within 5 s
+        # (the stream was running): subscribe again before calling it a failure
+        if not _wait(enough, 5.0):
+            subscribe()
+        assert _wait(enough, 10.0), {k: len(v) for k, v in got.items()}
     finally:
         for s in streamers:
             s.close()
