@@ -105,7 +105,7 @@ def _tracker_bearings(d, samples, seed, stream, particles):
     """Bearings of the rendered landmark through the unit's C tracker (encoder + pixel offset)."""
     from colloc.sim.rig import make_renderer
     from colloc.sim.sensors import SimCamera
-    from colloc.unit import build_tracker
+    from colloc.unit_loop import build_tracker
 
     world, clock, rig, _ = _sim_world("bearing", d, seed, PAPER_RANGE[1], PAPER_BEARING[1])
     k = make_renderer(world.scenario, seed).k

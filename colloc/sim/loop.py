@@ -41,7 +41,7 @@ def make_units(world: World, clock: SimClock, seed: int, mode: str = "oracle",
 
 def _controller(world, rig, targets, clock, seed, particles, samples):
     """colloc.unit.UnitController on this rig: the C tracker over the rendered frames."""
-    from colloc.unit import UnitController, build_tracker
+    from colloc.unit_loop import UnitController, build_tracker
 
     sc = world.scenario
     peers = {t: (world.units[t].top, world.units[t].bottom) for t in targets}

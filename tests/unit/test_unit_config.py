@@ -127,7 +127,7 @@ def test_noise_table_paths(tmp_path):
 def test_colours_table_from_colloc_colours_calibrate(tmp_path):
     """What `colloc colours calibrate` prints pastes into unit.toml and reaches the tracker."""
     from colloc import unit_config
-    from colloc.unit import build_tracker
+    from colloc.unit_loop import build_tracker
 
     path = tmp_path / "unit.toml"
     path.write_text('[unit]\nid = 1\ntop = "mygreen"\nbottom = "red"\n'

@@ -10,7 +10,8 @@ from standin import Detection, StandinTracker
 
 from colloc.errors import CameraError, DeviceTimeout
 from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE
-from colloc.unit import UnitController, build_sim_unit
+from colloc.unit import build_sim_unit
+from colloc.unit_loop import UnitController
 
 PAIRS = [("blue", "yellow"), ("magenta", "green")]
 TRUTH = {2: (math.hypot(3.0, 1.0), math.atan2(1.0, 3.0)),
