@@ -96,6 +96,18 @@ def median_step_s(step, min_time_s: float, min_reps: int = 5, max_reps: int = 20
     return best
 
 
+def interleaved_ratio(step_num, step_den, min_time_s: float, rounds: int = 7) -> float:
+    """time(step_num) / time(step_den), measured in alternating rounds (a median of each per
+    round) and the median of the per-round ratios taken: a slow phase of a shared machine then
+    slows both sides of a ratio alike instead of one."""
+    ratios = []
+    for _ in range(rounds):
+        num = median_step_s(step_num, min_time_s / rounds, rounds=1)
+        den = median_step_s(step_den, min_time_s / rounds, rounds=1)
+        ratios.append(num / den)
+    return statistics.median(ratios)
+
+
 def backend_stepper(kind: str, particles: int, frame, lut, targets: int = 1, warm: int = 20,
                     device=None):
     """A zero-argument step() on a backend locked onto ``frame`` by ``warm`` frames."""
@@ -162,6 +174,10 @@ def measure(min_time_s: float = 0.6, warp: bool = True) -> dict:
     r["numpy_4096"] = median_step_s(backend_stepper("numpy", 4096, frame, lut, warm=5),
                                     min_time_s, max_reps=60)
     det = OpenCvDetector()
+    c4096 = backend_stepper("c", 4096, frame, lut)
+    r["numpy_per_c_4096"] = interleaved_ratio(
+        backend_stepper("numpy", 4096, frame, lut, warm=5), c4096, 2 * min_time_s)
+    r["c_per_opencv_4096"] = interleaved_ratio(c4096, lambda: det(frame), 2 * min_time_s)
     for w, h in SIZES:
         f, _ = scene((w, h))
         r[f"opencv_{w}x{h}"] = median_step_s(lambda f=f: det(f), min_time_s)
@@ -194,10 +210,10 @@ def format_table(r: dict) -> str:
     if "warp_cpu_error" in r:
         lines.append(f"  (Warp-cpu column empty: {r['warp_cpu_error']})")
     lines.append("")
-    ratio = r["numpy_4096"] / r["c_4096"]
+    ratio = r["numpy_per_c_4096"]
     cv = r["opencv_640x480"]
     rows = [
-        ("C vs NumPy throughput, N=4096", f"{ratio:.1f}x", ">= 60x", ratio >= 60),
+        ("C vs NumPy throughput, N=4096 (*)", f"{ratio:.1f}x", ">= 60x", ratio >= 60),
         ("C ns/particle/frame, N=65536", f"{ns[65536]:.2f}", "<= 12", ns[65536] <= 12),
         ("  same, landmark absent (lost)", f"{r['c_65536_absent'] / 65536 * 1e9:.2f}", "", None),
         ("  same, portable C (no SIMD)", f"{r['c_portable_65536'] / 65536 * 1e9:.2f}", "", None),
@@ -205,8 +221,8 @@ def format_table(r: dict) -> str:
          None),
         ("C vs NumPy, N=4096, class map off", f"{r['numpy_4096'] / r['c_direct_4096']:.1f}x", "",
          None),
-        ("C N=4096 / OpenCV full frame 640x480", f"{r['c_4096'] / cv:.3f}", "<= 0.1",
-         r["c_4096"] / cv <= 0.1),
+        ("C N=4096 / OpenCV full frame 640x480 (*)", f"{r['c_per_opencv_4096']:.3f}", "<= 0.1",
+         r["c_per_opencv_4096"] <= 0.1),
         ("  portable C N=4096 / OpenCV", f"{r['c_portable_4096'] / cv:.3f}", "", None),
         ("C T=4 pairs x 4096 / T=1", f"{r['c_4096_T4'] / r['c_4096']:.2f}", "~4", None),
         ("NumPy ms/frame, N=4096", f"{r['numpy_4096'] * 1e3:.2f}", "", None),
@@ -216,6 +232,8 @@ def format_table(r: dict) -> str:
     for name, value, target, ok in rows:
         flag = "" if ok is None else ("ok" if ok else "MISS")
         lines.append(f"{name:<40}{value:>10}{target:>10}{flag:>6}")
+    lines.append("(*) and the C/OpenCV target row: both sides timed in alternating rounds, the "
+                 "median of the per-round ratios")
     lines.append("")
     lines.append(f"{'frame size':<14}{'C N=4096 ms':>12}{'OpenCV ms':>11}{'C/OpenCV':>10}")
     base = r["c4096_640x480"]
