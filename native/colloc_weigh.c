@@ -217,6 +217,25 @@ static inline int32_t map_off(int32_t cx, int32_t cy, int32_t w, int32_t h)
 
 enum { MAP_BLOCK = 64 };
 
+/* hit[k] for k < len from the map bytes at the 8 offsets off[t * stride + k] of each particle
+ * (even t: above pixels, bit 0; odd t: below pixels, bit 1); returns the hits. */
+static inline uint32_t map_flags(const uint8_t *bits, const int32_t *off, uint32_t stride,
+                                 uint32_t len, uint32_t *hit)
+{
+    uint32_t hits = 0;
+    for (uint32_t k = 0; k < len; ++k) {
+        const int32_t *o = off + k;
+        const uint32_t above = (uint32_t)bits[o[0]] & bits[o[2 * stride]] & bits[o[4 * stride]]
+                               & bits[o[6 * stride]];
+        const uint32_t below = (uint32_t)bits[o[stride]] & bits[o[3 * stride]]
+                               & bits[o[5 * stride]] & bits[o[7 * stride]];
+        const uint32_t flag = above & (below >> 1) & 1u;
+        hit[k] = flag;
+        hits += flag;
+    }
+    return hits;
+}
+
 /* All eight map tests, branch-free, MAP_BLOCK particles at a time: first the 8 offsets of each
  * (3 columns x 6 rows: a loop the compiler vectorises, NEON included), then the byte loads.
  * Above pixels need bit 0, below pixels bit 1. */
@@ -225,7 +244,7 @@ static uint32_t weigh_map_scalar(const classmap *m, uint32_t i0, uint32_t n, con
 {
     const int32_t x0 = m->x0, y0 = m->y0, w = (int32_t)m->w, h = (int32_t)m->h;
     const uint8_t *bits = m->bits;
-    int32_t off[8][MAP_BLOCK];
+    int32_t off[8 * MAP_BLOCK]; /* test t of particle k at t * MAP_BLOCK + k */
     uint32_t hits = 0;
     for (uint32_t b = i0; b < n; b += MAP_BLOCK) {
         const uint32_t len = n - b < MAP_BLOCK ? n - b : MAP_BLOCK;
@@ -235,24 +254,16 @@ static uint32_t weigh_map_scalar(const classmap *m, uint32_t i0, uint32_t n, con
             const int32_t c0 = floor_i(xi) - x0, cl = floor_i(xi + -0.25f * si) - x0;
             const int32_t cr = floor_i(xi + d25) - x0;
             const int32_t a50 = floor_i(yi - d50) - y0, b50 = floor_i(yi + d50) - y0;
-            off[0][k] = map_off(c0, floor_i(yi - d25) - y0, w, h);
-            off[1][k] = map_off(c0, floor_i(yi + d25) - y0, w, h);
-            off[2][k] = map_off(c0, floor_i(yi - d75) - y0, w, h);
-            off[3][k] = map_off(c0, floor_i(yi + d75) - y0, w, h);
-            off[4][k] = map_off(cl, a50, w, h);
-            off[5][k] = map_off(cl, b50, w, h);
-            off[6][k] = map_off(cr, a50, w, h);
-            off[7][k] = map_off(cr, b50, w, h);
+            off[0 * MAP_BLOCK + k] = map_off(c0, floor_i(yi - d25) - y0, w, h);
+            off[1 * MAP_BLOCK + k] = map_off(c0, floor_i(yi + d25) - y0, w, h);
+            off[2 * MAP_BLOCK + k] = map_off(c0, floor_i(yi - d75) - y0, w, h);
+            off[3 * MAP_BLOCK + k] = map_off(c0, floor_i(yi + d75) - y0, w, h);
+            off[4 * MAP_BLOCK + k] = map_off(cl, a50, w, h);
+            off[5 * MAP_BLOCK + k] = map_off(cl, b50, w, h);
+            off[6 * MAP_BLOCK + k] = map_off(cr, a50, w, h);
+            off[7 * MAP_BLOCK + k] = map_off(cr, b50, w, h);
         }
-        for (uint32_t k = 0; k < len; ++k) {
-            const uint32_t above = (uint32_t)bits[off[0][k]] & bits[off[2][k]] & bits[off[4][k]]
-                                   & bits[off[6][k]];
-            const uint32_t below = (uint32_t)bits[off[1][k]] & bits[off[3][k]] & bits[off[5][k]]
-                                   & bits[off[7][k]];
-            const uint32_t flag = above & (below >> 1) & 1u;
-            hit[b + k] = flag;
-            hits += flag;
-        }
+        hits += map_flags(bits, off, MAP_BLOCK, len, hit + b);
     }
     return hits;
 }
@@ -290,7 +301,8 @@ __attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m
     const __m256 half = _mm256_set1_ps(0.5f), mq = _mm256_set1_ps(-0.25f);
     const uint8_t *bits = m->bits;
     uint32_t hits = 0, i = 0;
-    int32_t off[8][8] __attribute__((aligned(32)));
+    int32_t off[8 * 8] __attribute__((aligned(32))); /* test t of lane l at 8 t + l */
+    static const int ROW[8] = {0, 1, 2, 3, 4, 5, 4, 5}, COL[8] = {0, 0, 0, 0, 1, 1, 2, 2};
     for (; i + 8 <= n; i += 8) {
         const __m256 xi = _mm256_loadu_ps(x + i), yi = _mm256_loadu_ps(y + i);
         const __m256 si = _mm256_loadu_ps(s + i);
@@ -311,24 +323,12 @@ __attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m
                               mrow(_mm256_add_ps(yi, d75), y0, h, w, &in[3]),
                               mrow(_mm256_sub_ps(yi, d50), y0, h, w, &in[4]),
                               mrow(_mm256_add_ps(yi, d50), y0, h, w, &in[5])};
-        /* even rows of off: above pixels (bit 0), odd rows: below pixels (bit 1) */
-        _mm256_store_si256((__m256i *)(void *)off[0], moff(r[0], in[0], cx[0], inx[0], zero_at));
-        _mm256_store_si256((__m256i *)(void *)off[1], moff(r[1], in[1], cx[0], inx[0], zero_at));
-        _mm256_store_si256((__m256i *)(void *)off[2], moff(r[2], in[2], cx[0], inx[0], zero_at));
-        _mm256_store_si256((__m256i *)(void *)off[3], moff(r[3], in[3], cx[0], inx[0], zero_at));
-        _mm256_store_si256((__m256i *)(void *)off[4], moff(r[4], in[4], cx[1], inx[1], zero_at));
-        _mm256_store_si256((__m256i *)(void *)off[5], moff(r[5], in[5], cx[1], inx[1], zero_at));
-        _mm256_store_si256((__m256i *)(void *)off[6], moff(r[4], in[4], cx[2], inx[2], zero_at));
-        _mm256_store_si256((__m256i *)(void *)off[7], moff(r[5], in[5], cx[2], inx[2], zero_at));
-        for (int l = 0; l < 8; ++l) {
-            const uint32_t above = (uint32_t)bits[off[0][l]] & bits[off[2][l]] & bits[off[4][l]]
-                                   & bits[off[6][l]];
-            const uint32_t below = (uint32_t)bits[off[1][l]] & bits[off[3][l]] & bits[off[5][l]]
-                                   & bits[off[7][l]];
-            const uint32_t flag = above & (below >> 1) & 1u;
-            hit[i + l] = flag;
-            hits += flag;
+        /* test t reads row band ROW[t] at column COL[t] (even t: above, odd t: below) */
+        for (int t = 0; t < 8; ++t) {
+            _mm256_store_si256((__m256i *)(void *)(off + 8 * t),
+                               moff(r[ROW[t]], in[ROW[t]], cx[COL[t]], inx[COL[t]], zero_at));
         }
+        hits += map_flags(bits, off, 8, 8, hit + i);
     }
     return hits + weigh_map_scalar(m, i, n, x, y, s, hit);
 }
