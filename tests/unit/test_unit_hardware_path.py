@@ -63,18 +63,15 @@ def video(tmp_path):
     return out, renderer.k
 
 
-def test_config_path_measures_with_emulated_servo_fake_lidar_and_video(tmp_path, video):
-    clip, k = video
-    key = generate_key(tmp_path / "swarm.key")
-    listener = ObservationListener("udpin:127.0.0.1:0", key)
-    with XL430Emulator(ids=(1,)) as emulator:
-        config = tmp_path / "unit.toml"
-        config.write_text(f'''
+def _unit_toml(path, clip, k, servo_port: str, extra: str, unit_extra: str = "") -> str:
+    """unit.toml for unit 1 (peer 2 ahead) on the video and the emulated servo; ``extra`` goes
+    on after [servo] port, ``unit_extra`` into [unit]."""
+    path.write_text(f'''
 [unit]
 id = 1
 top = "green"
 bottom = "red"
-transition_above_camera_m = 0.15
+{unit_extra}
 [peers]
 2 = {{ top = "blue", bottom = "yellow" }}
 [camera]
@@ -83,16 +80,26 @@ device = "{clip.name}"
 fx = {k.fx_px}
 fy = {k.fy_px}
 [servo]
-port = "{emulator.port_path}"
+port = "{servo_port}"
+{extra}''')
+    return str(path)
+
+
+def test_config_path_measures_with_emulated_servo_fake_lidar_and_video(tmp_path, video):
+    clip, k = video
+    key = generate_key(tmp_path / "swarm.key")
+    listener = ObservationListener("udpin:127.0.0.1:0", key)
+    with XL430Emulator(ids=(1,)) as emulator:
+        config = _unit_toml(tmp_path / "unit.toml", clip, k, emulator.port_path, f'''
 zero_offset_rad = 3.141592653589793  # the emulator starts at 2048 counts: looking ahead
 [mavlink]
 endpoints = ["udpout:127.0.0.1:{listener.port}"]
 key_file = "swarm.key"
-''')
+''', unit_extra="transition_above_camera_m = 0.15")
         # an I2C storm (every 10th transaction fails) and one reading without a valid signal
         bus = FakeLidarBus(lambda t_s: SURFACE_M, fail_every=10,
                            status_faults={2: int(Status.HEALTH | Status.INVALID_SIGNAL)})
-        controller, publisher = build_hardware_unit(str(config), i2c_bus=bus)
+        controller, publisher = build_hardware_unit(config, i2c_bus=bus)
         sent = []
         with pytest.raises(EndOfStream):
             for _ in range(100):
@@ -125,21 +132,7 @@ def test_config_path_reads_the_robot_bases_wheel_odometry(tmp_path, video, monke
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     with XL430Emulator(ids=(1,)) as emulator:
-        config = tmp_path / "unit.toml"
-        config.write_text(f"""
-[unit]
-id = 1
-top = "green"
-bottom = "red"
-[peers]
-2 = {{ top = "blue", bottom = "yellow" }}
-[camera]
-device = "{clip.name}"
-[camera.intrinsics]
-fx = {k.fx_px}
-fy = {k.fy_px}
-[servo]
-port = "{emulator.port_path}"
+        config = _unit_toml(tmp_path / "unit.toml", clip, k, emulator.port_path, f"""
 [mavlink]
 endpoints = ["udpout:127.0.0.1:9"]
 key_file = "swarm.key"
@@ -147,7 +140,7 @@ key_file = "swarm.key"
 endpoint = "udpin:127.0.0.1:{port}"
 system_id = 7
 """)
-        controller, publisher = build_hardware_unit(str(config), i2c_bus=FakeLidarBus(
+        controller, publisher = build_hardware_unit(config, i2c_bus=FakeLidarBus(
             lambda t_s: SURFACE_M))
         base = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", dialect="common",
                                           source_system=7, source_component=191)
