@@ -155,9 +155,10 @@ class Forger(threading.Thread):
                 self.sent[dest] += 1
 
     def stop(self) -> dict[str, int]:
-        """Stop; returns the packets sent, per destination."""
+        """Stop (also when never started); returns the packets sent, per destination."""
         self._halt.set()
-        self.join(timeout=2.0)
+        if self.is_alive():
+            self.join(timeout=2.0)
         self._sock.close()
         return dict(self.sent)
 
@@ -417,7 +418,7 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
                     raise CollocError(f"a demo process exited with {dead[0].returncode}: "
                                       f"see the logs in {out_dir}")
         finally:
-            forged_sent = forger.stop() if forger.is_alive() else dict(forger.sent)
+            forged_sent = forger.stop()
             for p in procs[1:]:
                 _stop(p)
             time.sleep(1.0)  # the hub drains what is in flight

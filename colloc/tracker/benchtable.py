@@ -163,12 +163,13 @@ def measure(min_time_s: float = 0.6, warp: bool = True) -> dict:
         r["c_portable_4096"] = median_step_s(backend_stepper("c", 4096, frame, lut), min_time_s)
     finally:
         _simd(had)
+    had_map = _classmap(-1)
     _classmap(0)
     try:
         r["c_direct_65536"] = median_step_s(backend_stepper("c", 65536, frame, lut), min_time_s)
         r["c_direct_4096"] = median_step_s(backend_stepper("c", 4096, frame, lut), min_time_s)
     finally:
-        _classmap(1)
+        _classmap(had_map)
     r["c_4096_T4"] = median_step_s(backend_stepper("c", 4096, frame, lut, targets=4),
                                    min_time_s)
     r["numpy_4096"] = median_step_s(backend_stepper("numpy", 4096, frame, lut, warm=5),
