@@ -9,6 +9,7 @@ seen at (range_m, bearing_rad) from a unit at pose (x, y, phi) lies at
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -75,3 +76,8 @@ class PoseEstimate:
     vel_mps: tuple[float, float] = (0.0, 0.0)
     reset_counter: int = 0
     valid: bool = True
+
+
+def unix_us() -> int:
+    """Stamps that cross processes are Unix-epoch microseconds (CONTRACTS.md, time base)."""
+    return time.time_ns() // 1000

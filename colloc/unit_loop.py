@@ -31,7 +31,7 @@ from colloc.errors import (
     ServoError,
 )
 from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE, NoiseTable
-from colloc.types import Observation, wrap_angle
+from colloc.types import Observation, unix_us, wrap_angle
 
 SERVO_LIMIT_RAD = math.pi  # position mode: one revolution, no wrap through the back
 SWEEP_LIMIT_RAD = math.pi - 0.01  # sweep ends, inside the limit (-pi wraps to +pi)
@@ -39,11 +39,6 @@ _SERVO_ERRORS = (DeviceTimeout, ServoError, PacketError, BusError)
 _TRACK_STATE = {"idle": 0, "search": 1, "track": 2, "lost": 3, "fault": 4}
 _LIDAR_ERRORS = {BusError: "lidar_bus_errors", MeasurementError: "lidar_no_signal",
                  DeviceTimeout: "lidar_timeouts"}
-
-
-def _unix_us() -> int:
-    """Stamps that cross processes are Unix-epoch microseconds (CONTRACTS.md, time base)."""
-    return time.time_ns() // 1000
 
 
 def _pinhole(intrinsics) -> tuple[float, float, float, float]:
@@ -123,7 +118,7 @@ class UnitController:
                  camera: FrameSource, targets: Mapping[int, tuple[str, str]], intrinsics,
                  range_table: NoiseTable = PAPER_RANGE[1],
                  bearing_table: NoiseTable = PAPER_BEARING[1],
-                 clock: Callable[[], int] = _unix_us, *, landmark_radius_m: float = 0.053,
+                 clock: Callable[[], int] = unix_us, *, landmark_radius_m: float = 0.053,
                  centre_tolerance_rad: float = 0.004, sweep_step_rad: float = 0.5,
                  settle_frames: int = 6, first_look_frames: int = 15,
                  measurements_per_visit: int = 3,

@@ -10,7 +10,6 @@ A camera that stops delivering raises ``CameraError``; a file or folder that end
 
 from __future__ import annotations
 
-import time
 import zlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -21,6 +20,7 @@ import numpy as np
 
 from colloc.drivers.interfaces import Frame
 from colloc.errors import CameraError
+from colloc.types import unix_us
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm")
 
@@ -31,11 +31,6 @@ _V4L2_EXPOSURE_AUTO = 3
 
 class EndOfStream(CameraError):
     """A finite source (video file, image folder) has no more frames."""
-
-
-def _unix_us() -> int:
-    """Stamps that cross processes are Unix-epoch microseconds (CONTRACTS.md, time base)."""
-    return time.time_ns() // 1000
 
 
 def _check_image(image, where: str) -> np.ndarray:
@@ -128,7 +123,7 @@ class DeviceSource(_Source):
     each frame is returned. ``settings`` records what the driver accepted."""
 
     def __init__(self, capture, *, name: str = "camera", fps: float | None = None,
-                 max_failures: int = 5, clock_us: Callable[[], int] = _unix_us):
+                 max_failures: int = 5, clock_us: Callable[[], int] = unix_us):
         super().__init__(1e6 / fps if fps else None)
         self.capture = capture
         self.name = name
@@ -160,7 +155,7 @@ def open_device(device: int | str, *, width: int | None = None, height: int | No
                 fps: float | None = None, lock_exposure: bool = True,
                 exposure: float | None = None, lock_white_balance: bool = True,
                 white_balance_k: float | None = None, fourcc: str | None = "MJPG",
-                clock_us: Callable[[], int] = _unix_us, max_failures: int = 5
+                clock_us: Callable[[], int] = unix_us, max_failures: int = 5
                 ) -> DeviceSource:
     """Open a V4L2 camera by index or path and lock what the camera lets us lock.
 

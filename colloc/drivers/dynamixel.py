@@ -27,7 +27,7 @@ from colloc.drivers import dxl_protocol as proto
 from colloc.drivers.dxl_control_table import HardwareError, OperatingMode
 from colloc.drivers.dxl_protocol import ErrorCode, StatusPacket
 from colloc.errors import BusError, ConfigError, DeviceTimeout, PacketError, ServoError
-from colloc.types import wrap_angle
+from colloc.types import unix_us, wrap_angle
 
 try:  # pyserial's tcflush on a vanished tty raises termios.error, which is no OSError
     import termios
@@ -356,11 +356,6 @@ class Dynamixel:
         self.sync_write_field("goal_position", {i: int(c) for i, c in counts.items()})
 
 
-def _now_us() -> int:
-    # Unix-epoch us like every stamp that leaves a process (docs/CONTRACTS.md, time base)
-    return time.time_ns() // 1000
-
-
 class DynamixelPanServo:
     """:class:`colloc.drivers.interfaces.PanServo` on one XL430.
 
@@ -372,7 +367,7 @@ class DynamixelPanServo:
     """
 
     def __init__(self, bus: Dynamixel, dxl_id: int = 1, *, zero_offset_counts: int = 0,
-                 direction: int = 1, clock_us: Callable[[], int] = _now_us):
+                 direction: int = 1, clock_us: Callable[[], int] = unix_us):
         if direction not in (1, -1):
             raise ConfigError(f"direction must be +1 or -1, got {direction}")
         self.bus = bus

@@ -20,6 +20,7 @@ from smbus2 import i2c_msg
 
 from colloc.drivers.interfaces import RangeReading
 from colloc.errors import BusError, DeviceTimeout, MeasurementError
+from colloc.types import unix_us
 
 DEFAULT_ADDRESS = 0x62
 
@@ -85,11 +86,6 @@ def decode_status(value: int) -> list[str]:
     return names
 
 
-def _unix_us() -> int:
-    """Stamps that cross processes are Unix-epoch microseconds (CONTRACTS.md, time base)."""
-    return time.time_ns() // 1000
-
-
 class LidarLite:
     """LIDAR-Lite v3 rangefinder implementing ``colloc.drivers.interfaces.Rangefinder``.
 
@@ -115,7 +111,7 @@ class LidarLite:
     def __init__(self, bus, address: int = DEFAULT_ADDRESS, *, bias_every: int = 100,
                  retries: int = 3, busy_timeout_s: float = 0.05, poll_interval_s: float = 0.0002,
                  reject: Status = DEFAULT_REJECT, min_range_m: float = 0.05,
-                 clock_us: Callable[[], int] = _unix_us):
+                 clock_us: Callable[[], int] = unix_us):
         if not 0 <= address <= 0x7F:
             raise ValueError(f"I2C address must be 7-bit, got {address:#x}")
         if bias_every < 1:

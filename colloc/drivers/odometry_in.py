@@ -17,19 +17,15 @@ and counted; a sample older than ``max_age_s`` is not used.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 
 from colloc.errors import ConfigError
 from colloc.mavlink import dialect
 from colloc.mavlink.bus import ObservationListener
+from colloc.types import unix_us
 
 BODY_FRAMES = (8, 12)  # MAV_FRAME_BODY_NED (velocities: = FRD), MAV_FRAME_BODY_FRD
 COUNTERS = ("accepted", "wrong_source", "not_body_frame", "nonfinite", "stale")
-
-
-def _unix_us() -> int:
-    return time.time_ns() // 1000
 
 
 class MavlinkWheelOdometry:
@@ -40,7 +36,7 @@ class MavlinkWheelOdometry:
 
     def __init__(self, url: str, system_id: int, *, component_id: int | None = None,
                  key: bytes | None = None, max_age_s: float = 0.5,
-                 clock_us: Callable[[], int] = _unix_us):
+                 clock_us: Callable[[], int] = unix_us):
         if not 1 <= int(system_id) <= 255:
             raise ConfigError(f"odometry system_id must be 1..255, got {system_id}")
         if not (max_age_s > 0 and math.isfinite(max_age_s)):
