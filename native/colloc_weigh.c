@@ -82,15 +82,14 @@ static uint32_t weigh_scalar(const colloc_image *img, const uint16_t *lut, uint1
     return hits;
 }
 
-/* The class map of one target on one frame: rows of w bytes from pixel (x0, y0), then one zero
- * byte (at w * h) that every test outside the box reads. */
+/* The class map of one target on one frame: rows of w bytes from pixel (x0, y0). The box holds
+ * every test pixel of the target's particles, inside the image or not (outside pixels are 0),
+ * so a test reads the map at its offset with no bounds check. */
 typedef struct {
     const uint8_t *bits;
     int32_t x0, y0;
     uint32_t w, h;
 } classmap;
-
-enum { MAP_PAD = 1 };
 
 /* Extremes of the test pixels' coordinates over particles i0..n, folded into box (xlo, xhi,
  * ylo, yhi). They use the tests' own float expressions: x + (-0.25 s) <= x <= x + 0.25 s and
@@ -147,10 +146,11 @@ __attribute__((target("avx2"))) static void box_avx2(uint32_t n, const float *x,
 }
 #endif
 
-/* The box (clipped to the image) holding every test pixel of particles 0..n into m (bits not
- * set); 0 when it would not fit cap bytes with the padding. */
-static int map_box(const colloc_image *img, uint32_t n, const float *x, const float *y,
-                   const float *s, int level, size_t cap, classmap *m)
+/* The box holding every test pixel of particles 0..n into m (bits not set); 0 when it would not
+ * fit cap bytes. Particles lie in the image (predict clamps them), so the box reaches past it
+ * by at most 0.75 s. */
+static int map_box(uint32_t n, const float *x, const float *y, const float *s, int level,
+                   size_t cap, classmap *m)
 {
     float box[4] = {x[0], x[0], y[0], y[0]};
 #ifdef COLLOC_HAVE_AVX2
@@ -163,20 +163,15 @@ static int map_box(const colloc_image *img, uint32_t n, const float *x, const fl
     (void)level;
     box_scalar(0, n, x, y, s, box);
 #endif
-    int32_t bx0 = floor_i(box[0]), bx1 = floor_i(box[1]), by0 = floor_i(box[2]);
-    int32_t by1 = floor_i(box[3]);
-    bx0 = bx0 < 0 ? 0 : bx0;
-    by0 = by0 < 0 ? 0 : by0;
-    bx1 = bx1 > (int32_t)img->width - 1 ? (int32_t)img->width - 1 : bx1;
-    by1 = by1 > (int32_t)img->height - 1 ? (int32_t)img->height - 1 : by1;
-    const uint32_t w = bx1 >= bx0 ? (uint32_t)(bx1 - bx0 + 1) : 0;
-    const uint32_t h = by1 >= by0 && w ? (uint32_t)(by1 - by0 + 1) : 0;
+    const int32_t bx0 = floor_i(box[0]), bx1 = floor_i(box[1]), by0 = floor_i(box[2]);
+    const int32_t by1 = floor_i(box[3]);
+    const uint64_t w = (uint64_t)((int64_t)bx1 - bx0 + 1), h = (uint64_t)((int64_t)by1 - by0 + 1);
     m->x0 = bx0;
     m->y0 = by0;
-    m->w = w;
-    m->h = h;
+    m->w = (uint32_t)w;
+    m->h = (uint32_t)h;
     /* offsets are int32 (vector lanes) */
-    return (uint64_t)w * h + MAP_PAD <= cap && (uint64_t)w * h < (1ULL << 31);
+    return w * h <= cap && w * h < (1ULL << 31);
 }
 
 /* Classifies the box of the n particles' test pixels into buf (cap bytes); 0 when it does not
@@ -187,32 +182,32 @@ static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
 {
     /* a sample's box is inside the whole box: a lost target's spread is seen from a few */
     const uint32_t few = n < 64 ? n : 64;
-    if (!map_box(img, few, x, y, s, 0, cap, m)
-        || (few < n && !map_box(img, n, x, y, s, level, cap, m))) {
+    if (!map_box(few, x, y, s, 0, cap, m)
+        || (few < n && !map_box(n, x, y, s, level, cap, m))) {
         return 0;
     }
-    const uint32_t w = m->w, h = m->h;
-    const int32_t bx0 = m->x0, by0 = m->y0;
-    for (uint32_t r = 0; r < h; ++r) {
-        const uint8_t *px = img->pixels + (size_t)(by0 + (int32_t)r) * img->row_stride
-                            + 3 * (size_t)bx0;
-        uint8_t *out = buf + (size_t)r * w;
-        for (uint32_t c = 0; c < w; ++c) {
-            const uint32_t e = lut[lut_index(px + 3 * (size_t)c)];
+    const int32_t w = (int32_t)m->w, h = (int32_t)m->h, bx0 = m->x0, by0 = m->y0;
+    /* the box columns [c0, c1) that are image columns */
+    const int32_t c0 = bx0 < 0 ? -bx0 : 0;
+    const int32_t right = (int32_t)img->width - bx0;
+    const int32_t c1 = right < w ? (right > c0 ? right : c0) : w;
+    for (int32_t r = 0; r < h; ++r) {
+        uint8_t *out = buf + (size_t)r * (size_t)w;
+        const int32_t iy = by0 + r;
+        if (iy < 0 || iy >= (int32_t)img->height || c0 >= c1) {
+            memset(out, 0, (size_t)w);
+            continue;
+        }
+        memset(out, 0, (size_t)c0);
+        memset(out + c1, 0, (size_t)(w - c1));
+        const uint8_t *px = img->pixels + (size_t)iy * img->row_stride + 3 * (size_t)(bx0 + c0);
+        for (int32_t c = c0; c < c1; ++c, px += 3) {
+            const uint32_t e = lut[lut_index(px)];
             out[c] = (uint8_t)((uint32_t)((e & top) != 0) | (uint32_t)((e & bottom) != 0) << 1);
         }
     }
-    memset(buf + (size_t)w * h, 0, MAP_PAD);
     m->bits = buf;
     return 1;
-}
-
-/* Map offset of box column cx, row cy; outside the box (= outside the image, since every test
- * pixel lies in the unclipped box) the zero padding byte at w * h. */
-static inline int32_t map_off(int32_t cx, int32_t cy, int32_t w, int32_t h)
-{
-    const int32_t inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h);
-    return inside ? cy * w + cx : w * h;
 }
 
 enum { MAP_BLOCK = 64 };
@@ -242,7 +237,7 @@ static inline uint32_t map_flags(const uint8_t *bits, const int32_t *off, uint32
 static uint32_t weigh_map_scalar(const classmap *m, uint32_t i0, uint32_t n, const float *x,
                                  const float *y, const float *s, uint32_t *hit)
 {
-    const int32_t x0 = m->x0, y0 = m->y0, w = (int32_t)m->w, h = (int32_t)m->h;
+    const int32_t x0 = m->x0, y0 = m->y0, w = (int32_t)m->w;
     const uint8_t *bits = m->bits;
     int32_t off[8 * MAP_BLOCK]; /* test t of particle k at t * MAP_BLOCK + k */
     uint32_t hits = 0;
@@ -253,15 +248,15 @@ static uint32_t weigh_map_scalar(const classmap *m, uint32_t i0, uint32_t n, con
             const float d25 = 0.25f * si, d75 = 0.75f * si, d50 = 0.5f * si;
             const int32_t c0 = floor_i(xi) - x0, cl = floor_i(xi + -0.25f * si) - x0;
             const int32_t cr = floor_i(xi + d25) - x0;
-            const int32_t a50 = floor_i(yi - d50) - y0, b50 = floor_i(yi + d50) - y0;
-            off[0 * MAP_BLOCK + k] = map_off(c0, floor_i(yi - d25) - y0, w, h);
-            off[1 * MAP_BLOCK + k] = map_off(c0, floor_i(yi + d25) - y0, w, h);
-            off[2 * MAP_BLOCK + k] = map_off(c0, floor_i(yi - d75) - y0, w, h);
-            off[3 * MAP_BLOCK + k] = map_off(c0, floor_i(yi + d75) - y0, w, h);
-            off[4 * MAP_BLOCK + k] = map_off(cl, a50, w, h);
-            off[5 * MAP_BLOCK + k] = map_off(cl, b50, w, h);
-            off[6 * MAP_BLOCK + k] = map_off(cr, a50, w, h);
-            off[7 * MAP_BLOCK + k] = map_off(cr, b50, w, h);
+            const int32_t a50 = (floor_i(yi - d50) - y0) * w, b50 = (floor_i(yi + d50) - y0) * w;
+            off[0 * MAP_BLOCK + k] = (floor_i(yi - d25) - y0) * w + c0;
+            off[1 * MAP_BLOCK + k] = (floor_i(yi + d25) - y0) * w + c0;
+            off[2 * MAP_BLOCK + k] = (floor_i(yi - d75) - y0) * w + c0;
+            off[3 * MAP_BLOCK + k] = (floor_i(yi + d75) - y0) * w + c0;
+            off[4 * MAP_BLOCK + k] = a50 + cl;
+            off[5 * MAP_BLOCK + k] = b50 + cl;
+            off[6 * MAP_BLOCK + k] = a50 + cr;
+            off[7 * MAP_BLOCK + k] = b50 + cr;
         }
         hits += map_flags(bits, off, MAP_BLOCK, len, hit + b);
     }
@@ -270,21 +265,10 @@ static uint32_t weigh_map_scalar(const classmap *m, uint32_t i0, uint32_t n, con
 
 #ifdef COLLOC_HAVE_AVX2
 
-/* Map offsets of one row band (cy * w, or the zero padding byte at w * h outside). */
-__attribute__((target("avx2"))) static inline __m256i mrow(__m256 fy, __m256i y0, __m256i h,
-                                                           __m256i w, __m256i *inside)
+/* Map row offset (cy * w) of 8 rows floor(fy). */
+__attribute__((target("avx2"))) static inline __m256i mrow(__m256 fy, __m256i y0, __m256i w)
 {
-    const __m256i cy = _mm256_sub_epi32(_mm256_cvttps_epi32(_mm256_floor_ps(fy)), y0);
-    *inside = _mm256_and_si256(_mm256_cmpgt_epi32(h, cy),
-                               _mm256_cmpgt_epi32(cy, _mm256_set1_epi32(-1)));
-    return _mm256_mullo_epi32(cy, w);
-}
-
-__attribute__((target("avx2"))) static inline __m256i moff(__m256i row, __m256i in_y,
-                                                           __m256i cx, __m256i in_x,
-                                                           __m256i zero_at)
-{
-    return _mm256_blendv_epi8(zero_at, _mm256_add_epi32(row, cx), _mm256_and_si256(in_x, in_y));
+    return _mm256_mullo_epi32(_mm256_sub_epi32(_mm256_cvttps_epi32(_mm256_floor_ps(fy)), y0), w);
 }
 
 /* 8 particles at a time: the 8 map offsets of each (3 columns x 6 rows) in vector registers,
@@ -294,9 +278,7 @@ __attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m
                                                                const float *s, uint32_t *hit)
 {
     const __m256i x0 = _mm256_set1_epi32(m->x0), y0 = _mm256_set1_epi32(m->y0);
-    const __m256i w = _mm256_set1_epi32((int)m->w), h = _mm256_set1_epi32((int)m->h);
-    const __m256i zero_at = _mm256_set1_epi32((int)(m->w * m->h)); /* a padding byte: 0 */
-    const __m256i minus1 = _mm256_set1_epi32(-1);
+    const __m256i w = _mm256_set1_epi32((int)m->w);
     const __m256 q = _mm256_set1_ps(0.25f), h3 = _mm256_set1_ps(0.75f);
     const __m256 half = _mm256_set1_ps(0.5f), mq = _mm256_set1_ps(-0.25f);
     const uint8_t *bits = m->bits;
@@ -308,25 +290,22 @@ __attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m
         const __m256 si = _mm256_loadu_ps(s + i);
         const __m256 d25 = _mm256_mul_ps(q, si), d75 = _mm256_mul_ps(h3, si);
         const __m256 d50 = _mm256_mul_ps(half, si);
-        __m256i cx[3], inx[3];
         const __m256 cols[3] = {xi, _mm256_add_ps(xi, _mm256_mul_ps(mq, si)),
                                 _mm256_add_ps(xi, d25)};
+        __m256i cx[3];
         for (int k = 0; k < 3; ++k) {
             cx[k] = _mm256_sub_epi32(_mm256_cvttps_epi32(_mm256_floor_ps(cols[k])), x0);
-            inx[k] = _mm256_and_si256(_mm256_cmpgt_epi32(w, cx[k]),
-                                      _mm256_cmpgt_epi32(cx[k], minus1));
         }
-        __m256i in[6];
-        const __m256i r[6] = {mrow(_mm256_sub_ps(yi, d25), y0, h, w, &in[0]),
-                              mrow(_mm256_add_ps(yi, d25), y0, h, w, &in[1]),
-                              mrow(_mm256_sub_ps(yi, d75), y0, h, w, &in[2]),
-                              mrow(_mm256_add_ps(yi, d75), y0, h, w, &in[3]),
-                              mrow(_mm256_sub_ps(yi, d50), y0, h, w, &in[4]),
-                              mrow(_mm256_add_ps(yi, d50), y0, h, w, &in[5])};
+        const __m256i r[6] = {mrow(_mm256_sub_ps(yi, d25), y0, w),
+                              mrow(_mm256_add_ps(yi, d25), y0, w),
+                              mrow(_mm256_sub_ps(yi, d75), y0, w),
+                              mrow(_mm256_add_ps(yi, d75), y0, w),
+                              mrow(_mm256_sub_ps(yi, d50), y0, w),
+                              mrow(_mm256_add_ps(yi, d50), y0, w)};
         /* test t reads row band ROW[t] at column COL[t] (even t: above, odd t: below) */
         for (int t = 0; t < 8; ++t) {
             _mm256_store_si256((__m256i *)(void *)(off + 8 * t),
-                               moff(r[ROW[t]], in[ROW[t]], cx[COL[t]], inx[COL[t]], zero_at));
+                               _mm256_add_epi32(r[ROW[t]], cx[COL[t]]));
         }
         hits += map_flags(bits, off, 8, 8, hit + i);
     }
