@@ -8,7 +8,8 @@
  * The class map: while a target is tracked, its particles and their test pixels sit in a small
  * box. Classifying that box once per frame (a byte per pixel: bit 0 the top colour, bit 1 the
  * bottom) turns each test into one read from a small cache-resident map instead of a pixel read
- * and a dependent LUT read. The box must fit the caller's buffer (a few bytes per particle), so
+ * and a dependent LUT read (the box is classified 8 pixels per gather with AVX2). The box must
+ * fit the caller's buffer (a few bytes per particle), so
  * its cost follows the target's size in the image, never the frame's; a spread-out (lost)
  * target keeps the direct tests. Results are identical either way.
  */
@@ -175,6 +176,83 @@ static int map_box(uint32_t n, const float *x, const float *y, const float *s, i
     return w * h <= cap && w * h < (1ULL << 31);
 }
 
+/* Class bytes of n pixels from px (bit 0 the top colour, bit 1 the bottom). */
+static void classify_scalar(const uint8_t *px, uint32_t n, const uint16_t *lut, uint16_t top,
+                            uint16_t bottom, uint8_t *out)
+{
+    for (uint32_t c = 0; c < n; ++c, px += 3) {
+        const uint32_t e = lut[lut_index(px)];
+        out[c] = (uint8_t)((uint32_t)((e & top) != 0) | (uint32_t)((e & bottom) != 0) << 1);
+    }
+}
+
+#ifdef COLLOC_HAVE_AVX2
+/* classify_scalar 8 pixels at a time: the LUT indices in vector lanes, one gather of the LUT
+ * entries. It reads 4 bytes past the last pixel, so the caller passes `end`, the first byte
+ * past the image: the last pixels before it go through the scalar loop. */
+__attribute__((target("avx2"))) static void classify_avx2(const uint8_t *px, uint32_t n,
+                                                          const uint8_t *end,
+                                                          const uint16_t *lut, uint16_t top,
+                                                          uint16_t bottom, uint8_t *out)
+{
+    /* pixel k of a 12-byte group into 32-bit lane k as b | g << 8 | r << 16 */
+    const __m256i spread = _mm256_setr_epi8(0, 1, 2, -1, 3, 4, 5, -1, 6, 7, 8, -1, 9, 10, 11, -1,
+                                            0, 1, 2, -1, 3, 4, 5, -1, 6, 7, 8, -1, 9, 10, 11, -1);
+    const __m256i last_idx = _mm256_set1_epi32(COLLOC_LUT_SIZE - 1);
+    const __m256i lut_last = _mm256_set1_epi32(lut[COLLOC_LUT_SIZE - 1]);
+    const __m256i mtop = _mm256_set1_epi32(top), mbot = _mm256_set1_epi32(bottom);
+    const __m256i one = _mm256_set1_epi32(1), two = _mm256_set1_epi32(2);
+    const __m256i zero = _mm256_setzero_si256(), ones = _mm256_set1_epi32(-1);
+    const int *lut32 = (const int *)(const void *)lut;
+    uint32_t c = 0;
+    for (; c + 8 <= n && (size_t)(end - px) >= 28; c += 8, px += 24) {
+        const __m256i raw = _mm256_inserti128_si256(
+            _mm256_castsi128_si256(_mm_loadu_si128((const __m128i *)(const void *)px)),
+            _mm_loadu_si128((const __m128i *)(const void *)(px + 12)), 1);
+        const __m256i v = _mm256_shuffle_epi8(raw, spread);
+        /* idx = (b >> 3) << 10 | (g >> 3) << 5 | r >> 3 */
+        const __m256i idx = _mm256_or_si256(
+            _mm256_or_si256(_mm256_and_si256(_mm256_slli_epi32(v, 7), _mm256_set1_epi32(0x7c00)),
+                            _mm256_and_si256(_mm256_srli_epi32(v, 6), _mm256_set1_epi32(0x3e0))),
+            _mm256_and_si256(_mm256_srli_epi32(v, 19), _mm256_set1_epi32(0x1f)));
+        /* the last entry's 4-byte read would end past the LUT: it comes from lut_last */
+        const __m256i at_last = _mm256_cmpeq_epi32(idx, last_idx);
+        __m256i e = _mm256_mask_i32gather_epi32(zero, lut32, idx,
+                                                _mm256_xor_si256(at_last, ones), 2);
+        e = _mm256_blendv_epi8(e, lut_last, at_last);
+        const __m256i no_top = _mm256_cmpeq_epi32(_mm256_and_si256(e, mtop), zero);
+        const __m256i no_bot = _mm256_cmpeq_epi32(_mm256_and_si256(e, mbot), zero);
+        const __m256i cls = _mm256_or_si256(_mm256_andnot_si256(no_top, one),
+                                            _mm256_andnot_si256(no_bot, two));
+        /* 8 int32 -> 8 bytes: pack within each 128-bit half, then one dword from each */
+        const __m256i p16 = _mm256_packus_epi32(cls, cls);
+        const __m256i p8 = _mm256_packus_epi16(p16, p16);
+        const uint32_t lo = (uint32_t)_mm_cvtsi128_si32(_mm256_castsi256_si128(p8));
+        const uint32_t hi = (uint32_t)_mm_cvtsi128_si32(_mm256_extracti128_si256(p8, 1));
+        memcpy(out + c, &lo, 4);
+        memcpy(out + c + 4, &hi, 4);
+    }
+    classify_scalar(px, n - c, lut, top, bottom, out + c);
+}
+#endif
+
+static void classify(const colloc_image *img, const uint8_t *px, uint32_t n, int level,
+                     const uint16_t *lut, uint16_t top, uint16_t bottom, uint8_t *out)
+{
+#ifdef COLLOC_HAVE_AVX2
+    if (level >= 1) {
+        const uint8_t *end = img->pixels + (size_t)(img->height - 1) * img->row_stride
+                             + 3 * (size_t)img->width;
+        classify_avx2(px, n, end, lut, top, bottom, out);
+        return;
+    }
+#else
+    (void)img;
+    (void)level;
+#endif
+    classify_scalar(px, n, lut, top, bottom, out);
+}
+
 /* Classifies the box of the n particles' test pixels into buf (cap bytes); 0 when it does not
  * fit (then the direct tests run). */
 static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
@@ -202,10 +280,7 @@ static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
         memset(out, 0, (size_t)c0);
         memset(out + c1, 0, (size_t)(w - c1));
         const uint8_t *px = img->pixels + (size_t)iy * img->row_stride + 3 * (size_t)(bx0 + c0);
-        for (int32_t c = c0; c < c1; ++c, px += 3) {
-            const uint32_t e = lut[lut_index(px)];
-            out[c] = (uint8_t)((uint32_t)((e & top) != 0) | (uint32_t)((e & bottom) != 0) << 1);
-        }
+        classify(img, px, (uint32_t)(c1 - c0), level, lut, top, bottom, out + c0);
     }
     m->bits = buf;
     return 1;

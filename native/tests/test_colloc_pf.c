@@ -209,9 +209,11 @@ static void test_simd_matches_scalar(void)
     free_fixture(&ref);
 }
 
-/* The class map gives the direct tests' hits exactly, at every SIMD level: random pixels and
- * colour masks, particles packed near each corner and the centre (test pixels off the image on
- * two sides), scales small and large, and the fallback when the box does not fit. */
+/* The class map gives the direct tests' hits exactly, at every SIMD level: random pixels (few
+ * colours, or the full range with white pixels: the LUT's last entry) and colour masks,
+ * particles packed near each corner and the centre (test pixels off the image on two sides,
+ * the box at the image's last byte), scales small and large, and the fallback when the box
+ * does not fit. */
 static void test_classmap_matches_direct(void)
 {
     enum { M = 1003 }; /* not a multiple of the vector width: the tails run too */
@@ -223,9 +225,6 @@ static void test_classmap_matches_direct(void)
     uint8_t *buf = malloc((size_t)W * H + 3);
     uint32_t h = 777u;
 #define NEXT() (h = h * 1664525u + 1013904223u, h >> 8)
-    for (size_t i = 0; i < (size_t)W * H * 3; ++i) {
-        img[i] = (uint8_t)(NEXT() & 0x60); /* few distinct colours: tests pass often */
-    }
     for (uint32_t i = 0; i < COLLOC_LUT_SIZE; ++i) {
         lut[i] = (uint16_t)(NEXT() % 8 ? 3 : NEXT() & 0x7); /* both bits, mostly: many hits */
     }
@@ -234,11 +233,20 @@ static void test_classmap_matches_direct(void)
     const float cy[5] = {1.0f, 1.0f, H - 2.0f, H - 2.0f, H / 2.0f};
     const int best = colloc_pf_simd(-1);
     int compared = 0, some_hits = 0;
-    for (int c = 0; c < 5; ++c) {
+    for (int c = 0; c < 10; ++c) {
+        if (c % 5 == 0) {
+            for (size_t i = 0; i < (size_t)W * H * 3; ++i) {
+                /* few distinct colours (tests pass often), then the full range */
+                img[i] = (uint8_t)(c == 0 ? NEXT() & 0x60 : NEXT() & 0xff);
+            }
+            for (size_t i = 0; c != 0 && i < (size_t)W * H; i += 7) {
+                memset(img + 3 * i, 255, 3);
+            }
+        }
         for (int big = 0; big < 2; ++big) {
             for (uint32_t i = 0; i < M; ++i) {
-                x[i] = cx[c] + (float)(NEXT() % 2000) * 0.004f - 4.0f;
-                y[i] = cy[c] + (float)(NEXT() % 2000) * 0.004f - 4.0f;
+                x[i] = cx[c % 5] + (float)(NEXT() % 2000) * 0.004f - 4.0f;
+                y[i] = cy[c % 5] + (float)(NEXT() % 2000) * 0.004f - 4.0f;
                 x[i] = x[i] < 0.0f ? 0.0f : x[i] > W - 1.0f ? W - 1.0f : x[i];
                 y[i] = y[i] < 0.0f ? 0.0f : y[i] > H - 1.0f ? H - 1.0f : y[i];
                 s[i] = 3.0f + (float)(NEXT() % 1000) * (big ? 0.05f : 0.005f);
