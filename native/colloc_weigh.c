@@ -9,9 +9,9 @@
  * box. Classifying that box once per frame (a byte per pixel: bit 0 the top colour, bit 1 the
  * bottom) turns each test into one read from a small cache-resident map instead of a pixel read
  * and a dependent LUT read (the box is classified 8 pixels per gather with AVX2). The box must
- * fit the caller's buffer (a few bytes per particle), so
- * its cost follows the target's size in the image, never the frame's; a spread-out (lost)
- * target keeps the direct tests. Results are identical either way.
+ * fit the caller's buffer (a few bytes per particle), so its cost follows the target's size in
+ * the image, never the frame's; a spread-out (lost) target keeps the direct tests. Results are
+ * identical either way.
  */
 #include "colloc_weigh.h"
 
