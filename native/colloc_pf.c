@@ -210,17 +210,6 @@ static void predict(const colloc_pf_params *p, uint32_t fkey, uint32_t g0, uint3
     }
 }
 
-/* In place: hit flags (0/1) -> prefix sum of the weights (exact: N * W_HI < 2^31). */
-static void cumulate(const colloc_pf_params *p, uint32_t n, uint32_t *cum)
-{
-    const uint32_t dw = p->weight_hi - p->weight_lo, wlo = p->weight_lo;
-    uint32_t acc = 0;
-    for (uint32_t i = 0; i < n; ++i) {
-        acc += wlo + dw * cum[i]; /* branch-free: hits are random, a branch mispredicts */
-        cum[i] = acc;
-    }
-}
-
 /* Step 3, systematic resampling without a search loop. With pos_i = (i * total + r) / N, the
  * spec's src(i) = min{j : cum[j] > pos_i} equals #{j : e_j <= i}, where e_j = ceil((cum[j] N -
  * r) / total) (0 when negative) is the first output that lands past source j. e_j does not
@@ -430,7 +419,8 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
                                            scratch, scratch + n, scratch + 4 * n, cum, use_simd,
                                            use_map ? (uint8_t *)(void *)src : NULL,
                                            sizeof(uint32_t) * (n + 1));
-        cumulate(params, particles, cum);
+        colloc_cumulate(particles, params->weight_lo, params->weight_hi - params->weight_lo, cum,
+                        use_simd);
         double *d = det + (size_t)t * COLLOC_DET_FIELDS;
         if (hits == 0 || hits == particles) {
             /* all weights equal: systematic resampling is the identity (exactly, see spec) */
