@@ -13,6 +13,7 @@
 #include <string.h>
 
 #include "colloc_rng.h"
+#include "colloc_scan.h"
 #include "colloc_weigh.h"
 
 const float colloc_pf_pattern[8] = {0.0f, 0.25f, 0.0f, 0.75f, -0.25f, 0.5f, 0.25f, 0.5f};
@@ -265,11 +266,7 @@ static void resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t
             mark[qj] = j + 1;
         }
     }
-    uint32_t m = 0;
-    for (uint32_t i = 0; i < n; ++i) {
-        m = mark[i] > m ? mark[i] : m;
-        mark[i] = m;
-    }
+    colloc_running_max(n, mark, use_simd);
 }
 
 /* Gather scratch -> state by src. */

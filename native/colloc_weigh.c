@@ -641,48 +641,6 @@ static int cpu_level(void)
 }
 #endif
 
-#ifdef COLLOC_HAVE_AVX2
-/* The prefix sum 8 at a time: within each 128-bit half by two shifted adds, across the halves
- * by the low half's total, then the running total of earlier blocks. */
-__attribute__((target("avx2"))) static uint32_t cumulate_avx2(uint32_t n, uint32_t w_lo,
-                                                              uint32_t dw, uint32_t *cum)
-{
-    const __m256i wlo = _mm256_set1_epi32((int)w_lo), wd = _mm256_set1_epi32((int)dw);
-    const __m256i last = _mm256_set1_epi32(7);
-    __m256i carry = _mm256_setzero_si256();
-    uint32_t i = 0;
-    for (; i + 8 <= n; i += 8) {
-        __m256i v = _mm256_loadu_si256((const __m256i *)(const void *)(cum + i));
-        v = _mm256_add_epi32(wlo, _mm256_mullo_epi32(wd, v));
-        v = _mm256_add_epi32(v, _mm256_slli_si256(v, 4));
-        v = _mm256_add_epi32(v, _mm256_slli_si256(v, 8));
-        const __m256i low_total = _mm256_shuffle_epi32(v, 0xff);
-        v = _mm256_add_epi32(v, _mm256_permute2x128_si256(low_total, low_total, 0x08));
-        v = _mm256_add_epi32(v, carry);
-        _mm256_storeu_si256((__m256i *)(void *)(cum + i), v);
-        carry = _mm256_permutevar8x32_epi32(v, last);
-    }
-    return i;
-}
-#endif
-
-void colloc_cumulate(uint32_t n, uint32_t w_lo, uint32_t dw, uint32_t *cum, int max_level)
-{
-    uint32_t i = 0;
-#ifdef COLLOC_HAVE_AVX2
-    if ((max_level < cpu_level() ? max_level : cpu_level()) >= 1) {
-        i = cumulate_avx2(n, w_lo, dw, cum);
-    }
-#else
-    (void)max_level;
-#endif
-    uint32_t acc = i ? cum[i - 1] : 0;
-    for (; i < n; ++i) {
-        acc += w_lo + dw * cum[i]; /* branch-free: hits are random, a branch mispredicts */
-        cum[i] = acc;
-    }
-}
-
 uint32_t colloc_weigh(const colloc_image *img, const uint16_t *lut, uint16_t top,
                       uint16_t bottom, uint32_t n, const float *x, const float *y,
                       const float *s, uint32_t *hit, int max_level, uint8_t *map_buf,

@@ -15,10 +15,6 @@ uint32_t colloc_weigh(const colloc_image *img, const uint16_t *lut, uint16_t top
                       const float *s, uint32_t *hit, int max_level, uint8_t *map_buf,
                       size_t map_cap);
 
-/* In place: hit flags (0/1) -> inclusive prefix sum of the weights w_lo + dw * hit (exact
- * while the total stays below 2^32; the caller keeps it below 2^31). */
-void colloc_cumulate(uint32_t n, uint32_t w_lo, uint32_t dw, uint32_t *cum, int max_level);
-
 /* The best level compiled in and supported by this CPU (0, 1 or 2). */
 int colloc_weigh_simd_level(void);
 
