@@ -15,6 +15,12 @@ static double now_s(void)
     return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
 
+static int by_value(const void *a, const void *b)
+{
+    const double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
 static double run(uint32_t n, int present, int frames)
 {
     const uint32_t w = 640, h = 480;
@@ -49,22 +55,25 @@ static double run(uint32_t n, int present, int frames)
         colloc_pf_step(&prm, 1, (uint32_t)f, 1, n, &im, lut, &top, &bottom, state, scratch, cum,
                        &lost, det);
     }
-    double best = 1e30;
+    double *dt = malloc(sizeof(double) * (size_t)frames);
     for (int f = 0; f < frames; ++f) {
         const double t0 = now_s();
         colloc_pf_step(&prm, 1, (uint32_t)(f + 20), 1, n, &im, lut, &top, &bottom, state,
                        scratch, cum, &lost, det);
-        const double dt = now_s() - t0;
-        best = dt < best ? dt : best;
+        dt[f] = now_s() - t0;
     }
-    printf("N=%6u %-7s lost=%d hit=%.3f spread=%6.1f  %.2f ns/particle (best of %d)\n", n,
-           present ? "present" : "absent", lost, det[4], det[2], best / n * 1e9, frames);
+    qsort(dt, (size_t)frames, sizeof *dt, by_value);
+    const double best = dt[0], median = dt[frames / 2];
+    printf("N=%6u %-7s lost=%d hit=%.3f spread=%6.1f  %.2f ns/particle (median of %d; best "
+           "%.2f)\n", n, present ? "present" : "absent", lost, det[4], det[2],
+           median / n * 1e9, frames, best / n * 1e9);
+    free(dt);
     free(img);
     free(lut);
     free(state);
     free(scratch);
     free(cum);
-    return best;
+    return median;
 }
 
 int main(int argc, char **argv)
@@ -74,9 +83,9 @@ int main(int argc, char **argv)
         colloc_pf_simd(atoi(argv[1]));
     }
     printf("SIMD level: %d\n", colloc_pf_simd(-1));
-    run(4096, 1, 400);
-    run(4096, 0, 400);
-    run(65536, 1, 100);
-    run(65536, 0, 100);
+    run(4096, 1, 1000);
+    run(4096, 0, 1000);
+    run(65536, 1, 200);
+    run(65536, 0, 200);
     return 0;
 }
