@@ -49,6 +49,14 @@ def _ptr(ctype: str, arr: np.ndarray):
     return ffi.cast(ctype, ffi.from_buffer(arr))
 
 
+def _pixels(frame: np.ndarray):
+    """The frame's first byte for C. A contiguous frame goes through the buffer protocol (a few
+    times cheaper per frame than __array_interface__); a row-strided view by its address."""
+    if frame.flags.c_contiguous:
+        return ffi.from_buffer("const uint8_t[]", frame)
+    return ffi.cast("const uint8_t *", frame.__array_interface__["data"][0])
+
+
 class NativeBackend(StateAccess):
     """T targets x N particles in C, one thread; the interface of the NumPy reference."""
 
@@ -107,6 +115,7 @@ class NativeBackend(StateAccess):
             self._cp, self.seed, self.targets, self.particles, int(width), int(height),
             self._p_state, self._p_lost))
         self.width, self.height = int(width), int(height)
+        self._image.width, self._image.height = self.width, self.height
 
     def step(self, frame_bgr, lut, top_mask, bottom_mask, frame_index: int) -> np.ndarray:
         """One frame for every target; returns a (T, 9) float64 copy (params.DET_FIELDS)."""
@@ -122,10 +131,10 @@ class NativeBackend(StateAccess):
         top_a, p_top = self._cached("top", top_mask, (self.targets,), "const uint16_t *")
         bot_a, p_bottom = self._cached("bottom", bottom_mask, (self.targets,), "const uint16_t *")
         img = self._image
-        # by address (from_buffer wants a contiguous buffer, a row-strided view is not);
-        # `frame` stays referenced for the duration of the call
-        img.pixels = ffi.cast("const uint8_t *", frame.__array_interface__["data"][0])
-        img.width, img.height, img.row_stride = self.width, self.height, frame.strides[0]
+        # `pixels` (and `frame`) stay referenced for the duration of the call
+        pixels = _pixels(frame)
+        img.pixels = pixels
+        img.row_stride = frame.strides[0]
         check("colloc_pf_step", lib.colloc_pf_step(
             self._cp, self.seed, int(frame_index) & 0xFFFFFFFF, self.targets, self.particles,
             img, p_lut, p_top, p_bottom, self._p_state, self._p_scratch, self._p_work,
