@@ -78,11 +78,16 @@ static double run(uint32_t n, int present, int frames)
 
 int main(int argc, char **argv)
 {
-    /* `bench LEVEL`: cap the pixel tests' instruction set (0 portable, 1 AVX2, 2 AVX-512F) */
+    /* `bench LEVEL [MAP]`: cap the pixel tests' instruction set (0 portable, 1 AVX2, 2 AVX-512F);
+     * MAP 0 turns the class map off */
     if (argc > 1) {
         colloc_pf_simd(atoi(argv[1]));
     }
-    printf("SIMD level: %d\n", colloc_pf_simd(-1));
+    if (argc > 2) {
+        colloc_pf_classmap(atoi(argv[2]));
+    }
+    printf("SIMD level: %d, class map %s\n", colloc_pf_simd(-1),
+           colloc_pf_classmap(-1) ? "on" : "off");
     run(4096, 1, 1000);
     run(4096, 0, 1000);
     run(65536, 1, 200);
