@@ -2,9 +2,9 @@
  *
  * Portable C11. Float arithmetic follows the spec's operation order and must be built with
  * -ffp-contract=off so that no FMA changes the rounding (parity with NumPy and Warp).
- * Per target the frame runs as: predict (state -> scratch, vectorisable), weight + prefix sum
- * (scratch -> cum; SIMD gathers where the CPU has them), resample (branch-free indices, then a
- * gather scratch -> state), estimate.
+ * Per target the frame runs as: predict (state -> scratch, vectorisable), weight (scratch ->
+ * hits, colloc_weigh.c), prefix sum and resampling (branch-free indices, then a gather scratch
+ * -> state; colloc_resample.c), estimate.
  */
 #include "colloc_pf.h"
 
@@ -12,24 +12,15 @@
 #include <stddef.h>
 #include <string.h>
 
+#include "colloc_resample.h"
 #include "colloc_rng.h"
-#include "colloc_scan.h"
+#include "colloc_simd.h"
 #include "colloc_weigh.h"
 
 const float colloc_pf_pattern[8] = {0.0f, 0.25f, 0.0f, 0.75f, -0.25f, 0.5f, 0.25f, 0.5f};
 const float colloc_pf_max_scale_px = 65536.0f;
 
 #define INIT_FRAME 0xffffffffU
-#define RESAMPLE_G 0xffffffffU
-
-/* The predict loop is the hot vectorisable part; on x86-64 GCC builds an AVX2 clone next to
- * the baseline one and picks at load time. Results are identical: no FMA, same operations. */
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && !defined(COLLOC_NO_CLONES) \
-    && !defined(__SANITIZE_ADDRESS__)
-#define COLLOC_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
-#else
-#define COLLOC_CLONES
-#endif
 
 static int use_simd = 2; /* the highest level the CPU has */
 static int use_map = 1;
@@ -211,82 +202,6 @@ static void predict(const colloc_pf_params *p, uint32_t fkey, uint32_t g0, uint3
     }
 }
 
-/* Step 3, systematic resampling without a search loop. With pos_i = (i * total + r) / N, the
- * spec's src(i) = min{j : cum[j] > pos_i} equals #{j : e_j <= i}, where e_j = ceil((cum[j] N -
- * r) / total) (0 when negative) is the first output that lands past source j. e_j does not
- * decrease with j, so mark[e_j] = j + 1 (the last write wins) and a running maximum give src
- * with no data-dependent branch (a merge walk mispredicts on every irregular step). e_j is
- * estimated in double and made exact by integer checks (a < 2^62 and the quotient is <= N, so
- * the estimate is within 1 of it). mark: n + 1 uint32; on return mark[0..n) holds src. */
-#define QCHUNK 256u
-
-/* e_j = ceil(max(cum[j] n - r, 0) / total) for m sources, in doubles; exact while n * total <
- * 2^53 (all products are exact integers; the estimate is within 1 of the floor). */
-COLLOC_CLONES
-static void quotients_f64(const uint32_t *restrict cum, uint32_t m, double nd, double rd,
-                          double td, double inv_total, uint32_t *restrict q_out)
-{
-    for (uint32_t k = 0; k < m; ++k) {
-        double a = (double)cum[k] * nd - rd;
-        a = a > 0.0 ? a : 0.0;
-        double q = (double)(int32_t)(a * inv_total); /* q <= n < 2^31; trunc = floor here */
-        q += q * td < a ? 1.0 : 0.0;
-        q += q * td < a ? 1.0 : 0.0;
-        q_out[k] = (uint32_t)(int32_t)q;
-    }
-}
-
-static void resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t *restrict cum,
-                           uint32_t *restrict mark)
-{
-    const uint64_t total = cum[n - 1];
-    const uint32_t hkey = colloc_draw(colloc_particle_key(fkey, RESAMPLE_G - t), 0);
-    const uint64_t r = ((uint64_t)hkey * total) >> 32;
-    const double inv_total = 1.0 / (double)total;
-    memset(mark, 0, sizeof(uint32_t) * ((size_t)n + 1));
-    if ((uint64_t)n * total < (1ULL << 53)) {
-        /* every product is an exact double: a vector loop computes the quotients */
-        uint32_t q[QCHUNK];
-        for (uint32_t j0 = 0; j0 < n; j0 += QCHUNK) {
-            const uint32_t m = n - j0 < QCHUNK ? n - j0 : QCHUNK;
-            quotients_f64(cum + j0, m, (double)n, (double)r, (double)total, inv_total, q);
-            for (uint32_t k = 0; k < m; ++k) {
-                mark[q[k]] = j0 + k + 1;
-            }
-        }
-    } else {
-        for (uint32_t j = 0; j < n; ++j) {
-            const uint64_t cn = (uint64_t)cum[j] * n;
-            const uint64_t a = cn > r ? cn - r : 0; /* e_j = ceil(a / total) */
-            /* through int64 (a < 2^62): unsigned 64-bit <-> double conversions cost a branch */
-            uint64_t qj = (uint64_t)(int64_t)((double)(int64_t)a * inv_total);
-            /* qj is floor(a / total) - 1, + 0 or + 1; two steps reach the ceiling in every case */
-            qj += qj * total < a;
-            qj += qj * total < a;
-            mark[qj] = j + 1;
-        }
-    }
-    colloc_running_max(n, mark, use_simd);
-}
-
-/* Gather scratch -> state by src. */
-static void gather(uint32_t n, const uint32_t *restrict src, const float *restrict sc,
-                   float *restrict st)
-{
-    const float *x = sc, *y = sc + n, *vx = sc + 2 * (size_t)n, *vy = sc + 3 * (size_t)n;
-    const float *s = sc + 4 * (size_t)n;
-    float *ox = st, *oy = st + n, *ovx = st + 2 * (size_t)n, *ovy = st + 3 * (size_t)n;
-    float *os = st + 4 * (size_t)n;
-    for (uint32_t i = 0; i < n; ++i) {
-        const uint32_t j = src[i];
-        ox[i] = x[j];
-        oy[i] = y[j];
-        ovx[i] = vx[j];
-        ovy[i] = vy[j];
-        os[i] = s[j];
-    }
-}
-
 #define LANES 8
 
 /* Step 4, estimate on the resampled set. Sums in double, shifted by the first sample (keeps the
@@ -374,7 +289,7 @@ colloc_status colloc_pf_resample_indices(uint32_t seed, uint32_t frame, uint32_t
         }
         work[i] = (uint32_t)acc;
     }
-    resample_index(colloc_frame_key(seed, frame), t, n, work, work + n);
+    colloc_resample_index(colloc_frame_key(seed, frame), t, n, work, work + n, use_simd);
     memcpy(src, work + n, sizeof(uint32_t) * n);
     return COLLOC_OK;
 }
@@ -423,8 +338,8 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
             /* all weights equal: systematic resampling is the identity (exactly, see spec) */
             memcpy(tstate, scratch, sizeof(float) * 5 * n);
         } else {
-            resample_index(fkey, t, particles, cum, src);
-            gather(particles, src, scratch, tstate);
+            colloc_resample_index(fkey, t, particles, cum, src, use_simd);
+            colloc_gather_state(particles, src, scratch, tstate, use_simd);
         }
         estimate(params, particles, tstate, hits, d);
         lost[t] = d[5] == 0.0;

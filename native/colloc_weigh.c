@@ -19,11 +19,7 @@
 #include <stdint.h>
 #include <string.h>
 
-#if (defined(__x86_64__) || defined(_M_X64)) && (defined(__GNUC__) || defined(__clang__)) \
-    && !defined(COLLOC_NO_SIMD)
-#define COLLOC_HAVE_AVX2 1
-#include <immintrin.h>
-#endif
+#include "colloc_simd.h"
 
 /* floor() to int for |v| < 2^31, exact: truncate, then step down for negative non-integers. */
 static inline int32_t floor_i(float v)

@@ -1,0 +1,22 @@
+/* Internal: steps 2-3 of docs/tracker-kernel.md after the pixel tests, the weights' prefix sum
+ * and systematic resampling (colloc_resample.c). Not part of the public API. max_level caps
+ * the instruction set as in colloc_weigh (same results at every level). */
+#ifndef COLLOC_RESAMPLE_H
+#define COLLOC_RESAMPLE_H
+
+#include <stdint.h>
+
+/* In place: hit flags (0/1) -> inclusive prefix sum of the weights w_lo + dw * hit (exact
+ * while the total stays below 2^32; the caller keeps it below 2^31). */
+void colloc_cumulate(uint32_t n, uint32_t w_lo, uint32_t dw, uint32_t *cum, int max_level);
+
+/* The resampling source of each output of target t: mark (n + 1 entries) -> src in mark[0..n).
+ * cum: n non-decreasing cumulative weights, cum[n - 1] > 0. */
+void colloc_resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t *cum,
+                           uint32_t *mark, int max_level);
+
+/* out[r * n + i] = in[r * n + src[i]] for the 5 state rows; src non-decreasing, < n. */
+void colloc_gather_state(uint32_t n, const uint32_t *src, const float *in, float *out,
+                         int max_level);
+
+#endif
