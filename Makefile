@@ -7,16 +7,20 @@ MAVPROXY_VENV ?= .venv-mavproxy
 .PHONY: setup setup-run demo test test-fast lint ctest ctest-asan ctest-aarch64 mavlink-c bench mavproxy-venv \
 	emulate-xl430 test-hardware native bench-tracker bench-warp eval-mrclam clean
 
+# --no-compile: Python compiles only what is imported, on first import; compiling every installed
+# module up front is half of a fresh setup's time
+PIP_INSTALL = -m pip install -q --no-compile
+
 $(VPY):
 	$(PY) -m venv $(VENV)
-	$(VPY) -m pip install -q --upgrade pip
+	$(VPY) $(PIP_INSTALL) --upgrade pip
 
 setup: $(VPY)
-	$(VPY) -m pip install -q -e '.[test]'
+	$(VPY) $(PIP_INSTALL) -e '.[test]'
 
 # the demo needs only the package itself (no test tools, no Warp)
 setup-run: $(VPY)
-	$(VPY) -m pip install -q -e .
+	$(VPY) $(PIP_INSTALL) -e .
 
 demo: setup-run
 	$(VENV)/bin/colloc demo
@@ -25,7 +29,7 @@ demo: setup-run
 mavproxy-venv: $(MAVPROXY_VENV)/bin/mavproxy.py
 $(MAVPROXY_VENV)/bin/mavproxy.py:
 	$(PY) -m venv $(MAVPROXY_VENV)
-	$(MAVPROXY_VENV)/bin/python -m pip install -q MAVProxy
+	$(MAVPROXY_VENV)/bin/python $(PIP_INSTALL) MAVProxy
 
 test: setup mavproxy-venv
 	$(VPY) -m ruff check colloc tests bench
