@@ -12,6 +12,7 @@ error, output rate, latency) and writes plots to the output folder.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
 import os
@@ -36,6 +37,19 @@ WARMUP_S = 8.0  # first fixes come once every unit has searched and measured its
 # a pose whose yaw sigma is below this claims a heading (above it the heading is not yet known:
 # the engine sends yaw 0 with a variance near pi^2, which an autopilot must not use)
 HEADING_CLAIMED_RAD = math.radians(45.0)
+
+
+# What the hub and the units import. The parent imports it once before they start: a setup with
+# `pip install --no-compile` leaves bytecode to the first import, and five processes compiling
+# the same modules at once on a small machine start seconds late.
+WARM_IMPORTS = ("colloc.hub", "colloc.fusion.engine", "colloc.unit", "colloc.unit_loop",
+                "colloc.sim.render", "colloc.sim.sensors", "colloc.sim.world",
+                "colloc.tracker.facade", "colloc.tracker.native", "skimage.io")
+
+
+def _warm_imports() -> None:
+    for name in WARM_IMPORTS:
+        importlib.import_module(name)
 
 
 def _free_udp_port() -> int:
@@ -375,6 +389,7 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
     from colloc.sim import scenario as scenario_mod
 
     scn = scenario_mod.load(scenario_path)
+    _warm_imports()
     out_dir.mkdir(parents=True, exist_ok=True)
     key_path = out_dir / "swarm.key"
     key = generate_key(key_path, overwrite=True)
