@@ -252,7 +252,8 @@ static void test_classmap_matches_direct(void)
                 s[i] = 3.0f + (float)(NEXT() % 1000) * (big ? 0.05f : 0.005f);
             }
             for (int level = 0; level <= best; ++level) {
-                /* too small (direct), sometimes enough, always enough (a box <= the image) */
+                /* too small (direct), sometimes enough, always enough (these boxes, unclipped, are
+                 * smaller than the image) */
                 const size_t caps[3] = {8, 300, (size_t)W * H + 3};
                 for (int k = 0; k < 3; ++k) {
                     const size_t cap = caps[k];
