@@ -202,22 +202,18 @@ static void predict(const colloc_pf_params *p, uint32_t fkey, uint32_t g0, uint3
     }
 }
 
-#define LANES 8
-
-/* Step 4, estimate on the resampled set. Sums in double, shifted by the first sample (keeps the
- * one-pass covariance well conditioned), in LANES fixed partial sums so that the loop vectorises
- * and the result does not depend on the instruction set. */
+/* Step 4, estimate on the resampled set: the sums of colloc_sums (the loop vectorises; the
+ * lanes are fixed, so the result does not depend on the instruction set). */
 COLLOC_CLONES
-static void estimate(const colloc_pf_params *p, uint32_t n, const float *restrict st,
-                     uint32_t hits, double *det)
+static void estimate_sums(uint32_t n, const float *restrict st, colloc_sums *restrict m)
 {
     const float *x = st, *y = st + n, *s = st + 4 * (size_t)n;
     const double x0 = x[0], y0 = y[0];
-    double sx[LANES] = {0}, sy[LANES] = {0}, sxx[LANES] = {0}, sxy[LANES] = {0};
-    double syy[LANES] = {0}, ss[LANES] = {0};
-    const uint32_t nb = n - n % LANES;
-    for (uint32_t i = 0; i < nb; i += LANES) {
-        for (int l = 0; l < LANES; ++l) {
+    double sx[COLLOC_LANES] = {0}, sy[COLLOC_LANES] = {0}, sxx[COLLOC_LANES] = {0};
+    double sxy[COLLOC_LANES] = {0}, syy[COLLOC_LANES] = {0}, ss[COLLOC_LANES] = {0};
+    const uint32_t nb = n - n % COLLOC_LANES;
+    for (uint32_t i = 0; i < nb; i += COLLOC_LANES) {
+        for (int l = 0; l < COLLOC_LANES; ++l) {
             const double dx = (double)x[i + l] - x0, dy = (double)y[i + l] - y0;
             sx[l] += dx;
             sy[l] += dy;
@@ -236,18 +232,35 @@ static void estimate(const colloc_pf_params *p, uint32_t n, const float *restric
         syy[0] += dy * dy;
         ss[0] += (double)s[i];
     }
-    for (int l = 1; l < LANES; ++l) {
-        sx[0] += sx[l];
-        sy[0] += sy[l];
-        sxx[0] += sxx[l];
-        sxy[0] += sxy[l];
-        syy[0] += syy[l];
-        ss[0] += ss[l];
+    m->x0 = x0;
+    m->y0 = y0;
+    memcpy(m->sx, sx, sizeof sx);
+    memcpy(m->sy, sy, sizeof sy);
+    memcpy(m->sxx, sxx, sizeof sxx);
+    memcpy(m->sxy, sxy, sizeof sxy);
+    memcpy(m->syy, syy, sizeof syy);
+    memcpy(m->ss, ss, sizeof ss);
+}
+
+/* Mean, covariance, spread (sqrt of the largest eigenvalue) and detection from the sums. */
+static void estimate_finish(const colloc_pf_params *p, uint32_t n, const colloc_sums *m,
+                            uint32_t hits, double *det)
+{
+    const double x0 = m->x0, y0 = m->y0;
+    double sx = m->sx[0], sy = m->sy[0], sxx = m->sxx[0], sxy = m->sxy[0], syy = m->syy[0];
+    double ss = m->ss[0];
+    for (int l = 1; l < COLLOC_LANES; ++l) {
+        sx += m->sx[l];
+        sy += m->sy[l];
+        sxx += m->sxx[l];
+        sxy += m->sxy[l];
+        syy += m->syy[l];
+        ss += m->ss[l];
     }
     const double inv = 1.0 / (double)n;
-    const double mx = sx[0] * inv, my = sy[0] * inv;
-    double cxx = sxx[0] * inv - mx * mx, cyy = syy[0] * inv - my * my;
-    const double cxy = sxy[0] * inv - mx * my;
+    const double mx = sx * inv, my = sy * inv;
+    double cxx = sxx * inv - mx * mx, cyy = syy * inv - my * my;
+    const double cxy = sxy * inv - mx * my;
     cxx = cxx < 0.0 ? 0.0 : cxx;
     cyy = cyy < 0.0 ? 0.0 : cyy;
     const double half_tr = 0.5 * (cxx + cyy);
@@ -260,7 +273,7 @@ static void estimate(const colloc_pf_params *p, uint32_t n, const float *restric
     det[0] = x0 + mx;
     det[1] = y0 + my;
     det[2] = spread;
-    det[3] = ss[0] * inv;
+    det[3] = ss * inv;
     det[4] = hit_fraction;
     det[5] = detected ? 1.0 : 0.0;
     det[6] = cxx;
@@ -334,14 +347,19 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
         colloc_cumulate(particles, params->weight_lo, params->weight_hi - params->weight_lo, cum,
                         use_simd);
         double *d = det + (size_t)t * COLLOC_DET_FIELDS;
+        colloc_sums sums;
+        int summed = 0;
         if (hits == 0 || hits == particles) {
             /* all weights equal: systematic resampling is the identity (exactly, see spec) */
             memcpy(tstate, scratch, sizeof(float) * 5 * n);
         } else {
             colloc_resample_index(fkey, t, particles, cum, src, use_simd);
-            colloc_gather_state(particles, src, scratch, tstate, use_simd);
+            summed = colloc_gather_state(particles, src, scratch, tstate, use_simd, &sums);
         }
-        estimate(params, particles, tstate, hits, d);
+        if (!summed) {
+            estimate_sums(particles, tstate, &sums);
+        }
+        estimate_finish(params, particles, &sums, hits, d);
         lost[t] = d[5] == 0.0;
     }
     return COLLOC_OK;

@@ -76,17 +76,43 @@ __attribute__((target("avx2"))) static uint32_t running_max_avx2(uint32_t n, uin
     return i;
 }
 
+/* The estimate's sums of one block of 8 outputs (x, y, s), lanes 0-3 in [0], 4-7 in [1]. */
+typedef struct {
+    __m256d sx[2], sy[2], sxx[2], sxy[2], syy[2], ss[2];
+} vsums;
+
+__attribute__((target("avx2"))) static inline void vsums_add(vsums *a, __m256 x, __m256 y,
+                                                             __m256 s, __m256d x0, __m256d y0)
+{
+    const __m128 xs[2] = {_mm256_castps256_ps128(x), _mm256_extractf128_ps(x, 1)};
+    const __m128 ys[2] = {_mm256_castps256_ps128(y), _mm256_extractf128_ps(y, 1)};
+    const __m128 ss[2] = {_mm256_castps256_ps128(s), _mm256_extractf128_ps(s, 1)};
+    for (int h = 0; h < 2; ++h) {
+        const __m256d dx = _mm256_sub_pd(_mm256_cvtps_pd(xs[h]), x0);
+        const __m256d dy = _mm256_sub_pd(_mm256_cvtps_pd(ys[h]), y0);
+        a->sx[h] = _mm256_add_pd(a->sx[h], dx);
+        a->sy[h] = _mm256_add_pd(a->sy[h], dy);
+        a->sxx[h] = _mm256_add_pd(a->sxx[h], _mm256_mul_pd(dx, dx));
+        a->sxy[h] = _mm256_add_pd(a->sxy[h], _mm256_mul_pd(dx, dy));
+        a->syy[h] = _mm256_add_pd(a->syy[h], _mm256_mul_pd(dy, dy));
+        a->ss[h] = _mm256_add_pd(a->ss[h], _mm256_cvtps_pd(ss[h]));
+    }
+}
+
 /* out[r][i] = in[r][src[i]] for the 5 rows, 8 outputs at a time while the 8 sources lie in a
  * window of 16 (src is non-decreasing: resampled copies sit side by side): two loads and two
- * in-register permutes per row instead of eight loads. */
+ * in-register permutes per row instead of eight loads. Adds up the estimate's sums of every
+ * block on the way (the outputs are in registers, or in L1 after a scalar block). */
 __attribute__((target("avx2"))) static uint32_t gather_avx2(uint32_t n, const uint32_t *src,
-                                                           const float *in, float *out)
+                                                           const float *in, float *out,
+                                                           colloc_sums *sums)
 {
     const __m256i eight = _mm256_set1_epi32(8);
+    const double x0 = in[src[0]], y0 = in[n + src[0]];
+    const __m256d vx0 = _mm256_set1_pd(x0), vy0 = _mm256_set1_pd(y0);
+    vsums acc;
+    memset(&acc, 0, sizeof acc);
     uint32_t i = 0;
-    if (n < 16) {
-        return 0;
-    }
     for (; i + 8 <= n; i += 8) {
         const uint32_t first = src[i], last = src[i + 7];
         const uint32_t base = first < n - 16 ? first : n - 16;
@@ -94,18 +120,47 @@ __attribute__((target("avx2"))) static uint32_t gather_avx2(uint32_t n, const ui
             for (uint32_t k = i; k < i + 8; ++k) {
                 gather_one(n, k, src[k], in, out);
             }
+            vsums_add(&acc, _mm256_loadu_ps(out + i), _mm256_loadu_ps(out + n + i),
+                      _mm256_loadu_ps(out + 4 * (size_t)n + i), vx0, vy0);
             continue;
         }
         const __m256i rel = _mm256_sub_epi32(
             _mm256_loadu_si256((const __m256i *)(const void *)(src + i)),
             _mm256_set1_epi32((int)base));
         const __m256 low = _mm256_castsi256_ps(_mm256_cmpgt_epi32(eight, rel));
+        __m256 row[5];
         for (uint32_t r = 0; r < 5; ++r) {
             const float *a = in + (size_t)r * n + base;
             const __m256 p0 = _mm256_permutevar8x32_ps(_mm256_loadu_ps(a), rel);
             const __m256 p1 = _mm256_permutevar8x32_ps(_mm256_loadu_ps(a + 8), rel);
-            _mm256_storeu_ps(out + (size_t)r * n + i, _mm256_blendv_ps(p1, p0, low));
+            row[r] = _mm256_blendv_ps(p1, p0, low);
+            _mm256_storeu_ps(out + (size_t)r * n + i, row[r]);
         }
+        vsums_add(&acc, row[0], row[1], row[4], vx0, vy0);
+    }
+    double lanes[6][COLLOC_LANES];
+    const __m256d *q[6] = {acc.sx, acc.sy, acc.sxx, acc.sxy, acc.syy, acc.ss};
+    for (int k = 0; k < 6; ++k) {
+        _mm256_storeu_pd(lanes[k], q[k][0]);
+        _mm256_storeu_pd(lanes[k] + 4, q[k][1]);
+    }
+    memcpy(sums->sx, lanes[0], sizeof sums->sx);
+    memcpy(sums->sy, lanes[1], sizeof sums->sy);
+    memcpy(sums->sxx, lanes[2], sizeof sums->sxx);
+    memcpy(sums->sxy, lanes[3], sizeof sums->sxy);
+    memcpy(sums->syy, lanes[4], sizeof sums->syy);
+    memcpy(sums->ss, lanes[5], sizeof sums->ss);
+    sums->x0 = x0;
+    sums->y0 = y0;
+    for (; i < n; ++i) { /* the tail: lane 0, in index order */
+        gather_one(n, i, src[i], in, out);
+        const double dx = (double)out[i] - x0, dy = (double)out[n + i] - y0;
+        sums->sx[0] += dx;
+        sums->sy[0] += dy;
+        sums->sxx[0] += dx * dx;
+        sums->sxy[0] += dx * dy;
+        sums->syy[0] += dy * dy;
+        sums->ss[0] += (double)out[4 * (size_t)n + i];
     }
     return i;
 }
@@ -203,18 +258,20 @@ void colloc_resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t
     running_max(n, mark, max_level);
 }
 
-void colloc_gather_state(uint32_t n, const uint32_t *src, const float *in, float *out,
-                         int max_level)
+int colloc_gather_state(uint32_t n, const uint32_t *src, const float *in, float *out,
+                        int max_level, colloc_sums *sums)
 {
-    uint32_t i = 0;
 #ifdef COLLOC_HAVE_AVX2
-    if (avx2(max_level)) {
-        i = gather_avx2(n, src, in, out);
+    if (n >= 16 && avx2(max_level)) {
+        gather_avx2(n, src, in, out, sums);
+        return 1;
     }
 #else
     (void)max_level;
+    (void)sums;
 #endif
-    for (; i < n; ++i) {
+    for (uint32_t i = 0; i < n; ++i) {
         gather_one(n, i, src[i], in, out);
     }
+    return 0;
 }

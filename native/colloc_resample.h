@@ -15,8 +15,20 @@ void colloc_cumulate(uint32_t n, uint32_t w_lo, uint32_t dw, uint32_t *cum, int 
 void colloc_resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t *cum,
                            uint32_t *mark, int max_level);
 
-/* out[r * n + i] = in[r * n + src[i]] for the 5 state rows; src non-decreasing, < n. */
-void colloc_gather_state(uint32_t n, const uint32_t *src, const float *in, float *out,
-                         int max_level);
+/* Step 4's partial sums over the resampled set (docs/tracker-kernel.md), in double and shifted
+ * by the first sample (x0, y0): output i of each full block of 8 goes to lane i % 8, the last
+ * n % 8 outputs to lane 0, in index order. The fixed lanes make the result independent of the
+ * instruction set. */
+#define COLLOC_LANES 8
+typedef struct {
+    double x0, y0;
+    double sx[COLLOC_LANES], sy[COLLOC_LANES], sxx[COLLOC_LANES], sxy[COLLOC_LANES];
+    double syy[COLLOC_LANES], ss[COLLOC_LANES];
+} colloc_sums;
+
+/* out[r * n + i] = in[r * n + src[i]] for the 5 state rows; src non-decreasing, < n. Returns 1
+ * when it also filled sums (the AVX2 gather adds them up on the way, from registers), else 0. */
+int colloc_gather_state(uint32_t n, const uint32_t *src, const float *in, float *out,
+                        int max_level, colloc_sums *sums);
 
 #endif

@@ -77,12 +77,19 @@ static void free_fixture(fixture *f)
     free(f->cum);
 }
 
-static colloc_status step(fixture *f, const colloc_pf_params *p, uint32_t frame, uint32_t t)
+/* One frame of t targets x n <= N particles. */
+static colloc_status step_n(fixture *f, const colloc_pf_params *p, uint32_t frame, uint32_t t,
+                            uint32_t n)
 {
     static const uint16_t top[2] = {1, 2}, bottom[2] = {2, 1};
     const colloc_image im = {f->img, W, H, (size_t)W * 3};
-    return colloc_pf_step(p, 7, frame, t, N, &im, f->lut, top, bottom, f->state, f->scratch,
+    return colloc_pf_step(p, 7, frame, t, n, &im, f->lut, top, bottom, f->state, f->scratch,
                           f->cum, f->lost, f->det);
+}
+
+static colloc_status step(fixture *f, const colloc_pf_params *p, uint32_t frame, uint32_t t)
+{
+    return step_n(f, p, frame, t, N);
 }
 
 static void test_status(void)
@@ -180,33 +187,38 @@ static void test_tracks_transition(void)
     free_fixture(&f);
 }
 
-/* Every SIMD level (AVX2, AVX-512F) gives the portable loop's states, bit for bit. */
+/* Every SIMD level (AVX2, AVX-512F) gives the portable loop's states and detections, bit for
+ * bit, with N a multiple of the vector widths and not (the tails of every loop run). */
 static void test_simd_matches_scalar(void)
 {
     colloc_pf_params p = default_params();
     const int had = colloc_pf_simd(-1);
     const int best = colloc_pf_simd(2);
-    fixture ref = make_fixture(1);
-    CHECK(colloc_pf_init(&p, 11, 2, N, W, H, ref.state, ref.lost) == COLLOC_OK);
-    colloc_pf_simd(0);
-    for (uint32_t frame = 0; frame < 12; ++frame) {
-        CHECK(step(&ref, &p, frame, 2) == COLLOC_OK);
-    }
-    for (int level = 1; level <= best; ++level) {
-        fixture f = make_fixture(1);
-        CHECK(colloc_pf_init(&p, 11, 2, N, W, H, f.state, f.lost) == COLLOC_OK);
-        CHECK(colloc_pf_simd(level) == level);
+    const uint32_t counts[2] = {N, N - 3};
+    for (int c = 0; c < 2; ++c) {
+        const uint32_t n = counts[c];
+        fixture ref = make_fixture(1);
+        CHECK(colloc_pf_init(&p, 11, 2, n, W, H, ref.state, ref.lost) == COLLOC_OK);
+        colloc_pf_simd(0);
         for (uint32_t frame = 0; frame < 12; ++frame) {
-            CHECK(step(&f, &p, frame, 2) == COLLOC_OK);
+            CHECK(step_n(&ref, &p, frame, 2, n) == COLLOC_OK);
         }
-        CHECK(memcmp(f.state, ref.state, sizeof(float) * 2 * 5 * N) == 0);
-        CHECK(memcmp(f.det, ref.det, sizeof f.det) == 0);
-        free_fixture(&f);
+        for (int level = 1; level <= best; ++level) {
+            fixture f = make_fixture(1);
+            CHECK(colloc_pf_init(&p, 11, 2, n, W, H, f.state, f.lost) == COLLOC_OK);
+            CHECK(colloc_pf_simd(level) == level);
+            for (uint32_t frame = 0; frame < 12; ++frame) {
+                CHECK(step_n(&f, &p, frame, 2, n) == COLLOC_OK);
+            }
+            CHECK(memcmp(f.state, ref.state, sizeof(float) * 2 * 5 * n) == 0);
+            CHECK(memcmp(f.det, ref.det, sizeof f.det) == 0);
+            free_fixture(&f);
+        }
+        free_fixture(&ref);
     }
     colloc_pf_simd(had);
     printf("simd levels compared with the portable loop: %d (%s)\n", best,
            best == 2 ? "AVX2, AVX-512F" : best == 1 ? "AVX2" : "none available");
-    free_fixture(&ref);
 }
 
 /* The class map gives the direct tests' hits exactly, at every SIMD level: random pixels (few
