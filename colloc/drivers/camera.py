@@ -41,6 +41,9 @@ def _check_image(image, where: str) -> np.ndarray:
     return image
 
 
+FROZEN_ROW_STEP = 4
+
+
 class FrameMonitor:
     """Counts frames, dropped frames and frozen frames of one stream.
 
@@ -71,7 +74,10 @@ class FrameMonitor:
                     by_time = int(round(gap / self.period_us)) - 1
             self.counters["dropped"] += max(by_index, by_time)
         image = frame.image_bgr
-        digest = (image.shape, zlib.crc32(np.ascontiguousarray(image).data))
+        # a frozen camera repeats its frame exactly, a live one differs in sensor noise on every
+        # row: every FROZEN_ROW_STEP-th row tells them apart at a fraction of a full-frame CRC
+        sample = np.ascontiguousarray(image[::FROZEN_ROW_STEP])
+        digest = (image.shape, zlib.crc32(sample.data))
         frozen = digest == self._last_digest
         if frozen:
             self.counters["frozen"] += 1

@@ -37,7 +37,7 @@ class Detection:
 
     @classmethod
     def from_row(cls, pair: tuple[str, str], row: np.ndarray) -> Detection:
-        d = dict(zip(DET_FIELDS, (float(x) for x in row), strict=True))
+        d = dict(zip(DET_FIELDS, np.asarray(row, dtype=np.float64).tolist(), strict=True))
         cov = np.array([[d["cxx"], d["cxy"]], [d["cxy"], d["cyy"]]])
         return cls(pair, bool(d["detected"]), d["u"], d["v"], d["spread_px"], d["scale_px"],
                    d["hit_fraction"], cov)
