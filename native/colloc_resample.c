@@ -4,8 +4,8 @@
  * The two running scans (prefix sum, running maximum) carry a one-cycle dependency per element
  * as scalar loops; with AVX2 each block of 8 is scanned in registers (two shifted steps within
  * each 128-bit half, then the low half's last value into the high half) and only the carry
- * between blocks is serial. The gather moves 8 outputs at a time with in-register permutes.
- * Same results at every level.
+ * between blocks is serial. The gather moves 8 outputs at a time with in-register permutes and
+ * adds up the estimate's sums from those registers. Same results at every level.
  */
 #include "colloc_resample.h"
 
