@@ -3,35 +3,17 @@
  * Direct tests read a pixel, then its LUT entry: a portable scalar loop, and (x86-64 with
  * GCC/Clang) AVX2 and AVX-512F loops that test 8 or 16 particles at once with gathers, chosen at
  * run time from the CPU. All read only bytes inside the image and the LUT (gathers are masked
- * at the two buffer ends).
- *
- * The class map: while a target is tracked, its particles and their test pixels sit in a small
- * box. Classifying that box once per frame (a byte per pixel: bit 0 the top colour, bit 1 the
- * bottom) turns each test into one read from a small cache-resident map instead of a pixel read
- * and a dependent LUT read (the box is classified 8 pixels per gather with AVX2). The box must
- * fit the caller's buffer (a few bytes per particle), so its cost follows the target's size in
- * the image, never the frame's; a spread-out (lost) target keeps the direct tests. Results are
- * identical either way.
+ * at the two buffer ends). While a target is tracked, the class map (colloc_classmap.c) answers
+ * the same tests from a small classified box instead. Results are identical either way.
  */
 #include "colloc_weigh.h"
 
 #include <stddef.h>
 #include <stdint.h>
-#include <string.h>
 
+#include "colloc_classmap.h"
+#include "colloc_pixel.h"
 #include "colloc_simd.h"
-
-/* floor() to int for |v| < 2^31, exact: truncate, then step down for negative non-integers. */
-static inline int32_t floor_i(float v)
-{
-    const int32_t i = (int32_t)v;
-    return i - (v < (float)i);
-}
-
-static inline uint32_t lut_index(const uint8_t *px)
-{
-    return ((uint32_t)(px[0] >> 3) << 10) | ((uint32_t)(px[1] >> 3) << 5) | (uint32_t)(px[2] >> 3);
-}
 
 /* Bits of mask carried by pixel (floor(fx), floor(fy)); 0 outside the image. Branch-free: an
  * outside pixel reads pixel 0 and is masked, so a test costs no misprediction. */
@@ -80,336 +62,7 @@ static uint32_t weigh_scalar(const colloc_image *img, const uint16_t *lut, uint1
     return hits;
 }
 
-/* The class map of one target on one frame: rows of w bytes from pixel (x0, y0). The box holds
- * every test pixel of the target's particles, inside the image or not (outside pixels are 0),
- * so a test reads the map at its offset with no bounds check. */
-typedef struct {
-    const uint8_t *bits;
-    int32_t x0, y0;
-    uint32_t w, h;
-} classmap;
-
-/* Extremes of the test pixels' coordinates over particles i0..n, folded into box (xlo, xhi,
- * ylo, yhi). They use the tests' own float expressions: x + (-0.25 s) <= x <= x + 0.25 s and
- * y - 0.75 s is the lowest row (rounding is monotonic), and floor of the extreme is the
- * extreme of the floors. */
-static void box_scalar(uint32_t i0, uint32_t n, const float *x, const float *y, const float *s,
-                       float box[4])
-{
-    float xlo = box[0], xhi = box[1], ylo = box[2], yhi = box[3];
-    for (uint32_t i = i0; i < n; ++i) {
-        const float l = x[i] + -0.25f * s[i], r = x[i] + 0.25f * s[i];
-        const float d75 = 0.75f * s[i], a = y[i] - d75, b = y[i] + d75;
-        xlo = l < xlo ? l : xlo;
-        xhi = r > xhi ? r : xhi;
-        ylo = a < ylo ? a : ylo;
-        yhi = b > yhi ? b : yhi;
-    }
-    box[0] = xlo;
-    box[1] = xhi;
-    box[2] = ylo;
-    box[3] = yhi;
-}
-
 #ifdef COLLOC_HAVE_AVX2
-/* box_scalar 8 lanes at a time (min/max of finite floats: the same extremes). */
-__attribute__((target("avx2"))) static void box_avx2(uint32_t n, const float *x, const float *y,
-                                                     const float *s, float box[4])
-{
-    const __m256 q = _mm256_set1_ps(0.25f), mq = _mm256_set1_ps(-0.25f);
-    const __m256 h3 = _mm256_set1_ps(0.75f);
-    __m256 xlo = _mm256_set1_ps(box[0]), xhi = _mm256_set1_ps(box[1]);
-    __m256 ylo = _mm256_set1_ps(box[2]), yhi = _mm256_set1_ps(box[3]);
-    uint32_t i = 0;
-    for (; i + 8 <= n; i += 8) {
-        const __m256 xi = _mm256_loadu_ps(x + i), yi = _mm256_loadu_ps(y + i);
-        const __m256 si = _mm256_loadu_ps(s + i), d75 = _mm256_mul_ps(h3, si);
-        xlo = _mm256_min_ps(xlo, _mm256_add_ps(xi, _mm256_mul_ps(mq, si)));
-        xhi = _mm256_max_ps(xhi, _mm256_add_ps(xi, _mm256_mul_ps(q, si)));
-        ylo = _mm256_min_ps(ylo, _mm256_sub_ps(yi, d75));
-        yhi = _mm256_max_ps(yhi, _mm256_add_ps(yi, d75));
-    }
-    float lanes[4][8];
-    _mm256_storeu_ps(lanes[0], xlo);
-    _mm256_storeu_ps(lanes[1], xhi);
-    _mm256_storeu_ps(lanes[2], ylo);
-    _mm256_storeu_ps(lanes[3], yhi);
-    for (int k = 0; k < 8; ++k) {
-        box[0] = lanes[0][k] < box[0] ? lanes[0][k] : box[0];
-        box[1] = lanes[1][k] > box[1] ? lanes[1][k] : box[1];
-        box[2] = lanes[2][k] < box[2] ? lanes[2][k] : box[2];
-        box[3] = lanes[3][k] > box[3] ? lanes[3][k] : box[3];
-    }
-    box_scalar(i, n, x, y, s, box);
-}
-#endif
-
-/* The box holding every test pixel of particles 0..n into m (bits not set); 0 when it would not
- * fit cap bytes. Particles lie in the image (predict clamps them), so the box reaches past it
- * by at most 0.75 s. */
-static int map_box(uint32_t n, const float *x, const float *y, const float *s, int level,
-                   size_t cap, classmap *m)
-{
-    float box[4] = {x[0], x[0], y[0], y[0]};
-#ifdef COLLOC_HAVE_AVX2
-    if (level >= 1) {
-        box_avx2(n, x, y, s, box);
-    } else {
-        box_scalar(0, n, x, y, s, box);
-    }
-#else
-    (void)level;
-    box_scalar(0, n, x, y, s, box);
-#endif
-    const int32_t bx0 = floor_i(box[0]), bx1 = floor_i(box[1]), by0 = floor_i(box[2]);
-    const int32_t by1 = floor_i(box[3]);
-    const uint64_t w = (uint64_t)((int64_t)bx1 - bx0 + 1), h = (uint64_t)((int64_t)by1 - by0 + 1);
-    m->x0 = bx0;
-    m->y0 = by0;
-    m->w = (uint32_t)w;
-    m->h = (uint32_t)h;
-    /* offsets are int32 (vector lanes) */
-    return w * h <= cap && w * h < (1ULL << 31);
-}
-
-/* Class bytes of n pixels from px (bit 0 the top colour, bit 1 the bottom). */
-static void classify_scalar(const uint8_t *px, uint32_t n, const uint16_t *lut, uint16_t top,
-                            uint16_t bottom, uint8_t *out)
-{
-    for (uint32_t c = 0; c < n; ++c, px += 3) {
-        const uint32_t e = lut[lut_index(px)];
-        out[c] = (uint8_t)((uint32_t)((e & top) != 0) | (uint32_t)((e & bottom) != 0) << 1);
-    }
-}
-
-#ifdef COLLOC_HAVE_AVX2
-/* classify_scalar 8 pixels at a time: the LUT indices in vector lanes, one gather of the LUT
- * entries. It reads 4 bytes past the last pixel, so the caller passes `end`, the first byte
- * past the image: the last pixels before it go through the scalar loop. */
-__attribute__((target("avx2"))) static void classify_avx2(const uint8_t *px, uint32_t n,
-                                                          const uint8_t *end,
-                                                          const uint16_t *lut, uint16_t top,
-                                                          uint16_t bottom, uint8_t *out)
-{
-    /* pixel k of a 12-byte group into 32-bit lane k as b | g << 8 | r << 16 */
-    const __m256i spread = _mm256_setr_epi8(0, 1, 2, -1, 3, 4, 5, -1, 6, 7, 8, -1, 9, 10, 11, -1,
-                                            0, 1, 2, -1, 3, 4, 5, -1, 6, 7, 8, -1, 9, 10, 11, -1);
-    const __m256i last_idx = _mm256_set1_epi32(COLLOC_LUT_SIZE - 1);
-    const __m256i lut_last = _mm256_set1_epi32(lut[COLLOC_LUT_SIZE - 1]);
-    const __m256i mtop = _mm256_set1_epi32(top), mbot = _mm256_set1_epi32(bottom);
-    const __m256i one = _mm256_set1_epi32(1), two = _mm256_set1_epi32(2);
-    const __m256i zero = _mm256_setzero_si256(), ones = _mm256_set1_epi32(-1);
-    const int *lut32 = (const int *)(const void *)lut;
-    uint32_t c = 0;
-    for (; c + 8 <= n && (size_t)(end - px) >= 28; c += 8, px += 24) {
-        const __m256i raw = _mm256_inserti128_si256(
-            _mm256_castsi128_si256(_mm_loadu_si128((const __m128i *)(const void *)px)),
-            _mm_loadu_si128((const __m128i *)(const void *)(px + 12)), 1);
-        const __m256i v = _mm256_shuffle_epi8(raw, spread);
-        /* idx = (b >> 3) << 10 | (g >> 3) << 5 | r >> 3 */
-        const __m256i idx = _mm256_or_si256(
-            _mm256_or_si256(_mm256_and_si256(_mm256_slli_epi32(v, 7), _mm256_set1_epi32(0x7c00)),
-                            _mm256_and_si256(_mm256_srli_epi32(v, 6), _mm256_set1_epi32(0x3e0))),
-            _mm256_and_si256(_mm256_srli_epi32(v, 19), _mm256_set1_epi32(0x1f)));
-        /* the last entry's 4-byte read would end past the LUT: it comes from lut_last */
-        const __m256i at_last = _mm256_cmpeq_epi32(idx, last_idx);
-        __m256i e = _mm256_mask_i32gather_epi32(zero, lut32, idx,
-                                                _mm256_xor_si256(at_last, ones), 2);
-        e = _mm256_blendv_epi8(e, lut_last, at_last);
-        const __m256i no_top = _mm256_cmpeq_epi32(_mm256_and_si256(e, mtop), zero);
-        const __m256i no_bot = _mm256_cmpeq_epi32(_mm256_and_si256(e, mbot), zero);
-        const __m256i cls = _mm256_or_si256(_mm256_andnot_si256(no_top, one),
-                                            _mm256_andnot_si256(no_bot, two));
-        /* 8 int32 -> 8 bytes: pack within each 128-bit half, then one dword from each */
-        const __m256i p16 = _mm256_packus_epi32(cls, cls);
-        const __m256i p8 = _mm256_packus_epi16(p16, p16);
-        const uint32_t lo = (uint32_t)_mm_cvtsi128_si32(_mm256_castsi256_si128(p8));
-        const uint32_t hi = (uint32_t)_mm_cvtsi128_si32(_mm256_extracti128_si256(p8, 1));
-        memcpy(out + c, &lo, 4);
-        memcpy(out + c + 4, &hi, 4);
-    }
-    classify_scalar(px, n - c, lut, top, bottom, out + c);
-}
-#endif
-
-static void classify(const colloc_image *img, const uint8_t *px, uint32_t n, int level,
-                     const uint16_t *lut, uint16_t top, uint16_t bottom, uint8_t *out)
-{
-#ifdef COLLOC_HAVE_AVX2
-    if (level >= 1) {
-        const uint8_t *end = img->pixels + (size_t)(img->height - 1) * img->row_stride
-                             + 3 * (size_t)img->width;
-        classify_avx2(px, n, end, lut, top, bottom, out);
-        return;
-    }
-#else
-    (void)img;
-    (void)level;
-#endif
-    classify_scalar(px, n, lut, top, bottom, out);
-}
-
-/* Classifies the box of the n particles' test pixels into buf (cap bytes); 0 when it does not
- * fit (then the direct tests run). */
-static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
-                     uint16_t bottom, uint32_t n, const float *x, const float *y, const float *s,
-                     int level, uint8_t *buf, size_t cap, classmap *m)
-{
-    /* a sample's box is inside the whole box: a lost target's spread is seen from a few */
-    const uint32_t few = n < 64 ? n : 64;
-    if (!map_box(few, x, y, s, 0, cap, m)
-        || (few < n && !map_box(n, x, y, s, level, cap, m))) {
-        return 0;
-    }
-    const int32_t w = (int32_t)m->w, h = (int32_t)m->h, bx0 = m->x0, by0 = m->y0;
-    /* the box columns [c0, c1) that are image columns */
-    const int32_t c0 = bx0 < 0 ? -bx0 : 0;
-    const int32_t right = (int32_t)img->width - bx0;
-    const int32_t c1 = right < w ? (right > c0 ? right : c0) : w;
-    for (int32_t r = 0; r < h; ++r) {
-        uint8_t *out = buf + (size_t)r * (size_t)w;
-        const int32_t iy = by0 + r;
-        if (iy < 0 || iy >= (int32_t)img->height || c0 >= c1) {
-            memset(out, 0, (size_t)w);
-            continue;
-        }
-        memset(out, 0, (size_t)c0);
-        memset(out + c1, 0, (size_t)(w - c1));
-        const uint8_t *px = img->pixels + (size_t)iy * img->row_stride + 3 * (size_t)(bx0 + c0);
-        classify(img, px, (uint32_t)(c1 - c0), level, lut, top, bottom, out + c0);
-    }
-    m->bits = buf;
-    return 1;
-}
-
-enum { MAP_BLOCK = 64 };
-
-#if defined(__BYTE_ORDER__) && __BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__ && UINTPTR_MAX > 0xffffffffU
-#define MAP_PAIRS 1
-#else
-#define MAP_PAIRS 0
-#endif
-
-/* hit[k] for k < len from the map bytes at the 8 offsets off[t * stride + k] of each particle
- * (even t: above pixels, bit 0; odd t: below pixels, bit 1); returns the hits. On 64-bit
- * little-endian CPUs two lanes' offsets come from one 8-byte read (offsets are >= 0): that moves
- * half of the offset reads from the load ports to the ALUs (-0.3..-0.5 ns/particle on Zen 3). */
-static inline uint32_t map_flags(const uint8_t *bits, const int32_t *off, uint32_t stride,
-                                 uint32_t len, uint32_t *hit)
-{
-    uint32_t hits = 0, k = 0;
-#if MAP_PAIRS
-    for (; k + 2 <= len; k += 2) {
-        uint64_t o[8];
-        for (uint32_t t = 0; t < 8; ++t) {
-            memcpy(&o[t], off + t * stride + k, sizeof o[t]);
-        }
-        const uint32_t a0 = (uint32_t)bits[(uint32_t)o[0]] & bits[(uint32_t)o[2]]
-                            & bits[(uint32_t)o[4]] & bits[(uint32_t)o[6]];
-        const uint32_t b0 = (uint32_t)bits[(uint32_t)o[1]] & bits[(uint32_t)o[3]]
-                            & bits[(uint32_t)o[5]] & bits[(uint32_t)o[7]];
-        const uint32_t a1 = (uint32_t)bits[o[0] >> 32] & bits[o[2] >> 32] & bits[o[4] >> 32]
-                            & bits[o[6] >> 32];
-        const uint32_t b1 = (uint32_t)bits[o[1] >> 32] & bits[o[3] >> 32] & bits[o[5] >> 32]
-                            & bits[o[7] >> 32];
-        hit[k] = a0 & (b0 >> 1) & 1u;
-        hit[k + 1] = a1 & (b1 >> 1) & 1u;
-        hits += hit[k] + hit[k + 1];
-    }
-#endif
-    for (; k < len; ++k) {
-        const int32_t *o = off + k;
-        const uint32_t above = (uint32_t)bits[o[0]] & bits[o[2 * stride]] & bits[o[4 * stride]]
-                               & bits[o[6 * stride]];
-        const uint32_t below = (uint32_t)bits[o[stride]] & bits[o[3 * stride]]
-                               & bits[o[5 * stride]] & bits[o[7 * stride]];
-        const uint32_t flag = above & (below >> 1) & 1u;
-        hit[k] = flag;
-        hits += flag;
-    }
-    return hits;
-}
-
-/* All eight map tests, branch-free, MAP_BLOCK particles at a time: first the 8 offsets of each
- * (3 columns x 6 rows: a loop the compiler vectorises, NEON included), then the byte loads.
- * Above pixels need bit 0, below pixels bit 1. */
-static uint32_t weigh_map_scalar(const classmap *m, uint32_t i0, uint32_t n, const float *x,
-                                 const float *y, const float *s, uint32_t *hit)
-{
-    const int32_t x0 = m->x0, y0 = m->y0, w = (int32_t)m->w;
-    const uint8_t *bits = m->bits;
-    int32_t off[8 * MAP_BLOCK]; /* test t of particle k at t * MAP_BLOCK + k */
-    uint32_t hits = 0;
-    for (uint32_t b = i0; b < n; b += MAP_BLOCK) {
-        const uint32_t len = n - b < MAP_BLOCK ? n - b : MAP_BLOCK;
-        for (uint32_t k = 0; k < len; ++k) {
-            const float xi = x[b + k], yi = y[b + k], si = s[b + k];
-            const float d25 = 0.25f * si, d75 = 0.75f * si, d50 = 0.5f * si;
-            const int32_t c0 = floor_i(xi) - x0, cl = floor_i(xi + -0.25f * si) - x0;
-            const int32_t cr = floor_i(xi + d25) - x0;
-            const int32_t a50 = (floor_i(yi - d50) - y0) * w, b50 = (floor_i(yi + d50) - y0) * w;
-            off[0 * MAP_BLOCK + k] = (floor_i(yi - d25) - y0) * w + c0;
-            off[1 * MAP_BLOCK + k] = (floor_i(yi + d25) - y0) * w + c0;
-            off[2 * MAP_BLOCK + k] = (floor_i(yi - d75) - y0) * w + c0;
-            off[3 * MAP_BLOCK + k] = (floor_i(yi + d75) - y0) * w + c0;
-            off[4 * MAP_BLOCK + k] = a50 + cl;
-            off[5 * MAP_BLOCK + k] = b50 + cl;
-            off[6 * MAP_BLOCK + k] = a50 + cr;
-            off[7 * MAP_BLOCK + k] = b50 + cr;
-        }
-        hits += map_flags(bits, off, MAP_BLOCK, len, hit + b);
-    }
-    return hits;
-}
-
-#ifdef COLLOC_HAVE_AVX2
-
-/* Map row offset (cy * w) of 8 rows floor(fy). */
-__attribute__((target("avx2"))) static inline __m256i mrow(__m256 fy, __m256i y0, __m256i w)
-{
-    return _mm256_mullo_epi32(_mm256_sub_epi32(_mm256_cvttps_epi32(_mm256_floor_ps(fy)), y0), w);
-}
-
-/* 8 particles at a time: the 8 map offsets of each (3 columns x 6 rows) in vector registers,
- * then 64 byte loads from the cache-resident map (a little faster than gathers on Zen 3). */
-__attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m, uint32_t n,
-                                                               const float *x, const float *y,
-                                                               const float *s, uint32_t *hit)
-{
-    const __m256i x0 = _mm256_set1_epi32(m->x0), y0 = _mm256_set1_epi32(m->y0);
-    const __m256i w = _mm256_set1_epi32((int)m->w);
-    const __m256 q = _mm256_set1_ps(0.25f), h3 = _mm256_set1_ps(0.75f);
-    const __m256 half = _mm256_set1_ps(0.5f), mq = _mm256_set1_ps(-0.25f);
-    const uint8_t *bits = m->bits;
-    uint32_t hits = 0, i = 0;
-    int32_t off[8 * 8] __attribute__((aligned(32))); /* test t of lane l at 8 t + l */
-    static const int ROW[8] = {0, 1, 2, 3, 4, 5, 4, 5}, COL[8] = {0, 0, 0, 0, 1, 1, 2, 2};
-    for (; i + 8 <= n; i += 8) {
-        const __m256 xi = _mm256_loadu_ps(x + i), yi = _mm256_loadu_ps(y + i);
-        const __m256 si = _mm256_loadu_ps(s + i);
-        const __m256 d25 = _mm256_mul_ps(q, si), d75 = _mm256_mul_ps(h3, si);
-        const __m256 d50 = _mm256_mul_ps(half, si);
-        const __m256 cols[3] = {xi, _mm256_add_ps(xi, _mm256_mul_ps(mq, si)),
-                                _mm256_add_ps(xi, d25)};
-        __m256i cx[3];
-        for (int k = 0; k < 3; ++k) {
-            cx[k] = _mm256_sub_epi32(_mm256_cvttps_epi32(_mm256_floor_ps(cols[k])), x0);
-        }
-        const __m256i r[6] = {mrow(_mm256_sub_ps(yi, d25), y0, w),
-                              mrow(_mm256_add_ps(yi, d25), y0, w),
-                              mrow(_mm256_sub_ps(yi, d75), y0, w),
-                              mrow(_mm256_add_ps(yi, d75), y0, w),
-                              mrow(_mm256_sub_ps(yi, d50), y0, w),
-                              mrow(_mm256_add_ps(yi, d50), y0, w)};
-        /* test t reads row band ROW[t] at column COL[t] (even t: above, odd t: below) */
-        for (int t = 0; t < 8; ++t) {
-            _mm256_store_si256((__m256i *)(void *)(off + 8 * t),
-                               _mm256_add_epi32(r[ROW[t]], cx[COL[t]]));
-        }
-        hits += map_flags(bits, off, 8, 8, hit + i);
-    }
-    return hits + weigh_map_scalar(m, i, n, x, y, s, hit);
-}
 
 /* Per-frame constants of the vector test. */
 typedef struct {
@@ -642,21 +295,16 @@ uint32_t colloc_weigh(const colloc_image *img, const uint16_t *lut, uint16_t top
                       const float *s, uint32_t *hit, int max_level, uint8_t *map_buf,
                       size_t map_cap)
 {
-    classmap m;
 #ifdef COLLOC_HAVE_AVX2
     const int level = max_level < cpu_level() ? max_level : cpu_level();
 #else
     (void)max_level;
     const int level = 0;
 #endif
-    if (map_buf != NULL && map_build(img, lut, top, bottom, n, x, y, s, level, map_buf, map_cap,
-                                     &m)) {
-#ifdef COLLOC_HAVE_AVX2
-        if (level >= 1) {
-            return weigh_map_avx2(&m, n, x, y, s, hit);
-        }
-#endif
-        return weigh_map_scalar(&m, 0, n, x, y, s, hit);
+    uint32_t hits;
+    if (map_buf != NULL && colloc_classmap_weigh(img, lut, top, bottom, n, x, y, s, hit, level,
+                                                 map_buf, map_cap, &hits)) {
+        return hits;
     }
 #ifdef COLLOC_HAVE_AVX2
     if (level >= 2) {
