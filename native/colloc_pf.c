@@ -223,15 +223,6 @@ static void estimate_sums(uint32_t n, const float *restrict st, colloc_sums *res
             ss[l] += (double)s[i + l];
         }
     }
-    for (uint32_t i = nb; i < n; ++i) {
-        const double dx = (double)x[i] - x0, dy = (double)y[i] - y0;
-        sx[0] += dx;
-        sy[0] += dy;
-        sxx[0] += dx * dx;
-        sxy[0] += dx * dy;
-        syy[0] += dy * dy;
-        ss[0] += (double)s[i];
-    }
     m->x0 = x0;
     m->y0 = y0;
     memcpy(m->sx, sx, sizeof sx);
@@ -240,6 +231,9 @@ static void estimate_sums(uint32_t n, const float *restrict st, colloc_sums *res
     memcpy(m->sxy, sxy, sizeof sxy);
     memcpy(m->syy, syy, sizeof syy);
     memcpy(m->ss, ss, sizeof ss);
+    for (uint32_t i = nb; i < n; ++i) {
+        colloc_sums_add_tail(m, x[i], y[i], s[i]);
+    }
 }
 
 /* Mean, covariance, spread (sqrt of the largest eigenvalue) and detection from the sums. */

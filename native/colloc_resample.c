@@ -152,15 +152,9 @@ __attribute__((target("avx2"))) static uint32_t gather_avx2(uint32_t n, const ui
     memcpy(sums->ss, lanes[5], sizeof sums->ss);
     sums->x0 = x0;
     sums->y0 = y0;
-    for (; i < n; ++i) { /* the tail: lane 0, in index order */
+    for (; i < n; ++i) {
         gather_one(n, i, src[i], in, out);
-        const double dx = (double)out[i] - x0, dy = (double)out[n + i] - y0;
-        sums->sx[0] += dx;
-        sums->sy[0] += dy;
-        sums->sxx[0] += dx * dx;
-        sums->sxy[0] += dx * dy;
-        sums->syy[0] += dy * dy;
-        sums->ss[0] += (double)out[4 * (size_t)n + i];
+        colloc_sums_add_tail(sums, out[i], out[n + i], out[4 * (size_t)n + i]);
     }
     return i;
 }

@@ -16,15 +16,27 @@ void colloc_resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t
                            uint32_t *mark, int max_level);
 
 /* Step 4's partial sums over the resampled set (docs/tracker-kernel.md), in double and shifted
- * by the first sample (x0, y0): output i of each full block of 8 goes to lane i % 8, the last
- * n % 8 outputs to lane 0, in index order. The fixed lanes make the result independent of the
- * instruction set. */
+ * by the first sample (x0, y0; keeps the one-pass covariance well conditioned): output i of
+ * each full block of 8 goes to lane i % 8, the last n % 8 outputs to lane 0, in index order.
+ * The fixed lanes make the result independent of the instruction set. */
 #define COLLOC_LANES 8
 typedef struct {
     double x0, y0;
     double sx[COLLOC_LANES], sy[COLLOC_LANES], sxx[COLLOC_LANES], sxy[COLLOC_LANES];
     double syy[COLLOC_LANES], ss[COLLOC_LANES];
 } colloc_sums;
+
+/* One of the last n % 8 outputs into lane 0. */
+static inline void colloc_sums_add_tail(colloc_sums *m, float x, float y, float s)
+{
+    const double dx = (double)x - m->x0, dy = (double)y - m->y0;
+    m->sx[0] += dx;
+    m->sy[0] += dy;
+    m->sxx[0] += dx * dx;
+    m->sxy[0] += dx * dy;
+    m->syy[0] += dy * dy;
+    m->ss[0] += (double)s;
+}
 
 /* out[r * n + i] = in[r * n + src[i]] for the 5 state rows; src non-decreasing, < n. Returns 1
  * when it also filled sums (the AVX2 gather adds them up on the way, from registers), else 0. */
