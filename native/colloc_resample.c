@@ -52,9 +52,9 @@ __attribute__((target("avx2"))) static uint32_t cumulate_avx2(uint32_t n, uint32
         v = _mm256_add_epi32(wlo, _mm256_mullo_epi32(wd, v));
         v = _mm256_add_epi32(v, _mm256_slli_si256(v, 4));
         v = _mm256_add_epi32(v, _mm256_slli_si256(v, 8));
-        v = _mm256_add_epi32(_mm256_add_epi32(v, low_last(v)), carry);
-        _mm256_storeu_si256((__m256i *)(void *)(cum + i), v);
-        carry = _mm256_permutevar8x32_epi32(v, last);
+        v = _mm256_add_epi32(v, low_last(v));
+        _mm256_storeu_si256((__m256i *)(void *)(cum + i), _mm256_add_epi32(v, carry));
+        carry = _mm256_add_epi32(carry, _mm256_permutevar8x32_epi32(v, last));
     }
     return i;
 }
@@ -69,9 +69,9 @@ __attribute__((target("avx2"))) static uint32_t running_max_avx2(uint32_t n, uin
         __m256i x = _mm256_loadu_si256((const __m256i *)(const void *)(v + i));
         x = _mm256_max_epu32(x, _mm256_slli_si256(x, 4));
         x = _mm256_max_epu32(x, _mm256_slli_si256(x, 8));
-        x = _mm256_max_epu32(_mm256_max_epu32(x, low_last(x)), carry);
-        _mm256_storeu_si256((__m256i *)(void *)(v + i), x);
-        carry = _mm256_permutevar8x32_epi32(x, last);
+        x = _mm256_max_epu32(x, low_last(x));
+        _mm256_storeu_si256((__m256i *)(void *)(v + i), _mm256_max_epu32(x, carry));
+        carry = _mm256_max_epu32(carry, _mm256_permutevar8x32_epi32(x, last));
     }
     return i;
 }
@@ -204,7 +204,9 @@ static void running_max(uint32_t n, uint32_t *v, int max_level)
 #define QCHUNK 256u
 
 /* e_j = ceil(max(cum[j] n - r, 0) / total) for m sources, in doubles; exact while n * total <
- * 2^53 (all products are exact integers; the estimate is within 1 of the floor). */
+ * 2^53 (all products are exact integers). a * inv_total is within 2^-20 of x = a / total, so q
+ * = floor(a * inv_total + 0.5) is x rounded to nearest, or within 2^-20 of a half-integer k + 0.5
+ * either k or k + 1; in every case ceil(x) = q + (q total < a): one correction step. */
 COLLOC_CLONES
 static void quotients_f64(const uint32_t *restrict cum, uint32_t m, double nd, double rd,
                           double td, double inv_total, uint32_t *restrict q_out)
@@ -212,8 +214,7 @@ static void quotients_f64(const uint32_t *restrict cum, uint32_t m, double nd, d
     for (uint32_t k = 0; k < m; ++k) {
         double a = (double)cum[k] * nd - rd;
         a = a > 0.0 ? a : 0.0;
-        double q = (double)(int32_t)(a * inv_total); /* q <= n < 2^31; trunc = floor here */
-        q += q * td < a ? 1.0 : 0.0;
+        double q = (double)(int32_t)(a * inv_total + 0.5); /* q <= n < 2^31; trunc = floor */
         q += q * td < a ? 1.0 : 0.0;
         q_out[k] = (uint32_t)(int32_t)q;
     }

@@ -142,6 +142,20 @@ def test_c_search_free_resampling_is_exact(case):
     np.testing.assert_array_equal(c_resample(w, seed, frame, t), python_resample(w, h))
 
 
+def test_c_resampling_exact_at_half_and_whole_quotients():
+    # equal weights c on n particles: the quotients (cum n - r) / total are (j + 1) - r / (n c),
+    # whole numbers at r = 0 and half-integers at r = n c / 2, the cases where the C kernel's
+    # rounded double estimate needs its correction step
+    halves = 0
+    for seed in range(300):
+        n, c = (2, 1) if seed % 3 == 0 else (4, 1) if seed % 3 == 1 else (6, 3)
+        w = np.full(n, c)
+        h = int(rng.draw(rng.particle_key(rng.frame_key(seed, 0), np.uint32(0xFFFFFFFF)), 0))
+        halves += 2 * ((h * n * c) >> 32) == n * c
+        np.testing.assert_array_equal(c_resample(w, seed, 0, 0), python_resample(w, h))
+    assert halves > 20  # the half-integer case did occur
+
+
 def test_c_resampling_refuses_bad_weights():
     from colloc.tracker._colloc_pf import ffi
 
