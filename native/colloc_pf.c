@@ -12,6 +12,7 @@
 #include <stddef.h>
 #include <string.h>
 
+#include "colloc_predict.h"
 #include "colloc_resample.h"
 #include "colloc_rng.h"
 #include "colloc_simd.h"
@@ -145,63 +146,6 @@ colloc_status colloc_pf_init(const colloc_pf_params *params, uint32_t seed, uint
     return COLLOC_OK;
 }
 
-static inline float clampf(float v, float lo, float hi)
-{
-    v = v < lo ? lo : v;
-    return v > hi ? hi : v;
-}
-
-/* Step 1, predict: in = state of one target, out = scratch (both SoA, 5 rows of n). */
-COLLOC_CLONES
-static void predict(const colloc_pf_params *p, uint32_t fkey, uint32_t g0, uint32_t n,
-                    int is_lost, float w, float h, const float *restrict in, float *restrict out)
-{
-    const float *x = in, *y = in + n, *vx = in + 2 * (size_t)n, *vy = in + 3 * (size_t)n;
-    const float *s = in + 4 * (size_t)n;
-    float *ox = out, *oy = out + n, *ovx = out + 2 * (size_t)n, *ovy = out + 3 * (size_t)n;
-    float *os = out + 4 * (size_t)n;
-    const float sig = is_lost ? p->sigma_pos_lost_px : p->sigma_pos_px;
-    const float sv = p->sigma_vel_px, damp = p->velocity_damping, srel = p->sigma_scale_rel;
-    const float s_min = p->scale_min_px, s_max = p->scale_max_px, s_range = s_max - s_min;
-    const float xmax = w - 1.0f, ymax = h - 1.0f, frac = p->reseed_fraction;
-    if (!is_lost) {
-        for (uint32_t i = 0; i < n; ++i) {
-            const uint32_t key = colloc_particle_key(fkey, g0 + i);
-            const float xi = x[i] + vx[i] + sig * colloc_normal(colloc_draw(key, 0));
-            const float yi = y[i] + vy[i] + sig * colloc_normal(colloc_draw(key, 1));
-            ovx[i] = damp * vx[i] + sv * colloc_normal(colloc_draw(key, 2));
-            ovy[i] = damp * vy[i] + sv * colloc_normal(colloc_draw(key, 3));
-            os[i] = clampf(s[i] * (1.0f + srel * colloc_normal(colloc_draw(key, 4))), s_min, s_max);
-            ox[i] = clampf(xi, 0.0f, xmax);
-            oy[i] = clampf(yi, 0.0f, ymax);
-        }
-        return;
-    }
-    for (uint32_t i = 0; i < n; ++i) {
-        const uint32_t key = colloc_particle_key(fkey, g0 + i);
-        float xi = x[i] + vx[i] + sig * colloc_normal(colloc_draw(key, 0));
-        float yi = y[i] + vy[i] + sig * colloc_normal(colloc_draw(key, 1));
-        float vxi = damp * vx[i] + sv * colloc_normal(colloc_draw(key, 2));
-        float vyi = damp * vy[i] + sv * colloc_normal(colloc_draw(key, 3));
-        float si = clampf(s[i] * (1.0f + srel * colloc_normal(colloc_draw(key, 4))), s_min, s_max);
-        /* branch-free reseed so the loop stays a vector loop */
-        const float u5 = colloc_uniform(colloc_draw(key, 5));
-        const float rx = colloc_uniform(colloc_draw(key, 6)) * w;
-        const float ry = colloc_uniform(colloc_draw(key, 7)) * h;
-        const float rs = s_min + colloc_uniform(colloc_draw(key, 8)) * s_range;
-        xi = u5 < frac ? rx : xi;
-        yi = u5 < frac ? ry : yi;
-        vxi = u5 < frac ? 0.0f : vxi;
-        vyi = u5 < frac ? 0.0f : vyi;
-        si = u5 < frac ? rs : si;
-        ox[i] = clampf(xi, 0.0f, xmax);
-        oy[i] = clampf(yi, 0.0f, ymax);
-        ovx[i] = vxi;
-        ovy[i] = vyi;
-        os[i] = si;
-    }
-}
-
 /* Step 4, estimate on the resampled set: the sums of colloc_sums (the loop vectorises; the
  * lanes are fixed, so the result does not depend on the instruction set). */
 COLLOC_CLONES
@@ -332,7 +276,8 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
     uint32_t *cum = work, *src = work + n;
     for (uint32_t t = 0; t < targets; ++t) {
         float *tstate = state + (size_t)t * 5 * n;
-        predict(params, fkey, t * particles, particles, lost[t] != 0, w, h, tstate, scratch);
+        colloc_predict(params, fkey, t * particles, particles, lost[t] != 0, w, h, tstate,
+                       scratch, use_simd);
         /* the resampling indices' half of work is free until resampling: the class map */
         const uint32_t hits = colloc_weigh(image, lut, top_mask[t], bottom_mask[t], particles,
                                            scratch, scratch + n, scratch + 4 * n, cum, use_simd,
