@@ -93,7 +93,11 @@ colloc_status colloc_pf_init(const colloc_pf_params *params, uint32_t seed, uint
  * lut: COLLOC_LUT_SIZE colour masks; top_mask/bottom_mask: T masks (the pair's colour bits).
  * state (T * 5 * N) and lost (T) are updated in place; scratch: 5 * N floats;
  * work: 2 * N + 1 uint32 (cumulative weights, then resampling indices);
- * det: T * COLLOC_DET_FIELDS doubles out. All buffers are the caller's; nothing is allocated. */
+ * det: T * COLLOC_DET_FIELDS doubles out. All buffers are the caller's; nothing is allocated.
+ * Speed (not results): start state, scratch and work at different offsets within a 4 KiB page,
+ * e.g. 0, 2048 and 1024 bytes. The loops store to one buffer while loading from another at
+ * nearly the same index; at equal page offsets the CPU takes the loads for reads of those
+ * stores and waits ("4K aliasing": -1.3 ns/particle at N = 4096 on Zen 3). */
 colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint32_t frame,
                              uint32_t targets, uint32_t particles, const colloc_image *image,
                              const uint16_t *lut, const uint16_t *top_mask,

@@ -45,6 +45,20 @@ def c_params(params: PFParams):
     return cp
 
 
+PAGE_BYTES = 4096
+# page offsets of state, scratch and work (colloc_pf.h: loads from one buffer must not share a
+# page offset with stores to another at nearly the same index)
+PAGE_OFFSETS = {"state": 0, "scratch": 2048, "work": 1024}
+
+
+def page_placed_zeros(shape, dtype, offset: int) -> np.ndarray:
+    """Zeros of ``shape`` whose first byte lies ``offset`` bytes into a 4 KiB page."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    raw = np.zeros(nbytes + PAGE_BYTES, dtype=np.uint8)
+    start = (offset - raw.ctypes.data) % PAGE_BYTES
+    return raw[start:start + nbytes].view(dtype).reshape(shape)
+
+
 def _ptr(ctype: str, arr: np.ndarray):
     return ffi.cast(ctype, ffi.from_buffer(arr))
 
@@ -76,9 +90,10 @@ class NativeBackend(StateAccess):
         check("colloc_pf_check_params", lib.colloc_pf_check_params(self._cp, self.particles))
         t, n = self.targets, self.particles
         # every per-frame buffer is allocated once, here
-        self._state = np.zeros((t, 5, n), dtype=np.float32)
-        self._scratch = np.zeros((5, n), dtype=np.float32)
-        self._work = np.zeros(2 * n + 1, dtype=np.uint32)  # cumulative weights, then indices
+        self._state = page_placed_zeros((t, 5, n), np.float32, PAGE_OFFSETS["state"])
+        self._scratch = page_placed_zeros((5, n), np.float32, PAGE_OFFSETS["scratch"])
+        # cumulative weights, then indices
+        self._work = page_placed_zeros(2 * n + 1, np.uint32, PAGE_OFFSETS["work"])
         self._lost = np.ones(t, dtype=np.uint8)
         self._det = np.zeros((t, 9), dtype=np.float64)
         self._image = ffi.new("colloc_image *")

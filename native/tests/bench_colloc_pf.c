@@ -26,8 +26,12 @@ static double run(uint32_t n, int present, int frames)
     const uint32_t w = 640, h = 480;
     uint8_t *img = malloc((size_t)w * h * 3);
     uint16_t *lut = calloc(COLLOC_LUT_SIZE, sizeof *lut);
-    float *state = malloc(sizeof(float) * 5 * n), *scratch = malloc(sizeof(float) * 5 * n);
-    uint32_t *cum = malloc(sizeof(uint32_t) * (2 * (size_t)n + 1));
+    /* state, scratch and work at page offsets 0, 2048 and 1024 (colloc_pf.h: 4K aliasing) */
+    const size_t pages = (sizeof(float) * 5 * n + 4095) / 4096 + 1;
+    uint8_t *arena = aligned_alloc(4096, 4096 * (3 * pages + 1));
+    float *state = (float *)(void *)arena;
+    float *scratch = (float *)(void *)(arena + 4096 * pages + 2048);
+    uint32_t *cum = (uint32_t *)(void *)(arena + 4096 * 2 * pages + 1024);
     uint8_t lost = 1;
     double det[COLLOC_DET_FIELDS];
     for (size_t i = 0; i < (size_t)w * h * 3; ++i) {
@@ -70,9 +74,7 @@ static double run(uint32_t n, int present, int frames)
     free(dt);
     free(img);
     free(lut);
-    free(state);
-    free(scratch);
-    free(cum);
+    free(arena);
     return median;
 }
 

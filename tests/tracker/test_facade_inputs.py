@@ -131,3 +131,18 @@ def test_native_backend_checks_and_status(scene):
 def test_bad_params_are_refused(bad):
     with pytest.raises(ConfigError):
         Tracker(particles=100, params=PFParams(**bad))
+
+
+def test_native_buffers_sit_at_their_page_offsets():
+    # colloc_pf.h: state, scratch and work at distinct offsets within a 4 KiB page (speed only)
+    from colloc.tracker.native import PAGE_BYTES, PAGE_OFFSETS, page_placed_zeros
+
+    for offset in (0, 16, 1024, 2048, 4095):
+        arr = page_placed_zeros((3, 5, 7), np.float32, offset)
+        assert arr.ctypes.data % PAGE_BYTES == offset
+        assert arr.shape == (3, 5, 7) and arr.dtype == np.float32 and arr.flags.c_contiguous
+        assert arr.flags.writeable and not arr.any()
+    b = NativeBackend(2, 4096)
+    for name in ("state", "scratch", "work"):
+        assert getattr(b, "_" + name).ctypes.data % PAGE_BYTES == PAGE_OFFSETS[name]
+    assert len(set(PAGE_OFFSETS.values())) == 3
