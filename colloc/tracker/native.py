@@ -103,9 +103,11 @@ class NativeBackend(StateAccess):
         self._p_lost = _ptr("uint8_t *", self._lost)
         self._p_det = _ptr("double *", self._det)
         self._ptrs: dict = {}
+        self._config = None  # (lut, top, bottom, their C pointers) while they stay fixed
         self.width = 0
         self.height = 0
-
+        self._frame_shape = None  # (H, W, 3) once init() has run
+        self._stride = -1  # the row_stride last given to C
 
     def _cached(self, slot: str, arr, shape, ctype: str):
         """A C pointer to ``arr`` as contiguous uint16 of ``shape``; reused while the caller
@@ -123,6 +125,21 @@ class NativeBackend(StateAccess):
             self._ptrs[slot] = (arr, data, ptr)
         return data, ptr  # the caller holds `data` alive across the C call
 
+    def _config_pointers(self, lut, top_mask, bottom_mask):
+        """(kept arrays, lut, top, bottom pointers); the same tuple while the three read-only
+        arrays passed are the same objects, so a frame costs three identity checks."""
+        c = self._config
+        if c is not None and c[0] is lut and c[1] is top_mask and c[2] is bottom_mask:
+            return c[3]
+        lut_a, p_lut = self._cached("lut", lut, (LUT_SIZE,), "const uint16_t *")
+        top_a, p_top = self._cached("top", top_mask, (self.targets,), "const uint16_t *")
+        bot_a, p_bottom = self._cached("bottom", bottom_mask, (self.targets,),
+                                       "const uint16_t *")
+        ptrs = ((lut_a, top_a, bot_a), p_lut, p_top, p_bottom)
+        if all(slot in self._ptrs for slot in ("lut", "top", "bottom")):
+            self._config = (lut, top_mask, bottom_mask, ptrs)
+        return ptrs
+
     def init(self, width: int, height: int) -> None:
         if int(width) < 1 or int(height) < 1:
             raise ValueError(f"image size must be positive, got {width}x{height}")
@@ -131,28 +148,37 @@ class NativeBackend(StateAccess):
             self._p_state, self._p_lost))
         self.width, self.height = int(width), int(height)
         self._image.width, self._image.height = self.width, self.height
+        self._frame_shape = (self.height, self.width, 3)
 
-    def step(self, frame_bgr, lut, top_mask, bottom_mask, frame_index: int) -> np.ndarray:
-        """One frame for every target; returns a (T, 9) float64 copy (params.DET_FIELDS)."""
+    def _check_frame(self, frame) -> None:
         if self.width == 0:
             raise RuntimeError("call init(width, height) before step()")
-        frame = frame_bgr
         if (not isinstance(frame, np.ndarray) or frame.dtype != np.uint8
                 or frame.shape != (self.height, self.width, 3)):
             raise ValueError(f"frame must be a ({self.height}, {self.width}, 3) uint8 array")
         if frame.strides[1:] != (3, 1) or frame.strides[0] < 3 * self.width:
             raise ValueError("frame pixels must be contiguous within a row (strides (*, 3, 1))")
-        lut_a, p_lut = self._cached("lut", lut, (LUT_SIZE,), "const uint16_t *")
-        top_a, p_top = self._cached("top", top_mask, (self.targets,), "const uint16_t *")
-        bot_a, p_bottom = self._cached("bottom", bottom_mask, (self.targets,), "const uint16_t *")
+
+    def step(self, frame_bgr, lut, top_mask, bottom_mask, frame_index: int) -> np.ndarray:
+        """One frame for every target; returns a (T, 9) float64 copy (params.DET_FIELDS)."""
+        frame = frame_bgr
+        # the common case, a contiguous frame of the set size, in a few attribute reads
+        if (type(frame) is np.ndarray and frame.flags.c_contiguous and frame.dtype == np.uint8
+                and frame.shape == self._frame_shape):
+            pixels, stride = ffi.from_buffer(frame), 3 * self.width
+        else:
+            self._check_frame(frame)
+            pixels, stride = _pixels(frame), frame.strides[0]
+        kept, p_lut, p_top, p_bottom = self._config_pointers(lut, top_mask, bottom_mask)
         img = self._image
-        # `pixels` (and `frame`) stay referenced for the duration of the call
-        pixels = _pixels(frame)
-        img.pixels = pixels
-        img.row_stride = frame.strides[0]
-        check("colloc_pf_step", lib.colloc_pf_step(
+        img.pixels = pixels  # `pixels` (and `frame`) stay referenced for the call
+        if stride != self._stride:
+            img.row_stride = self._stride = stride
+        status = lib.colloc_pf_step(
             self._cp, self.seed, int(frame_index) & 0xFFFFFFFF, self.targets, self.particles,
             img, p_lut, p_top, p_bottom, self._p_state, self._p_scratch, self._p_work,
-            self._p_lost, self._p_det))
-        del lut_a, top_a, bot_a
+            self._p_lost, self._p_det)
+        if status != lib.COLLOC_OK:
+            raise NativeError("colloc_pf_step", int(status))
+        del kept
         return self._det.copy()
