@@ -155,7 +155,7 @@ static void estimate_sums(uint32_t n, const float *restrict st, colloc_sums *res
     const double x0 = x[0], y0 = y[0];
     double sx[COLLOC_LANES] = {0}, sy[COLLOC_LANES] = {0}, sxx[COLLOC_LANES] = {0};
     double sxy[COLLOC_LANES] = {0}, syy[COLLOC_LANES] = {0}, ss[COLLOC_LANES] = {0};
-    const uint32_t nb = n - n % COLLOC_LANES;
+    const uint32_t nb = n - n % COLLOC_SUM_BLOCK;
     for (uint32_t i = 0; i < nb; i += COLLOC_LANES) {
         for (int l = 0; l < COLLOC_LANES; ++l) {
             const double dx = (double)x[i + l] - x0, dy = (double)y[i + l] - y0;

@@ -76,9 +76,10 @@ __attribute__((target("avx2"))) static uint32_t running_max_avx2(uint32_t n, uin
     return i;
 }
 
-/* The estimate's sums of one block of 8 outputs (x, y, s), lanes 0-3 in [0], 4-7 in [1]. */
+/* The estimate's sums of one block of 8 outputs (x, y, s): lanes 0-3 get outputs 0-3, then
+ * 4-7. */
 typedef struct {
-    __m256d sx[2], sy[2], sxx[2], sxy[2], syy[2], ss[2];
+    __m256d sx, sy, sxx, sxy, syy, ss;
 } vsums;
 
 __attribute__((target("avx2"))) static inline void vsums_add(vsums *a, __m256 x, __m256 y,
@@ -90,12 +91,12 @@ __attribute__((target("avx2"))) static inline void vsums_add(vsums *a, __m256 x,
     for (int h = 0; h < 2; ++h) {
         const __m256d dx = _mm256_sub_pd(_mm256_cvtps_pd(xs[h]), x0);
         const __m256d dy = _mm256_sub_pd(_mm256_cvtps_pd(ys[h]), y0);
-        a->sx[h] = _mm256_add_pd(a->sx[h], dx);
-        a->sy[h] = _mm256_add_pd(a->sy[h], dy);
-        a->sxx[h] = _mm256_add_pd(a->sxx[h], _mm256_mul_pd(dx, dx));
-        a->sxy[h] = _mm256_add_pd(a->sxy[h], _mm256_mul_pd(dx, dy));
-        a->syy[h] = _mm256_add_pd(a->syy[h], _mm256_mul_pd(dy, dy));
-        a->ss[h] = _mm256_add_pd(a->ss[h], _mm256_cvtps_pd(ss[h]));
+        a->sx = _mm256_add_pd(a->sx, dx);
+        a->sy = _mm256_add_pd(a->sy, dy);
+        a->sxx = _mm256_add_pd(a->sxx, _mm256_mul_pd(dx, dx));
+        a->sxy = _mm256_add_pd(a->sxy, _mm256_mul_pd(dx, dy));
+        a->syy = _mm256_add_pd(a->syy, _mm256_mul_pd(dy, dy));
+        a->ss = _mm256_add_pd(a->ss, _mm256_cvtps_pd(ss[h]));
     }
 }
 
@@ -138,18 +139,12 @@ __attribute__((target("avx2"))) static uint32_t gather_avx2(uint32_t n, const ui
         }
         vsums_add(&acc, row[0], row[1], row[4], vx0, vy0);
     }
-    double lanes[6][COLLOC_LANES];
-    const __m256d *q[6] = {acc.sx, acc.sy, acc.sxx, acc.sxy, acc.syy, acc.ss};
-    for (int k = 0; k < 6; ++k) {
-        _mm256_storeu_pd(lanes[k], q[k][0]);
-        _mm256_storeu_pd(lanes[k] + 4, q[k][1]);
-    }
-    memcpy(sums->sx, lanes[0], sizeof sums->sx);
-    memcpy(sums->sy, lanes[1], sizeof sums->sy);
-    memcpy(sums->sxx, lanes[2], sizeof sums->sxx);
-    memcpy(sums->sxy, lanes[3], sizeof sums->sxy);
-    memcpy(sums->syy, lanes[4], sizeof sums->syy);
-    memcpy(sums->ss, lanes[5], sizeof sums->ss);
+    _mm256_storeu_pd(sums->sx, acc.sx);
+    _mm256_storeu_pd(sums->sy, acc.sy);
+    _mm256_storeu_pd(sums->sxx, acc.sxx);
+    _mm256_storeu_pd(sums->sxy, acc.sxy);
+    _mm256_storeu_pd(sums->syy, acc.syy);
+    _mm256_storeu_pd(sums->ss, acc.ss);
     sums->x0 = x0;
     sums->y0 = y0;
     for (; i < n; ++i) {

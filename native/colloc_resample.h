@@ -17,9 +17,11 @@ void colloc_resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t
 
 /* Step 4's partial sums over the resampled set (docs/tracker-kernel.md), in double and shifted
  * by the first sample (x0, y0; keeps the one-pass covariance well conditioned): output i of
- * each full block of 8 goes to lane i % 8, the last n % 8 outputs to lane 0, in index order.
- * The fixed lanes make the result independent of the instruction set. */
-#define COLLOC_LANES 8
+ * each full block of 8 goes to lane i % 4, the last n % 8 outputs to lane 0, in index order.
+ * The fixed lanes make the result independent of the instruction set (4 lanes: the AVX2 gather
+ * keeps the sums in 6 registers). */
+#define COLLOC_LANES 4
+#define COLLOC_SUM_BLOCK 8
 typedef struct {
     double x0, y0;
     double sx[COLLOC_LANES], sy[COLLOC_LANES], sxx[COLLOC_LANES], sxy[COLLOC_LANES];
