@@ -303,8 +303,10 @@ __attribute__((target("avx2"))) static inline __m256i mrow(__m256 fy, __m256i y0
     return _mm256_mullo_epi32(_mm256_sub_epi32(_mm256_cvttps_epi32(_mm256_floor_ps(fy)), y0), w);
 }
 
-/* 8 particles at a time: the 8 map offsets of each (3 columns x 6 rows) in vector registers,
- * then 64 byte loads from the cache-resident map (a little faster than gathers on Zen 3). */
+/* MAP_BLOCK particles at a time, as weigh_map_scalar: the 8 map offsets of each (3 columns x 6
+ * rows) in vector registers, 8 lanes a step, then 8 byte loads each from the cache-resident map
+ * (a little faster than gathers on Zen 3). A block of offsets is stored well before it is read
+ * back, so the reads do not wait for the stores to retire (blocks of 8: 6-10 % slower). */
 __attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m, uint32_t n,
                                                                const float *x, const float *y,
                                                                const float *s, uint32_t *hit)
@@ -315,31 +317,34 @@ __attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m
     const __m256 half = _mm256_set1_ps(0.5f), mq = _mm256_set1_ps(-0.25f);
     const uint8_t *bits = m->bits;
     uint32_t hits = 0, i = 0;
-    int32_t off[8 * 8] __attribute__((aligned(32))); /* test t of lane l at 8 t + l */
+    /* test t of particle k at MAP_BLOCK t + k */
+    int32_t off[8 * MAP_BLOCK] __attribute__((aligned(32)));
     static const int ROW[8] = {0, 1, 2, 3, 4, 5, 4, 5}, COL[8] = {0, 0, 0, 0, 1, 1, 2, 2};
-    for (; i + 8 <= n; i += 8) {
-        const __m256 xi = _mm256_loadu_ps(x + i), yi = _mm256_loadu_ps(y + i);
-        const __m256 si = _mm256_loadu_ps(s + i);
-        const __m256 d25 = _mm256_mul_ps(q, si), d75 = _mm256_mul_ps(h3, si);
-        const __m256 d50 = _mm256_mul_ps(half, si);
-        const __m256 cols[3] = {xi, _mm256_add_ps(xi, _mm256_mul_ps(mq, si)),
-                                _mm256_add_ps(xi, d25)};
-        __m256i cx[3];
-        for (int k = 0; k < 3; ++k) {
-            cx[k] = _mm256_sub_epi32(_mm256_cvttps_epi32(_mm256_floor_ps(cols[k])), x0);
+    for (; i + MAP_BLOCK <= n; i += MAP_BLOCK) {
+        for (uint32_t k = 0; k < MAP_BLOCK; k += 8) {
+            const __m256 xi = _mm256_loadu_ps(x + i + k), yi = _mm256_loadu_ps(y + i + k);
+            const __m256 si = _mm256_loadu_ps(s + i + k);
+            const __m256 d25 = _mm256_mul_ps(q, si), d75 = _mm256_mul_ps(h3, si);
+            const __m256 d50 = _mm256_mul_ps(half, si);
+            const __m256 cols[3] = {xi, _mm256_add_ps(xi, _mm256_mul_ps(mq, si)),
+                                    _mm256_add_ps(xi, d25)};
+            __m256i cx[3];
+            for (int c = 0; c < 3; ++c) {
+                cx[c] = _mm256_sub_epi32(_mm256_cvttps_epi32(_mm256_floor_ps(cols[c])), x0);
+            }
+            const __m256i r[6] = {mrow(_mm256_sub_ps(yi, d25), y0, w),
+                                  mrow(_mm256_add_ps(yi, d25), y0, w),
+                                  mrow(_mm256_sub_ps(yi, d75), y0, w),
+                                  mrow(_mm256_add_ps(yi, d75), y0, w),
+                                  mrow(_mm256_sub_ps(yi, d50), y0, w),
+                                  mrow(_mm256_add_ps(yi, d50), y0, w)};
+            /* test t reads row band ROW[t] at column COL[t] (even t: above, odd t: below) */
+            for (int t = 0; t < 8; ++t) {
+                _mm256_store_si256((__m256i *)(void *)(off + MAP_BLOCK * t + k),
+                                   _mm256_add_epi32(r[ROW[t]], cx[COL[t]]));
+            }
         }
-        const __m256i r[6] = {mrow(_mm256_sub_ps(yi, d25), y0, w),
-                              mrow(_mm256_add_ps(yi, d25), y0, w),
-                              mrow(_mm256_sub_ps(yi, d75), y0, w),
-                              mrow(_mm256_add_ps(yi, d75), y0, w),
-                              mrow(_mm256_sub_ps(yi, d50), y0, w),
-                              mrow(_mm256_add_ps(yi, d50), y0, w)};
-        /* test t reads row band ROW[t] at column COL[t] (even t: above, odd t: below) */
-        for (int t = 0; t < 8; ++t) {
-            _mm256_store_si256((__m256i *)(void *)(off + 8 * t),
-                               _mm256_add_epi32(r[ROW[t]], cx[COL[t]]));
-        }
-        hits += map_flags(bits, off, 8, 8, hit + i);
+        hits += map_flags(bits, off, MAP_BLOCK, MAP_BLOCK, hit + i);
     }
     return hits + weigh_map_scalar(m, i, n, x, y, s, hit);
 }
