@@ -84,17 +84,24 @@ __attribute__((target("avx2"))) static inline __m256i vin(const vctx *c, __m256i
     return _mm256_and_si256(_mm256_cmpgt_epi32(lim, i), _mm256_cmpgt_epi32(i, c->minus1));
 }
 
-/* 8 lanes: all-ones where the pixel whose bytes end at offm1 + 3 (valid where `inside`) carries
- * a bit of mask. Outside lanes are masked out of both gathers; pixel 0 (offm1 = -1) would read
- * before the image, so its lanes take the pixel read once per frame instead. */
-__attribute__((target("avx2"))) static inline __m256i vbits(const vctx *c, __m256i off,
-                                                            __m256i inside, __m256i mask)
+/* 8 lanes: the 4 bytes ending with the pixel at offm1 + 3 (valid where `inside`). Outside lanes
+ * are masked out of the gather; pixel 0 (offm1 = -1) would read before the image, so its lanes
+ * take the pixel read once per frame instead. */
+__attribute__((target("avx2"))) static inline __m256i vpix(const vctx *c, __m256i off,
+                                                           __m256i inside)
+{
+    const __m256i at0 = _mm256_cmpeq_epi32(off, c->minus1); /* pixel 0 */
+    const __m256i v = _mm256_mask_i32gather_epi32(_mm256_setzero_si256(),
+                                                  (const int *)(const void *)c->pix, off,
+                                                  _mm256_andnot_si256(at0, inside), 1);
+    return _mm256_blendv_epi8(v, c->pixel0, at0);
+}
+
+/* All-ones where pixel bytes v (from vpix; valid where `inside`) carry a bit of mask. */
+__attribute__((target("avx2"))) static inline __m256i vclass(const vctx *c, __m256i v,
+                                                             __m256i inside, __m256i mask)
 {
     const __m256i zero = _mm256_setzero_si256();
-    const __m256i at0 = _mm256_cmpeq_epi32(off, c->minus1); /* pixel 0 */
-    __m256i v = _mm256_mask_i32gather_epi32(zero, (const int *)(const void *)c->pix, off,
-                                            _mm256_andnot_si256(at0, inside), 1);
-    v = _mm256_blendv_epi8(v, c->pixel0, at0);
     /* bytes (prev, b, g, r): idx = (b >> 3) << 10 | (g >> 3) << 5 | (r >> 3) */
     const __m256i idx = _mm256_or_si256(
         _mm256_or_si256(_mm256_and_si256(_mm256_srli_epi32(v, 1), _mm256_set1_epi32(0x7c00)),
@@ -106,6 +113,12 @@ __attribute__((target("avx2"))) static inline __m256i vbits(const vctx *c, __m25
     e = _mm256_blendv_epi8(e, c->lut_last, last);
     /* masks are < 2^16, so the low half of the 32-bit read is the entry */
     return _mm256_cmpgt_epi32(_mm256_and_si256(_mm256_and_si256(e, mask), inside), zero);
+}
+
+__attribute__((target("avx2"))) static inline __m256i vbits(const vctx *c, __m256i off,
+                                                            __m256i inside, __m256i mask)
+{
+    return vclass(c, vpix(c, off, inside), inside, mask);
 }
 
 /* Read offset (pixel offset - 1) and inside flag of pixel (column ix, row floor(fy)); the
@@ -135,6 +148,24 @@ __attribute__((target("avx2"))) static inline __m256i vcol3(__m256i ix)
     return _mm256_add_epi32(_mm256_add_epi32(ix, ix), _mm256_add_epi32(ix, _mm256_set1_epi32(-1)));
 }
 
+/* The six tests after the first pair, of 8 particles. */
+__attribute__((target("avx2"))) static inline __m256i rest_avx2(const vctx *c, const float *x,
+                                                                const float *y, const float *s,
+                                                                __m256i mtop, __m256i mbot)
+{
+    const __m256 xi = _mm256_loadu_ps(x), yi = _mm256_loadu_ps(y), si = _mm256_loadu_ps(s);
+    const __m256 d75 = _mm256_mul_ps(_mm256_set1_ps(0.75f), si);
+    const __m256 d50 = _mm256_mul_ps(_mm256_set1_ps(0.5f), si);
+    const __m256 ya = _mm256_sub_ps(yi, d50), yb = _mm256_add_ps(yi, d50);
+    const __m256i ix0 = vfloor(xi);
+    __m256i ok = vpair(c, vcol3(ix0), vin(c, ix0, c->w), _mm256_sub_ps(yi, d75),
+                       _mm256_add_ps(yi, d75), mtop, mbot);
+    const __m256i ixl = vfloor(_mm256_add_ps(xi, _mm256_mul_ps(_mm256_set1_ps(-0.25f), si)));
+    ok = _mm256_and_si256(ok, vpair(c, vcol3(ixl), vin(c, ixl, c->w), ya, yb, mtop, mbot));
+    const __m256i ixr = vfloor(_mm256_add_ps(xi, _mm256_mul_ps(_mm256_set1_ps(0.25f), si)));
+    return _mm256_and_si256(ok, vpair(c, vcol3(ixr), vin(c, ixr, c->w), ya, yb, mtop, mbot));
+}
+
 __attribute__((target("avx2"))) static uint32_t weigh_avx2(const colloc_image *img,
                                                            const uint16_t *lut, uint16_t top,
                                                            uint16_t bottom, uint32_t i0,
@@ -156,34 +187,39 @@ __attribute__((target("avx2"))) static uint32_t weigh_avx2(const colloc_image *i
     c.lut_last = _mm256_set1_epi32((int)lut[COLLOC_LUT_SIZE - 1]);
     const __m256i mtop = _mm256_set1_epi32(top), mbot = _mm256_set1_epi32(bottom);
     const __m256i one = _mm256_set1_epi32(1);
-    const __m256 q = _mm256_set1_ps(0.25f), h3 = _mm256_set1_ps(0.75f);
-    const __m256 half = _mm256_set1_ps(0.5f), mq = _mm256_set1_ps(-0.25f);
+    const __m256 q = _mm256_set1_ps(0.25f);
     __m256i acc = _mm256_setzero_si256();
     uint32_t i = i0;
-    for (; i + 8 <= n; i += 8) {
-        const __m256 xi = _mm256_loadu_ps(x + i), yi = _mm256_loadu_ps(y + i);
-        const __m256 si = _mm256_loadu_ps(s + i);
-        const __m256 d25 = _mm256_mul_ps(q, si);
-        const __m256i ix0 = vfloor(xi);
-        const __m256i in0 = vin(&c, ix0, c.w), col0 = vcol3(ix0);
-        __m256i ok = vpair(&c, col0, in0, _mm256_sub_ps(yi, d25), _mm256_add_ps(yi, d25), mtop,
-                           mbot);
-        /* most lanes of a lost target fail the first pair: skip the rest when all do */
-        if (!_mm256_testz_si256(ok, ok)) {
-            const __m256 d75 = _mm256_mul_ps(h3, si), d50 = _mm256_mul_ps(half, si);
-            const __m256 ya = _mm256_sub_ps(yi, d50), yb = _mm256_add_ps(yi, d50);
-            ok = _mm256_and_si256(ok, vpair(&c, col0, in0, _mm256_sub_ps(yi, d75),
-                                            _mm256_add_ps(yi, d75), mtop, mbot));
-            const __m256i ixl = vfloor(_mm256_add_ps(xi, _mm256_mul_ps(mq, si)));
-            ok = _mm256_and_si256(ok, vpair(&c, vcol3(ixl), vin(&c, ixl, c.w), ya, yb, mtop,
-                                            mbot));
-            const __m256i ixr = vfloor(_mm256_add_ps(xi, d25));
-            ok = _mm256_and_si256(ok, vpair(&c, vcol3(ixr), vin(&c, ixr, c.w), ya, yb, mtop,
-                                            mbot));
+    /* A lost target's pixels lie anywhere in the frame, mostly out of cache. The first pair's
+     * pixels of a whole block are read first, so those reads overlap, then tested. */
+    enum { B = 64 };
+    __m256i first[B / 8][4]; /* above and below pixel bytes, their inside flags */
+    for (uint32_t len; i + 8 <= n; i += len) {
+        len = n - i >= B ? B : (n - i) & ~7u;
+        for (uint32_t k = 0; k < len; k += 8) {
+            const __m256 xi = _mm256_loadu_ps(x + i + k), yi = _mm256_loadu_ps(y + i + k);
+            const __m256 d25 = _mm256_mul_ps(q, _mm256_loadu_ps(s + i + k));
+            const __m256i ix0 = vfloor(xi);
+            const __m256i in0 = vin(&c, ix0, c.w), col0 = vcol3(ix0);
+            __m256i *f = first[k / 8];
+            const __m256i off_a = voff(&c, col0, in0, _mm256_sub_ps(yi, d25), &f[2]);
+            const __m256i off_b = voff(&c, col0, in0, _mm256_add_ps(yi, d25), &f[3]);
+            f[0] = vpix(&c, off_a, f[2]);
+            f[1] = vpix(&c, off_b, f[3]);
         }
-        const __m256i flag = _mm256_and_si256(ok, one);
-        _mm256_storeu_si256((__m256i *)(void *)(hit + i), flag);
-        acc = _mm256_add_epi32(acc, flag);
+        for (uint32_t k = 0; k < len; k += 8) {
+            const __m256i *f = first[k / 8];
+            __m256i ok = _mm256_and_si256(vclass(&c, f[0], f[2], mtop),
+                                          vclass(&c, f[1], f[3], mbot));
+            /* most lanes of a lost target fail the first pair: skip the rest when all do */
+            if (!_mm256_testz_si256(ok, ok)) {
+                ok = _mm256_and_si256(ok, rest_avx2(&c, x + i + k, y + i + k, s + i + k, mtop,
+                                                    mbot));
+            }
+            const __m256i flag = _mm256_and_si256(ok, one);
+            _mm256_storeu_si256((__m256i *)(void *)(hit + i + k), flag);
+            acc = _mm256_add_epi32(acc, flag);
+        }
     }
     uint32_t lanes[8];
     _mm256_storeu_si256((__m256i *)(void *)lanes, acc);
