@@ -96,14 +96,14 @@ def median_step_s(step, min_time_s: float, min_reps: int = 5, max_reps: int = 20
     return best
 
 
-def interleaved_ratio(step_num, step_den, min_time_s: float, rounds: int = 7) -> float:
-    """time(step_num) / time(step_den), measured in alternating rounds (a median of each per
-    round) and the median of the per-round ratios taken: a slow phase of a shared machine then
-    slows both sides of a ratio alike instead of one."""
+def interleaved_ratio(step_num, step_den, min_time_s: float, round_s: float = 0.04) -> float:
+    """time(step_num) / time(step_den), measured in short alternating rounds (a median of each
+    per round, after warm-up calls) and the median of the per-round ratios taken: a slow phase
+    of a shared machine (they last seconds) then slows both sides of a ratio alike."""
     ratios = []
-    for _ in range(rounds):
-        num = median_step_s(step_num, min_time_s / rounds, rounds=1)
-        den = median_step_s(step_den, min_time_s / rounds, rounds=1)
+    for _ in range(max(7, round(min_time_s / round_s))):
+        num = median_step_s(step_num, round_s / 2, min_reps=3, rounds=1)
+        den = median_step_s(step_den, round_s / 2, min_reps=3, rounds=1)
         ratios.append(num / den)
     return statistics.median(ratios)
 
