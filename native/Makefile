@@ -11,7 +11,7 @@ HDR = colloc_classmap.h colloc_pf.h colloc_pixel.h colloc_predict.h colloc_resam
       colloc_simd.h colloc_weigh.h
 TEST = tests/test_colloc_pf.c
 
-.PHONY: all test asan aarch64 bench clean
+.PHONY: all test asan aarch64 bench ab clean
 all: test
 
 $(BUILD):
@@ -41,6 +41,24 @@ aarch64: $(BUILD)/test_aarch64
 
 bench: $(BUILD)/bench
 	$(BUILD)/bench
+
+# A/B timing against another copy of the kernel sources, both built as the CFFI build is, in one
+# process: make ab BASE=/path/to/other/native [N=4096] [FRAMES=3000] [LOST=1]
+N ?= 4096
+FRAMES ?= 3000
+SOFLAGS = -std=c11 -O3 $(FPFLAGS) -shared -fPIC -Wl,-Bsymbolic
+
+$(BUILD)/ab: tests/ab_colloc_pf.c colloc_pf.h | $(BUILD)
+	$(CC) $(CFLAGS) -I. tests/ab_colloc_pf.c -ldl -o $@
+
+$(BUILD)/libab_here.so: $(SRC) $(HDR) | $(BUILD)
+	$(CC) $(SOFLAGS) -I. $(SRC) -lm -o $@
+
+ab: $(BUILD)/ab $(BUILD)/libab_here.so
+	@test -n "$(BASE)" || { echo "usage: make ab BASE=<a native/ directory to compare with>"; exit 2; }
+	$(CC) $(SOFLAGS) -I$(BASE) $(wildcard $(BASE)/colloc_*.c) -lm -o $(BUILD)/libab_base.so
+	$(BUILD)/ab $(N) $(FRAMES) $(BUILD)/libab_base.so $(BUILD)/libab_here.so \
+	    $(BUILD)/libab_base.so $(BUILD)/libab_here.so
 
 clean:
 	rm -rf $(BUILD)

@@ -75,16 +75,16 @@ static void predict_loops(const colloc_pf_params *p, uint32_t fkey, uint32_t g0,
 __attribute__((target("avx2"))) static inline __m256i mix32_avx2(__m256i x)
 {
     x = _mm256_xor_si256(x, _mm256_srli_epi32(x, 16));
-    x = _mm256_mullo_epi32(x, _mm256_set1_epi32((int)0x7feb352dU));
+    x = _mm256_mullo_epi32(x, _mm256_set1_epi32((int)COLLOC_MIX_M1));
     x = _mm256_xor_si256(x, _mm256_srli_epi32(x, 15));
-    x = _mm256_mullo_epi32(x, _mm256_set1_epi32((int)0x846ca68bU));
+    x = _mm256_mullo_epi32(x, _mm256_set1_epi32((int)COLLOC_MIX_M2));
     return _mm256_xor_si256(x, _mm256_srli_epi32(x, 16));
 }
 
 /* colloc_draw of 8 keys for draw index k */
 __attribute__((target("avx2"))) static inline __m256i draw_avx2(__m256i key, uint32_t k)
 {
-    return mix32_avx2(_mm256_add_epi32(key, _mm256_set1_epi32((int)(k * 0x9e3779b9U))));
+    return mix32_avx2(_mm256_add_epi32(key, _mm256_set1_epi32((int)(k * COLLOC_GOLDEN))));
 }
 
 /* colloc_normal: the byte sum through two multiply-adds (no overflow: 2 x 255, then 4 x 255) */
@@ -93,12 +93,13 @@ __attribute__((target("avx2"))) static inline __m256 normal_avx2(__m256i h)
     const __m256i pairs = _mm256_maddubs_epi16(h, _mm256_set1_epi8(1));
     const __m256i sum = _mm256_madd_epi16(pairs, _mm256_set1_epi16(1));
     return _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_sub_epi32(sum, _mm256_set1_epi32(510))),
-                         _mm256_set1_ps(0x1.bb688cp-8f));
+                         _mm256_set1_ps(COLLOC_NORMAL_SCALE));
 }
 
 __attribute__((target("avx2"))) static inline __m256 uniform_avx2(__m256i h)
 {
-    return _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_srli_epi32(h, 8)), _mm256_set1_ps(0x1p-24f));
+    return _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_srli_epi32(h, 8)),
+                         _mm256_set1_ps(COLLOC_UNIFORM_SCALE));
 }
 
 /* clampf: max(lo, v) and min(hi, v) return v for a NaN v, as the C comparisons do */
@@ -126,11 +127,11 @@ __attribute__((target("avx2"))) static inline uint32_t predict_avx2_body(
     const __m256 ymax = _mm256_set1_ps(h - 1.0f), vw = _mm256_set1_ps(w), vh = _mm256_set1_ps(h);
     const __m256 frac = _mm256_set1_ps(p->reseed_fraction);
     const __m256i vfkey = _mm256_set1_epi32((int)fkey);
-    const __m256i gstep = _mm256_set1_epi32((int)(8U * 0x85ebca6bU));
-    /* g * 0x85ebca6b of the 8 lanes, advanced by addition (wrapping, as in uint32) */
+    const __m256i gstep = _mm256_set1_epi32((int)(8U * COLLOC_KEY_MUL));
+    /* g * COLLOC_KEY_MUL of the 8 lanes, advanced by addition (wrapping, as in uint32) */
     __m256i gmul = _mm256_mullo_epi32(
         _mm256_add_epi32(_mm256_set1_epi32((int)g0), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7)),
-        _mm256_set1_epi32((int)0x85ebca6bU));
+        _mm256_set1_epi32((int)COLLOC_KEY_MUL));
     uint32_t i = 0;
     for (; i + 8 <= n; i += 8, gmul = _mm256_add_epi32(gmul, gstep)) {
         const __m256i key = mix32_avx2(_mm256_xor_si256(vfkey, gmul));
@@ -151,8 +152,8 @@ __attribute__((target("avx2"))) static inline uint32_t predict_avx2_body(
             const __m256 reseed = _mm256_cmp_ps(uniform_avx2(draw_avx2(key, 5)), frac, _CMP_LT_OQ);
             const __m256 rx = _mm256_mul_ps(uniform_avx2(draw_avx2(key, 6)), vw);
             const __m256 ry = _mm256_mul_ps(uniform_avx2(draw_avx2(key, 7)), vh);
-            const __m256 rs = _mm256_add_ps(s_min,
-                                            _mm256_mul_ps(uniform_avx2(draw_avx2(key, 8)), s_range));
+            const __m256 us = uniform_avx2(draw_avx2(key, 8));
+            const __m256 rs = _mm256_add_ps(s_min, _mm256_mul_ps(us, s_range));
             xi = _mm256_blendv_ps(xi, rx, reseed);
             yi = _mm256_blendv_ps(yi, ry, reseed);
             vxi = _mm256_blendv_ps(vxi, zero, reseed);

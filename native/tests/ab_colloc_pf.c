@@ -1,0 +1,146 @@
+/* A/B timing of two builds of the kernel in one process (not a test; `make ab BASE=dir`).
+ *
+ * `ab N FRAMES lib.so...` loads each library (dlopen, local symbols), gives each its own
+ * buffers, and steps them in turns of 16 frames on the same synthetic frame (`bench_colloc_pf.c`'s
+ * scene; LOST=1 in the environment: a pair that is not in it, so the target stays lost). The
+ * host's slow phases (seconds long on the shared build boxes) then fall on every library alike,
+ * which separate runs of two binaries cannot promise. Prints the median and 10th percentile
+ * frame time of each, and says so if their particle states differ (they must not).
+ */
+#define _POSIX_C_SOURCE 199309L
+#include <dlfcn.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+
+#include "colloc_pf.h"
+
+typedef colloc_status (*step_fn)(const colloc_pf_params *, uint32_t, uint32_t, uint32_t,
+                                 uint32_t, const colloc_image *, const uint16_t *,
+                                 const uint16_t *, const uint16_t *, float *, float *,
+                                 uint32_t *, uint8_t *, double *);
+typedef colloc_status (*init_fn)(const colloc_pf_params *, uint32_t, uint32_t, uint32_t,
+                                 uint32_t, uint32_t, float *, uint8_t *);
+
+enum { MAX_LIBS = 8, TURN = 16, WARM = 2 };
+
+typedef struct {
+    step_fn step;
+    float *state, *scratch;
+    uint32_t *work;
+    uint8_t *arena, lost;
+    double det[COLLOC_DET_FIELDS], *dt;
+    uint32_t frame;
+    int done;
+} lib_run;
+
+static double now_s(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+static int by_value(const void *a, const void *b)
+{
+    const double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+int main(int argc, char **argv)
+{
+    if (argc < 4 || argc - 3 > MAX_LIBS) {
+        fprintf(stderr, "usage: %s N FRAMES lib.so... (at most %d libraries)\n", argv[0],
+                MAX_LIBS);
+        return 2;
+    }
+    const uint32_t n = (uint32_t)atoi(argv[1]);
+    const int frames = atoi(argv[2]), libs = argc - 3;
+    const uint32_t w = 640, h = 480;
+    uint8_t *img = malloc((size_t)w * h * 3);
+    uint16_t *lut = calloc(COLLOC_LUT_SIZE, sizeof *lut);
+    for (size_t i = 0; i < (size_t)w * h * 3; ++i) {
+        img[i] = (uint8_t)((i * 2654435761u) >> 24); /* busy background */
+    }
+    lut[(0u << 10) | (31u << 5) | 0u] = 1; /* pure green: top */
+    lut[(0u << 10) | (0u << 5) | 31u] = 2; /* pure red: bottom */
+    for (uint32_t y = 160; y < 320; ++y) {
+        for (uint32_t x = 300; x < 330; ++x) {
+            uint8_t *p = img + ((size_t)y * w + x) * 3;
+            p[0] = 0;
+            p[1] = y < 240 ? 255 : 0;
+            p[2] = y < 240 ? 0 : 255;
+        }
+    }
+    const int lost_pair = getenv("LOST") != NULL;
+    const uint16_t top = lost_pair ? 4 : 1, bottom = lost_pair ? 8 : 2;
+    /* PFParams.for_particles(n) defaults (colloc/tracker/params.py) */
+    colloc_pf_params prm = {4.0f, 8.0f, 1.0f, 0.95f, 0.05f, 3.0f, 120.0f, 0.05f, 25.0f, 0.01f,
+                            n <= 524287u ? 4096u : (uint32_t)(0x7fffffffu / n), 1};
+    const colloc_image im = {img, w, h, (size_t)w * 3};
+    const size_t pages = (sizeof(float) * 5 * n + 4095) / 4096 + 1;
+    lib_run run[MAX_LIBS];
+    for (int l = 0; l < libs; ++l) {
+        void *so = dlopen(argv[3 + l], RTLD_NOW | RTLD_LOCAL);
+        if (so == NULL) {
+            fprintf(stderr, "%s\n", dlerror());
+            return 1;
+        }
+        lib_run *r = &run[l];
+        /* ISO C has no object-to-function pointer cast; POSIX guarantees the bytes match */
+        void *sym_step = dlsym(so, "colloc_pf_step"), *sym_init = dlsym(so, "colloc_pf_init");
+        init_fn init;
+        memcpy(&r->step, &sym_step, sizeof r->step);
+        memcpy(&init, &sym_init, sizeof init);
+        if (sym_step == NULL || sym_init == NULL) {
+            fprintf(stderr, "%s: no colloc_pf_step/colloc_pf_init\n", argv[3 + l]);
+            return 1;
+        }
+        /* state, scratch and work at page offsets 0, 2048 and 1024 (colloc_pf.h) */
+        r->arena = aligned_alloc(4096, 4096 * (3 * pages + 1));
+        r->state = (float *)(void *)r->arena;
+        r->scratch = (float *)(void *)(r->arena + 4096 * pages + 2048);
+        r->work = (uint32_t *)(void *)(r->arena + 4096 * 2 * pages + 1024);
+        r->dt = malloc(sizeof(double) * (size_t)frames);
+        r->frame = 0;
+        r->done = 0;
+        init(&prm, 1, 1, n, w, h, r->state, &r->lost);
+        for (; r->frame < 20; ++r->frame) {
+            r->step(&prm, 1, r->frame, 1, n, &im, lut, &top, &bottom, r->state, r->scratch,
+                    r->work, &r->lost, r->det);
+        }
+    }
+    /* turns of TURN timed frames; the first WARM after a switch refill the caches, untimed */
+    while (run[libs - 1].done < frames) {
+        for (int l = 0; l < libs; ++l) {
+            lib_run *r = &run[l];
+            for (int k = 0; k < WARM + TURN && r->done < frames; ++k, ++r->frame) {
+                const double t0 = now_s();
+                r->step(&prm, 1, r->frame, 1, n, &im, lut, &top, &bottom, r->state, r->scratch,
+                        r->work, &r->lost, r->det);
+                const double dt = now_s() - t0;
+                if (k >= WARM) {
+                    r->dt[r->done++] = dt;
+                }
+            }
+        }
+    }
+    printf("N=%u %s, %d frames each, ns/particle/frame:\n", n,
+           lost_pair ? "target lost" : "landmark present", frames);
+    for (int l = 0; l < libs; ++l) {
+        lib_run *r = &run[l];
+        const int same = memcmp(r->state, run[0].state, sizeof(float) * 5 * n) == 0;
+        qsort(r->dt, (size_t)frames, sizeof(double), by_value);
+        printf("  %-40s median %7.3f  p10 %7.3f%s\n", argv[3 + l],
+               r->dt[frames / 2] / n * 1e9, r->dt[frames / 10] / n * 1e9,
+               same ? "" : "  STATE DIFFERS from the first");
+    }
+    for (int l = 0; l < libs; ++l) {
+        free(run[l].dt);
+        free(run[l].arena);
+    }
+    free(img);
+    free(lut);
+    return 0;
+}
