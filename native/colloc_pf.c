@@ -2,7 +2,7 @@
  *
  * Portable C11. Float arithmetic follows the spec's operation order and must be built with
  * -ffp-contract=off so that no FMA changes the rounding (parity with NumPy and Warp).
- * Per target the frame runs as: predict (state -> scratch, vectorisable), weight (scratch ->
+ * Per target the frame runs as: predict (state -> scratch, colloc_predict.c), weight (scratch ->
  * hits, colloc_weigh.c), prefix sum and resampling (branch-free indices, then a gather scratch
  * -> state; colloc_resample.c), estimate.
  */

@@ -229,7 +229,14 @@ void colloc_resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t
         for (uint32_t j0 = 0; j0 < n; j0 += QCHUNK) {
             const uint32_t m = n - j0 < QCHUNK ? n - j0 : QCHUNK;
             quotients_f64(cum + j0, m, (double)n, (double)r, (double)total, inv_total, q);
-            for (uint32_t k = 0; k < m; ++k) {
+            uint32_t k = 0;
+            for (; k + 4 <= m; k += 4) { /* unrolled: the loop's own instructions cost as much */
+                mark[q[k]] = j0 + k + 1;
+                mark[q[k + 1]] = j0 + k + 2;
+                mark[q[k + 2]] = j0 + k + 3;
+                mark[q[k + 3]] = j0 + k + 4;
+            }
+            for (; k < m; ++k) {
                 mark[q[k]] = j0 + k + 1;
             }
         }
