@@ -2,7 +2,8 @@
  *
  * `ab N FRAMES lib.so...` loads each library (dlopen, local symbols), gives each its own
  * buffers, and steps them in turns of 16 frames on the same synthetic frame (`bench_colloc_pf.c`'s
- * scene; LOST=1 in the environment: a pair that is not in it, so the target stays lost). The
+ * scene; LOST=1 in the environment: a pair that is not in it, so the target stays lost; SIMD=0
+ * or 1: cap the instruction set as colloc_pf_simd does). The
  * host's slow phases (seconds long on the shared build boxes) then fall on every library alike,
  * which separate runs of two binaries cannot promise. Prints the median and 10th percentile
  * frame time of each, and says so if their particle states differ (they must not).
@@ -90,12 +91,18 @@ int main(int argc, char **argv)
         lib_run *r = &run[l];
         /* ISO C has no object-to-function pointer cast; POSIX guarantees the bytes match */
         void *sym_step = dlsym(so, "colloc_pf_step"), *sym_init = dlsym(so, "colloc_pf_init");
+        void *sym_simd = dlsym(so, "colloc_pf_simd");
         init_fn init;
+        int (*simd)(int);
         memcpy(&r->step, &sym_step, sizeof r->step);
         memcpy(&init, &sym_init, sizeof init);
-        if (sym_step == NULL || sym_init == NULL) {
-            fprintf(stderr, "%s: no colloc_pf_step/colloc_pf_init\n", argv[3 + l]);
+        memcpy(&simd, &sym_simd, sizeof simd);
+        if (sym_step == NULL || sym_init == NULL || sym_simd == NULL) {
+            fprintf(stderr, "%s: no colloc_pf_step/init/simd\n", argv[3 + l]);
             return 1;
+        }
+        if (getenv("SIMD") != NULL) {
+            simd(atoi(getenv("SIMD")));
         }
         /* state, scratch and work at page offsets 0, 2048 and 1024 (colloc_pf.h) */
         r->arena = aligned_alloc(4096, 4096 * (3 * pages + 1));
@@ -126,8 +133,9 @@ int main(int argc, char **argv)
             }
         }
     }
-    printf("N=%u %s, %d frames each, ns/particle/frame:\n", n,
-           lost_pair ? "target lost" : "landmark present", frames);
+    printf("N=%u %s, %d frames each, SIMD cap %s, ns/particle/frame:\n", n,
+           lost_pair ? "target lost" : "landmark present", frames,
+           getenv("SIMD") != NULL ? getenv("SIMD") : "none");
     for (int l = 0; l < libs; ++l) {
         lib_run *r = &run[l];
         const int same = memcmp(r->state, run[0].state, sizeof(float) * 5 * n) == 0;
