@@ -320,8 +320,9 @@ __attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m
     /* test t of particle k at MAP_BLOCK t + k */
     int32_t off[8 * MAP_BLOCK] __attribute__((aligned(32)));
     static const int ROW[8] = {0, 1, 2, 3, 4, 5, 4, 5}, COL[8] = {0, 0, 0, 0, 1, 1, 2, 2};
-    for (; i + MAP_BLOCK <= n; i += MAP_BLOCK) {
-        for (uint32_t k = 0; k < MAP_BLOCK; k += 8) {
+    for (uint32_t len; i + 8 <= n; i += len) {
+        len = n - i >= MAP_BLOCK ? MAP_BLOCK : (n - i) & ~7u;
+        for (uint32_t k = 0; k < len; k += 8) {
             const __m256 xi = _mm256_loadu_ps(x + i + k), yi = _mm256_loadu_ps(y + i + k);
             const __m256 si = _mm256_loadu_ps(s + i + k);
             const __m256 d25 = _mm256_mul_ps(q, si), d75 = _mm256_mul_ps(h3, si);
@@ -344,7 +345,7 @@ __attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m
                                    _mm256_add_epi32(r[ROW[t]], cx[COL[t]]));
             }
         }
-        hits += map_flags(bits, off, MAP_BLOCK, MAP_BLOCK, hit + i);
+        hits += map_flags(bits, off, MAP_BLOCK, len, hit + i);
     }
     return hits + weigh_map_scalar(m, i, n, x, y, s, hit);
 }
