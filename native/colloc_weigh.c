@@ -232,12 +232,21 @@ __attribute__((target("avx2"))) static uint32_t weigh_avx2(const colloc_image *i
 
 /* 16 lanes with AVX-512F: compares give lane masks directly, and masked gathers keep a
  * per-lane default (pixel 0, the last LUT entry), so no blends are needed. */
-__attribute__((target("avx512f"))) static inline __mmask16 zbits(
-    const uint8_t *pix, const int *lut, __m512i off, __mmask16 inside, __m512i pixel0,
-    __m512i lut_last, __m512i mask)
+/* 16 lanes: the 4 bytes ending with the pixel at off + 3 where `inside` (pixel 0, off = -1,
+ * would read before the image: those lanes keep pixel0). */
+__attribute__((target("avx512f"))) static inline __m512i zpix(const uint8_t *pix, __m512i off,
+                                                              __mmask16 inside, __m512i pixel0)
 {
     const __mmask16 gather = _mm512_mask_cmpneq_epi32_mask(inside, off, _mm512_set1_epi32(-1));
-    const __m512i v = _mm512_mask_i32gather_epi32(pixel0, gather, off, pix, 1);
+    return _mm512_mask_i32gather_epi32(pixel0, gather, off, pix, 1);
+}
+
+/* Lanes where pixel bytes v (from zpix) are inside and carry a bit of mask. */
+__attribute__((target("avx512f"))) static inline __mmask16 zclass(const int *lut, __m512i v,
+                                                                   __mmask16 inside,
+                                                                   __m512i lut_last,
+                                                                   __m512i mask)
+{
     const __m512i idx = _mm512_or_si512(
         _mm512_or_si512(_mm512_and_si512(_mm512_srli_epi32(v, 1), _mm512_set1_epi32(0x7c00)),
                         _mm512_and_si512(_mm512_srli_epi32(v, 14), _mm512_set1_epi32(0x3e0))),
@@ -248,26 +257,44 @@ __attribute__((target("avx512f"))) static inline __mmask16 zbits(
     return _mm512_mask_test_epi32_mask(inside, e, mask);
 }
 
+__attribute__((target("avx512f"))) static inline __mmask16 zbits(
+    const uint8_t *pix, const int *lut, __m512i off, __mmask16 inside, __m512i pixel0,
+    __m512i lut_last, __m512i mask)
+{
+    return zclass(lut, zpix(pix, off, inside, pixel0), inside, lut_last, mask);
+}
+
 typedef struct {
     const uint8_t *pix;
     const int *lut;
     __m512i w, h, stride, pixel0, lut_last, top, bottom;
 } zctx;
 
-__attribute__((target("avx512f"))) static inline __mmask16 zpair(const zctx *c, __m512i ix,
-                                                                  __m512 ya, __m512 yb)
+/* The read offsets (pixel offset - 1; 0 when outside) and inside flags of a test pair's pixels
+ * at column ix, rows floor(ya) and floor(yb). */
+__attribute__((target("avx512f"))) static inline void zoffs(const zctx *c, __m512i ix,
+                                                            __m512 ya, __m512 yb, __m512i off[2],
+                                                            __mmask16 in[2])
 {
     const __mmask16 in_x = _mm512_cmplt_epu32_mask(ix, c->w);
     const __m512i col3 = _mm512_add_epi32(_mm512_add_epi32(ix, ix),
                                           _mm512_add_epi32(ix, _mm512_set1_epi32(-1)));
     const __m512i iya = _mm512_cvttps_epi32(_mm512_floor_ps(ya));
     const __m512i iyb = _mm512_cvttps_epi32(_mm512_floor_ps(yb));
-    const __mmask16 in_a = in_x & _mm512_cmplt_epu32_mask(iya, c->h);
-    const __mmask16 in_b = in_x & _mm512_cmplt_epu32_mask(iyb, c->h);
-    const __m512i off_a = _mm512_maskz_add_epi32(in_a, _mm512_mullo_epi32(iya, c->stride), col3);
-    const __m512i off_b = _mm512_maskz_add_epi32(in_b, _mm512_mullo_epi32(iyb, c->stride), col3);
-    return zbits(c->pix, c->lut, off_a, in_a, c->pixel0, c->lut_last, c->top)
-           & zbits(c->pix, c->lut, off_b, in_b, c->pixel0, c->lut_last, c->bottom);
+    in[0] = in_x & _mm512_cmplt_epu32_mask(iya, c->h);
+    in[1] = in_x & _mm512_cmplt_epu32_mask(iyb, c->h);
+    off[0] = _mm512_maskz_add_epi32(in[0], _mm512_mullo_epi32(iya, c->stride), col3);
+    off[1] = _mm512_maskz_add_epi32(in[1], _mm512_mullo_epi32(iyb, c->stride), col3);
+}
+
+__attribute__((target("avx512f"))) static inline __mmask16 zpair(const zctx *c, __m512i ix,
+                                                                  __m512 ya, __m512 yb)
+{
+    __m512i off[2];
+    __mmask16 in[2];
+    zoffs(c, ix, ya, yb, off, in);
+    return zbits(c->pix, c->lut, off[0], in[0], c->pixel0, c->lut_last, c->top)
+           & zbits(c->pix, c->lut, off[1], in[1], c->pixel0, c->lut_last, c->bottom);
 }
 
 __attribute__((target("avx512f"))) static uint32_t weigh_avx512(const colloc_image *img,
@@ -293,24 +320,42 @@ __attribute__((target("avx512f"))) static uint32_t weigh_avx512(const colloc_ima
     const __m512 half = _mm512_set1_ps(0.5f), mq = _mm512_set1_ps(-0.25f);
     const __m512i one = _mm512_set1_epi32(1);
     uint32_t hits = 0, i = 0;
-    for (; i + 16 <= n; i += 16) {
-        const __m512 xi = _mm512_loadu_ps(x + i), yi = _mm512_loadu_ps(y + i);
-        const __m512 si = _mm512_loadu_ps(s + i);
-        const __m512 d25 = _mm512_mul_ps(q, si);
-        const __m512i ix0 = _mm512_cvttps_epi32(_mm512_floor_ps(xi));
-        __mmask16 ok = zpair(&c, ix0, _mm512_sub_ps(yi, d25), _mm512_add_ps(yi, d25));
-        if (ok) {
-            const __m512 d75 = _mm512_mul_ps(h3, si), d50 = _mm512_mul_ps(half, si);
-            const __m512 ya = _mm512_sub_ps(yi, d50), yb = _mm512_add_ps(yi, d50);
-            ok &= zpair(&c, ix0, _mm512_sub_ps(yi, d75), _mm512_add_ps(yi, d75));
-            const __m512i ixl =
-                _mm512_cvttps_epi32(_mm512_floor_ps(_mm512_add_ps(xi, _mm512_mul_ps(mq, si))));
-            ok &= zpair(&c, ixl, ya, yb);
-            const __m512i ixr = _mm512_cvttps_epi32(_mm512_floor_ps(_mm512_add_ps(xi, d25)));
-            ok &= zpair(&c, ixr, ya, yb);
+    /* as in weigh_avx2: the first pair's pixels of a block are read before any is tested */
+    enum { B = 64 };
+    __m512i first[B / 16][2];
+    __mmask16 inside[B / 16][2];
+    for (uint32_t len; i + 16 <= n; i += len) {
+        len = n - i >= B ? B : (n - i) & ~15u;
+        for (uint32_t k = 0; k < len; k += 16) {
+            const __m512 yi = _mm512_loadu_ps(y + i + k);
+            const __m512 d25 = _mm512_mul_ps(q, _mm512_loadu_ps(s + i + k));
+            const __m512i ix0 = _mm512_cvttps_epi32(_mm512_floor_ps(_mm512_loadu_ps(x + i + k)));
+            __m512i off[2];
+            zoffs(&c, ix0, _mm512_sub_ps(yi, d25), _mm512_add_ps(yi, d25), off, inside[k / 16]);
+            first[k / 16][0] = zpix(c.pix, off[0], inside[k / 16][0], c.pixel0);
+            first[k / 16][1] = zpix(c.pix, off[1], inside[k / 16][1], c.pixel0);
         }
-        _mm512_storeu_si512((void *)(hit + i), _mm512_maskz_mov_epi32(ok, one));
-        hits += (uint32_t)__builtin_popcount((unsigned)ok);
+        for (uint32_t k = 0; k < len; k += 16) {
+            const __mmask16 *in = inside[k / 16];
+            __mmask16 ok = zclass(c.lut, first[k / 16][0], in[0], c.lut_last, c.top)
+                           & zclass(c.lut, first[k / 16][1], in[1], c.lut_last, c.bottom);
+            if (ok) {
+                const __m512 xi = _mm512_loadu_ps(x + i + k), yi = _mm512_loadu_ps(y + i + k);
+                const __m512 si = _mm512_loadu_ps(s + i + k);
+                const __m512 d75 = _mm512_mul_ps(h3, si), d50 = _mm512_mul_ps(half, si);
+                const __m512 ya = _mm512_sub_ps(yi, d50), yb = _mm512_add_ps(yi, d50);
+                const __m512i ix0 = _mm512_cvttps_epi32(_mm512_floor_ps(xi));
+                ok &= zpair(&c, ix0, _mm512_sub_ps(yi, d75), _mm512_add_ps(yi, d75));
+                const __m512i ixl = _mm512_cvttps_epi32(
+                    _mm512_floor_ps(_mm512_add_ps(xi, _mm512_mul_ps(mq, si))));
+                ok &= zpair(&c, ixl, ya, yb);
+                const __m512i ixr = _mm512_cvttps_epi32(
+                    _mm512_floor_ps(_mm512_add_ps(xi, _mm512_mul_ps(q, si))));
+                ok &= zpair(&c, ixr, ya, yb);
+            }
+            _mm512_storeu_si512((void *)(hit + i + k), _mm512_maskz_mov_epi32(ok, one));
+            hits += (uint32_t)__builtin_popcount((unsigned)ok);
+        }
     }
     return hits + weigh_avx2(img, lut, top, bottom, i, n, x, y, s, hit);
 }
