@@ -1,9 +1,9 @@
 /* Step 1 of docs/tracker-kernel.md, predict: a vector loop over the particles of one target.
  *
- * The portable loop is plain C that compilers vectorise. With AVX2, the same operations in the
- * same order are written with intrinsics, for one reason: Irwin-Hall's sum of a hash's four
- * bytes is two multiply-add instructions (vpmaddubsw, vpmaddwd) there, against nine shifts,
- * masks and adds in the compiled loop. Results are identical.
+ * The portable loop is plain C that compilers vectorise. With AVX2 (and no AVX-512), the same
+ * operations in the same order are written with intrinsics, for one reason: Irwin-Hall's sum of
+ * a hash's four bytes is two multiply-add instructions (vpmaddubsw, vpmaddwd) there, against
+ * nine shifts, masks and adds in the compiled loop. Results are identical.
  */
 #include "colloc_predict.h"
 
@@ -183,8 +183,10 @@ void colloc_predict(const colloc_pf_params *p, uint32_t fkey, uint32_t g0, uint3
 {
     uint32_t i = 0;
 #ifdef COLLOC_HAVE_AVX2
+    /* level 1 only: on an AVX-512 CPU the compiler's 16-lane clone of the portable loop is
+     * faster than these 8 lanes (lost targets 20 % slower on a Xeon with them) */
     const int cpu = colloc_weigh_simd_level();
-    if ((max_level < cpu ? max_level : cpu) >= 1) {
+    if ((max_level < cpu ? max_level : cpu) == 1) {
         i = predict_avx2(p, fkey, g0, n, is_lost, w, h, in, out);
     }
 #else
