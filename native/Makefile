@@ -27,7 +27,7 @@ $(BUILD)/test_asan: $(SRC) $(HDR) $(TEST) | $(BUILD)
 $(BUILD)/test_aarch64: $(SRC) $(HDR) $(TEST) | $(BUILD)
 	$(CROSS_CC) $(CFLAGS) -static -I. $(SRC) $(TEST) -lm -o $@
 
-$(BUILD)/bench: $(SRC) $(HDR) tests/bench_colloc_pf.c | $(BUILD)
+$(BUILD)/bench: $(SRC) $(HDR) tests/bench_colloc_pf.c tests/harness.h | $(BUILD)
 	$(CC) $(CFLAGS) -O3 -I. $(SRC) tests/bench_colloc_pf.c -lm -o $@
 
 test: $(BUILD)/test_host
@@ -48,7 +48,7 @@ N ?= 4096
 FRAMES ?= 3000
 SOFLAGS = -std=c11 -O3 $(FPFLAGS) -shared -fPIC -Wl,-Bsymbolic
 
-$(BUILD)/ab: tests/ab_colloc_pf.c colloc_pf.h | $(BUILD)
+$(BUILD)/ab: tests/ab_colloc_pf.c tests/harness.h colloc_pf.h | $(BUILD)
 	$(CC) $(CFLAGS) -I. tests/ab_colloc_pf.c -ldl -o $@
 
 $(BUILD)/libab_here.so: $(SRC) $(HDR) | $(BUILD)

@@ -13,9 +13,9 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include <time.h>
 
 #include "colloc_pf.h"
+#include "harness.h"
 
 typedef colloc_status (*step_fn)(const colloc_pf_params *, uint32_t, uint32_t, uint32_t,
                                  uint32_t, const colloc_image *, const uint16_t *,
@@ -28,26 +28,12 @@ enum { MAX_LIBS = 8, TURN = 16, WARM = 2 };
 
 typedef struct {
     step_fn step;
-    float *state, *scratch;
-    uint32_t *work;
-    uint8_t *arena, lost;
+    placed_buffers buf;
+    uint8_t lost;
     double det[COLLOC_DET_FIELDS], *dt;
     uint32_t frame;
     int done;
 } lib_run;
-
-static double now_s(void)
-{
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-}
-
-static int by_value(const void *a, const void *b)
-{
-    const double x = *(const double *)a, y = *(const double *)b;
-    return (x > y) - (x < y);
-}
 
 int main(int argc, char **argv)
 {
@@ -58,29 +44,14 @@ int main(int argc, char **argv)
     }
     const uint32_t n = (uint32_t)atoi(argv[1]);
     const int frames = atoi(argv[2]), libs = argc - 3;
-    const uint32_t w = 640, h = 480;
+    const uint32_t w = SCENE_W, h = SCENE_H;
     uint8_t *img = malloc((size_t)w * h * 3);
     uint16_t *lut = calloc(COLLOC_LUT_SIZE, sizeof *lut);
-    for (size_t i = 0; i < (size_t)w * h * 3; ++i) {
-        img[i] = (uint8_t)((i * 2654435761u) >> 24); /* busy background */
-    }
-    lut[(0u << 10) | (31u << 5) | 0u] = 1; /* pure green: top */
-    lut[(0u << 10) | (0u << 5) | 31u] = 2; /* pure red: bottom */
-    for (uint32_t y = 160; y < 320; ++y) {
-        for (uint32_t x = 300; x < 330; ++x) {
-            uint8_t *p = img + ((size_t)y * w + x) * 3;
-            p[0] = 0;
-            p[1] = y < 240 ? 255 : 0;
-            p[2] = y < 240 ? 0 : 255;
-        }
-    }
+    scene_fill(img, lut, 1);
     const int lost_pair = getenv("LOST") != NULL;
     const uint16_t top = lost_pair ? 4 : 1, bottom = lost_pair ? 8 : 2;
-    /* PFParams.for_particles(n) defaults (colloc/tracker/params.py) */
-    colloc_pf_params prm = {4.0f, 8.0f, 1.0f, 0.95f, 0.05f, 3.0f, 120.0f, 0.05f, 25.0f, 0.01f,
-                            n <= 524287u ? 4096u : (uint32_t)(0x7fffffffu / n), 1};
+    colloc_pf_params prm = harness_params(n);
     const colloc_image im = {img, w, h, (size_t)w * 3};
-    const size_t pages = (sizeof(float) * 5 * n + 4095) / 4096 + 1;
     lib_run run[MAX_LIBS];
     for (int l = 0; l < libs; ++l) {
         void *so = dlopen(argv[3 + l], RTLD_NOW | RTLD_LOCAL);
@@ -104,18 +75,14 @@ int main(int argc, char **argv)
         if (getenv("SIMD") != NULL) {
             simd(atoi(getenv("SIMD")));
         }
-        /* state, scratch and work at page offsets 0, 2048 and 1024 (colloc_pf.h) */
-        r->arena = aligned_alloc(4096, 4096 * (3 * pages + 1));
-        r->state = (float *)(void *)r->arena;
-        r->scratch = (float *)(void *)(r->arena + 4096 * pages + 2048);
-        r->work = (uint32_t *)(void *)(r->arena + 4096 * 2 * pages + 1024);
+        r->buf = placed_alloc(n);
         r->dt = malloc(sizeof(double) * (size_t)frames);
         r->frame = 0;
         r->done = 0;
-        init(&prm, 1, 1, n, w, h, r->state, &r->lost);
+        init(&prm, 1, 1, n, w, h, r->buf.state, &r->lost);
         for (; r->frame < 20; ++r->frame) {
-            r->step(&prm, 1, r->frame, 1, n, &im, lut, &top, &bottom, r->state, r->scratch,
-                    r->work, &r->lost, r->det);
+            r->step(&prm, 1, r->frame, 1, n, &im, lut, &top, &bottom, r->buf.state,
+                    r->buf.scratch, r->buf.work, &r->lost, r->det);
         }
     }
     /* turns of TURN timed frames; the first WARM after a switch refill the caches, untimed */
@@ -124,8 +91,8 @@ int main(int argc, char **argv)
             lib_run *r = &run[l];
             for (int k = 0; k < WARM + TURN && r->done < frames; ++k, ++r->frame) {
                 const double t0 = now_s();
-                r->step(&prm, 1, r->frame, 1, n, &im, lut, &top, &bottom, r->state, r->scratch,
-                        r->work, &r->lost, r->det);
+                r->step(&prm, 1, r->frame, 1, n, &im, lut, &top, &bottom, r->buf.state,
+                        r->buf.scratch, r->buf.work, &r->lost, r->det);
                 const double dt = now_s() - t0;
                 if (k >= WARM) {
                     r->dt[r->done++] = dt;
@@ -138,7 +105,7 @@ int main(int argc, char **argv)
            getenv("SIMD") != NULL ? getenv("SIMD") : "none");
     for (int l = 0; l < libs; ++l) {
         lib_run *r = &run[l];
-        const int same = memcmp(r->state, run[0].state, sizeof(float) * 5 * n) == 0;
+        const int same = memcmp(r->buf.state, run[0].buf.state, sizeof(float) * 5 * n) == 0;
         qsort(r->dt, (size_t)frames, sizeof(double), by_value);
         printf("  %-40s median %7.3f  p10 %7.3f%s\n", argv[3 + l],
                r->dt[frames / 2] / n * 1e9, r->dt[frames / 10] / n * 1e9,
@@ -146,7 +113,7 @@ int main(int argc, char **argv)
     }
     for (int l = 0; l < libs; ++l) {
         free(run[l].dt);
-        free(run[l].arena);
+        free(run[l].buf.arena);
     }
     free(img);
     free(lut);
