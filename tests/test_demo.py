@@ -13,7 +13,7 @@ from colloc.demo import Forger
 @pytest.mark.timeout(240)
 def test_demo_runs_end_to_end(tmp_path):
     out = tmp_path / "demo"
-    run = subprocess.run([sys.executable, "-m", "colloc.cli", "demo", "--duration", "22",
+    run = subprocess.run([sys.executable, "-m", "colloc.cli", "demo", "--duration", "30",
                           "--out", str(out), "--particles", "2048"],
                          capture_output=True, text=True, timeout=200)
     assert run.returncode == 0, run.stderr[-2000:]
