@@ -2,7 +2,7 @@
  * particles and their test pixels sit in a small box. Classifying that box once per frame (a
  * byte per pixel: bit 0 the top colour, bit 1 the bottom; 8 pixels per gather with AVX2) turns
  * each test into one read from a small cache-resident map instead of a pixel read and a
- * dependent LUT read. The box must fit the caller's buffer (a few bytes per particle), so its
+ * dependent class table read. The box must fit the caller's buffer (a few bytes per particle), so its
  * cost follows the target's size in the image, never the frame's; a spread-out (lost) target
  * keeps the direct tests of colloc_weigh.c. Results are identical either way.
  */
@@ -106,87 +106,111 @@ static int map_box(uint32_t n, const float *x, const float *y, const float *s, i
 }
 
 /* Class bytes of n pixels from px (bit 0 the top colour, bit 1 the bottom). */
-static void classify_scalar(const uint8_t *px, uint32_t n, const uint16_t *lut, uint16_t top,
-                            uint16_t bottom, uint8_t *out)
+static void classify_scalar(const uint8_t *px, uint32_t n, const uint8_t *classes, uint8_t *out)
 {
     for (uint32_t c = 0; c < n; ++c, px += 3) {
-        const uint32_t e = lut[lut_index(px)];
-        out[c] = (uint8_t)((uint32_t)((e & top) != 0) | (uint32_t)((e & bottom) != 0) << 1);
+        out[c] = classes[lut_index(px)];
+    }
+}
+
+/* Class bytes of `rows` rows of n pixels, the first at px (image rows row_stride apart), into
+ * out (rows w bytes apart). */
+static void classify_rows_scalar(const uint8_t *px, size_t row_stride, uint32_t rows, uint32_t n,
+                                 const uint8_t *classes, uint8_t *out, uint32_t w)
+{
+    for (uint32_t r = 0; r < rows; ++r, px += row_stride, out += w) {
+        classify_scalar(px, n, classes, out);
     }
 }
 
 #ifdef COLLOC_HAVE_AVX2
-/* classify_scalar 8 pixels at a time: the LUT indices in vector lanes, one gather of the LUT
- * entries. It reads 4 bytes past the last pixel, so the caller passes `end`, the first byte
- * past the image: the last pixels before it go through the scalar loop. */
-__attribute__((target("avx2"))) static void classify_avx2(const uint8_t *px, uint32_t n,
-                                                          const uint8_t *end,
-                                                          const uint16_t *lut, uint16_t top,
-                                                          uint16_t bottom, uint8_t *out)
+/* classify_rows_scalar 8 pixels at a time: the 8 table indices computed in vector lanes, then
+ * 8 byte reads (a gather of 8 costs more than these on Zen 3). A row's last group overlaps the
+ * one before (it ends at the row's last pixel), so a row of >= 8 pixels has no scalar tail
+ * (boxes are 30-40 pixels wide). A group reads 4 bytes past its last pixel, so the caller
+ * passes `end`, the first byte past the image: a group that would read it goes through the
+ * scalar loop. */
+__attribute__((target("avx2"))) static void classify_rows_avx2(const uint8_t *px,
+                                                               size_t row_stride, uint32_t rows,
+                                                               uint32_t n, const uint8_t *end,
+                                                               const uint8_t *classes,
+                                                               uint8_t *out, uint32_t w)
 {
     /* pixel k of a 12-byte group into 32-bit lane k as b | g << 8 | r << 16 */
     const __m256i spread = _mm256_setr_epi8(0, 1, 2, -1, 3, 4, 5, -1, 6, 7, 8, -1, 9, 10, 11, -1,
                                             0, 1, 2, -1, 3, 4, 5, -1, 6, 7, 8, -1, 9, 10, 11, -1);
-    const __m256i last_idx = _mm256_set1_epi32(COLLOC_LUT_SIZE - 1);
-    const __m256i lut_last = _mm256_set1_epi32(lut[COLLOC_LUT_SIZE - 1]);
-    const __m256i mtop = _mm256_set1_epi32(top), mbot = _mm256_set1_epi32(bottom);
-    const __m256i one = _mm256_set1_epi32(1), two = _mm256_set1_epi32(2);
-    const __m256i zero = _mm256_setzero_si256(), ones = _mm256_set1_epi32(-1);
-    const int *lut32 = (const int *)(const void *)lut;
-    uint32_t c = 0;
-    for (; c + 8 <= n && (size_t)(end - px) >= 28; c += 8, px += 24) {
-        const __m256i raw = _mm256_inserti128_si256(
-            _mm256_castsi128_si256(_mm_loadu_si128((const __m128i *)(const void *)px)),
-            _mm_loadu_si128((const __m128i *)(const void *)(px + 12)), 1);
-        const __m256i v = _mm256_shuffle_epi8(raw, spread);
-        /* idx = (b >> 3) << 10 | (g >> 3) << 5 | r >> 3 */
-        const __m256i idx = _mm256_or_si256(
-            _mm256_or_si256(_mm256_and_si256(_mm256_slli_epi32(v, 7), _mm256_set1_epi32(0x7c00)),
-                            _mm256_and_si256(_mm256_srli_epi32(v, 6), _mm256_set1_epi32(0x3e0))),
-            _mm256_and_si256(_mm256_srli_epi32(v, 19), _mm256_set1_epi32(0x1f)));
-        /* the last entry's 4-byte read would end past the LUT: it comes from lut_last */
-        const __m256i at_last = _mm256_cmpeq_epi32(idx, last_idx);
-        __m256i e = _mm256_mask_i32gather_epi32(zero, lut32, idx,
-                                                _mm256_xor_si256(at_last, ones), 2);
-        e = _mm256_blendv_epi8(e, lut_last, at_last);
-        const __m256i no_top = _mm256_cmpeq_epi32(_mm256_and_si256(e, mtop), zero);
-        const __m256i no_bot = _mm256_cmpeq_epi32(_mm256_and_si256(e, mbot), zero);
-        const __m256i cls = _mm256_or_si256(_mm256_andnot_si256(no_top, one),
-                                            _mm256_andnot_si256(no_bot, two));
-        /* 8 int32 -> 8 bytes: pack within each 128-bit half, then one dword from each */
-        const __m256i p16 = _mm256_packus_epi32(cls, cls);
-        const __m256i p8 = _mm256_packus_epi16(p16, p16);
-        const uint32_t lo = (uint32_t)_mm_cvtsi128_si32(_mm256_castsi256_si128(p8));
-        const uint32_t hi = (uint32_t)_mm_cvtsi128_si32(_mm256_extracti128_si256(p8, 1));
-        memcpy(out + c, &lo, 4);
-        memcpy(out + c + 4, &hi, 4);
+    const __m256i m_b = _mm256_set1_epi32(0x7c00), m_g = _mm256_set1_epi32(0x3e0);
+    const __m256i m_r = _mm256_set1_epi32(0x1f);
+    if (n < 8) {
+        classify_rows_scalar(px, row_stride, rows, n, classes, out, w);
+        return;
     }
-    classify_scalar(px, n - c, lut, top, bottom, out + c);
+    for (uint32_t r = 0; r < rows; ++r, px += row_stride, out += w) {
+        for (uint32_t c = 0;; c = c + 16 <= n ? c + 8 : n - 8) {
+            const uint8_t *p = px + 3 * (size_t)c;
+            if ((size_t)(end - p) < 28) {
+                classify_scalar(p, n - c, classes, out + c);
+                break;
+            }
+            const __m256i raw = _mm256_inserti128_si256(
+                _mm256_castsi128_si256(_mm_loadu_si128((const __m128i *)(const void *)p)),
+                _mm_loadu_si128((const __m128i *)(const void *)(p + 12)), 1);
+            const __m256i v = _mm256_shuffle_epi8(raw, spread);
+            /* idx = (b >> 3) << 10 | (g >> 3) << 5 | r >> 3 */
+            const __m256i idx = _mm256_or_si256(
+                _mm256_or_si256(_mm256_and_si256(_mm256_slli_epi32(v, 7), m_b),
+                                _mm256_and_si256(_mm256_srli_epi32(v, 6), m_g)),
+                _mm256_and_si256(_mm256_srli_epi32(v, 19), m_r));
+            /* two lanes per 8-byte read, as in map_flags */
+            uint64_t q[4] __attribute__((aligned(32)));
+            _mm256_store_si256((__m256i *)(void *)q, idx);
+            uint8_t *o = out + c;
+            for (int k = 0; k < 4; ++k) {
+                o[2 * k] = classes[(uint32_t)q[k]];
+                o[2 * k + 1] = classes[q[k] >> 32];
+            }
+            if (c + 8 == n) {
+                break;
+            }
+        }
+    }
 }
 #endif
 
-static void classify(const colloc_image *img, const uint8_t *px, uint32_t n, int level,
-                     const uint16_t *lut, uint16_t top, uint16_t bottom, uint8_t *out)
+/* Class bytes of the box rows [r0, r1) at image columns [c0, c1) of the box; the rest of the
+ * box is 0. */
+static void classify_box(const colloc_image *img, const uint8_t *classes, const classmap *m,
+                         int32_t r0, int32_t r1, int32_t c0, int32_t c1, int level, uint8_t *buf)
 {
+    const size_t w = m->w;
+    const uint8_t *px = img->pixels + (size_t)(m->y0 + r0) * img->row_stride
+                        + 3 * (size_t)(m->x0 + c0);
+    uint8_t *out = buf + (size_t)r0 * w + (size_t)c0;
+    const uint32_t rows = (uint32_t)(r1 - r0), n = (uint32_t)(c1 - c0);
+    if (c0 > 0 || (size_t)c1 < w) {
+        for (int32_t r = r0; r < r1; ++r) {
+            memset(buf + (size_t)r * w, 0, (size_t)c0);
+            memset(buf + (size_t)r * w + (size_t)c1, 0, w - (size_t)c1);
+        }
+    }
 #ifdef COLLOC_HAVE_AVX2
     if (level >= 1) {
         const uint8_t *end = img->pixels + (size_t)(img->height - 1) * img->row_stride
                              + 3 * (size_t)img->width;
-        classify_avx2(px, n, end, lut, top, bottom, out);
+        classify_rows_avx2(px, img->row_stride, rows, n, end, classes, out, m->w);
         return;
     }
 #else
-    (void)img;
     (void)level;
 #endif
-    classify_scalar(px, n, lut, top, bottom, out);
+    classify_rows_scalar(px, img->row_stride, rows, n, classes, out, m->w);
 }
 
 /* Classifies the box of the n particles' test pixels into buf (cap bytes); 0 when it does not
  * fit (then the direct tests run). */
-static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
-                     uint16_t bottom, uint32_t n, const float *x, const float *y, const float *s,
-                     int level, uint8_t *buf, size_t cap, classmap *m)
+static int map_build(const colloc_image *img, const uint8_t *classes, uint32_t n, const float *x,
+                     const float *y, const float *s, int level, uint8_t *buf, size_t cap,
+                     classmap *m)
 {
     /* a sample's box is inside the whole box: a lost target's spread is seen from a few */
     const uint32_t few = n < 64 ? n : 64;
@@ -195,21 +219,19 @@ static int map_build(const colloc_image *img, const uint16_t *lut, uint16_t top,
         return 0;
     }
     const int32_t w = (int32_t)m->w, h = (int32_t)m->h, bx0 = m->x0, by0 = m->y0;
-    /* the box columns [c0, c1) that are image columns */
+    /* the box columns [c0, c1) and rows [r0, r1) that lie in the image */
     const int32_t c0 = bx0 < 0 ? -bx0 : 0;
     const int32_t right = (int32_t)img->width - bx0;
     const int32_t c1 = right < w ? (right > c0 ? right : c0) : w;
-    for (int32_t r = 0; r < h; ++r) {
-        uint8_t *out = buf + (size_t)r * (size_t)w;
-        const int32_t iy = by0 + r;
-        if (iy < 0 || iy >= (int32_t)img->height || c0 >= c1) {
-            memset(out, 0, (size_t)w);
-            continue;
-        }
-        memset(out, 0, (size_t)c0);
-        memset(out + c1, 0, (size_t)(w - c1));
-        const uint8_t *px = img->pixels + (size_t)iy * img->row_stride + 3 * (size_t)(bx0 + c0);
-        classify(img, px, (uint32_t)(c1 - c0), level, lut, top, bottom, out + c0);
+    const int32_t r0 = by0 < 0 ? (-by0 < h ? -by0 : h) : 0;
+    const int32_t below = (int32_t)img->height - by0;
+    const int32_t r1 = below < h ? (below > r0 ? below : r0) : h;
+    memset(buf, 0, (size_t)r0 * (size_t)w);
+    memset(buf + (size_t)r1 * (size_t)w, 0, (size_t)(h - r1) * (size_t)w);
+    if (c0 < c1 && r0 < r1) {
+        classify_box(img, classes, m, r0, r1, c0, c1, level, buf);
+    } else {
+        memset(buf + (size_t)r0 * (size_t)w, 0, (size_t)(r1 - r0) * (size_t)w);
     }
     m->bits = buf;
     return 1;
@@ -351,13 +373,12 @@ __attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m
 }
 #endif
 
-int colloc_classmap_weigh(const colloc_image *img, const uint16_t *lut, uint16_t top,
-                          uint16_t bottom, uint32_t n, const float *x, const float *y,
-                          const float *s, uint32_t *hit, int level, uint8_t *buf, size_t cap,
-                          uint32_t *hits)
+int colloc_classmap_weigh(const colloc_image *img, const uint8_t *classes, uint32_t n,
+                          const float *x, const float *y, const float *s, uint32_t *hit,
+                          int level, uint8_t *buf, size_t cap, uint32_t *hits)
 {
     classmap m;
-    if (!map_build(img, lut, top, bottom, n, x, y, s, level, buf, cap, &m)) {
+    if (!map_build(img, classes, n, x, y, s, level, buf, cap, &m)) {
         return 0;
     }
 #ifdef COLLOC_HAVE_AVX2

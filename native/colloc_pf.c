@@ -245,15 +245,33 @@ colloc_status colloc_pf_resample_indices(uint32_t seed, uint32_t frame, uint32_t
     return COLLOC_OK;
 }
 
+colloc_status colloc_pf_classes(const uint16_t *lut, uint32_t targets, const uint16_t *top_mask,
+                                const uint16_t *bottom_mask, uint8_t *classes)
+{
+    if (lut == NULL || top_mask == NULL || bottom_mask == NULL || classes == NULL) {
+        return COLLOC_ERR_NULL;
+    }
+    if (targets == 0) {
+        return COLLOC_ERR_SIZE;
+    }
+    for (uint32_t t = 0; t < targets; ++t) {
+        uint8_t *c = classes + (size_t)t * COLLOC_CLASS_BYTES;
+        const uint16_t top = top_mask[t], bottom = bottom_mask[t];
+        for (uint32_t i = 0; i < COLLOC_LUT_SIZE; ++i) {
+            c[i] = (uint8_t)((uint32_t)((lut[i] & top) != 0) | (uint32_t)((lut[i] & bottom) != 0) << 1);
+        }
+        memset(c + COLLOC_LUT_SIZE, 0, COLLOC_CLASS_BYTES - COLLOC_LUT_SIZE);
+    }
+    return COLLOC_OK;
+}
+
 colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint32_t frame,
                              uint32_t targets, uint32_t particles, const colloc_image *image,
-                             const uint16_t *lut, const uint16_t *top_mask,
-                             const uint16_t *bottom_mask, float *state, float *scratch,
+                             const uint8_t *classes, float *state, float *scratch,
                              uint32_t *work, uint8_t *lost, double *det)
 {
-    if (params == NULL || image == NULL || image->pixels == NULL || lut == NULL
-        || top_mask == NULL || bottom_mask == NULL || state == NULL || scratch == NULL
-        || work == NULL || lost == NULL || det == NULL) {
+    if (params == NULL || image == NULL || image->pixels == NULL || classes == NULL
+        || state == NULL || scratch == NULL || work == NULL || lost == NULL || det == NULL) {
         return COLLOC_ERR_NULL;
     }
     colloc_status st = check_sizes(targets, particles, image->width, image->height);
@@ -279,9 +297,9 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
         colloc_predict(params, fkey, t * particles, particles, lost[t] != 0, w, h, tstate,
                        scratch, use_simd);
         /* the resampling indices' half of work is free until resampling: the class map */
-        const uint32_t hits = colloc_weigh(image, lut, top_mask[t], bottom_mask[t], particles,
-                                           scratch, scratch + n, scratch + 4 * n, cum, use_simd,
-                                           use_map ? (uint8_t *)(void *)src : NULL,
+        const uint32_t hits = colloc_weigh(image, classes + (size_t)t * COLLOC_CLASS_BYTES,
+                                           particles, scratch, scratch + n, scratch + 4 * n, cum,
+                                           use_simd, use_map ? (uint8_t *)(void *)src : NULL,
                                            sizeof(uint32_t) * (n + 1));
         colloc_cumulate(particles, params->weight_lo, params->weight_hi - params->weight_lo, cum,
                         use_simd);

@@ -28,7 +28,8 @@ enum {
     COLLOC_STATE_ROWS = 5,     /* x y vx vy s */
     COLLOC_DET_FIELDS = 9,     /* u v spread_px scale_px hit_fraction detected cxx cxy cyy */
     COLLOC_PATTERN_POINTS = 4,
-    COLLOC_MAX_IMAGE_SIDE = 1048576
+    COLLOC_MAX_IMAGE_SIDE = 1048576,
+    COLLOC_CLASS_BYTES = 32832 /* one target's class table: COLLOC_LUT_SIZE entries, then 64 pad */
 };
 
 /* The test-pixel pattern (px, py) pairs, in units of the scale s. */
@@ -83,6 +84,14 @@ colloc_status colloc_pf_resample_indices(uint32_t seed, uint32_t frame, uint32_t
 /* Check params for the given particle count (also done by init and step). */
 colloc_status colloc_pf_check_params(const colloc_pf_params *params, uint32_t particles);
 
+/* The targets' class tables, built once per configuration from the colour LUT (COLLOC_LUT_SIZE
+ * colour masks) and each target's pair: classes[t * COLLOC_CLASS_BYTES + i] is 1 where lut[i]
+ * has a bit of top_mask[t], | 2 where it has a bit of bottom_mask[t]; the 64 pad bytes are 0
+ * (vector reads of the last entries end in them). A pixel test is then one byte read, with no
+ * mask test. classes: targets * COLLOC_CLASS_BYTES bytes out. */
+colloc_status colloc_pf_classes(const uint16_t *lut, uint32_t targets, const uint16_t *top_mask,
+                                const uint16_t *bottom_mask, uint8_t *classes);
+
 /* Spread T x N particles uniformly over a width x height image.
  * state: T * 5 * N floats (SoA per target: x[N] y[N] vx[N] vy[N] s[N]); lost: T bytes, set 1. */
 colloc_status colloc_pf_init(const colloc_pf_params *params, uint32_t seed, uint32_t targets,
@@ -90,7 +99,7 @@ colloc_status colloc_pf_init(const colloc_pf_params *params, uint32_t seed, uint
                              float *state, uint8_t *lost);
 
 /* One frame for every target: predict, weight, systematic resampling, estimate.
- * lut: COLLOC_LUT_SIZE colour masks; top_mask/bottom_mask: T masks (the pair's colour bits).
+ * classes: the T class tables from colloc_pf_classes.
  * state (T * 5 * N) and lost (T) are updated in place; scratch: 5 * N floats;
  * work: 2 * N + 1 uint32 (cumulative weights, then resampling indices);
  * det: T * COLLOC_DET_FIELDS doubles out. All buffers are the caller's; nothing is allocated.
@@ -100,8 +109,7 @@ colloc_status colloc_pf_init(const colloc_pf_params *params, uint32_t seed, uint
  * stores and waits ("4K aliasing": -1.3 ns/particle at N = 4096 on Zen 3). */
 colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint32_t frame,
                              uint32_t targets, uint32_t particles, const colloc_image *image,
-                             const uint16_t *lut, const uint16_t *top_mask,
-                             const uint16_t *bottom_mask, float *state, float *scratch,
+                             const uint8_t *classes, float *state, float *scratch,
                              uint32_t *work, uint8_t *lost, double *det);
 /* CDEF-END */
 

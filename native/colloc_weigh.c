@@ -15,48 +15,48 @@
 #include "colloc_pixel.h"
 #include "colloc_simd.h"
 
-/* Bits of mask carried by pixel (floor(fx), floor(fy)); 0 outside the image. Branch-free: an
+/* Class bit `bit` of pixel (floor(fx), floor(fy)); 0 outside the image. Branch-free: an
  * outside pixel reads pixel 0 and is masked, so a test costs no misprediction. */
-static inline uint32_t pixel_bits(const colloc_image *img, const uint16_t *lut, float fx,
-                                  float fy, uint32_t mask)
+static inline uint32_t pixel_bits(const colloc_image *img, const uint8_t *classes, float fx,
+                                  float fy, uint32_t bit)
 {
     const int32_t ix = floor_i(fx), iy = floor_i(fy);
     const uint32_t inside = ((uint32_t)ix < img->width) & ((uint32_t)iy < img->height);
     const size_t off = ((size_t)(uint32_t)iy * img->row_stride + 3 * (size_t)(uint32_t)ix)
                        & (0 - (size_t)inside);
-    return lut[lut_index(img->pixels + off)] & mask & (0u - inside);
+    return classes[lut_index(img->pixels + off)] & bit & (0u - inside);
 }
 
 /* Scalar test of particle (x, y, s): all 2P tests pass? PATTERN unrolled in the spec's order:
  * (0, .25), (0, .75), (-.25, .5), (.25, .5); above at y - py*s (top), below at y + py*s.
  * The first pair decides most particles; the other six run only when it passes (one branch). */
-static inline uint32_t test_one(const colloc_image *img, const uint16_t *lut, uint16_t top,
-                                uint16_t bottom, float x, float y, float s)
+static inline uint32_t test_one(const colloc_image *img, const uint8_t *cls, float x, float y,
+                                float s)
 {
     const float d25 = 0.25f * s;
-    const uint32_t first = (pixel_bits(img, lut, x, y - d25, top) != 0)
-                           & (pixel_bits(img, lut, x, y + d25, bottom) != 0);
+    const uint32_t first = (pixel_bits(img, cls, x, y - d25, 1) != 0)
+                           & (pixel_bits(img, cls, x, y + d25, 2) != 0);
     if (!first) {
         return 0;
     }
     const float d75 = 0.75f * s, d50 = 0.5f * s;
     const float xl = x + -0.25f * s, xr = x + 0.25f * s;
-    uint32_t ok = pixel_bits(img, lut, x, y - d75, top) != 0;
-    ok &= pixel_bits(img, lut, x, y + d75, bottom) != 0;
-    ok &= pixel_bits(img, lut, xl, y - d50, top) != 0;
-    ok &= pixel_bits(img, lut, xl, y + d50, bottom) != 0;
-    ok &= pixel_bits(img, lut, xr, y - d50, top) != 0;
-    ok &= pixel_bits(img, lut, xr, y + d50, bottom) != 0;
+    uint32_t ok = pixel_bits(img, cls, x, y - d75, 1) != 0;
+    ok &= pixel_bits(img, cls, x, y + d75, 2) != 0;
+    ok &= pixel_bits(img, cls, xl, y - d50, 1) != 0;
+    ok &= pixel_bits(img, cls, xl, y + d50, 2) != 0;
+    ok &= pixel_bits(img, cls, xr, y - d50, 1) != 0;
+    ok &= pixel_bits(img, cls, xr, y + d50, 2) != 0;
     return ok;
 }
 
-static uint32_t weigh_scalar(const colloc_image *img, const uint16_t *lut, uint16_t top,
-                             uint16_t bottom, uint32_t i0, uint32_t n, const float *x,
-                             const float *y, const float *s, uint32_t *hit)
+static uint32_t weigh_scalar(const colloc_image *img, const uint8_t *cls, uint32_t i0,
+                             uint32_t n, const float *x, const float *y, const float *s,
+                             uint32_t *hit)
 {
     uint32_t hits = 0;
     for (uint32_t i = i0; i < n; ++i) {
-        hit[i] = test_one(img, lut, top, bottom, x[i], y[i], s[i]);
+        hit[i] = test_one(img, cls, x[i], y[i], s[i]);
         hits += hit[i];
     }
     return hits;
@@ -67,10 +67,9 @@ static uint32_t weigh_scalar(const colloc_image *img, const uint16_t *lut, uint1
 /* Per-frame constants of the vector test. */
 typedef struct {
     const uint8_t *pix;     /* reads are 4 bytes at offset - 1: they end at the red byte */
-    const int *lut;
-    __m256i w, h, stride, minus1, lut_last_idx;
+    const int *cls;         /* the class table, read 4 bytes at a time (it is padded) */
+    __m256i w, h, stride, minus1;
     __m256i pixel0;         /* pixel 0 as that read would see it (the read would start before) */
-    __m256i lut_last;       /* lut[COLLOC_LUT_SIZE - 1] (its 4-byte read would end past it) */
 } vctx;
 
 /* floor() of 8 floats as int32, and whether each lies in [0, limit). */
@@ -97,9 +96,9 @@ __attribute__((target("avx2"))) static inline __m256i vpix(const vctx *c, __m256
     return _mm256_blendv_epi8(v, c->pixel0, at0);
 }
 
-/* All-ones where pixel bytes v (from vpix; valid where `inside`) carry a bit of mask. */
+/* All-ones where pixel bytes v (from vpix; valid where `inside`) have class bit `bit`. */
 __attribute__((target("avx2"))) static inline __m256i vclass(const vctx *c, __m256i v,
-                                                             __m256i inside, __m256i mask)
+                                                             __m256i inside, __m256i bit)
 {
     const __m256i zero = _mm256_setzero_si256();
     /* bytes (prev, b, g, r): idx = (b >> 3) << 10 | (g >> 3) << 5 | (r >> 3) */
@@ -107,18 +106,15 @@ __attribute__((target("avx2"))) static inline __m256i vclass(const vctx *c, __m2
         _mm256_or_si256(_mm256_and_si256(_mm256_srli_epi32(v, 1), _mm256_set1_epi32(0x7c00)),
                         _mm256_and_si256(_mm256_srli_epi32(v, 14), _mm256_set1_epi32(0x3e0))),
         _mm256_srli_epi32(v, 27));
-    const __m256i last = _mm256_cmpeq_epi32(idx, c->lut_last_idx);
-    __m256i e = _mm256_mask_i32gather_epi32(zero, c->lut, idx,
-                                            _mm256_xor_si256(last, c->minus1), 2);
-    e = _mm256_blendv_epi8(e, c->lut_last, last);
-    /* masks are < 2^16, so the low half of the 32-bit read is the entry */
-    return _mm256_cmpgt_epi32(_mm256_and_si256(_mm256_and_si256(e, mask), inside), zero);
+    /* the low byte of the 4-byte read is the entry; outside lanes are not read (0) */
+    const __m256i e = _mm256_mask_i32gather_epi32(zero, c->cls, idx, inside, 1);
+    return _mm256_cmpgt_epi32(_mm256_and_si256(e, bit), zero);
 }
 
 __attribute__((target("avx2"))) static inline __m256i vbits(const vctx *c, __m256i off,
-                                                            __m256i inside, __m256i mask)
+                                                            __m256i inside, __m256i bit)
 {
-    return vclass(c, vpix(c, off, inside), inside, mask);
+    return vclass(c, vpix(c, off, inside), inside, bit);
 }
 
 /* Read offset (pixel offset - 1) and inside flag of pixel (column ix, row floor(fy)); the
@@ -167,25 +163,22 @@ __attribute__((target("avx2"))) static inline __m256i rest_avx2(const vctx *c, c
 }
 
 __attribute__((target("avx2"))) static uint32_t weigh_avx2(const colloc_image *img,
-                                                           const uint16_t *lut, uint16_t top,
-                                                           uint16_t bottom, uint32_t i0,
-                                                           uint32_t n,
-                                                           const float *x, const float *y,
-                                                           const float *s, uint32_t *hit)
+                                                           const uint8_t *cls, uint32_t i0,
+                                                           uint32_t n, const float *x,
+                                                           const float *y, const float *s,
+                                                           uint32_t *hit)
 {
     vctx c;
     c.pix = img->pixels;
-    c.lut = (const int *)(const void *)lut;
+    c.cls = (const int *)(const void *)cls;
     c.w = _mm256_set1_epi32((int)img->width);
     c.h = _mm256_set1_epi32((int)img->height);
     c.stride = _mm256_set1_epi32((int)(uint32_t)img->row_stride);
     c.minus1 = _mm256_set1_epi32(-1);
-    c.lut_last_idx = _mm256_set1_epi32(COLLOC_LUT_SIZE - 1);
     const uint8_t *p0 = img->pixels;
     c.pixel0 = _mm256_set1_epi32((int)((uint32_t)p0[0] << 8 | (uint32_t)p0[1] << 16
                                        | (uint32_t)p0[2] << 24));
-    c.lut_last = _mm256_set1_epi32((int)lut[COLLOC_LUT_SIZE - 1]);
-    const __m256i mtop = _mm256_set1_epi32(top), mbot = _mm256_set1_epi32(bottom);
+    const __m256i mtop = _mm256_set1_epi32(1), mbot = _mm256_set1_epi32(2);
     const __m256i one = _mm256_set1_epi32(1);
     const __m256 q = _mm256_set1_ps(0.25f);
     __m256i acc = _mm256_setzero_si256();
@@ -227,11 +220,11 @@ __attribute__((target("avx2"))) static uint32_t weigh_avx2(const colloc_image *i
     for (int k = 0; k < 8; ++k) {
         hits += lanes[k];
     }
-    return hits + weigh_scalar(img, lut, top, bottom, i, n, x, y, s, hit);
+    return hits + weigh_scalar(img, cls, i, n, x, y, s, hit);
 }
 
 /* 16 lanes with AVX-512F: compares give lane masks directly, and masked gathers keep a
- * per-lane default (pixel 0, the last LUT entry), so no blends are needed. */
+ * per-lane default (pixel 0), so no blends are needed. */
 /* 16 lanes: the 4 bytes ending with the pixel at off + 3 where `inside` (pixel 0, off = -1,
  * would read before the image: those lanes keep pixel0). */
 __attribute__((target("avx512f"))) static inline __m512i zpix(const uint8_t *pix, __m512i off,
@@ -241,33 +234,29 @@ __attribute__((target("avx512f"))) static inline __m512i zpix(const uint8_t *pix
     return _mm512_mask_i32gather_epi32(pixel0, gather, off, pix, 1);
 }
 
-/* Lanes where pixel bytes v (from zpix) are inside and carry a bit of mask. */
-__attribute__((target("avx512f"))) static inline __mmask16 zclass(const int *lut, __m512i v,
-                                                                   __mmask16 inside,
-                                                                   __m512i lut_last,
-                                                                   __m512i mask)
+/* Lanes where pixel bytes v (from zpix) are inside and have class bit `bit`. */
+__attribute__((target("avx512f"))) static inline __mmask16 zclass(const int *cls, __m512i v,
+                                                                   __mmask16 inside, __m512i bit)
 {
     const __m512i idx = _mm512_or_si512(
         _mm512_or_si512(_mm512_and_si512(_mm512_srli_epi32(v, 1), _mm512_set1_epi32(0x7c00)),
                         _mm512_and_si512(_mm512_srli_epi32(v, 14), _mm512_set1_epi32(0x3e0))),
         _mm512_srli_epi32(v, 27));
-    const __mmask16 not_last = _mm512_mask_cmpneq_epi32_mask(
-        inside, idx, _mm512_set1_epi32(COLLOC_LUT_SIZE - 1));
-    const __m512i e = _mm512_mask_i32gather_epi32(lut_last, not_last, idx, lut, 2);
-    return _mm512_mask_test_epi32_mask(inside, e, mask);
+    const __m512i e = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), inside, idx, cls, 1);
+    return _mm512_mask_test_epi32_mask(inside, e, bit);
 }
 
 __attribute__((target("avx512f"))) static inline __mmask16 zbits(
-    const uint8_t *pix, const int *lut, __m512i off, __mmask16 inside, __m512i pixel0,
-    __m512i lut_last, __m512i mask)
+    const uint8_t *pix, const int *cls, __m512i off, __mmask16 inside, __m512i pixel0,
+    __m512i bit)
 {
-    return zclass(lut, zpix(pix, off, inside, pixel0), inside, lut_last, mask);
+    return zclass(cls, zpix(pix, off, inside, pixel0), inside, bit);
 }
 
 typedef struct {
     const uint8_t *pix;
-    const int *lut;
-    __m512i w, h, stride, pixel0, lut_last, top, bottom;
+    const int *cls;
+    __m512i w, h, stride, pixel0, top, bottom;
 } zctx;
 
 /* The read offsets (pixel offset - 1; 0 when outside) and inside flags of a test pair's pixels
@@ -293,29 +282,26 @@ __attribute__((target("avx512f"))) static inline __mmask16 zpair(const zctx *c, 
     __m512i off[2];
     __mmask16 in[2];
     zoffs(c, ix, ya, yb, off, in);
-    return zbits(c->pix, c->lut, off[0], in[0], c->pixel0, c->lut_last, c->top)
-           & zbits(c->pix, c->lut, off[1], in[1], c->pixel0, c->lut_last, c->bottom);
+    return zbits(c->pix, c->cls, off[0], in[0], c->pixel0, c->top)
+           & zbits(c->pix, c->cls, off[1], in[1], c->pixel0, c->bottom);
 }
 
 __attribute__((target("avx512f"))) static uint32_t weigh_avx512(const colloc_image *img,
-                                                                const uint16_t *lut,
-                                                                uint16_t top, uint16_t bottom,
-                                                                uint32_t n, const float *x,
-                                                                const float *y, const float *s,
-                                                                uint32_t *hit)
+                                                                const uint8_t *cls, uint32_t n,
+                                                                const float *x, const float *y,
+                                                                const float *s, uint32_t *hit)
 {
     const uint8_t *p0 = img->pixels;
     zctx c;
     c.pix = img->pixels;
-    c.lut = (const int *)(const void *)lut;
+    c.cls = (const int *)(const void *)cls;
     c.w = _mm512_set1_epi32((int)img->width);
     c.h = _mm512_set1_epi32((int)img->height);
     c.stride = _mm512_set1_epi32((int)(uint32_t)img->row_stride);
     c.pixel0 = _mm512_set1_epi32((int)((uint32_t)p0[0] << 8 | (uint32_t)p0[1] << 16
                                        | (uint32_t)p0[2] << 24));
-    c.lut_last = _mm512_set1_epi32((int)lut[COLLOC_LUT_SIZE - 1]);
-    c.top = _mm512_set1_epi32(top);
-    c.bottom = _mm512_set1_epi32(bottom);
+    c.top = _mm512_set1_epi32(1);
+    c.bottom = _mm512_set1_epi32(2);
     const __m512 q = _mm512_set1_ps(0.25f), h3 = _mm512_set1_ps(0.75f);
     const __m512 half = _mm512_set1_ps(0.5f), mq = _mm512_set1_ps(-0.25f);
     const __m512i one = _mm512_set1_epi32(1);
@@ -337,8 +323,8 @@ __attribute__((target("avx512f"))) static uint32_t weigh_avx512(const colloc_ima
         }
         for (uint32_t k = 0; k < len; k += 16) {
             const __mmask16 *in = inside[k / 16];
-            __mmask16 ok = zclass(c.lut, first[k / 16][0], in[0], c.lut_last, c.top)
-                           & zclass(c.lut, first[k / 16][1], in[1], c.lut_last, c.bottom);
+            __mmask16 ok = zclass(c.cls, first[k / 16][0], in[0], c.top)
+                           & zclass(c.cls, first[k / 16][1], in[1], c.bottom);
             if (ok) {
                 const __m512 xi = _mm512_loadu_ps(x + i + k), yi = _mm512_loadu_ps(y + i + k);
                 const __m512 si = _mm512_loadu_ps(s + i + k);
@@ -357,7 +343,7 @@ __attribute__((target("avx512f"))) static uint32_t weigh_avx512(const colloc_ima
             hits += (uint32_t)__builtin_popcount((unsigned)ok);
         }
     }
-    return hits + weigh_avx2(img, lut, top, bottom, i, n, x, y, s, hit);
+    return hits + weigh_avx2(img, cls, i, n, x, y, s, hit);
 }
 
 static int cpu_level(void)
@@ -371,10 +357,9 @@ static int cpu_level(void)
 }
 #endif
 
-uint32_t colloc_weigh(const colloc_image *img, const uint16_t *lut, uint16_t top,
-                      uint16_t bottom, uint32_t n, const float *x, const float *y,
-                      const float *s, uint32_t *hit, int max_level, uint8_t *map_buf,
-                      size_t map_cap)
+uint32_t colloc_weigh(const colloc_image *img, const uint8_t *cls, uint32_t n,
+                      const float *x, const float *y, const float *s, uint32_t *hit,
+                      int max_level, uint8_t *map_buf, size_t map_cap)
 {
 #ifdef COLLOC_HAVE_AVX2
     const int level = max_level < cpu_level() ? max_level : cpu_level();
@@ -383,19 +368,19 @@ uint32_t colloc_weigh(const colloc_image *img, const uint16_t *lut, uint16_t top
     const int level = 0;
 #endif
     uint32_t hits;
-    if (map_buf != NULL && colloc_classmap_weigh(img, lut, top, bottom, n, x, y, s, hit, level,
-                                                 map_buf, map_cap, &hits)) {
+    if (map_buf != NULL
+        && colloc_classmap_weigh(img, cls, n, x, y, s, hit, level, map_buf, map_cap, &hits)) {
         return hits;
     }
 #ifdef COLLOC_HAVE_AVX2
     if (level >= 2) {
-        return weigh_avx512(img, lut, top, bottom, n, x, y, s, hit);
+        return weigh_avx512(img, cls, n, x, y, s, hit);
     }
     if (level == 1) {
-        return weigh_avx2(img, lut, top, bottom, 0, n, x, y, s, hit);
+        return weigh_avx2(img, cls, 0, n, x, y, s, hit);
     }
 #endif
-    return weigh_scalar(img, lut, top, bottom, 0, n, x, y, s, hit);
+    return weigh_scalar(img, cls, 0, n, x, y, s, hit);
 }
 
 int colloc_weigh_simd_level(void)

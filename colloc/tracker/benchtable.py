@@ -260,7 +260,15 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="colloc bench tracker", description=__doc__.splitlines()[0])
     p.add_argument("--min-time", type=float, default=0.6, help="seconds timed per figure")
     p.add_argument("--no-warp", action="store_true", help="leave out the Warp-cpu column")
+    p.add_argument("--save-scene", metavar="FILE",
+                   help="write the 640x480 scene frame and its LUT, raw, for the C A/B harness "
+                        "(make -C native ab SCENE=FILE), and exit")
     args = p.parse_args(argv)
+    if args.save_scene:
+        frame, lut = scene()
+        with open(args.save_scene, "wb") as fh:
+            fh.write(np.ascontiguousarray(frame).tobytes() + lut.astype("=u2").tobytes())
+        return 0
     cv2.setNumThreads(1)  # one thread, like the C kernel
     print(format_table(measure(args.min_time, warp=not args.no_warp)))
     return 0

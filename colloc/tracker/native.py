@@ -102,43 +102,35 @@ class NativeBackend(StateAccess):
         self._p_work = _ptr("uint32_t *", self._work)
         self._p_lost = _ptr("uint8_t *", self._lost)
         self._p_det = _ptr("double *", self._det)
-        self._ptrs: dict = {}
-        self._config = None  # (lut, top, bottom, their C pointers) while they stay fixed
+        self._config = None  # (lut, top, bottom, class tables, their pointer) while fixed
         self.width = 0
         self.height = 0
         self._frame_shape = None  # (H, W, 3) once init() has run
         self._stride = -1  # the row_stride last given to C
 
-    def _cached(self, slot: str, arr, shape, ctype: str):
-        """A C pointer to ``arr`` as contiguous uint16 of ``shape``; reused while the caller
-        passes the same unchanged array object (the facade does, every frame)."""
-        hit = self._ptrs.get(slot)
-        if hit is not None and hit[0] is arr:
-            return hit[1:]
-        if slot == "lut" and not (isinstance(arr, np.ndarray) and arr.shape == shape
-                                  and arr.dtype == np.uint16 and arr.flags.c_contiguous):
-            raise ValueError(f"lut must be a contiguous {shape} uint16 array")
-        data = np.ascontiguousarray(arr, dtype=np.uint16).reshape(shape)
-        ptr = _ptr(ctype, data)
-        # only a read-only array is safe to reuse by identity (it cannot change in place)
-        if isinstance(arr, np.ndarray) and not arr.flags.writeable:
-            self._ptrs[slot] = (arr, data, ptr)
-        return data, ptr  # the caller holds `data` alive across the C call
-
-    def _config_pointers(self, lut, top_mask, bottom_mask):
-        """(kept arrays, lut, top, bottom pointers); the same tuple while the three read-only
-        arrays passed are the same objects, so a frame costs three identity checks."""
+    def _classes(self, lut, top_mask, bottom_mask):
+        """(the T class tables, their C pointer) for this LUT and these masks: built by
+        colloc_pf_classes, and kept while the caller passes the same three read-only arrays
+        (the Tracker does, every frame), so a frame costs three identity checks. Arrays that
+        could change in place are turned into tables on every call."""
         c = self._config
         if c is not None and c[0] is lut and c[1] is top_mask and c[2] is bottom_mask:
-            return c[3]
-        lut_a, p_lut = self._cached("lut", lut, (LUT_SIZE,), "const uint16_t *")
-        top_a, p_top = self._cached("top", top_mask, (self.targets,), "const uint16_t *")
-        bot_a, p_bottom = self._cached("bottom", bottom_mask, (self.targets,),
-                                       "const uint16_t *")
-        ptrs = ((lut_a, top_a, bot_a), p_lut, p_top, p_bottom)
-        if all(slot in self._ptrs for slot in ("lut", "top", "bottom")):
-            self._config = (lut, top_mask, bottom_mask, ptrs)
-        return ptrs
+            return c[3], c[4]
+        if not (isinstance(lut, np.ndarray) and lut.shape == (LUT_SIZE,)
+                and lut.dtype == np.uint16 and lut.flags.c_contiguous):
+            raise ValueError(f"lut must be a contiguous ({LUT_SIZE},) uint16 array")
+        masks = [np.ascontiguousarray(m, dtype=np.uint16).reshape(self.targets)
+                 for m in (top_mask, bottom_mask)]
+        tables = np.empty(self.targets * lib.COLLOC_CLASS_BYTES, dtype=np.uint8)
+        check("colloc_pf_classes", lib.colloc_pf_classes(
+            _ptr("const uint16_t *", lut), self.targets, _ptr("const uint16_t *", masks[0]),
+            _ptr("const uint16_t *", masks[1]), _ptr("uint8_t *", tables)))
+        p_tables = _ptr("const uint8_t *", tables)
+        # only read-only arrays are safe to recognise by identity (they cannot change in place)
+        if all(isinstance(a, np.ndarray) and not a.flags.writeable
+               for a in (lut, top_mask, bottom_mask)):
+            self._config = (lut, top_mask, bottom_mask, tables, p_tables)
+        return tables, p_tables
 
     def init(self, width: int, height: int) -> None:
         if int(width) < 1 or int(height) < 1:
@@ -169,16 +161,16 @@ class NativeBackend(StateAccess):
         else:
             self._check_frame(frame)
             pixels, stride = _pixels(frame), frame.strides[0]
-        kept, p_lut, p_top, p_bottom = self._config_pointers(lut, top_mask, bottom_mask)
+        tables, p_tables = self._classes(lut, top_mask, bottom_mask)
         img = self._image
         img.pixels = pixels  # `pixels` (and `frame`) stay referenced for the call
         if stride != self._stride:
             img.row_stride = self._stride = stride
         status = lib.colloc_pf_step(
             self._cp, self.seed, int(frame_index) & 0xFFFFFFFF, self.targets, self.particles,
-            img, p_lut, p_top, p_bottom, self._p_state, self._p_scratch, self._p_work,
-            self._p_lost, self._p_det)
+            img, p_tables, self._p_state, self._p_scratch, self._p_work, self._p_lost,
+            self._p_det)
         if status != lib.COLLOC_OK:
             raise NativeError("colloc_pf_step", int(status))
-        del kept
+        del tables  # held across the call
         return self._det.copy()

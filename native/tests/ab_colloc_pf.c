@@ -3,7 +3,9 @@
  * `ab N FRAMES lib.so...` loads each library (dlopen, local symbols), gives each its own
  * buffers, and steps them in turns of 16 frames on the same synthetic frame (`bench_colloc_pf.c`'s
  * scene; LOST=1 in the environment: a pair that is not in it, so the target stays lost; SIMD=0
- * or 1: cap the instruction set as colloc_pf_simd does). The
+ * or 1: cap the instruction set as colloc_pf_simd does; SCENE=file: the frame and LUT from a
+ * file, e.g. `colloc bench tracker`'s scene written by `python -m colloc.tracker.benchtable
+ * --save-scene file`). The
  * host's slow phases (seconds long on the shared build boxes) then fall on every library alike,
  * which separate runs of two binaries cannot promise. Prints the median and 10th percentile
  * frame time of each, and says so if their particle states differ (they must not).
@@ -18,22 +20,62 @@
 #include "harness.h"
 
 typedef colloc_status (*step_fn)(const colloc_pf_params *, uint32_t, uint32_t, uint32_t,
-                                 uint32_t, const colloc_image *, const uint16_t *,
-                                 const uint16_t *, const uint16_t *, float *, float *,
-                                 uint32_t *, uint8_t *, double *);
+                                 uint32_t, const colloc_image *, const uint8_t *, float *,
+                                 float *, uint32_t *, uint8_t *, double *);
+/* the step of builds before the class tables (colour LUT and masks), to compare with them */
+typedef colloc_status (*lut_step_fn)(const colloc_pf_params *, uint32_t, uint32_t, uint32_t,
+                                     uint32_t, const colloc_image *, const uint16_t *,
+                                     const uint16_t *, const uint16_t *, float *, float *,
+                                     uint32_t *, uint8_t *, double *);
 typedef colloc_status (*init_fn)(const colloc_pf_params *, uint32_t, uint32_t, uint32_t,
                                  uint32_t, uint32_t, float *, uint8_t *);
 
 enum { MAX_LIBS = 8, TURN = 16, WARM = 2 };
 
 typedef struct {
-    step_fn step;
+    step_fn step;         /* or, where NULL, lut_step */
+    lut_step_fn lut_step;
     placed_buffers buf;
     uint8_t lost;
     double det[COLLOC_DET_FIELDS], *dt;
     uint32_t frame;
     int done;
 } lib_run;
+
+/* A SCENE_W x SCENE_H BGR frame, then COLLOC_LUT_SIZE uint16 LUT entries (host byte order). */
+static int scene_load(const char *path, uint8_t *img, uint16_t *lut)
+{
+    FILE *f = fopen(path, "rb");
+    const size_t px = (size_t)SCENE_W * SCENE_H * 3;
+    const int ok = f != NULL && fread(img, 1, px, f) == px
+                   && fread(lut, sizeof *lut, COLLOC_LUT_SIZE, f) == COLLOC_LUT_SIZE;
+    if (!ok) {
+        fprintf(stderr, "%s: not a %dx%d frame and a LUT\n", path, SCENE_W, SCENE_H);
+    }
+    if (f != NULL) {
+        fclose(f);
+    }
+    return ok;
+}
+
+typedef struct {
+    const colloc_pf_params *prm;
+    uint32_t n;
+    const colloc_image *im;
+    const uint16_t *lut, *top, *bottom;
+    const uint8_t *classes;
+} scene_args;
+
+static void step_once(lib_run *r, const scene_args *a)
+{
+    if (r->step != NULL) {
+        r->step(a->prm, 1, r->frame, 1, a->n, a->im, a->classes, r->buf.state, r->buf.scratch,
+                r->buf.work, &r->lost, r->det);
+    } else {
+        r->lut_step(a->prm, 1, r->frame, 1, a->n, a->im, a->lut, a->top, a->bottom, r->buf.state,
+                    r->buf.scratch, r->buf.work, &r->lost, r->det);
+    }
+}
 
 int main(int argc, char **argv)
 {
@@ -48,10 +90,15 @@ int main(int argc, char **argv)
     uint8_t *img = malloc((size_t)w * h * 3);
     uint16_t *lut = calloc(COLLOC_LUT_SIZE, sizeof *lut);
     scene_fill(img, lut, 1);
+    if (getenv("SCENE") != NULL && !scene_load(getenv("SCENE"), img, lut)) {
+        return 1;
+    }
     const int lost_pair = getenv("LOST") != NULL;
     const uint16_t top = lost_pair ? 4 : 1, bottom = lost_pair ? 8 : 2;
     colloc_pf_params prm = harness_params(n);
     const colloc_image im = {img, w, h, (size_t)w * 3};
+    uint8_t *classes = malloc(COLLOC_CLASS_BYTES);
+    const scene_args args = {&prm, n, &im, lut, &top, &bottom, classes};
     lib_run run[MAX_LIBS];
     for (int l = 0; l < libs; ++l) {
         void *so = dlopen(argv[3 + l], RTLD_NOW | RTLD_LOCAL);
@@ -63,9 +110,20 @@ int main(int argc, char **argv)
         /* ISO C has no object-to-function pointer cast; POSIX guarantees the bytes match */
         void *sym_step = dlsym(so, "colloc_pf_step"), *sym_init = dlsym(so, "colloc_pf_init");
         void *sym_simd = dlsym(so, "colloc_pf_simd");
+        void *sym_classes = dlsym(so, "colloc_pf_classes");
         init_fn init;
         int (*simd)(int);
-        memcpy(&r->step, &sym_step, sizeof r->step);
+        r->step = NULL;
+        r->lut_step = NULL;
+        if (sym_classes != NULL) {
+            colloc_status (*build)(const uint16_t *, uint32_t, const uint16_t *,
+                                   const uint16_t *, uint8_t *);
+            memcpy(&build, &sym_classes, sizeof build);
+            build(lut, 1, &top, &bottom, classes);
+            memcpy(&r->step, &sym_step, sizeof r->step);
+        } else {
+            memcpy(&r->lut_step, &sym_step, sizeof r->lut_step);
+        }
         memcpy(&init, &sym_init, sizeof init);
         memcpy(&simd, &sym_simd, sizeof simd);
         if (sym_step == NULL || sym_init == NULL || sym_simd == NULL) {
@@ -81,8 +139,7 @@ int main(int argc, char **argv)
         r->done = 0;
         init(&prm, 1, 1, n, w, h, r->buf.state, &r->lost);
         for (; r->frame < 20; ++r->frame) {
-            r->step(&prm, 1, r->frame, 1, n, &im, lut, &top, &bottom, r->buf.state,
-                    r->buf.scratch, r->buf.work, &r->lost, r->det);
+            step_once(r, &args);
         }
     }
     /* turns of TURN timed frames; the first WARM after a switch refill the caches, untimed */
@@ -91,8 +148,7 @@ int main(int argc, char **argv)
             lib_run *r = &run[l];
             for (int k = 0; k < WARM + TURN && r->done < frames; ++k, ++r->frame) {
                 const double t0 = now_s();
-                r->step(&prm, 1, r->frame, 1, n, &im, lut, &top, &bottom, r->buf.state,
-                        r->buf.scratch, r->buf.work, &r->lost, r->det);
+                step_once(r, &args);
                 const double dt = now_s() - t0;
                 if (k >= WARM) {
                     r->dt[r->done++] = dt;
@@ -117,5 +173,6 @@ int main(int argc, char **argv)
     }
     free(img);
     free(lut);
+    free(classes);
     return 0;
 }

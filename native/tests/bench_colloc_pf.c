@@ -11,6 +11,7 @@ static double run(uint32_t n, int present, int frames)
     const uint32_t w = SCENE_W, h = SCENE_H;
     uint8_t *img = malloc((size_t)w * h * 3);
     uint16_t *lut = calloc(COLLOC_LUT_SIZE, sizeof *lut);
+    uint8_t *classes = malloc(COLLOC_CLASS_BYTES);
     const placed_buffers buf = placed_alloc(n);
     float *state = buf.state, *scratch = buf.scratch;
     uint32_t *cum = buf.work;
@@ -20,16 +21,17 @@ static double run(uint32_t n, int present, int frames)
     colloc_pf_params prm = harness_params(n);
     const colloc_image im = {img, w, h, (size_t)w * 3};
     const uint16_t top = 1, bottom = 2;
+    colloc_pf_classes(lut, 1, &top, &bottom, classes);
     colloc_pf_init(&prm, 1, 1, n, w, h, state, &lost);
     for (int f = 0; f < 20; ++f) {
-        colloc_pf_step(&prm, 1, (uint32_t)f, 1, n, &im, lut, &top, &bottom, state, scratch, cum,
-                       &lost, det);
+        colloc_pf_step(&prm, 1, (uint32_t)f, 1, n, &im, classes, state, scratch, cum, &lost,
+                       det);
     }
     double *dt = malloc(sizeof(double) * (size_t)frames);
     for (int f = 0; f < frames; ++f) {
         const double t0 = now_s();
-        colloc_pf_step(&prm, 1, (uint32_t)(f + 20), 1, n, &im, lut, &top, &bottom, state,
-                       scratch, cum, &lost, det);
+        colloc_pf_step(&prm, 1, (uint32_t)(f + 20), 1, n, &im, classes, state, scratch, cum,
+                       &lost, det);
         dt[f] = now_s() - t0;
     }
     qsort(dt, (size_t)frames, sizeof *dt, by_value);
@@ -40,6 +42,7 @@ static double run(uint32_t n, int present, int frames)
     free(dt);
     free(img);
     free(lut);
+    free(classes);
     free(buf.arena);
     return median;
 }

@@ -28,6 +28,7 @@ static colloc_pf_params default_params(void)
 typedef struct {
     uint8_t *img;
     uint16_t *lut;
+    uint8_t *classes; /* of two targets: green over red, red over green */
     float *state, *scratch;
     uint32_t *cum;
     uint8_t lost[2];
@@ -37,6 +38,13 @@ typedef struct {
 static uint32_t lut_index(uint8_t b, uint8_t g, uint8_t r)
 {
     return ((uint32_t)(b >> 3) << 10) | ((uint32_t)(g >> 3) << 5) | (uint32_t)(r >> 3);
+}
+
+/* The fixture's class tables from its LUT (again after the LUT changes). */
+static void fixture_classes(fixture *f)
+{
+    static const uint16_t top[2] = {1, 2}, bottom[2] = {2, 1};
+    CHECK(colloc_pf_classes(f->lut, 2, top, bottom, f->classes) == COLLOC_OK);
 }
 
 /* Noise background with a green-over-red block whose colour transition is at (80, 60). */
@@ -65,6 +73,8 @@ static fixture make_fixture(int with_target)
     }
     f.lut[lut_index(0, 250, 0)] = 1; /* green */
     f.lut[lut_index(0, 0, 250)] = 2; /* red */
+    f.classes = malloc(2 * (size_t)COLLOC_CLASS_BYTES);
+    fixture_classes(&f);
     return f;
 }
 
@@ -72,6 +82,7 @@ static void free_fixture(fixture *f)
 {
     free(f->img);
     free(f->lut);
+    free(f->classes);
     free(f->state);
     free(f->scratch);
     free(f->cum);
@@ -81,10 +92,9 @@ static void free_fixture(fixture *f)
 static colloc_status step_n(fixture *f, const colloc_pf_params *p, uint32_t frame, uint32_t t,
                             uint32_t n)
 {
-    static const uint16_t top[2] = {1, 2}, bottom[2] = {2, 1};
     const colloc_image im = {f->img, W, H, (size_t)W * 3};
-    return colloc_pf_step(p, 7, frame, t, n, &im, f->lut, top, bottom, f->state, f->scratch,
-                          f->cum, f->lost, f->det);
+    return colloc_pf_step(p, 7, frame, t, n, &im, f->classes, f->state, f->scratch, f->cum,
+                          f->lost, f->det);
 }
 
 static colloc_status step(fixture *f, const colloc_pf_params *p, uint32_t frame, uint32_t t)
@@ -117,12 +127,44 @@ static void test_status(void)
     bad.weight_lo = 0;
     CHECK(step(&f, &bad, 0, 1) == COLLOC_ERR_PARAM);
     const colloc_image narrow = {f.img, W, H, (size_t)W * 3 - 1};
+    CHECK(colloc_pf_step(&p, 7, 0, 1, N, &narrow, f.classes, f.state, f.scratch, f.cum, f.lost,
+                         f.det) == COLLOC_ERR_SIZE);
+    CHECK(colloc_pf_step(&p, 7, 0, 1, N, &narrow, NULL, f.state, f.scratch, f.cum, f.lost,
+                         f.det) == COLLOC_ERR_NULL);
     const uint16_t m = 1;
-    CHECK(colloc_pf_step(&p, 7, 0, 1, N, &narrow, f.lut, &m, &m, f.state, f.scratch, f.cum,
-                         f.lost, f.det) == COLLOC_ERR_SIZE);
-    CHECK(colloc_pf_step(&p, 7, 0, 1, N, &narrow, f.lut, &m, NULL, f.state, f.scratch, f.cum,
-                         f.lost, f.det) == COLLOC_ERR_NULL);
+    CHECK(colloc_pf_classes(NULL, 1, &m, &m, f.classes) == COLLOC_ERR_NULL);
+    CHECK(colloc_pf_classes(f.lut, 1, &m, NULL, f.classes) == COLLOC_ERR_NULL);
+    CHECK(colloc_pf_classes(f.lut, 0, &m, &m, f.classes) == COLLOC_ERR_SIZE);
     free_fixture(&f);
+}
+
+/* Each target's table: bit 0 where the LUT entry meets its top mask, bit 1 its bottom mask,
+ * every entry (the last included), then zero padding. */
+static void test_class_tables(void)
+{
+    uint16_t *lut = malloc(sizeof(uint16_t) * COLLOC_LUT_SIZE);
+    uint8_t *cls = malloc(3 * (size_t)COLLOC_CLASS_BYTES);
+    uint32_t h = 99u;
+    for (uint32_t i = 0; i < COLLOC_LUT_SIZE; ++i) {
+        h = h * 1664525u + 1013904223u;
+        lut[i] = (uint16_t)(h >> 16);
+    }
+    memset(cls, 0xee, 3 * (size_t)COLLOC_CLASS_BYTES);
+    const uint16_t top[3] = {1, 0x0300, 0x8000}, bottom[3] = {2, 0x0006, 0x0001};
+    CHECK(colloc_pf_classes(lut, 3, top, bottom, cls) == COLLOC_OK);
+    int wrong = 0;
+    for (uint32_t t = 0; t < 3; ++t) {
+        const uint8_t *c = cls + (size_t)t * COLLOC_CLASS_BYTES;
+        for (uint32_t i = 0; i < COLLOC_LUT_SIZE; ++i) {
+            wrong += c[i] != (((lut[i] & top[t]) != 0) | ((lut[i] & bottom[t]) != 0) << 1);
+        }
+        for (uint32_t i = COLLOC_LUT_SIZE; i < COLLOC_CLASS_BYTES; ++i) {
+            wrong += c[i] != 0;
+        }
+    }
+    CHECK(wrong == 0);
+    free(lut);
+    free(cls);
 }
 
 static void test_init_ranges(void)
@@ -149,6 +191,7 @@ static void test_identity_on_equal_weights(void)
 {
     fixture f = make_fixture(0);
     memset(f.lut, 0, sizeof(uint16_t) * COLLOC_LUT_SIZE);
+    fixture_classes(&f);
     colloc_pf_params p = default_params();
     p.sigma_pos_px = p.sigma_pos_lost_px = p.sigma_vel_px = p.sigma_scale_rel = 0.0f;
     p.reseed_fraction = 0.0f;
@@ -231,6 +274,7 @@ static void test_classmap_matches_direct(void)
     enum { M = 1003 }; /* not a multiple of the vector width: the tails run too */
     uint8_t *img = malloc((size_t)W * H * 3);
     uint16_t *lut = malloc(sizeof(uint16_t) * COLLOC_LUT_SIZE);
+    uint8_t *cls = malloc(COLLOC_CLASS_BYTES);
     float *x = malloc(sizeof(float) * M), *y = malloc(sizeof(float) * M);
     float *s = malloc(sizeof(float) * M);
     uint32_t *direct = malloc(sizeof(uint32_t) * M), *mapped = malloc(sizeof(uint32_t) * M);
@@ -240,6 +284,8 @@ static void test_classmap_matches_direct(void)
     for (uint32_t i = 0; i < COLLOC_LUT_SIZE; ++i) {
         lut[i] = (uint16_t)(NEXT() % 8 ? 3 : NEXT() & 0x7); /* both bits, mostly: many hits */
     }
+    const uint16_t top = 1, bottom = 2;
+    CHECK(colloc_pf_classes(lut, 1, &top, &bottom, cls) == COLLOC_OK);
     const colloc_image im = {img, W, H, (size_t)W * 3};
     const float cx[5] = {1.0f, W - 2.0f, 1.0f, W - 2.0f, W / 2.0f};
     const float cy[5] = {1.0f, 1.0f, H - 2.0f, H - 2.0f, H / 2.0f};
@@ -269,10 +315,10 @@ static void test_classmap_matches_direct(void)
                 const size_t caps[3] = {8, 300, (size_t)W * H + 3};
                 for (int k = 0; k < 3; ++k) {
                     const size_t cap = caps[k];
-                    const uint32_t hd = colloc_weigh(&im, lut, 1, 2, M, x, y, s, direct, level,
-                                                     NULL, 0);
-                    const uint32_t hm = colloc_weigh(&im, lut, 1, 2, M, x, y, s, mapped, level,
-                                                     buf, cap);
+                    const uint32_t hd = colloc_weigh(&im, cls, M, x, y, s, direct, level, NULL,
+                                                     0);
+                    const uint32_t hm = colloc_weigh(&im, cls, M, x, y, s, mapped, level, buf,
+                                                     cap);
                     CHECK(hd == hm);
                     CHECK(memcmp(direct, mapped, sizeof(uint32_t) * M) == 0);
                     some_hits += hd > 0;
@@ -286,6 +332,7 @@ static void test_classmap_matches_direct(void)
 #undef NEXT
     free(img);
     free(lut);
+    free(cls);
     free(x);
     free(y);
     free(s);
@@ -336,6 +383,7 @@ static void test_determinism(void)
 int main(void)
 {
     test_status();
+    test_class_tables();
     test_init_ranges();
     test_identity_on_equal_weights();
     test_tracks_transition();

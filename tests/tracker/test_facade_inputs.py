@@ -8,7 +8,7 @@ from _scenes import block_scene
 
 from colloc.errors import ConfigError
 from colloc.tracker import Detection, Tracker
-from colloc.tracker.native import NativeBackend, NativeError
+from colloc.tracker.native import NativeBackend, NativeError, lib
 from colloc.tracker.params import PFParams
 
 
@@ -146,3 +146,32 @@ def test_native_buffers_sit_at_their_page_offsets():
     for name in ("state", "scratch", "work"):
         assert getattr(b, "_" + name).ctypes.data % PAGE_BYTES == PAGE_OFFSETS[name]
     assert len(set(PAGE_OFFSETS.values())) == 3
+
+
+def test_native_class_tables_follow_the_configuration(scene):
+    # colloc_pf_classes turns the LUT and masks into per-target tables once per configuration:
+    # read-only arrays are recognised by identity, arrays that can change in place are not
+    frame, lut = scene
+    edited, fresh, kept = (NativeBackend(1, 512, seed=3) for _ in range(3))
+    for b in (edited, fresh, kept):
+        b.init(frame.shape[1], frame.shape[0])
+    top, bottom = np.array([1], np.uint16), np.array([2], np.uint16)
+    for f in range(12):
+        if f == 6:
+            top[0], bottom[0] = 2, 1  # in place: the pair turned upside down
+        want = [1], [2]
+        if f >= 6:
+            want = [2], [1]
+        det = edited.step(frame, lut, top, bottom, f)
+        np.testing.assert_array_equal(det, fresh.step(frame, lut, *want, f))
+        upright = kept.step(frame, lut, [1], [2], f)
+    np.testing.assert_array_equal(edited.state, fresh.state)
+    assert upright[0, 5] == 1.0 and det[0, 5] == 0.0  # the swap took effect
+    fixed = [a.copy() for a in (lut, top, bottom)]
+    for a in fixed:
+        a.flags.writeable = False
+    tables, _ = edited._classes(*fixed)
+    assert edited._classes(*fixed)[0] is tables
+    assert tables.shape == (lib.COLLOC_CLASS_BYTES,)
+    assert not tables[32768:].any()
+    np.testing.assert_array_equal(tables[:32768], ((lut & 2) != 0) | ((lut & 1) != 0) << 1)
