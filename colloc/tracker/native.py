@@ -45,6 +45,9 @@ def c_params(params: PFParams):
     return cp
 
 
+_UINT8 = np.dtype(np.uint8)  # the fast path's dtype check is by identity (else the full check)
+_c_step = lib.colloc_pf_step  # the per-frame call, without the module attribute lookup
+
 PAGE_BYTES = 4096
 # page offsets of state, scratch and work (colloc_pf.h: loads from one buffer must not share a
 # page offset with stores to another at nearly the same index)
@@ -109,13 +112,13 @@ class NativeBackend(StateAccess):
         self._stride = -1  # the row_stride last given to C
 
     def _classes(self, lut, top_mask, bottom_mask):
-        """(the T class tables, their C pointer) for this LUT and these masks: built by
+        """(lut, top, bottom, the T class tables, their C pointer): the tables built by
         colloc_pf_classes, and kept while the caller passes the same three read-only arrays
         (the Tracker does, every frame), so a frame costs three identity checks. Arrays that
         could change in place are turned into tables on every call."""
         c = self._config
         if c is not None and c[0] is lut and c[1] is top_mask and c[2] is bottom_mask:
-            return c[3], c[4]
+            return c
         if not (isinstance(lut, np.ndarray) and lut.shape == (LUT_SIZE,)
                 and lut.dtype == np.uint16 and lut.flags.c_contiguous):
             raise ValueError(f"lut must be a contiguous ({LUT_SIZE},) uint16 array")
@@ -125,12 +128,12 @@ class NativeBackend(StateAccess):
         check("colloc_pf_classes", lib.colloc_pf_classes(
             _ptr("const uint16_t *", lut), self.targets, _ptr("const uint16_t *", masks[0]),
             _ptr("const uint16_t *", masks[1]), _ptr("uint8_t *", tables)))
-        p_tables = _ptr("const uint8_t *", tables)
+        c = (lut, top_mask, bottom_mask, tables, _ptr("const uint8_t *", tables))
         # only read-only arrays are safe to recognise by identity (they cannot change in place)
         if all(isinstance(a, np.ndarray) and not a.flags.writeable
                for a in (lut, top_mask, bottom_mask)):
-            self._config = (lut, top_mask, bottom_mask, tables, p_tables)
-        return tables, p_tables
+            self._config = c
+        return c
 
     def init(self, width: int, height: int) -> None:
         if int(width) < 1 or int(height) < 1:
@@ -141,6 +144,7 @@ class NativeBackend(StateAccess):
         self.width, self.height = int(width), int(height)
         self._image.width, self._image.height = self.width, self.height
         self._frame_shape = (self.height, self.width, 3)
+        self._row_bytes = 3 * self.width
 
     def _check_frame(self, frame) -> None:
         if self.width == 0:
@@ -155,22 +159,22 @@ class NativeBackend(StateAccess):
         """One frame for every target; returns a (T, 9) float64 copy (params.DET_FIELDS)."""
         frame = frame_bgr
         # the common case, a contiguous frame of the set size, in a few attribute reads
-        if (type(frame) is np.ndarray and frame.flags.c_contiguous and frame.dtype == np.uint8
-                and frame.shape == self._frame_shape):
-            pixels, stride = ffi.from_buffer(frame), 3 * self.width
+        if (type(frame) is np.ndarray and frame.shape == self._frame_shape
+                and frame.dtype is _UINT8 and frame.flags.c_contiguous):
+            pixels, stride = ffi.from_buffer(frame), self._row_bytes
         else:
             self._check_frame(frame)
             pixels, stride = _pixels(frame), frame.strides[0]
-        tables, p_tables = self._classes(lut, top_mask, bottom_mask)
+        c = self._config
+        if c is None or c[0] is not lut or c[1] is not top_mask or c[2] is not bottom_mask:
+            c = self._classes(lut, top_mask, bottom_mask)  # c holds the tables for the call
         img = self._image
         img.pixels = pixels  # `pixels` (and `frame`) stay referenced for the call
         if stride != self._stride:
             img.row_stride = self._stride = stride
-        status = lib.colloc_pf_step(
+        status = _c_step(
             self._cp, self.seed, int(frame_index) & 0xFFFFFFFF, self.targets, self.particles,
-            img, p_tables, self._p_state, self._p_scratch, self._p_work, self._p_lost,
-            self._p_det)
-        if status != lib.COLLOC_OK:
+            img, c[4], self._p_state, self._p_scratch, self._p_work, self._p_lost, self._p_det)
+        if status:
             raise NativeError("colloc_pf_step", int(status))
-        del tables  # held across the call
         return self._det.copy()

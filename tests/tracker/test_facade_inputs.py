@@ -170,8 +170,8 @@ def test_native_class_tables_follow_the_configuration(scene):
     fixed = [a.copy() for a in (lut, top, bottom)]
     for a in fixed:
         a.flags.writeable = False
-    tables, _ = edited._classes(*fixed)
-    assert edited._classes(*fixed)[0] is tables
+    tables = edited._classes(*fixed)[3]
+    assert edited._classes(*fixed)[3] is tables
     assert tables.shape == (lib.COLLOC_CLASS_BYTES,)
     assert not tables[32768:].any()
     np.testing.assert_array_equal(tables[:32768], ((lut & 2) != 0) | ((lut & 1) != 0) << 1)
