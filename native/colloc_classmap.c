@@ -255,18 +255,22 @@ static inline uint32_t map_flags(const uint8_t *bits, const int32_t *off, uint32
     uint32_t hits = 0, k = 0;
 #if MAP_PAIRS
     for (; k + 2 <= len; k += 2) {
-        uint64_t o[8];
-        for (uint32_t t = 0; t < 8; ++t) {
-            memcpy(&o[t], off + t * stride + k, sizeof o[t]);
+        /* above tests, then below: 4 offset pairs live at a time, not 8 (no reloads) */
+        uint64_t o[4];
+        for (uint32_t t = 0; t < 4; ++t) {
+            memcpy(&o[t], off + 2 * t * stride + k, sizeof o[t]);
         }
-        const uint32_t a0 = (uint32_t)bits[(uint32_t)o[0]] & bits[(uint32_t)o[2]]
-                            & bits[(uint32_t)o[4]] & bits[(uint32_t)o[6]];
-        const uint32_t b0 = (uint32_t)bits[(uint32_t)o[1]] & bits[(uint32_t)o[3]]
-                            & bits[(uint32_t)o[5]] & bits[(uint32_t)o[7]];
-        const uint32_t a1 = (uint32_t)bits[o[0] >> 32] & bits[o[2] >> 32] & bits[o[4] >> 32]
-                            & bits[o[6] >> 32];
-        const uint32_t b1 = (uint32_t)bits[o[1] >> 32] & bits[o[3] >> 32] & bits[o[5] >> 32]
-                            & bits[o[7] >> 32];
+        const uint32_t a0 = (uint32_t)bits[(uint32_t)o[0]] & bits[(uint32_t)o[1]]
+                            & bits[(uint32_t)o[2]] & bits[(uint32_t)o[3]];
+        const uint32_t a1 = (uint32_t)bits[o[0] >> 32] & bits[o[1] >> 32] & bits[o[2] >> 32]
+                            & bits[o[3] >> 32];
+        for (uint32_t t = 0; t < 4; ++t) {
+            memcpy(&o[t], off + (2 * t + 1) * stride + k, sizeof o[t]);
+        }
+        const uint32_t b0 = (uint32_t)bits[(uint32_t)o[0]] & bits[(uint32_t)o[1]]
+                            & bits[(uint32_t)o[2]] & bits[(uint32_t)o[3]];
+        const uint32_t b1 = (uint32_t)bits[o[0] >> 32] & bits[o[1] >> 32] & bits[o[2] >> 32]
+                            & bits[o[3] >> 32];
         hit[k] = a0 & (b0 >> 1) & 1u;
         hit[k + 1] = a1 & (b1 >> 1) & 1u;
         hits += hit[k] + hit[k + 1];
