@@ -207,7 +207,7 @@ static void quotients_f64(const uint32_t *restrict cum, uint32_t m, double nd, d
                           double td, double inv_total, uint32_t *restrict q_out)
 {
     for (uint32_t k = 0; k < m; ++k) {
-        double a = (double)cum[k] * nd - rd;
+        double a = (double)(int32_t)cum[k] * nd - rd; /* cum < 2^31: a signed conversion */
         a = a > 0.0 ? a : 0.0;
         double q = (double)(int32_t)(a * inv_total + 0.5); /* q <= n < 2^31; trunc = floor */
         q += q * td < a ? 1.0 : 0.0;
