@@ -1,8 +1,8 @@
 /* The class map of the weight step (docs/tracker-kernel.md). While a target is tracked, its
  * particles and their test pixels sit in a small box. Classifying that box once per frame (a
- * byte per pixel: bit 0 the top colour, bit 1 the bottom; 8 pixels per gather with AVX2) turns
+ * byte per pixel from the target's class table: bit 0 the top colour, bit 1 the bottom) turns
  * each test into one read from a small cache-resident map instead of a pixel read and a
- * dependent class table read. The box must fit the caller's buffer (a few bytes per particle), so its
+ * dependent table read. The box must fit the caller's buffer (a few bytes per particle), so its
  * cost follows the target's size in the image, never the frame's; a spread-out (lost) target
  * keeps the direct tests of colloc_weigh.c. Results are identical either way.
  */

@@ -258,7 +258,8 @@ colloc_status colloc_pf_classes(const uint16_t *lut, uint32_t targets, const uin
         uint8_t *c = classes + (size_t)t * COLLOC_CLASS_BYTES;
         const uint16_t top = top_mask[t], bottom = bottom_mask[t];
         for (uint32_t i = 0; i < COLLOC_LUT_SIZE; ++i) {
-            c[i] = (uint8_t)((uint32_t)((lut[i] & top) != 0) | (uint32_t)((lut[i] & bottom) != 0) << 1);
+            c[i] = (uint8_t)((uint32_t)((lut[i] & top) != 0)
+                             | (uint32_t)((lut[i] & bottom) != 0) << 1);
         }
         memset(c + COLLOC_LUT_SIZE, 0, COLLOC_CLASS_BYTES - COLLOC_LUT_SIZE);
     }
