@@ -1,9 +1,9 @@
 /* Step 2 of docs/tracker-kernel.md: the pixel-pattern test of every particle.
  *
- * Direct tests read a pixel, then its LUT entry: a portable scalar loop, and (x86-64 with
- * GCC/Clang) AVX2 and AVX-512F loops that test 8 or 16 particles at once with gathers, chosen at
- * run time from the CPU. All read only bytes inside the image and the LUT (gathers are masked
- * at the two buffer ends). While a target is tracked, the class map (colloc_classmap.c) answers
+ * Direct tests read a pixel, then its entry in the target's class table: a portable scalar
+ * loop, and (x86-64 with GCC/Clang) AVX2 and AVX-512F loops that test 8 or 16 particles at once
+ * with gathers, chosen at run time from the CPU. All read only bytes inside the image (pixel
+ * gathers are masked at its start) and the table (its pad takes a 4-byte read's tail). While a target is tracked, the class map (colloc_classmap.c) answers
  * the same tests from a small classified box instead. Results are identical either way.
  */
 #include "colloc_weigh.h"
