@@ -106,9 +106,16 @@ def open_source(source: str):
 
 
 def load_truth(path: str) -> dict[int, tuple[float, float, bool]]:
-    with open(path, newline="") as fh:
-        return {int(r["frame"]): (float(r["u"]), float(r["v"]), r["visible"] == "1")
-                for r in csv.DictReader(fh)}
+    """--demo's truth CSV: {frame: (u, v, visible)}; a clear ConfigError when it is not one."""
+    try:
+        with open(path, newline="") as fh:
+            return {int(r["frame"]): (float(r["u"]), float(r["v"]), r["visible"] == "1")
+                    for r in csv.DictReader(fh)}
+    except OSError as exc:
+        raise ConfigError(f"--truth {path!r}: cannot read it ({exc.strerror})") from exc
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"--truth {path!r}: not a truth CSV from --demo (columns frame, u, v, "
+                          f"visible, ...): {type(exc).__name__} {exc}") from exc
 
 
 def _summary(pairs, per_pair, elapsed_s: float, frames: int, truth) -> str:

@@ -58,6 +58,18 @@ def test_cli_errors(tmp_path):
         cli.main([])
 
 
+def test_bad_truth_file_is_a_clear_error(demo, tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        cli.main([str(demo), "--truth", str(tmp_path / "missing.csv")])
+    bad = tmp_path / "bad.csv"
+    bad.write_text("frame,x,y\n0,1,2\n")
+    with pytest.raises(ConfigError, match="not a truth CSV"):
+        cli.main([str(demo), "--truth", str(bad)])
+    bad.write_text("frame,u,v,visible\n0,abc,2,1\n")
+    with pytest.raises(ConfigError, match="not a truth CSV"):
+        cli.main([str(demo), "--truth", str(bad)])
+
+
 def test_colour_override_from_cli():
     assert cli.parse_colours(["teal=85,95,80,255,60,255"]) == {"teal": (85, 95, 80, 255, 60, 255)}
 
