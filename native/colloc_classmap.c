@@ -177,8 +177,8 @@ __attribute__((target("avx2"))) static void classify_rows_avx2(const uint8_t *px
 }
 #endif
 
-/* Class bytes of the box rows [r0, r1) at image columns [c0, c1) of the box; the rest of the
- * box is 0. */
+/* Class bytes of the box rows [r0, r1) at columns [c0, c1) (the image's), 0 in those rows'
+ * other columns. */
 static void classify_box(const colloc_image *img, const uint8_t *classes, const classmap *m,
                          int32_t r0, int32_t r1, int32_t c0, int32_t c1, int level, uint8_t *buf)
 {
