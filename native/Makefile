@@ -43,7 +43,7 @@ bench: $(BUILD)/bench
 	$(BUILD)/bench
 
 # A/B timing against another copy of the kernel sources, both built as the CFFI build is, in one
-# process: make ab BASE=/path/to/other/native [N=4096] [FRAMES=3000] [LOST=1] [SIMD=0]
+# process: make ab BASE=/path/to/other/native [N=4096] [FRAMES=3000] [LOST=1] [T=8] [SIMD=0]
 # [SCENE=file from `colloc bench tracker --save-scene file`; default a synthetic frame]
 N ?= 4096
 FRAMES ?= 3000

@@ -2,7 +2,8 @@
  *
  * `ab N FRAMES lib.so...` loads each library (dlopen, local symbols), gives each its own
  * buffers, and steps them in turns of 16 frames on the same synthetic frame (`bench_colloc_pf.c`'s
- * scene; LOST=1 in the environment: a pair that is not in it, so the target stays lost; SIMD=0
+ * scene; LOST=1 in the environment: a pair that is not in it, so the target stays lost; T=k:
+ * k targets of that pair, as a unit tracks several (default 1); SIMD=0
  * or 1: cap the instruction set as colloc_pf_simd does; SCENE=file: the frame and LUT from a
  * file, e.g. `colloc bench tracker`'s scene written by `python -m colloc.tracker.benchtable
  * --save-scene file`). The
@@ -30,14 +31,14 @@ typedef colloc_status (*lut_step_fn)(const colloc_pf_params *, uint32_t, uint32_
 typedef colloc_status (*init_fn)(const colloc_pf_params *, uint32_t, uint32_t, uint32_t,
                                  uint32_t, uint32_t, float *, uint8_t *);
 
-enum { MAX_LIBS = 8, TURN = 16, WARM = 2 };
+enum { MAX_LIBS = 8, MAX_TARGETS = 16, TURN = 16, WARM = 2 };
 
 typedef struct {
     step_fn step;         /* or, where NULL, lut_step */
     lut_step_fn lut_step;
     placed_buffers buf;
-    uint8_t lost;
-    double det[COLLOC_DET_FIELDS], *dt;
+    uint8_t lost[MAX_TARGETS];
+    double det[MAX_TARGETS * COLLOC_DET_FIELDS], *dt;
     uint32_t frame;
     int done;
 } lib_run;
@@ -60,7 +61,7 @@ static int scene_load(const char *path, uint8_t *img, uint16_t *lut)
 
 typedef struct {
     const colloc_pf_params *prm;
-    uint32_t n;
+    uint32_t t, n;
     const colloc_image *im;
     const uint16_t *lut, *top, *bottom;
     const uint8_t *classes;
@@ -69,11 +70,11 @@ typedef struct {
 static void step_once(lib_run *r, const scene_args *a)
 {
     if (r->step != NULL) {
-        r->step(a->prm, 1, r->frame, 1, a->n, a->im, a->classes, r->buf.state, r->buf.scratch,
-                r->buf.work, &r->lost, r->det);
+        r->step(a->prm, 1, r->frame, a->t, a->n, a->im, a->classes, r->buf.state,
+                r->buf.scratch, r->buf.work, r->lost, r->det);
     } else {
-        r->lut_step(a->prm, 1, r->frame, 1, a->n, a->im, a->lut, a->top, a->bottom, r->buf.state,
-                    r->buf.scratch, r->buf.work, &r->lost, r->det);
+        r->lut_step(a->prm, 1, r->frame, a->t, a->n, a->im, a->lut, a->top, a->bottom,
+                    r->buf.state, r->buf.scratch, r->buf.work, r->lost, r->det);
     }
 }
 
@@ -94,11 +95,20 @@ int main(int argc, char **argv)
         return 1;
     }
     const int lost_pair = getenv("LOST") != NULL;
-    const uint16_t top = lost_pair ? 4 : 1, bottom = lost_pair ? 8 : 2;
+    const uint32_t t = getenv("T") != NULL ? (uint32_t)atoi(getenv("T")) : 1;
+    if (t < 1 || t > MAX_TARGETS) {
+        fprintf(stderr, "T must be 1..%d\n", MAX_TARGETS);
+        return 2;
+    }
+    uint16_t top[MAX_TARGETS], bottom[MAX_TARGETS];
+    for (uint32_t k = 0; k < t; ++k) {
+        top[k] = lost_pair ? 4 : 1;
+        bottom[k] = lost_pair ? 8 : 2;
+    }
     colloc_pf_params prm = harness_params(n);
     const colloc_image im = {img, w, h, (size_t)w * 3};
-    uint8_t *classes = malloc(COLLOC_CLASS_BYTES);
-    const scene_args args = {&prm, n, &im, lut, &top, &bottom, classes};
+    uint8_t *classes = malloc((size_t)t * COLLOC_CLASS_BYTES);
+    const scene_args args = {&prm, t, n, &im, lut, top, bottom, classes};
     lib_run run[MAX_LIBS];
     for (int l = 0; l < libs; ++l) {
         void *so = dlopen(argv[3 + l], RTLD_NOW | RTLD_LOCAL);
@@ -119,7 +129,7 @@ int main(int argc, char **argv)
             colloc_status (*build)(const uint16_t *, uint32_t, const uint16_t *,
                                    const uint16_t *, uint8_t *);
             memcpy(&build, &sym_classes, sizeof build);
-            build(lut, 1, &top, &bottom, classes);
+            build(lut, t, top, bottom, classes);
             memcpy(&r->step, &sym_step, sizeof r->step);
         } else {
             memcpy(&r->lut_step, &sym_step, sizeof r->lut_step);
@@ -133,11 +143,11 @@ int main(int argc, char **argv)
         if (getenv("SIMD") != NULL) {
             simd(atoi(getenv("SIMD")));
         }
-        r->buf = placed_alloc(n);
+        r->buf = placed_alloc(t, n);
         r->dt = malloc(sizeof(double) * (size_t)frames);
         r->frame = 0;
         r->done = 0;
-        init(&prm, 1, 1, n, w, h, r->buf.state, &r->lost);
+        init(&prm, 1, t, n, w, h, r->buf.state, r->lost);
         for (; r->frame < 20; ++r->frame) {
             step_once(r, &args);
         }
@@ -156,15 +166,16 @@ int main(int argc, char **argv)
             }
         }
     }
-    printf("N=%u %s, %d frames each, SIMD cap %s, ns/particle/frame:\n", n,
-           lost_pair ? "target lost" : "landmark present", frames,
+    printf("T=%u x N=%u %s, %d frames each, SIMD cap %s, ns/particle/frame:\n", t, n,
+           lost_pair ? "targets lost" : "landmark present", frames,
            getenv("SIMD") != NULL ? getenv("SIMD") : "none");
+    const double particles = (double)n * t;
     for (int l = 0; l < libs; ++l) {
         lib_run *r = &run[l];
-        const int same = memcmp(r->buf.state, run[0].buf.state, sizeof(float) * 5 * n) == 0;
+        const int same = memcmp(r->buf.state, run[0].buf.state, sizeof(float) * 5 * n * t) == 0;
         qsort(r->dt, (size_t)frames, sizeof(double), by_value);
         printf("  %-40s median %7.3f  p10 %7.3f%s\n", argv[3 + l],
-               r->dt[frames / 2] / n * 1e9, r->dt[frames / 10] / n * 1e9,
+               r->dt[frames / 2] / particles * 1e9, r->dt[frames / 10] / particles * 1e9,
                same ? "" : "  STATE DIFFERS from the first");
     }
     for (int l = 0; l < libs; ++l) {

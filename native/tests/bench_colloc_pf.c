@@ -12,7 +12,7 @@ static double run(uint32_t n, int present, int frames)
     uint8_t *img = malloc((size_t)w * h * 3);
     uint16_t *lut = calloc(COLLOC_LUT_SIZE, sizeof *lut);
     uint8_t *classes = malloc(COLLOC_CLASS_BYTES);
-    const placed_buffers buf = placed_alloc(n);
+    const placed_buffers buf = placed_alloc(1, n);
     float *state = buf.state, *scratch = buf.scratch;
     uint32_t *cum = buf.work;
     uint8_t lost = 1;

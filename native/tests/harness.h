@@ -51,7 +51,7 @@ static inline colloc_pf_params harness_params(uint32_t n)
     return p;
 }
 
-/* state, scratch and work for one target of n particles at page offsets 0, 2048 and 1024
+/* state (t targets), scratch and work for n particles at page offsets 0, 2048 and 1024
  * (colloc_pf.h: 4K aliasing), in one arena to free. */
 typedef struct {
     uint8_t *arena;
@@ -59,14 +59,15 @@ typedef struct {
     uint32_t *work;
 } placed_buffers;
 
-static inline placed_buffers placed_alloc(uint32_t n)
+static inline placed_buffers placed_alloc(uint32_t t, uint32_t n)
 {
     const size_t pages = (sizeof(float) * 5 * n + 4095) / 4096 + 1;
+    const size_t state_pages = (sizeof(float) * 5 * n * t + 4095) / 4096;
     placed_buffers b;
-    b.arena = aligned_alloc(4096, 4096 * (3 * pages + 1));
+    b.arena = aligned_alloc(4096, 4096 * (state_pages + 2 * pages + 1));
     b.state = (float *)(void *)b.arena;
-    b.scratch = (float *)(void *)(b.arena + 4096 * pages + 2048);
-    b.work = (uint32_t *)(void *)(b.arena + 4096 * 2 * pages + 1024);
+    b.scratch = (float *)(void *)(b.arena + 4096 * state_pages + 2048);
+    b.work = (uint32_t *)(void *)(b.arena + 4096 * (state_pages + pages) + 1024);
     return b;
 }
 
