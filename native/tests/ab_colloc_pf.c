@@ -1,15 +1,14 @@
 /* A/B timing of two builds of the kernel in one process (not a test; `make ab BASE=dir`).
  *
  * `ab N FRAMES lib.so...` loads each library (dlopen, local symbols), gives each its own
- * buffers, and steps them in turns of 16 frames on the same synthetic frame (`bench_colloc_pf.c`'s
- * scene; LOST=1 in the environment: a pair that is not in it, so the target stays lost; T=k:
- * k targets of that pair, as a unit tracks several (default 1); SIMD=0
- * or 1: cap the instruction set as colloc_pf_simd does; SCENE=file: the frame and LUT from a
- * file, e.g. `colloc bench tracker`'s scene written by `python -m colloc.tracker.benchtable
- * --save-scene file`). The
- * host's slow phases (seconds long on the shared build boxes) then fall on every library alike,
- * which separate runs of two binaries cannot promise. Prints the median and 10th percentile
- * frame time of each, and says so if their particle states differ (they must not).
+ * buffers, and steps them in turns of 16 frames on the same frame, from the environment:
+ * SCENE=file: the frame and LUT from a file (`colloc bench tracker --save-scene file` writes
+ * the table's scene), else `bench_colloc_pf.c`'s synthetic one; LOST=1: a pair that is not in
+ * it, so the targets stay lost; T=k: k targets of that pair, as a unit tracks several (default
+ * 1); SIMD=0 or 1: cap the instruction set as colloc_pf_simd does. The host's slow phases
+ * (seconds long on the shared build boxes) then fall on every library alike, which separate
+ * runs of two binaries cannot promise. Prints the median and 10th percentile frame time of
+ * each, and says so if their particle states differ (they must not).
  */
 #define _POSIX_C_SOURCE 199309L
 #include <dlfcn.h>
