@@ -18,3 +18,16 @@ def test_opencv_detector_finds_the_landmark():
     assert centre is not None
     absent, _ = benchtable.scene(present=False)
     assert benchtable.OpenCvDetector()(absent) is None
+
+
+def test_save_scene_writes_the_frame_then_the_lut(tmp_path):
+    # the raw file `make -C native ab SCENE=` reads: 640x480 BGR bytes, then 32768 uint16
+    import numpy as np
+
+    path = tmp_path / "scene.raw"
+    assert benchtable.main(["--save-scene", str(path)]) == 0
+    raw = path.read_bytes()
+    frame, lut = benchtable.scene()
+    assert len(raw) == frame.size + 2 * lut.size == 640 * 480 * 3 + 65536
+    assert raw[:frame.size] == frame.tobytes()
+    np.testing.assert_array_equal(np.frombuffer(raw[frame.size:], dtype="=u2"), lut)
