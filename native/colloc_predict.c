@@ -133,6 +133,8 @@ __attribute__((target("avx2"))) static inline uint32_t predict_avx2_body(
         _mm256_add_epi32(_mm256_set1_epi32((int)g0), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7)),
         _mm256_set1_epi32((int)COLLOC_KEY_MUL));
     uint32_t i = 0;
+    /* two blocks per iteration: a lost target's nine hash chains per block then overlap more */
+#pragma GCC unroll 2
     for (; i + 8 <= n; i += 8, gmul = _mm256_add_epi32(gmul, gstep)) {
         const __m256i key = mix32_avx2(_mm256_xor_si256(vfkey, gmul));
         const __m256 xi0 = _mm256_loadu_ps(x + i), yi0 = _mm256_loadu_ps(y + i);
