@@ -309,7 +309,7 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
         int summed = 0;
         if (hits == 0 || hits == particles) {
             /* all weights equal: systematic resampling is the identity (exactly, see spec) */
-            memcpy(tstate, scratch, sizeof(float) * 5 * n);
+            summed = colloc_copy_state(particles, scratch, tstate, use_simd, &sums);
         } else {
             colloc_resample_index(fkey, t, particles, cum, src, use_simd);
             summed = colloc_gather_state(particles, src, scratch, tstate, use_simd, &sums);

@@ -100,6 +100,48 @@ __attribute__((target("avx2"))) static inline void vsums_add(vsums *a, __m256 x,
     }
 }
 
+__attribute__((target("avx2"))) static inline void vsums_store(const vsums *a, double x0,
+                                                               double y0, colloc_sums *sums)
+{
+    _mm256_storeu_pd(sums->sx, a->sx);
+    _mm256_storeu_pd(sums->sy, a->sy);
+    _mm256_storeu_pd(sums->sxx, a->sxx);
+    _mm256_storeu_pd(sums->sxy, a->sxy);
+    _mm256_storeu_pd(sums->syy, a->syy);
+    _mm256_storeu_pd(sums->ss, a->ss);
+    sums->x0 = x0;
+    sums->y0 = y0;
+}
+
+/* colloc_copy_state with AVX2: the x, y and s rows 8 at a time through registers, which also
+ * feed the sums (one pass instead of a copy and a pass over the copy). */
+__attribute__((target("avx2"))) static void copy_avx2(uint32_t n, const float *in, float *out,
+                                                      colloc_sums *sums)
+{
+    const size_t rs = 4 * (size_t)n; /* the s row */
+    const double x0 = in[0], y0 = in[n];
+    const __m256d vx0 = _mm256_set1_pd(x0), vy0 = _mm256_set1_pd(y0);
+    vsums acc;
+    memset(&acc, 0, sizeof acc);
+    uint32_t i = 0;
+    for (; i + 8 <= n; i += 8) {
+        const __m256 x = _mm256_loadu_ps(in + i), y = _mm256_loadu_ps(in + n + i);
+        const __m256 s = _mm256_loadu_ps(in + rs + i);
+        _mm256_storeu_ps(out + i, x);
+        _mm256_storeu_ps(out + n + i, y);
+        _mm256_storeu_ps(out + rs + i, s);
+        vsums_add(&acc, x, y, s, vx0, vy0);
+    }
+    vsums_store(&acc, x0, y0, sums);
+    for (; i < n; ++i) {
+        out[i] = in[i];
+        out[n + i] = in[n + i];
+        out[rs + i] = in[rs + i];
+        colloc_sums_add_tail(sums, out[i], out[n + i], out[rs + i]);
+    }
+    memcpy(out + 2 * (size_t)n, in + 2 * (size_t)n, sizeof(float) * 2 * n); /* vx, vy */
+}
+
 /* out[r][i] = in[r][src[i]] for the 5 rows, 8 outputs at a time while the 8 sources lie in a
  * window of 16 (src is non-decreasing: resampled copies sit side by side): two loads and two
  * in-register permutes per row instead of eight loads. Adds up the estimate's sums of every
@@ -139,14 +181,7 @@ __attribute__((target("avx2"))) static uint32_t gather_avx2(uint32_t n, const ui
         }
         vsums_add(&acc, row[0], row[1], row[4], vx0, vy0);
     }
-    _mm256_storeu_pd(sums->sx, acc.sx);
-    _mm256_storeu_pd(sums->sy, acc.sy);
-    _mm256_storeu_pd(sums->sxx, acc.sxx);
-    _mm256_storeu_pd(sums->sxy, acc.sxy);
-    _mm256_storeu_pd(sums->syy, acc.syy);
-    _mm256_storeu_pd(sums->ss, acc.ss);
-    sums->x0 = x0;
-    sums->y0 = y0;
+    vsums_store(&acc, x0, y0, sums);
     for (; i < n; ++i) {
         gather_one(n, i, src[i], in, out);
         colloc_sums_add_tail(sums, out[i], out[n + i], out[4 * (size_t)n + i]);
@@ -253,6 +288,21 @@ void colloc_resample_index(uint32_t fkey, uint32_t t, uint32_t n, const uint32_t
         }
     }
     running_max(n, mark, max_level);
+}
+
+int colloc_copy_state(uint32_t n, const float *in, float *out, int max_level, colloc_sums *sums)
+{
+#ifdef COLLOC_HAVE_AVX2
+    if (n >= 8 && avx2(max_level)) {
+        copy_avx2(n, in, out, sums);
+        return 1;
+    }
+#else
+    (void)max_level;
+    (void)sums;
+#endif
+    memcpy(out, in, sizeof(float) * 5 * n);
+    return 0;
 }
 
 int colloc_gather_state(uint32_t n, const uint32_t *src, const float *in, float *out,

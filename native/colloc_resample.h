@@ -45,4 +45,8 @@ static inline void colloc_sums_add_tail(colloc_sums *m, float x, float y, float 
 int colloc_gather_state(uint32_t n, const uint32_t *src, const float *in, float *out,
                         int max_level, colloc_sums *sums);
 
+/* out = in for the 5 state rows (the identity resampling of all-equal weights). Returns 1
+ * when it also filled sums (AVX2: from the copy's registers), else 0. */
+int colloc_copy_state(uint32_t n, const float *in, float *out, int max_level, colloc_sums *sums);
+
 #endif
