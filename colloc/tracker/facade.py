@@ -36,11 +36,15 @@ class Detection:
     cov: np.ndarray = field(repr=False, compare=False)
 
     @classmethod
-    def from_row(cls, pair: tuple[str, str], row: np.ndarray) -> Detection:
-        d = dict(zip(DET_FIELDS, np.asarray(row, dtype=np.float64).tolist(), strict=True))
-        cov = np.array([[d["cxx"], d["cxy"]], [d["cxy"], d["cyy"]]])
-        return cls(pair, bool(d["detected"]), d["u"], d["v"], d["spread_px"], d["scale_px"],
-                   d["hit_fraction"], cov)
+    def from_row(cls, pair: tuple[str, str], row) -> Detection:
+        """From one backend row: 9 floats in ``params.DET_FIELDS`` order (array or list),
+        unpacked by position (a test pins that order)."""
+        values = row.tolist() if isinstance(row, np.ndarray) else [float(x) for x in row]
+        if len(values) != len(DET_FIELDS):
+            raise ValueError(f"a detection row has {len(DET_FIELDS)} fields, got {len(values)}")
+        u, v, spread_px, scale_px, hit_fraction, detected, cxx, cxy, cyy = values
+        return cls(pair, detected != 0.0, u, v, spread_px, scale_px, hit_fraction,
+                   np.array(((cxx, cxy), (cxy, cyy))))
 
 
 def parse_pair(pair) -> tuple[str, str]:
@@ -144,6 +148,6 @@ class Tracker:
         if self.backend_name == "warp" and not frame.flags.c_contiguous:
             frame = np.ascontiguousarray(frame)
         rows = self.backend.step(frame, self.lut, self.top_mask, self.bottom_mask,
-                                 self.frame_index)
+                                 self.frame_index).tolist()  # one conversion, not one per row
         self.frame_index += 1
         return [Detection.from_row(pair, row) for pair, row in zip(self.pairs, rows, strict=True)]

@@ -175,3 +175,20 @@ def test_native_class_tables_follow_the_configuration(scene):
     assert tables.shape == (lib.COLLOC_CLASS_BYTES,)
     assert not tables[32768:].any()
     np.testing.assert_array_equal(tables[:32768], ((lut & 2) != 0) | ((lut & 1) != 0) << 1)
+
+
+def test_detection_from_row_maps_every_field():
+    from colloc.tracker.params import DET_FIELDS
+
+    # from_row unpacks by position: this is the order it assumes
+    assert DET_FIELDS == ("u", "v", "spread_px", "scale_px", "hit_fraction", "detected", "cxx",
+                          "cxy", "cyy")
+    values = [10.0, 20.0, 3.0, 4.0, 0.5, 1.0, 7.0, 8.0, 9.0]
+    for row in (np.array(values), values):
+        d = Detection.from_row(("green", "red"), row)
+        assert (d.u, d.v, d.spread_px, d.scale_px, d.hit_fraction) == (10.0, 20.0, 3.0, 4.0, 0.5)
+        assert d.detected is True and d.pair == ("green", "red")
+        np.testing.assert_array_equal(d.cov, [[7.0, 8.0], [8.0, 9.0]])
+    assert Detection.from_row(("g", "r"), [0.0] * 9).detected is False
+    with pytest.raises(ValueError, match="9 fields"):
+        Detection.from_row(("g", "r"), values[:8])
