@@ -5,7 +5,8 @@
  * as scalar loops; with AVX2 each block of 8 is scanned in registers (two shifted steps within
  * each 128-bit half, then the low half's last value into the high half) and only the carry
  * between blocks is serial. The gather moves 8 outputs at a time with in-register permutes and
- * adds up the estimate's sums from those registers. Same results at every level.
+ * adds up the estimate's sums from those registers; so does the plain copy of the identity
+ * resampling (all weights equal, a lost target). Same results at every level.
  */
 #include "colloc_resample.h"
 
