@@ -1,8 +1,8 @@
 """The few value types shared across the package.
 
-Conventions (DESIGN.md): SI units in names; world frame is an ENU-like plane, x east, y north,
-angles counter-clockwise from +x; bearings are relative to the observer's heading, so a target
-seen at (range_m, bearing_rad) from a unit at pose (x, y, phi) lies at
+Conventions (docs/architecture.md): SI units in names; world frame is an ENU-like plane, x east,
+y north, angles counter-clockwise from +x; bearings are relative to the observer's heading, so a
+target seen at (range_m, bearing_rad) from a unit at pose (x, y, phi) lies at
 (x + range_m cos(bearing_rad + phi), y + range_m sin(bearing_rad + phi))  -- eq. 3.
 """
 

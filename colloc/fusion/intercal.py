@@ -1,4 +1,4 @@
-"""Collaborative inter-calibration (paper V.B, eq. 10-12 with the corrections of DESIGN.md).
+"""Collaborative inter-calibration (paper V.B, eq. 10-12, corrected: docs/architecture.md).
 
 A unit C of unknown pose and R units of known pose observe each other. C's position comes from
 the known units' observations of it (eq. 6-9), its heading from each mutual pair of bearings
