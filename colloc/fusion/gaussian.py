@@ -25,6 +25,20 @@ def _positive(name: str, a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _covariance(name: str, a, d: int) -> np.ndarray:
+    """A finite, symmetric, positive semi-definite (..., d, d) array, or EstimationError."""
+    sig = _finite(name, np.asarray(a, dtype=float))
+    if sig.shape[-2:] != (d, d):
+        raise EstimationError(f"{name} must have shape (..., {d}, {d}), got {sig.shape}")
+    if np.any(np.abs(sig - np.swapaxes(sig, -1, -2)) > 1e-9 * (1.0 + np.abs(sig))):
+        raise EstimationError(f"{name} must be symmetric")
+    # relative tolerance: a calibrated pose's cov mixes m^2 and rad^2 scales
+    scale = np.max(np.abs(sig), axis=(-1, -2), keepdims=True)[..., 0]
+    if np.any(np.linalg.eigvalsh(sig) < -1e-12 - 1e-9 * scale):
+        raise EstimationError(f"{name} must be positive semi-definite")
+    return sig
+
+
 def measurement_from_samples(samples, table: NoiseTable) -> tuple[float, float]:
     """Eq. 1-2: mean of N repeated readings and the variance of that mean.
 
@@ -57,8 +71,15 @@ def polar_to_position(
     observer_cov_xy=None,
     observer_var_phi_rad2=0.0,
     landmark_radius_m: float = 0.0,
+    observer_cov_pose=None,
 ):
     """Eq. 3-7: a target's position and first-order covariance from one observer.
+
+    The observer's uncertainty is given either the paper's way (``observer_cov_xy`` 2x2 plus
+    ``observer_var_phi_rad2``: position and heading independent) or as the full 3x3 pose
+    covariance ``observer_cov_pose`` over (u, v, phi), cross terms included. A pose calibrated
+    from landmarks (``calibrate_pose``) has strong position-heading correlation; dropping it
+    makes the cross-range sigma too large ahead of the unit and too small behind it.
 
     Parameters
     ----------
@@ -79,6 +100,11 @@ def polar_to_position(
         Variance of the observer heading, >= 0.
     landmark_radius_m : float
         Landmark cylinder radius added to the range (0.053 m in the paper).
+    observer_cov_pose : array_like, shape (..., 3, 3), optional
+        Full covariance P_s of the observer pose (u_m, v_m, phi_rad), in m^2, m rad, rad^2;
+        then Sigma = J_s P_s J_s^T + J_r diag(var_rho, var_theta) J_r^T. Excludes
+        ``observer_cov_xy`` and a non-zero ``observer_var_phi_rad2`` (the paper's form is its
+        special case with zero cross terms).
 
     Returns
     -------
@@ -103,6 +129,12 @@ def polar_to_position(
         raise EstimationError("observer_var_phi_rad2 must be >= 0")
     if s.shape[-1:] != (2,):
         raise EstimationError(f"observer_xy must have shape (..., 2), got {s.shape}")
+    pose_cov = None
+    if observer_cov_pose is not None:
+        if observer_cov_xy is not None or np.any(var_phi != 0.0):
+            raise EstimationError("give observer_cov_pose (3x3) or observer_cov_xy and "
+                                  "observer_var_phi_rad2 (the paper's form), not both")
+        pose_cov = _covariance("observer_cov_pose", observer_cov_pose, 3)
 
     try:
         np.broadcast_shapes(rng.shape, brg.shape, var_r.shape, var_b.shape, s.shape[:-1],
@@ -125,17 +157,18 @@ def polar_to_position(
     cov = (jac[..., :, 0, None] * jac[..., None, :, 0]) * np.asarray(var_r)[..., None, None]
     cov = cov + (jac[..., :, 1, None] * jac[..., None, :, 1]) * np.asarray(var_ang)[..., None, None]
     if observer_cov_xy is not None:
-        sig = _finite("observer_cov_xy", np.asarray(observer_cov_xy, dtype=float))
-        if sig.shape[-2:] != (2, 2):
-            raise EstimationError(f"observer_cov_xy must have shape (..., 2, 2), got {sig.shape}")
-        if np.any(np.abs(sig - np.swapaxes(sig, -1, -2)) > 1e-9 * (1.0 + np.abs(sig))):
-            raise EstimationError("observer_cov_xy must be symmetric")
-        if np.any(np.linalg.eigvalsh(sig) < -1e-12):
-            raise EstimationError("observer_cov_xy must be positive semi-definite")
+        sig = _covariance("observer_cov_xy", observer_cov_xy, 2)
         try:
             cov = cov + sig
         except ValueError as exc:
             raise EstimationError(f"observer_cov_xy does not broadcast: {exc}") from exc
+    if pose_cov is not None:
+        # J_s = d x / d (u, v, phi) = [I | J_g[:, 1]]: the heading column is the bearing one
+        j_s = np.concatenate([np.broadcast_to(np.eye(2), jac.shape), jac[..., 1:]], axis=-1)
+        try:
+            cov = cov + j_s @ pose_cov @ np.swapaxes(j_s, -1, -2)
+        except ValueError as exc:
+            raise EstimationError(f"observer_cov_pose does not broadcast: {exc}") from exc
     lead = np.broadcast_shapes(xy.shape[:-1], cov.shape[:-2])
     return (
         np.array(np.broadcast_to(xy, lead + (2,))),

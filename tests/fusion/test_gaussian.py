@@ -113,3 +113,93 @@ def test_bad_input_raises(kwargs):
     args.update(kwargs)
     with pytest.raises(EstimationError):
         polar_to_position(**args)
+
+
+# --- eq. 7 with the full 3x3 observer pose covariance (position-heading cross terms) ----------
+def _pose_jacobian_fd(rho, th, pose, h=1e-6):
+    """d xy / d (u, v, phi) by central differences."""
+    cols = []
+    for k in range(3):
+        dp = np.zeros(3)
+        dp[k] = h
+        hi = polar_to_position(rho, th, 1, 1, pose[:2] + dp[:2], pose[2] + dp[2])[0]
+        lo = polar_to_position(rho, th, 1, 1, pose[:2] - dp[:2], pose[2] - dp[2])[0]
+        cols.append((hi - lo) / (2 * h))
+    return np.column_stack(cols)
+
+
+def test_full_pose_covariance_is_first_order_with_cross_terms():
+    rng = np.random.default_rng(5)
+    pose = np.array([0.5, -1.0, 0.9])
+    a = rng.normal(size=(3, 3)) * np.array([0.03, 0.02, 0.01])
+    p_s = a @ a.T  # correlated position and heading
+    rho, th, vr, vb = 4.0, -0.6, 1e-4, 2e-6
+    _, cov = polar_to_position(rho, th, vr, vb, pose[:2], pose[2], observer_cov_pose=p_s)
+    j_s = _pose_jacobian_fd(rho, th, pose)
+    _, meas_only = polar_to_position(rho, th, vr, vb, pose[:2], pose[2])
+    np.testing.assert_allclose(cov, j_s @ p_s @ j_s.T + meas_only, rtol=1e-7, atol=1e-14)
+    # zero cross terms: exactly the paper's form (2x2 position + heading variance)
+    blk = p_s.copy()
+    blk[:2, 2] = blk[2, :2] = 0.0
+    _, full = polar_to_position(rho, th, vr, vb, pose[:2], pose[2], observer_cov_pose=blk)
+    _, paper = polar_to_position(rho, th, vr, vb, pose[:2], pose[2], blk[:2, :2], blk[2, 2])
+    np.testing.assert_allclose(full, paper, rtol=1e-12, atol=1e-16)
+    # broadcasting over a batch of observers, each with its own pose covariance
+    _, batch = polar_to_position(np.full(4, rho), th, vr, vb, np.tile(pose[:2], (4, 1)),
+                                 pose[2], observer_cov_pose=np.stack([p_s, blk, p_s, blk]))
+    np.testing.assert_allclose(batch[0], cov)
+    np.testing.assert_allclose(batch[3], paper, rtol=1e-12, atol=1e-16)
+
+
+@pytest.mark.parametrize("kwargs", [
+    {"observer_cov_pose": np.eye(3), "observer_cov_xy": np.eye(2)},
+    {"observer_cov_pose": np.eye(3), "observer_var_phi_rad2": 1e-4},
+    {"observer_cov_pose": np.eye(2)},
+    {"observer_cov_pose": np.diag([1.0, 1.0, -1.0])},
+    {"observer_cov_pose": [[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]},
+    {"observer_cov_pose": np.full((3, 3), np.nan)},
+])
+def test_bad_pose_covariance_raises(kwargs):
+    with pytest.raises(EstimationError):
+        polar_to_position(2.0, 0.1, 1e-4, 1e-5, [0.0, 0.0], 0.0, **kwargs)
+
+
+def test_calibrated_observer_cross_range_sigma_matches_monte_carlo():
+    """A unit calibrated on landmark positions ahead of it (colloc calibrate-pose) has its
+    lateral position and heading strongly correlated: a heading error swings the points it
+    saw, so the fit shifts the position to compensate. Monte-Carlo over whole calibrations:
+    the full 3x3 form gives the cross-range sigma of a later fix within a few %, ahead of and
+    behind the unit; the paper's form (cross terms dropped) is far off both ways."""
+    from colloc.fusion.calibrate import calibrate_pose
+    from colloc.types import wrap_angle
+
+    true = np.array([1.0, 2.0, 0.3])
+    vr, vb = 0.02**2, 0.004**2
+    c, s = np.cos(true[2]), np.sin(true[2])
+    ahead = np.array([[2.0, -0.6], [2.5, 0.0], [2.0, 0.6], [3.0, 0.8], [3.0, -0.8]])
+    pts = true[:2] + ahead @ np.array([[c, s], [-s, c]])  # surveyed positions, world frame
+    d = pts - true[:2]
+    r_true = np.hypot(d[:, 0], d[:, 1])
+    b_true = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - true[2])
+    _, p_s = calibrate_pose(pts, r_true, b_true, vr, vb)
+    assert abs(p_s[1, 2]) / np.sqrt(p_s[1, 1] * p_s[2, 2]) > 0.5  # strongly correlated
+    rng = np.random.default_rng(11)
+    n = 1200
+    poses = np.array([calibrate_pose(pts, r_true + rng.normal(0, np.sqrt(vr), 5),
+                                     b_true + rng.normal(0, np.sqrt(vb), 5), vr, vb)[0]
+                      for _ in range(n)])
+    for bearing, rho, full_lo, full_hi, paper_off in ((0.0, 5.0, 0.95, 1.05, 1.4),
+                                                      (np.pi, 3.0, 0.95, 1.05, 1 / 1.25)):
+        ang = true[2] + bearing
+        tgt = true[:2] + rho * np.array([np.cos(ang), np.sin(ang)])
+        xy, _ = polar_to_position(rho + rng.normal(0, np.sqrt(vr), n),
+                                  bearing + rng.normal(0, np.sqrt(vb), n), vr, vb,
+                                  poses[:, :2], poses[:, 2])
+        across = np.array([-np.sin(ang), np.cos(ang)])
+        mc = np.std((xy - tgt) @ across)
+        _, full = polar_to_position(rho, bearing, vr, vb, true[:2], true[2], observer_cov_pose=p_s)
+        _, paper = polar_to_position(rho, bearing, vr, vb, true[:2], true[2], p_s[:2, :2],
+                                     p_s[2, 2])
+        assert full_lo < np.sqrt(across @ full @ across) / mc < full_hi, bearing
+        ratio = np.sqrt(across @ paper @ across) / mc
+        assert ratio > paper_off if paper_off > 1 else ratio < paper_off, (bearing, ratio)
