@@ -77,7 +77,7 @@ def paper_estimates(obs, anchors: dict, unknown, fuse: str = "info") -> dict:
         xy, cov = polar_to_position(
             np.array([o.range_m for o in lst]), np.array([o.bearing_rad for o in lst]),
             np.array([o.var_range_m2 for o in lst]), np.array([o.var_bearing_rad2 for o in lst]),
-            s[:, :2], s[:, 2], cs[:, :2, :2], cs[:, 2, 2])
+            s[:, :2], s[:, 2], observer_cov_pose=cs)  # full 3x3: cross terms included
         if fuse == "ci":
             mean, p = covariance_intersection(xy, cov)
         else:

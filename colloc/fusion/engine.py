@@ -83,9 +83,16 @@ DEFAULTS = {
     "bearing_corr_s": 1.0,
 }
 
+# entry bounds (generous: the bus applies a unit's physical ones): beyond them the filter's
+# arithmetic breaks (a zero range divides by zero; 1e30 overflows what is sent on)
+MIN_RANGE_M = 1e-3
+MAX_RANGE_M = 1e4
+MAX_ABS_BEARING_RAD = 1e3
+MAX_VARIANCE = 1e6
+
 _COUNTERS = (
     "accepted", "initialised", "heading_initialised", "gated", "resets", "uninitialised",
-    "rejected_nonfinite", "rejected_negative_range", "rejected_variance",
+    "rejected_nonfinite", "rejected_negative_range", "rejected_range", "rejected_variance",
     "rejected_unknown_unit", "rejected_self", "rejected_out_of_order", "rejected_anchor_pair",
     "rejected_anchor_stale", "odometry", "rejected_odometry",
 )
@@ -171,9 +178,14 @@ class FusionEngine:
         if cfg["loss_s"] < 0:
             cfg["loss_s"] = 10.0 if cfg["motion"] == "cv" else cfg["max_coast_s"]
         for key, val in cfg.items():
-            if key != "motion" and not (isinstance(val, int | float) and math.isfinite(val)
-                                        and val >= 0):
-                raise ConfigError(f"FusionEngine: {key} must be a finite number >= 0")
+            if key != "motion" and not (isinstance(val, int | float) and not isinstance(val, bool)
+                                        and math.isfinite(val) and val >= 0):
+                raise ConfigError(f"FusionEngine: {key} must be a finite number >= 0, "
+                                  f"got {val!r}")
+        for key in ("jump_count", "confirm_count"):  # counts: 0 would index an empty history
+            if cfg[key] < 1 or cfg[key] != int(cfg[key]):
+                raise ConfigError(f"FusionEngine: {key} must be an integer >= 1, "
+                                  f"got {cfg[key]!r}")
         self.config = cfg
         self.unit_ids = tuple(sorted(int(u) for u in unit_ids))
         self._units = frozenset(self.unit_ids)
@@ -248,7 +260,11 @@ class FusionEngine:
         if rng < 0.0:
             c["rejected_negative_range"] += 1
             return False
-        if not (vr > 0.0 and vb > 0.0):
+        if not MIN_RANGE_M <= rng <= MAX_RANGE_M or abs(brg) > MAX_ABS_BEARING_RAD:
+            # 0 (a lidar glitch) divides by zero in the Jacobian; 1e30 overflows downstream
+            c["rejected_range"] += 1
+            return False
+        if not (0.0 < vr <= MAX_VARIANCE and 0.0 < vb <= MAX_VARIANCE):
             c["rejected_variance"] += 1
             return False
         if o not in self._units or t not in self._units:
@@ -368,14 +384,11 @@ class FusionEngine:
         ang = ophi + brg
         ca, sa = math.cos(ang), math.sin(ang)
         fx, fy = ox + rng * ca, oy + rng * sa
-        vperp = rng * rng * (vb + oc[2][2])
+        cxx, cxy, cyy = _fix_cov(ca, sa, rng, vr, vb, oc)
         before = trk.reset_counter
         if trk.t_us is not None and not trk.lost(t_us):
             trk.advance(t_us)  # the restart test below is on the covariance at t_us
         if trk.t_us is None or trk.lost(t_us) or _major_var(trk.P) > self._reinit_var:
-            cxx = vr * ca * ca + vperp * sa * sa + oc[0][0]
-            cyy = vr * sa * sa + vperp * ca * ca + oc[1][1]
-            cxy = (vr - vperp) * ca * sa + oc[0][1]
             trk.initialise(t_us, fx, fy, ((cxx, cxy), (cxy, cyy)), source=obs_id)
             self._resets(trk, before)
             c["initialised"] += 1
@@ -390,7 +403,7 @@ class FusionEngine:
         r00, r01, r11 = _fold3(h_obs, oc, vr, vb)
         h = ((h_tgt[0][0], h_tgt[0][1], 0.0), (h_tgt[1][0], h_tgt[1][1], 0.0))
         nu1 = tk.wrap(brg - (direction - ophi))
-        fix = (fx, fy, vr + vperp + oc[0][0] + oc[1][1])
+        fix = (fx, fy, cxx + cyy)
         # a fix relayed by an estimated unit neither confirms a start nor signals a jump
         ok = trk.fuse(t_us, rng - r, nu1, h, r00, r01, r11, None if ci else fix,
                       None if ci else obs_id, ci)
@@ -428,9 +441,12 @@ class FusionEngine:
             c["gated"] += 1
             return False
         if not trk.heading_known:
-            # eq. 10 in position form: heading = direction to the known unit - measured bearing
-            pos_var = max(P[0][0], P[1][1]) + max(tc[0][0], tc[1][1])
-            trk.set_heading(direction - brg, vb + pos_var / (r * r))
+            # eq. 10 in position form: heading = direction to the known unit - measured bearing;
+            # first order in the unit's position (correlated with it: grad) and the known unit's
+            gx, gy = (ty - s[1]) / (r * r), -(tx - s[0]) / (r * r)
+            var_phi = vb + (gx * gx * (P[0][0] + tc[0][0]) + gy * gy * (P[1][1] + tc[1][1])
+                            + 2.0 * gx * gy * (P[0][1] + tc[0][1]))
+            trk.set_heading(direction - brg, var_phi, (gx, gy))
             c["heading_initialised"] += 1
             return True
         r00, r01, r11 = _fold2(h_tgt, tc, vr, vb)
@@ -479,7 +495,12 @@ class FusionEngine:
         var_p = max(e2a + ra * ra * var_phi, e2b + rb * rb * var_phi) \
             + self.config["init_speed_var"] * dt_s * dt_s  # it may have moved in between
         before = trk.reset_counter
-        trk.initialise(t_us, px, py, ((var_p, 0.0), (0.0, var_p)), phi, var_phi, (ida, idb))
+        # the position follows the heading (p = a - R(phi) l_a, averaged over both): its
+        # error along -0.5 dR/dphi (l_a + l_b) is correlated with the heading's
+        mx, my = 0.5 * (lax + lbx), 0.5 * (lay + lby)
+        cross = ((s * mx + c * my) * var_phi, (s * my - c * mx) * var_phi)
+        trk.initialise(t_us, px, py, ((var_p, 0.0), (0.0, var_p)), phi, var_phi, (ida, idb),
+                       cross)
         self._resets(trk, before)
         self._pending.pop(uid, None)
         self.counters["initialised"] += 1
@@ -565,6 +586,21 @@ def _major_var(P) -> float:
     """Largest eigenvalue of the position block of P (m^2)."""
     a, b, d = P[0][0], P[0][1], P[1][1]
     return 0.5 * (a + d) + math.sqrt(0.25 * (a - d) ** 2 + b * b)
+
+
+def _fix_cov(ca, sa, rng, vr, vb, oc):
+    """Eq. 7 with the observer's full pose covariance oc (3x3 over x, y, phi): the fix's
+    (cxx, cxy, cyy) = J_r diag(vr, vb) J_r^T + J_s oc J_s^T, with J_s = [I | rng (-sa, ca)]
+    (a calibrated observer's position-heading cross terms matter ahead of and behind it)."""
+    jx, jy = -rng * sa, rng * ca  # d fix / d phi
+    (o00, o01, o02), (_, o11, o12), (_, _, o22) = oc
+    # J_s oc J_s^T, written out
+    sxx = o00 + 2.0 * jx * o02 + jx * jx * o22
+    syy = o11 + 2.0 * jy * o12 + jy * jy * o22
+    sxy = o01 + jx * o12 + jy * o02 + jx * jy * o22
+    vperp = rng * rng * vb
+    return (vr * ca * ca + vperp * sa * sa + sxx, (vr - vperp) * ca * sa + sxy,
+            vr * sa * sa + vperp * ca * ca + syy)
 
 
 def _fold3(h, cov3, vr, vb):

@@ -168,8 +168,10 @@ def intercalibrate(
             phi, vphi = orientation_from_mutual(s[2], cov_s[2, 2], th_ic, v_ic, th_ci, vb_ci)
             phis.append(phi)
             phi_vars.append(vphi)
-        xy, cxy = polar_to_position(rho, th_ic, v_rho, v_ic, s[:2], s[2], cov_s[:2, :2],
-                                    cov_s[2, 2])
+        # the known unit's full pose covariance: a calibrated pose's position-heading cross
+        # terms change the cross-range spread (eq. 7 with J_s P_s J_s^T)
+        xy, cxy = polar_to_position(rho, th_ic, v_rho, v_ic, s[:2], s[2],
+                                    observer_cov_pose=cov_s)
         means.append(xy)
         covs.append(cxy)
     if not refine and not (means and phis):

@@ -304,9 +304,12 @@ class Track:
 
     def initialise(self, t_us: int, x: float, y: float, cov_xy: Sequence[Sequence[float]],
                    phi: float | None = None, var_phi: float = HEADING_UNKNOWN_VAR,
-                   source: int | tuple[int, ...] | None = None) -> None:
+                   source: int | tuple[int, ...] | None = None,
+                   cov_xy_phi: Sequence[float] = (0.0, 0.0)) -> None:
         """(Re)start the filter at a position fix; heading unknown unless ``phi`` is given.
-        A restart of an already running filter bumps ``reset_counter``."""
+        ``cov_xy_phi``: the covariance of (x, y) with that heading (a resection's position
+        follows from its heading). A restart of an already running filter bumps
+        ``reset_counter``."""
         if self.t_us is not None:
             self.reset_counter += 1
         self.s = [x, y, 0.0 if phi is None else wrap(phi), 0.0, 0.0]
@@ -314,6 +317,9 @@ class Track:
         P[0][0], P[0][1] = cov_xy[0][0], cov_xy[0][1]
         P[1][0], P[1][1] = cov_xy[1][0], cov_xy[1][1]
         P[2][2] = HEADING_UNKNOWN_VAR if phi is None else var_phi
+        if phi is not None:
+            P[0][2] = P[2][0] = float(cov_xy_phi[0])
+            P[1][2] = P[2][1] = float(cov_xy_phi[1])
         P[3][3] = P[4][4] = self.init_speed_var
         self.P = P
         self.heading_known = phi is not None
@@ -325,12 +331,20 @@ class Track:
             source if isinstance(source, tuple) else (source,))
         self._rejected.clear()
 
-    def set_heading(self, phi: float, var_phi: float) -> None:
-        """Give a heading to a filter that had none (no correlation with position yet)."""
+    def set_heading(self, phi: float, var_phi: float,
+                    grad_xy: Sequence[float] = (0.0, 0.0)) -> None:
+        """Give a heading to a filter that had none. ``grad_xy``: d phi / d (x, y) when the
+        heading was derived from the filter's own position (eq. 10 in position form: the
+        direction to a known unit less the bearing), so that its error and the position's are
+        correlated: cov(phi, s_i) = sum_j grad_j P[j][i] for every other state i.
+        ``var_phi`` must include grad P grad^T (else the covariance is not PSD)."""
         self.s[2] = wrap(phi)
+        g0, g1 = grad_xy
+        P = self.P
         for i in range(5):
-            self.P[2][i] = self.P[i][2] = 0.0
-        self.P[2][2] = var_phi
+            if i != 2:
+                P[2][i] = P[i][2] = g0 * P[0][i] + g1 * P[1][i]
+        P[2][2] = var_phi
         self.heading_known = True
 
     def _propagate(self, s, P, t0_us: int, t1_us: int):

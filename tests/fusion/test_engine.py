@@ -361,3 +361,42 @@ def test_own_sightings_do_not_confirm_a_misread_start():
     assert math.hypot(est.pose.x_m - 2.0, est.pose.y_m) < 0.05  # still at the mis-read
     assert math.sqrt(est.cov[1, 1]) < 0.125  # precise enough to pass the std test ...
     assert not est.valid  # ... but not confirmed
+
+
+def test_first_fix_uses_the_observers_full_pose_covariance():
+    """A (re)start from one known unit's sighting is eq. 7 with that unit's full 3x3 pose
+    covariance: a calibrated anchor's position-heading cross terms are kept."""
+    from colloc.fusion.gaussian import polar_to_position
+
+    p_s = np.array([[1.0e-4, -1.1e-4, 5.4e-5], [-1.1e-4, 4.4e-4, -1.75e-4],
+                    [5.4e-5, -1.75e-4, 7.4e-5]])  # as calibrate-pose gives (correlated)
+    anchor = PoseEstimate(1, 0, Pose2(1.0, 2.0, 0.3), p_s)
+    for bearing in (0.0, math.pi):  # ahead of the anchor and behind it
+        eng = FusionEngine([1, 4], {1: anchor})
+        obs = Observation(1, 4, 0, 4.0, bearing, VAR_R, VAR_B)
+        assert eng.add_observation(obs)
+        _, want = polar_to_position(4.0, bearing, VAR_R, VAR_B, [1.0, 2.0], 0.3,
+                                    observer_cov_pose=p_s)
+        np.testing.assert_allclose(eng.estimate(4, 0).cov[:2, :2], want, rtol=1e-9)
+
+
+def test_heading_from_own_sighting_is_correlated_with_position():
+    """Heading = direction to a known unit - bearing: its error follows the unit's position
+    error, so the two are correlated (cov = P grad); the 3x3 stays positive definite."""
+    eng = FusionEngine([1, 2, 4], {1: PoseEstimate(1, 0, Pose2(0.0, 0.0, 0.0),
+                                                   np.diag([1e-6, 1e-6, 1e-6]))})
+    pose = (4.0, 1.0, 2.5)
+    d = np.array([0.0 - pose[0], 0.0 - pose[1]])
+    # anchor 1 sees unit 4 (placed, heading unknown), then unit 4 sees anchor 1 (heading)
+    assert eng.add_observation(Observation(1, 4, 0, float(np.hypot(*pose[:2])),
+                                           math.atan2(pose[1], pose[0]), VAR_R, VAR_B))
+    assert not eng.heading_known(4)
+    b = wrap_angle(math.atan2(d[1], d[0]) - pose[2])
+    assert eng.add_observation(Observation(4, 1, 1_000, float(np.hypot(*d)), b, VAR_R, VAR_B))
+    assert eng.heading_known(4)
+    est = eng.estimate(4, 1_000)
+    c = np.asarray(est.cov)
+    r2 = float(d @ d)
+    grad = np.array([d[1], -d[0]]) / r2
+    np.testing.assert_allclose(c[2, :2], c[:2, :2] @ grad, rtol=1e-6)
+    assert np.linalg.eigvalsh(c)[0] > 0.0
