@@ -6,6 +6,7 @@ import importlib
 import os
 import sys
 
+from colloc import __version__, progress
 from colloc.errors import CollocError
 
 # subcommand -> (module, one-line help). Each module has main(argv: list[str]) -> int.
@@ -28,7 +29,8 @@ def _usage() -> str:
     lines = ["usage: colloc COMMAND [options]", "", "commands:"]
     width = max(map(len, COMMANDS))
     lines += [f"  {name:<{width}}  {text}" for name, (_, text) in COMMANDS.items()]
-    lines += ["", "colloc COMMAND --help for a command's options"]
+    lines += ["", "colloc COMMAND --help for a command's options; colloc --version",
+              "(COLLOC_TRACEBACK=1 shows the traceback behind an error message)"]
     return "\n".join(lines)
 
 
@@ -40,19 +42,48 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
 
+def os_error_message(exc: OSError) -> str:
+    """A file-system error as one line that names the path and what to do about it."""
+    path = exc.filename
+    if path is None:
+        return str(exc)
+    if isinstance(exc, FileExistsError):
+        return f"{path} already exists and is in the way (give a new name or an existing folder)"
+    if isinstance(exc, FileNotFoundError):
+        parent = os.path.dirname(os.path.abspath(path))
+        if not os.path.isdir(parent):
+            return f"cannot create or open {path}: folder {parent} does not exist"
+        return f"{path}: no such file"
+    if isinstance(exc, NotADirectoryError):
+        return f"{path}: a part of this path is a file, not a folder"
+    return f"{path}: {exc.strerror}"
+
+
 def _main(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0 if argv else 2
+    if argv[0] in ("-V", "--version"):
+        print(f"colloc {__version__}")
+        return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         print(f"colloc: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[name][0])
+    debug = os.environ.get("COLLOC_TRACEBACK") == "1"
     try:
-        return int(module.main(rest) or 0)
+        with progress.bar(f"colloc {name}", enabled=progress.wanted(rest)):
+            return int(module.main(rest) or 0)
     except CollocError as exc:
+        if debug:
+            raise
         print(f"colloc {name}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # a path the user gave: a message, not a traceback
+        if debug or isinstance(exc, BrokenPipeError):
+            raise
+        print(f"colloc {name}: {type(exc).__name__}: {os_error_message(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130

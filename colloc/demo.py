@@ -446,6 +446,30 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
     return report
 
 
+def validate(args) -> Path:
+    """Every argument checked before the first process starts; returns the output folder."""
+    from colloc.errors import ConfigError
+    from colloc.sim import scenario as scenario_mod
+
+    if not (math.isfinite(args.duration) and args.duration > WARMUP_S):
+        raise ConfigError(f"--duration must exceed the {WARMUP_S:.0f} s warm-up, "
+                          f"got {args.duration}")
+    if args.particles < 1:
+        raise ConfigError(f"--particles must be >= 1, got {args.particles}")
+    scn = scenario_mod.load(args.scenario)
+    kind = scn.evaluation.get("kind")
+    if kind != "swarm":
+        raise ConfigError(f"--scenario {args.scenario}: the demo runs swarm scenarios, not "
+                          f"{kind!r}")
+    out_dir = Path(args.out).resolve()
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"--out {args.out}: exists and is not a folder")
+    blocker = next((p for p in out_dir.parents if p.exists()), None)
+    if blocker is not None and not blocker.is_dir():
+        raise ConfigError(f"--out {args.out}: {blocker} is a file, not a folder")
+    return out_dir
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="colloc demo", description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=50.0, help="seconds of world time")
@@ -453,14 +477,16 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--particles", type=int, default=2048, help="per target, per unit")
     parser.add_argument("--scenario", default=str(DEMO_SCENARIO), help="a swarm scenario file")
-    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument("--json", action="store_true",
+                        help="print the report as one JSON document (all else on stderr)")
     args = parser.parse_args(argv)
-    if args.duration <= WARMUP_S:
-        raise CollocError(f"--duration must exceed the {WARMUP_S:.0f} s warm-up")
-    out_dir = Path(args.out).resolve()
+    out_dir = validate(args)
+    # with --json stdout carries the JSON document only
+    log = sys.stderr if args.json else sys.stdout
     print(f"colloc demo: {Path(args.scenario).name}, each unit a colloc-unit --sim process, "
-          f"signed MAVLink on loopback, {args.duration:.0f} s; output in {out_dir}", flush=True)
-    report = run(args.duration, out_dir, args.seed, args.particles, Path(args.scenario))
+          f"signed MAVLink on loopback, {args.duration:.0f} s; output in {out_dir}", file=log,
+          flush=True)
+    report = run(args.duration, out_dir, args.seed, args.particles, Path(args.scenario), log=log)
     robots = {uid: {k: v for k, v in r.items() if not k.startswith("_")}
               for uid, r in report["robots"].items()}
     (out_dir / "report.json").write_text(json.dumps({**report, "robots": robots}, indent=1))

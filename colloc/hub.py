@@ -260,6 +260,9 @@ def _build(args) -> Hub:
         cfg.key_file = args.key_file
     if not cfg.unit_ids:
         raise ConfigError("no units: give a swarm.toml with [[unit]] / [[anchor]] tables")
+    tlog = args.tlog or cfg.tlog
+    if tlog and not Path(tlog).resolve().parent.is_dir():
+        raise ConfigError(f"tlog {tlog}: folder {Path(tlog).resolve().parent} does not exist")
     key = load_key(cfg.key_file) if cfg.key_file else None
     if key is None:
         print("colloc-hub: no key_file: accepting UNSIGNED observations", file=sys.stderr)

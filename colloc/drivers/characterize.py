@@ -199,8 +199,8 @@ def collect_hardware(kind, distances, samples, args, input_fn=input,
         from colloc.tracker import Tracker
 
         cam = open_device(args.camera)
-        top, bottom = args.pair.split(",")
-        tracker = Tracker(pairs=[(top, bottom)], particles=args.particles, backend="c")
+        tracker = Tracker(pairs=[parse_pair_option(args.pair)], particles=args.particles,
+                          backend="c")
 
         def read():
             det = tracker.step(cam.read().image_bgr)[0]
@@ -218,6 +218,14 @@ def collect_hardware(kind, distances, samples, args, input_fn=input,
     finally:
         (sensor if kind == "range" else cam).close()
     return out
+
+
+def parse_pair_option(text: str) -> tuple[str, str]:
+    """``--pair TOP/BOTTOM`` as every other command takes it (``TOP,BOTTOM`` still accepted)."""
+    parts = text.replace(",", "/").split("/")
+    if len(parts) != 2 or not all(p.strip() for p in parts):
+        raise ConfigError(f"--pair {text!r}: expected TOP/BOTTOM, e.g. green/red")
+    return parts[0].strip(), parts[1].strip()
 
 
 def table_from_samples(kind: str, data: dict[float, tuple[np.ndarray, float]],
@@ -284,7 +292,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--sensor", default="", help="name stored in the table")
     p.add_argument("--i2c-bus", type=int, default=1, help="hardware range: I2C bus number")
     p.add_argument("--camera", default="0", help="hardware bearing: camera index or path")
-    p.add_argument("--pair", default="green,red", help="hardware bearing: top,bottom colours")
+    p.add_argument("--pair", default="green/red", help="hardware bearing: TOP/BOTTOM colours")
     p.add_argument("--fx", type=float, default=530.0, help="hardware bearing: focal length, px")
     p.add_argument("--cx", type=float, default=320.0, help="hardware bearing: principal x, px")
     p.add_argument("--particles", type=int, default=4096)
@@ -293,6 +301,13 @@ def main(argv: list[str]) -> int:
     if samples < 2:
         raise ConfigError("--samples must be >= 2")
     distances = _parse_distances(args.distances)
+    # checked before any measuring: on hardware the user has placed the landmark ten times
+    for option, path in (("--out", args.out), ("--plot", args.plot), ("--record", args.record)):
+        if path and not Path(path).resolve().parent.is_dir():
+            raise ConfigError(f"{option} {path}: folder {Path(path).resolve().parent} "
+                              "does not exist")
+    if args.kind == "bearing" and not (args.sim or args.replay):
+        parse_pair_option(args.pair)
     reference = None
     if args.replay:
         data = collect_replay(args.replay, args.kind)

@@ -50,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colloc import progress
 from colloc.errors import ConfigError
 from colloc.fusion import mrclam
 from colloc.fusion.combine import information_fusion
@@ -234,7 +235,9 @@ def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[in
                  np.full(len(grids[rid]), np.nan), np.zeros(len(grids[rid]), bool),
                  np.full((len(grids[rid]), 2, 2), np.nan))
            for rid in estimated}
-    for t_us, _, kind, payload in events:
+    for k, (t_us, _, kind, payload) in enumerate(events):
+        if k % 4096 == 0:
+            progress.update(k, len(events))  # a bar only under the colloc CLI on a TTY
         if kind == 0:
             for uid in (payload.observer_id, payload.target_id):
                 if uid in anchors:
@@ -453,6 +456,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not (args.grid_hz > 0 and math.isfinite(args.grid_hz) and args.window > 0):
         raise ConfigError("--grid-hz and --window must be > 0")
+    if args.plots is not None and args.plots.exists() and not args.plots.is_dir():
+        raise ConfigError(f"--plots {args.plots}: exists and is not a folder")
     summary, details = evaluate(args.dir, args.motion, args.grid_hz, args.window,
                                 tuple(args.anchors), landmarks=args.landmarks,
                                 correlated=not args.white, calibrate_time=args.calibrate_time,

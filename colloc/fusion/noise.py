@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from colloc.errors import ConfigError
+
 _UNITS = {"range": "m", "bearing": "rad"}
 
 
@@ -88,11 +90,11 @@ class NoiseTable:
         try:
             data = json.loads(Path(path).read_text())
         except (OSError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{path}: cannot read noise table: {exc}") from exc
+            raise ConfigError(f"{path}: cannot read noise table: {exc}") from exc
         try:
             return cls.from_dict(data)
         except ValueError as exc:
-            raise ValueError(f"{path}: {exc}") from exc
+            raise ConfigError(f"{path}: {exc}") from exc
 
 
 def _table(kind, sensor, distance_m, sigma, bias=None):

@@ -175,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     args = parser.parse_args(argv)
     log = Path(args.log)
+    if not log.is_file():  # before the sidecar: the tlog is what the user named
+        raise ConfigError(f"{log}: no such tlog")
     try:
         result = replay(log, load_record(log, args.config))
     except PacketError as exc:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from colloc.errors import ConfigError
 from colloc.sim import scenario as scenario_mod
@@ -49,6 +50,8 @@ def run(args) -> dict:
         raise ConfigError(f"--units applies to swarm scenarios, not {kind!r}")
     if args.mavlink_out and kind not in ("swarm", "track"):
         raise ConfigError(f"--mavlink-out streams moving units' poses (track, swarm), not {kind!r}")
+    if args.plots and Path(args.plots).exists() and not Path(args.plots).is_dir():
+        raise ConfigError(f"--plots {args.plots}: exists and is not a folder")
     common = {"seed": args.seed, "mode": args.measure, "particles": args.particles}
     out = None
     try:

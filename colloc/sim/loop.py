@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from colloc import progress
 from colloc.errors import ConfigError
 from colloc.sim.oracle import OracleUnit
 from colloc.sim.rig import build_rigs
@@ -69,6 +70,7 @@ def run_ticks(units: dict, clock: SimClock, dt_s: float, until_s: float, on_obs=
                     stop = True
         clock.advance(dt_s)
         ticks += 1
+        progress.update(clock.now_s(), until_s)  # a bar only under the colloc CLI on a TTY
         if on_tick is not None and on_tick(clock.now_s()):
             stop = True
         if stop:

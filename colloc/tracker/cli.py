@@ -137,18 +137,47 @@ def _summary(pairs, per_pair, elapsed_s: float, frames: int, truth) -> str:
     return "\n".join(lines)
 
 
+def _check_folder(path: str, option: str) -> None:
+    """An output file's folder must exist (found now, not after the work is done)."""
+    folder = Path(path).resolve().parent
+    if not folder.is_dir():
+        raise ConfigError(f"{option} {path}: folder {folder} does not exist")
+
+
+def _tracker(factory, pairs, args, colours):
+    """The Tracker, with a wrong backend/device pairing reported as a ConfigError."""
+    if args.backend == "warp" and args.device is not None:
+        from colloc.tracker.warp import available_devices
+
+        devices = available_devices()
+        if args.device not in devices:
+            raise ConfigError(f"--device {args.device}: not available here (Warp sees: "
+                              f"{', '.join(devices)})")
+    try:
+        return factory(pairs, particles=args.particles, backend=args.backend,
+                       device=args.device, seed=args.seed, colours=colours)
+    except ValueError as exc:
+        raise ConfigError(f"--backend {args.backend} --device {args.device}: {exc}") from exc
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from colloc.tracker.facade import Tracker, parse_pair
 
     pairs = [parse_pair(p) for p in (args.pair or ["green/red"])]
     colours = parse_colours(args.colour)
+    for name in ("frames", "particles", "max_frames"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
     if args.demo:
+        _check_folder(args.demo, "--demo")
         return make_demo(args.demo, args.frames, args.seed, pairs[0], colours)
     if args.source is None:
         _parser().error("give a SOURCE (video file or camera index) or --demo OUT.avi")
-    tracker = Tracker(pairs, particles=args.particles, backend=args.backend, device=args.device,
-                      seed=args.seed, colours=colours)
+    if args.save_frame:
+        _check_folder(args.save_frame, "--save-frame")
+    tracker = _tracker(Tracker, pairs, args, colours)
     truth = load_truth(args.truth) if args.truth else None
     cap = open_source(args.source)
     per_pair: list[list[dict]] = [[] for _ in pairs]

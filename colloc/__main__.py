@@ -1,0 +1,7 @@
+"""``python -m colloc``: the same as the ``colloc`` command."""
+
+import sys
+
+from colloc.cli import main
+
+sys.exit(main())
