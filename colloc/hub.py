@@ -5,6 +5,15 @@ feed the fusion engine, send what the pose streamers have due, refresh the statu
 frame received and sent goes to the tlog, and so does every estimate the engine gives out
 (COLLOC_FUSED_POSE, full precision), so ``colloc replay`` can re-run fusion and check the
 outputs bit for bit. The engine config goes beside the tlog as ``<tlog>.json``.
+
+Hostile or faulty input never stops the loop: the listener drops (and counts by reason) frames
+that are not genuine, values no unit can measure, capture times outside a window around the
+hub's clock and message types the hub does not use, before they reach the tlog or fusion; an
+error inside fusion is counted (``fusion_errors``) and the input dropped; a pose that is not
+finite is never sent (the streamer withholds it and counts it). An existing tlog is never
+appended to: a new session gets a new file (``hub-1.tlog``...), named on stderr. The signing
+timestamps of every stream persist beside the configured tlog (``<tlog>.signing``), so frames
+captured before a restart stay refused after it.
 """
 
 from __future__ import annotations
@@ -19,16 +28,28 @@ from pathlib import Path
 
 from colloc.errors import CollocError, ConfigError
 from colloc.mavlink import dialect, swarm
-from colloc.mavlink.bus import ObservationListener, pack
+from colloc.mavlink.bus import DROP_NAMES, ObservationListener, pack
 from colloc.mavlink.keys import load_key
 from colloc.mavlink.pose_out import PoseStreamer
-from colloc.mavlink.tlog import TlogWriter
+from colloc.mavlink.tlog import TlogWriter, fresh_path
 from colloc.types import Observation, PoseEstimate
 
 HUB_SYSTEM_ID = 245  # records of the hub's own estimates in the tlog
 HUB_COMPONENT_ID = 191
 NO_ESTIMATE = 2  # COLLOC_FUSED_POSE.valid when the engine had no estimate yet
 _STATE_NAMES = {0: "idle", 1: "search", 2: "track", 3: "lost", 4: "FAULT"}
+# capture times accepted around the hub's clock (units are NTP-synchronised: milliseconds
+# apart); older input would be rejected by fusion as out of order, newer would hold up the
+# reorder buffer and every later observation behind it
+CAPTURE_PAST_S = 10.0
+CAPTURE_FUTURE_S = 2.0
+POLL_BUDGET_S = 0.01  # at most this much receiving between pose deadlines
+
+
+def _hub_types() -> frozenset[int]:
+    mod = dialect.load()
+    return frozenset({mod.MAVLINK_MSG_ID_COLLOC_OBSERVATION, mod.MAVLINK_MSG_ID_COLLOC_UNIT_STATUS,
+                      mod.MAVLINK_MSG_ID_COLLOC_ODOMETRY})
 
 
 def fused_pose_message(mav, uid: int, t_us: int, est: PoseEstimate | None):
@@ -56,6 +77,8 @@ class _Rate:
     def add(self, now: float, n: int = 1) -> None:
         for _ in range(n):
             self._t.append(now)
+        if self._t[0] < now - 2 * self.window_s:  # trimmed here too: --quiet never asks rate()
+            self.rate(now)
 
     def rate(self, now: float) -> float:
         while self._t and self._t[0] < now - self.window_s:
@@ -82,11 +105,28 @@ class Hub:
         self.clock_us = clock_us or (lambda: time.time_ns() // 1000)
         self._out = out
         tlog_path = tlog_path or cfg.tlog
-        self.tlog = TlogWriter(tlog_path) if tlog_path else None
+        self.tlog = None
+        signing_state = None
         if tlog_path:
-            Path(tlog_path + ".json").write_text(json.dumps(swarm.to_record(cfg), indent=1))
+            # a new session never appends to an old one (replay could check neither)
+            chosen = fresh_path(tlog_path)
+            if chosen != tlog_path:
+                print(f"colloc-hub: {tlog_path} exists: this session's tlog is {chosen}",
+                      file=sys.stderr)
+            self.tlog = TlogWriter(chosen)
+            Path(chosen + ".json").write_text(json.dumps(swarm.to_record(cfg), indent=1))
+            signing_state = tlog_path + ".signing"  # one per configured log, across sessions
         # a small batch per step keeps pose deadlines while a burst is drained
-        self.listener = ObservationListener(cfg.listen, key, tlog=self.tlog, max_datagrams=256)
+        try:
+            self.listener = ObservationListener(
+                cfg.listen, key, tlog=self.tlog, max_datagrams=256, accept_types=_hub_types(),
+                capture_window_s=(CAPTURE_PAST_S, CAPTURE_FUTURE_S), clock_us=self.clock_us,
+                signing_state=signing_state)
+        except CollocError:
+            if self.tlog is not None:
+                self.tlog.close()
+            raise
+        self.fusion_errors = 0
         self._mav = dialect.load().MAVLink(None, srcSystem=HUB_SYSTEM_ID,
                                            srcComponent=HUB_COMPONENT_ID)
         self.streamers: dict[int, PoseStreamer] = {}
@@ -125,7 +165,7 @@ class Hub:
         now = time.monotonic()
         wait = max(0.0, min([max_wait_s, *(d - now for d in deadlines)]))
         fused = 0
-        self.listener.poll(wait)
+        self.listener.poll(wait, budget_s=POLL_BUDGET_S)
         # in arrival order, which is the tlog's: replay feeds the engine the same sequence
         for obs in self.listener.arrivals:
             if not isinstance(obs, Observation):
@@ -135,7 +175,16 @@ class Hub:
             now = time.monotonic()
             if obs.observer_id in self._obs_rate:
                 self._obs_rate[obs.observer_id].add(now)
-            if self.engine.add_observation(obs):
+            try:
+                ok = self.engine.add_observation(obs)
+            except (ArithmeticError, ValueError, IndexError) as exc:
+                # a numerical corner inside fusion must not stop every robot's pose stream
+                self.fusion_errors += 1
+                if self.fusion_errors == 1:
+                    print(f"colloc-hub: fusion failed on {obs}: {type(exc).__name__}: {exc} "
+                          f"(dropped, counted as fusion_errors)", file=sys.stderr)
+                ok = False
+            if ok:
                 fused += 1
                 for uid in (obs.observer_id, obs.target_id):
                     self.last_fix_us[uid] = max(self.last_fix_us.get(uid, 0), obs.t_capture_us)
@@ -145,6 +194,8 @@ class Hub:
         for uid, streamer in self.streamers.items():
             if streamer.run_pending(now):
                 self._pose_rate[uid].add(now)
+        if self.tlog is not None:
+            self.tlog.maybe_flush()  # a kill -9 loses at most the flush period
         if self.cfg.status_period_s > 0 and now >= self._next_status:
             self._next_status = now + self.cfg.status_period_s
             self.print_status(now)
@@ -155,7 +206,10 @@ class Hub:
         if kind == "COLLOC_UNIT_STATUS" and msg.unit_id == sender:
             self.unit_status[msg.unit_id] = msg
         elif kind == "COLLOC_ODOMETRY" and msg.unit_id == sender:
-            feed_odometry(self.engine, msg)
+            try:
+                feed_odometry(self.engine, msg)
+            except (ArithmeticError, ValueError, IndexError):
+                self.fusion_errors += 1
 
     def status_lines(self, now: float) -> list[str]:
         t_us = self.clock_us()
@@ -181,11 +235,38 @@ class Hub:
                          f" faults lidar {st.lidar_faults} servo {st.servo_faults}"
                          f" camera {st.camera_faults}]")
             lines.append(line)
-        c = self.listener.counters
-        lines.append(f"bus: accepted {c['accepted']} unsigned {c['unsigned']} bad_sig "
-                     f"{c['bad_signature']} replayed {c['replayed']} malformed {c['malformed']}"
-                     f"  fusion rejected {self.rejected}")
+        lines.append(self.bus_line())
         return lines
+
+    def drops(self) -> dict[str, int]:
+        """Every input dropped, by reason: the listener's, the kernel's and fusion's."""
+        c = self.listener.counters
+        out = {name: c[name] for name in DROP_NAMES if c[name]}
+        kernel = self.listener.kernel_drops()
+        if kernel:
+            out["kernel"] = kernel
+        if self.fusion_errors:
+            out["fusion_errors"] = self.fusion_errors
+        return out
+
+    def withheld(self) -> int:
+        """Pose sends withheld because a value was not finite (never sent to an autopilot)."""
+        return sum(getattr(s, "withheld", 0) for s in self.streamers.values())
+
+    def bus_line(self) -> str:
+        c = self.listener.counters
+        # the historic five always, then any other drop reason that happened
+        line = (f"bus: accepted {c['accepted']} unsigned {c['unsigned']} bad_sig "
+                f"{c['bad_signature']} replayed {c['replayed']} malformed {c['malformed']}")
+        shown = {"unsigned", "bad_signature", "replayed", "malformed"}
+        for name, n in self.drops().items():
+            if name not in shown:
+                line += f" {name} {n}"
+        line += f"  fusion rejected {self.rejected}"
+        withheld = self.withheld()
+        if withheld:
+            line += f"  poses withheld {withheld}"
+        return line
 
     def print_status(self, now: float) -> None:
         if self._out is None:
@@ -218,7 +299,7 @@ class Hub:
     def close(self) -> None:
         for s in self.streamers.values():
             s.close()
-        self.listener.close()
+        self.listener.close()  # saves the signing timestamps
         if self.tlog is not None:
             self.tlog.close()
 

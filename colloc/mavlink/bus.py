@@ -5,19 +5,26 @@ Endpoints: ``udpbcast:ADDR:PORT`` (default: broadcast on :data:`DEFAULT_PORT`),
 ``mcast:GROUP:PORT``, ``udpout:HOST:PORT``; listeners bind ``udpin:HOST:PORT`` or
 ``mcast:GROUP:PORT``.
 
-The listener's socket is non-blocking and each poll reads at most ``max_datagrams`` datagrams,
-so a flood costs bounded time per poll. Each frame's HMAC is checked statelessly
+The listener's socket is non-blocking and each poll reads at most ``max_datagrams`` datagrams
+(and for at most ``budget_s``), at most ``max_frames_per_datagram`` frames of each, so a flood
+costs bounded time per poll. Cheap checks (message type, length, signing timestamp) come before
+each frame's HMAC, which is checked statelessly
 (:class:`~colloc.mavlink.signing.SignatureVerifier`) before any state changes; a forged frame
-is counted and forgotten, never returned and never able to poison replay state.
+is counted and forgotten, never returned and never able to poison replay state. Every drop is
+counted by reason in ``counters`` (see :data:`COUNTER_NAMES`); the kernel's own drops (a full
+receive buffer) are read by :meth:`ObservationListener.kernel_drops`.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import select
 import socket
+import sys
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from colloc.errors import ConfigError, PacketError
@@ -30,7 +37,15 @@ DEFAULT_ENDPOINT = f"udpbcast:255.255.255.255:{DEFAULT_PORT}"
 DEFAULT_BIND = f"udpin:0.0.0.0:{DEFAULT_PORT}"
 COMPONENT_ID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 DEFAULT_LINK_ID = 1
-COUNTER_NAMES = ("accepted", "unsigned", "bad_signature", "replayed", "malformed", "other")
+# accepted: observations returned; other: genuine messages of another accepted type; the rest
+# are drops by reason (signing; framing; values no unit can measure; capture time outside the
+# window around receive time; a type this listener does not take; frames beyond the per-datagram
+# cap, counted once per datagram)
+COUNTER_NAMES = ("accepted", "other", "unsigned", "bad_signature", "replayed",
+                 "future_timestamp", "malformed", "nonfinite", "bad_range", "bad_bearing",
+                 "bad_variance", "bad_unit_id", "capture_future", "capture_stale", "ignored_type",
+                 "oversize")
+DROP_NAMES = COUNTER_NAMES[2:]
 
 
 @dataclass(frozen=True)
@@ -108,6 +123,7 @@ class ObservationPublisher:
         self._tlog = tlog
         self.sent = 0
         self.send_errors = 0
+        self.refused: Counter = Counter()  # observations not sent, by reason
 
     def _send_frame(self, frame: bytes) -> None:
         for target in self._targets:
@@ -128,8 +144,20 @@ class ObservationPublisher:
             )
         return pack(self._mav, codec.observation_message(self._mav, obs, flags))
 
-    def send(self, obs: Observation, flags: int = codec.FLAGS_MEASURED) -> None:
-        self._send_frame(self.encode(obs, flags))
+    def send(self, obs: Observation, flags: int = codec.FLAGS_MEASURED) -> bool:
+        """Send one observation; False when refused (values no unit can measure, e.g. range 0
+        from a lidar glitch): counted in ``refused`` by reason and told once per reason on
+        stderr, so a glitch never stops the unit. ``encode`` raises instead."""
+        try:
+            frame = self.encode(obs, flags)
+        except codec.ImplausibleObservation as exc:
+            if not self.refused[exc.reason]:
+                print(f"colloc: unit {self.system_id}: observation not sent: {exc} "
+                      f"(counted as refused[{exc.reason!r}])", file=sys.stderr)
+            self.refused[exc.reason] += 1
+            return False
+        self._send_frame(frame)
+        return True
 
     def send_odometry(self, t_us: int, v_mps: float, omega_radps: float) -> None:
         """Send COLLOC_ODOMETRY: this robot's wheel odometry (forward speed, yaw rate)."""
@@ -187,12 +215,30 @@ class ObservationPublisher:
         self.close()
 
 
+def _proc_udp_drops(inode: int) -> int | None:
+    """The kernel's drop count for the UDP socket with this inode (Linux /proc), or None."""
+    try:
+        with open("/proc/net/udp") as f:
+            lines = f.readlines()[1:]
+    except OSError:
+        return None
+    for line in lines:
+        cols = line.split()
+        if len(cols) >= 13 and cols[9] == str(inode):
+            return int(cols[12])
+    return None
+
+
 class ObservationListener:
     """Receives observations from every unit; drops and counts anything not genuine.
 
     ``poll`` returns only observations whose frame was signed with ``key`` (any frame with a
-    valid CRC when ``key`` is None), not replayed, well formed, and whose observer equals the
-    frame's system id. Genuine non-observation messages (unit status...) go to ``messages``.
+    valid CRC when ``key`` is None), not replayed, well formed, with values a unit can measure
+    (:func:`colloc.mavlink.codec.observation_problem`), whose observer equals the frame's system
+    id and, with ``capture_window_s = (past_s, future_s)``, whose capture time is within that
+    window around ``clock_us()``. Genuine non-observation messages (unit status...) go to
+    ``messages``; with ``accept_types`` (message ids), other types are dropped and counted
+    before any HMAC. Only what passes every check is written to ``tlog``.
     """
 
     def __init__(
@@ -201,9 +247,14 @@ class ObservationListener:
         key: bytes | None = None,
         *,
         max_datagrams: int = 4096,
+        max_frames_per_datagram: int = 64,
         rcvbuf_bytes: int = 4 << 20,
         tlog=None,
         clock=time.time,
+        accept_types: frozenset[int] | None = None,
+        capture_window_s: tuple[float, float] | None = None,
+        clock_us: Callable[[], int] | None = None,
+        signing_state: str | None = None,
     ):
         ep = parse_endpoint(bind)
         if ep.kind not in ("udpin", "mcast"):
@@ -211,24 +262,74 @@ class ObservationListener:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         # several fusion nodes on one host share the broadcast port
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
-        if ep.kind == "mcast":
-            self._sock.bind(("", ep.port))
-            group = socket.inet_aton(ep.host) + socket.inet_aton("0.0.0.0")
-            self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, group)
-        else:
-            self._sock.bind((ep.host, ep.port))
+        self.rcvbuf_bytes = self._size_rcvbuf(rcvbuf_bytes)
+        try:
+            if ep.kind == "mcast":
+                self._sock.bind(("", ep.port))
+                group = socket.inet_aton(ep.host) + socket.inet_aton("0.0.0.0")
+                self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, group)
+            else:
+                self._sock.bind((ep.host, ep.port))
+        except OSError as exc:
+            self._sock.close()
+            raise ConfigError(f"cannot listen on {bind!r}: {exc.strerror or exc} (is the "
+                              f"address one of this host's, and the port free?)") from None
         self._sock.setblocking(False)
         self.port = self._sock.getsockname()[1]
-        self._verifier = SignatureVerifier(key, clock) if key is not None else None
+        self._inode = os.fstat(self._sock.fileno()).st_ino
+        self._verifier = SignatureVerifier(key, clock, state_path=signing_state) \
+            if key is not None else None
         self._max = max_datagrams
+        self._max_frames = max_frames_per_datagram
         self._tlog = tlog
+        self._accept = accept_types
+        self._window_us = None if capture_window_s is None else (
+            int(capture_window_s[0] * 1e6), int(capture_window_s[1] * 1e6))
+        self._clock_us = clock_us or (lambda: time.time_ns() // 1000)
+        mod = dialect.load()
+        self._obs_id = mod.MAVLINK_MSG_ID_COLLOC_OBSERVATION
+        self._odo_id = mod.MAVLINK_MSG_ID_COLLOC_ODOMETRY
         self.counters: Counter = Counter({name: 0 for name in COUNTER_NAMES})
         self.messages: list = []  # genuine non-observation messages since the last poll
         self.arrivals: list = []  # observations and those messages, in arrival (= tlog) order
         self.last_rx: dict[int, float] = {}  # system id -> monotonic time of last genuine frame
 
+    def _size_rcvbuf(self, want: int) -> int:
+        """Ask for ``want`` bytes (beyond net.core.rmem_max if privileged); return what the
+        kernel gave (Linux reports twice the usable size)."""
+        force = getattr(socket, "SO_RCVBUFFORCE", None)
+        try:
+            if force is None:
+                raise PermissionError
+            self._sock.setsockopt(socket.SOL_SOCKET, force, want)
+        except PermissionError:
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, want)
+        return self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+    def kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped on this socket (receive buffer full), or None where
+        the system does not tell (not Linux)."""
+        return _proc_udp_drops(self._inode)
+
+    def _window_drop(self, t_us: int) -> str | None:
+        if self._window_us is None:
+            return None
+        now = self._clock_us()
+        if t_us > now + self._window_us[1]:
+            return "capture_future"
+        if t_us < now - self._window_us[0]:
+            return "capture_stale"
+        return None
+
     def _handle(self, frame: bytes, out: list[Observation]) -> None:
+        v2 = frame[0] == codec.MAGIC_V2
+        if self._accept is not None:
+            # the message id is in the clear: drop unwanted types before the HMAC
+            mid = (frame[7] | frame[8] << 8 | frame[9] << 16) if v2 and len(frame) >= 10 \
+                else (frame[5] if len(frame) >= 6 else -1)
+            if mid not in self._accept:
+                self.counters["ignored_type"] += 1
+                return
         if self._verifier is not None:
             verdict = self._verifier.check(frame)
             if verdict is not Verdict.ACCEPT:
@@ -236,13 +337,22 @@ class ObservationListener:
                 return
         try:
             msg = codec.decode(frame)
-            sysid = frame[5] if frame[0] == codec.MAGIC_V2 else frame[3]
-            if msg.get_msgId() == dialect.load().MAVLINK_MSG_ID_COLLOC_OBSERVATION:
+            sysid = frame[5] if v2 else frame[3]
+            mid = msg.get_msgId()
+            if mid == self._obs_id:
                 obs = codec.observation_from_message(msg, sysid)
+                late = self._window_drop(obs.t_capture_us)
             else:
                 obs = None
+                late = self._window_drop(msg.t_us) if mid == self._odo_id else None
+        except codec.ImplausibleObservation as exc:
+            self.counters[exc.reason] += 1
+            return
         except PacketError:
             self.counters["malformed"] += 1
+            return
+        if late is not None:
+            self.counters[late] += 1
             return
         if self._tlog is not None:
             self._tlog.write(frame)
@@ -256,26 +366,39 @@ class ObservationListener:
             out.append(obs)
             self.arrivals.append(obs)
 
-    def poll(self, timeout_s: float = 0.0) -> list[Observation]:
-        """Read what has arrived (waiting up to ``timeout_s`` for the first datagram)."""
+    def poll(self, timeout_s: float = 0.0, budget_s: float | None = None) -> list[Observation]:
+        """Read what has arrived (waiting up to ``timeout_s`` for the first datagram), for at
+        most ``budget_s`` of work once reading (what is left stays queued for the next poll)."""
         out: list[Observation] = []
         self.messages = []
         self.arrivals = []
         if timeout_s > 0.0:
             select.select([self._sock], [], [], timeout_s)
+        end = None if budget_s is None else time.monotonic() + budget_s
         recv = self._sock.recv
-        for _ in range(self._max):
+        for i in range(self._max):
             try:
                 datagram = recv(65535)
             except (BlockingIOError, InterruptedError):
                 break
-            frames, garbage = codec.split_frames(datagram)
+            frames, garbage = codec.split_frames(datagram, self._max_frames)
             self.counters["malformed"] += garbage
+            if len(frames) == self._max_frames and sum(map(len, frames)) < len(datagram):
+                self.counters["oversize"] += 1  # a unit sends one frame a datagram
             for frame in frames:
                 self._handle(frame, out)
+            if end is not None and i % 8 == 7 and time.monotonic() > end:
+                break
+        if self._verifier is not None:
+            self._verifier.maybe_save()
         return out
 
+    def save_signing_state(self) -> None:
+        if self._verifier is not None:
+            self._verifier.save()
+
     def close(self) -> None:
+        self.save_signing_state()
         self._sock.close()
 
     def __enter__(self):

@@ -23,6 +23,55 @@ FLAG_SIMULATED = 4
 FLAG_BEAM_LEAK = 8
 FLAGS_MEASURED = FLAG_RANGE_VALID | FLAG_BEARING_VALID
 
+# What a unit can physically measure. Both ends check it: a publisher refuses to send anything
+# else and a listener drops it (counted by reason) before it can reach fusion. A range of 0 (a
+# lidar glitch) or 1e30 would otherwise divide by zero or overflow downstream.
+MIN_RANGE_M = 0.01  # centre to centre: two units are never closer than this
+MAX_RANGE_M = 100.0  # LIDAR-Lite v3 reaches 40 m
+MAX_ABS_BEARING_RAD = 2.0 * math.pi  # bearings are wrapped to (-pi, pi]; a turn of slack
+MAX_VAR_RANGE_M2 = 100.0
+MAX_VAR_BEARING_RAD2 = 10.0
+
+
+class ImplausibleObservation(PacketError):
+    """A well-formed observation with values no unit can measure; ``reason`` names the check
+    (the listener's counter): ``nonfinite``, ``bad_range``, ``bad_bearing``, ``bad_variance``,
+    ``bad_unit_id``."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def observation_problem(obs: Observation) -> tuple[str, str] | None:
+    """(reason, message) if ``obs`` is outside what a unit can measure, else None."""
+    return values_problem(obs.observer_id, obs.target_id, obs.range_m, obs.bearing_rad,
+                          obs.var_range_m2, obs.var_bearing_rad2)
+
+
+def values_problem(observer: int, target: int, range_m: float, bearing_rad: float,
+                   var_range_m2: float, var_bearing_rad2: float) -> tuple[str, str] | None:
+    """The checks of :func:`observation_problem` on raw field values."""
+    values = (range_m, bearing_rad, var_range_m2, var_bearing_rad2)
+    if not all(math.isfinite(v) for v in values):
+        return "nonfinite", f"non-finite value in {values} (unit {observer} -> {target})"
+    if not MIN_RANGE_M <= range_m <= MAX_RANGE_M:
+        return "bad_range", (f"range_m {range_m!r} outside [{MIN_RANGE_M}, {MAX_RANGE_M}] m "
+                             f"(unit {observer} -> {target})")
+    if not abs(bearing_rad) <= MAX_ABS_BEARING_RAD:
+        return "bad_bearing", f"bearing_rad {bearing_rad!r} beyond +-2 pi"
+    if not (0.0 < var_range_m2 <= MAX_VAR_RANGE_M2
+            and 0.0 < var_bearing_rad2 <= MAX_VAR_BEARING_RAD2):
+        return "bad_variance", (f"variances must be > 0 and at most {MAX_VAR_RANGE_M2} m^2 / "
+                                f"{MAX_VAR_BEARING_RAD2} rad^2, got {var_range_m2!r}, "
+                                f"{var_bearing_rad2!r}")
+    for name, value in (("observer", observer), ("target", target)):
+        if not 0 < value < 256:
+            return "bad_unit_id", f"{name} must be a MAVLink system id 1..255, got {value}"
+    if observer == target:
+        return "bad_unit_id", f"unit {observer} cannot observe itself"
+    return None
+
 
 def frame_length(buf, start: int) -> int | None:
     """Length of the frame starting at ``buf[start]`` (a magic byte), or None if truncated."""
@@ -39,8 +88,10 @@ def frame_length(buf, start: int) -> int | None:
     return total if total <= avail else None
 
 
-def split_frames(datagram: bytes) -> tuple[list[bytes], int]:
-    """Split one datagram into whole frames. Returns (frames, garbage_runs).
+def split_frames(datagram: bytes, max_frames: int = MAX_FRAMES_PER_DATAGRAM
+                 ) -> tuple[list[bytes], int]:
+    """Split one datagram into at most ``max_frames`` whole frames. Returns (frames,
+    garbage_runs).
 
     ``garbage_runs`` counts stretches of bytes that were not part of a whole frame (leading
     junk, a truncated tail): each is one malformed packet for the counters.
@@ -50,7 +101,7 @@ def split_frames(datagram: bytes) -> tuple[list[bytes], int]:
     i, n = 0, len(datagram)
     in_junk = False
     find = datagram.find
-    while i < n and len(frames) < MAX_FRAMES_PER_DATAGRAM:
+    while i < n and len(frames) < max_frames:
         b = datagram[i]
         if b == MAGIC_V2 or b == MAGIC_V1:
             length = frame_length(datagram, i)
@@ -96,11 +147,16 @@ def header_ids(frame: bytes) -> tuple[int, int]:
 
 
 def observation_from_message(msg, source_system: int) -> Observation:
-    """COLLOC_OBSERVATION -> Observation. Raises PacketError when it is not a usable one."""
+    """COLLOC_OBSERVATION -> Observation. Raises PacketError when it is not a usable one
+    (:class:`ImplausibleObservation`, with its reason, for values no unit can measure)."""
     if msg.observer != source_system:
         raise PacketError(
             f"observation claims observer {msg.observer} but came from system {source_system}"
         )
+    problem = values_problem(msg.observer, msg.target, msg.range_m, msg.bearing_rad,
+                             msg.var_range_m2, msg.var_bearing_rad2)
+    if problem is not None:
+        raise ImplausibleObservation(*problem)
     try:
         return Observation(
             observer_id=int(msg.observer),
@@ -116,16 +172,15 @@ def observation_from_message(msg, source_system: int) -> Observation:
 
 
 def observation_message(mav, obs: Observation, flags: int = FLAGS_MEASURED):
-    """Observation -> COLLOC_OBSERVATION message object (values go to float32 on the wire)."""
-    for name in ("observer_id", "target_id"):
-        value = getattr(obs, name)
-        if not 0 < value < 256:
-            raise PacketError(f"{name} must be a MAVLink system id 1..255, got {value}")
+    """Observation -> COLLOC_OBSERVATION message object (values go to float32 on the wire).
+
+    Raises :class:`ImplausibleObservation` for values no unit can measure (see
+    :func:`observation_problem`), PacketError for a capture time that does not fit."""
+    problem = observation_problem(obs)
+    if problem is not None:
+        raise ImplausibleObservation(problem[0], f"refusing to send: {problem[1]}")
     if not 0 <= obs.t_capture_us < 2**64:
         raise PacketError(f"t_capture_us out of range: {obs.t_capture_us}")
-    values = (obs.range_m, obs.bearing_rad, obs.var_range_m2, obs.var_bearing_rad2)
-    if not all(math.isfinite(v) and abs(v) < 3.0e38 for v in values):
-        raise PacketError(f"observation does not fit float32: {obs}")
     return mav.colloc_observation_encode(
         obs.t_capture_us,
         obs.range_m,

@@ -460,6 +460,7 @@ class PoseStreamer:
                      "timesync": 0, "set_gps_global_origin": 0}
         self.missed_deadlines = 0
         self.write_errors = 0
+        self.withheld = 0  # sends withheld: a value not finite (never sent to the autopilot)
         self.lateness_s: list[float] = []  # send time - deadline, for the jitter benchmark
         self.keep_lateness = False
         self._thread: threading.Thread | None = None
@@ -503,11 +504,17 @@ class PoseStreamer:
         cov6[2, 2] = self.var_z_m2
         cov6[3, 3] = cov6[4, 4] = self.var_tilt_rad2
         tri = upper_triangle_6x6(cov6)
-        if not all(math.isfinite(v) for v in tri):
+        if not all(math.isfinite(v) and abs(v) < 3e38 for v in tri):  # float32 on the wire
             tri = [math.nan] + [0.0] * 20  # MAVLink: NaN in [0] = covariance unknown
         # a heading the engine has not observed (or lost): NaN keeps position, skips yaw
         # (NavEKF3_core::writeExtNavData; PX4 EKF2 checks the quaternion's finiteness)
         yaw_unknown = self.profile.nan_unknown_yaw and not cov3[2, 2] <= self.unknown_yaw_var
+        if not _sendable(north, east, down, None if yaw_unknown else yaw,
+                         est.vel_mps if self.send_velocity else (0.0, 0.0),
+                         est.t_us if stamp_us is None else stamp_us):
+            # the last guard: a NaN or absurd pose never reaches an autopilot (state untouched)
+            self.withheld += 1
+            return []
         if self._prev_sent is not None:
             jump = math.hypot(north - self._prev_sent[0], east - self._prev_sent[1])
             if jump > self.jump_m or (est.valid and not self._prev_valid):
@@ -720,6 +727,18 @@ class PoseStreamer:
 
     def __exit__(self, *exc):
         self.close()
+
+
+MAX_ABS_POSITION_M = 1e6  # a ground robot's local frame; beyond, the estimate has diverged
+
+
+def _sendable(north, east, down, yaw, vel, t_us) -> bool:
+    """Position (and yaw, velocity where sent) finite and in range, time_usec a uint64."""
+    values = (north, east, down, *vel) + (() if yaw is None else (yaw,))
+    return (all(math.isfinite(v) for v in values)
+            and max(abs(north), abs(east), abs(down)) <= MAX_ABS_POSITION_M
+            and max(abs(vel[0]), abs(vel[1])) <= MAX_ABS_POSITION_M
+            and 0 <= int(t_us) < 2**64)
 
 
 def _yaw_quaternion(yaw_rad: float) -> list[float]:

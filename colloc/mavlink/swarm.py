@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import os
+import socket
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,13 +42,14 @@ from pathlib import Path
 import numpy as np
 
 from colloc.errors import ConfigError
-from colloc.mavlink.bus import DEFAULT_BIND
+from colloc.mavlink.bus import DEFAULT_BIND, parse_endpoint
 from colloc.mavlink.pose_out import MESSAGES
 from colloc.types import Pose2, PoseEstimate
 
 # UDP delivers observations from several units slightly out of capture order: a short reorder
 # buffer puts them back in order instead of rejecting them (saved with the tlog, so replay agrees).
 HUB_FUSION_DEFAULTS = {"reorder_lag_s": 0.2}
+MAX_RATE_HZ = 500.0  # a pose stream faster than this only floods the autopilot link
 
 
 @dataclass
@@ -90,9 +92,74 @@ def _num(table: dict, key: str, default, where: str) -> float:
     return float(value)
 
 
+def _str(table: dict, key: str, where: str) -> str | None:
+    value = table.get(key)
+    if value is not None and not (isinstance(value, str) and value):
+        raise ConfigError(f"{where}: {key} must be a non-empty string, got {value!r}")
+    return value
+
+
+def _offset(table: dict, where: str) -> tuple[float, float, float]:
+    value = table.get("mount_offset_m", [0.0, 0.0, 0.0])
+    if not (isinstance(value, list) and len(value) == 3 and all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in value)):
+        raise ConfigError(f"{where}: mount_offset_m must be [forward, left, up], three finite "
+                          f"numbers in metres, got {value!r}")
+    return tuple(float(v) for v in value)
+
+
+def _autopilot(table: dict, where: str) -> str | None:
+    url = _str(table, "autopilot", where)
+    if url is None:
+        return None
+    if url.startswith(("udpout:", "udp:")):
+        try:
+            parse_endpoint("udpout:" + url.split(":", 1)[1])
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: autopilot: {exc}") from None
+    elif not url.startswith(("serial:", "/dev/")):
+        raise ConfigError(f"{where}: autopilot {url!r}: use udpout:HOST:PORT or "
+                          f"serial:/dev/PATH:BAUD")
+    return url
+
+
+def _listen(swarm: dict, where: str) -> str:
+    url = _str(swarm, "listen", where) or DEFAULT_BIND
+    try:
+        ep = parse_endpoint(url)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: listen: {exc}") from None
+    if ep.kind not in ("udpin", "mcast"):
+        raise ConfigError(f"{where}: listen {url!r}: use udpin:HOST:PORT or mcast:GROUP:PORT")
+    if ep.kind == "udpin":
+        # an address this host does not have fails at bind: say so here, naming the key
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.bind((ep.host, 0))
+            except (OSError, OverflowError) as exc:
+                raise ConfigError(f"{where}: listen {url!r}: not an address of this host "
+                                  f"({getattr(exc, 'strerror', None) or exc})") from None
+    return url
+
+
+def _path(swarm: dict, key: str, where: str, base: Path | None, *, writable: bool) -> str | None:
+    value = _str(swarm, key, where)
+    if value is None:
+        return None
+    path = Path(value) if base is None else base / value
+    if writable:
+        if path.is_dir():
+            raise ConfigError(f"{where}: {key} {str(path)!r} is a directory, not a file")
+        if not path.parent.is_dir():
+            raise ConfigError(f"{where}: {key} {str(path)!r}: folder {str(path.parent)!r} "
+                              f"does not exist")
+    return str(path)
+
+
 def _unit_id(table: dict, where: str) -> int:
     uid = table.get("id")
-    if not isinstance(uid, int) or not 0 < uid < 256:
+    if isinstance(uid, bool) or not isinstance(uid, int) or not 0 < uid < 256:
         raise ConfigError(f"{where}: id must be an integer 1..255 (the MAVLink system id)")
     return uid
 
@@ -129,15 +196,14 @@ def from_dict(data: dict, source: str = "swarm config", base: Path | None = None
         messages = tuple(t.get("messages", ["odometry"]))
         if not messages or set(messages) - set(MESSAGES):
             raise ConfigError(f"{where}: messages must be a non-empty subset of {MESSAGES}")
-        offset = t.get("mount_offset_m", [0.0, 0.0, 0.0])
-        if len(offset) != 3:
-            raise ConfigError(f"{where}: mount_offset_m is [forward, left, up]")
+        offset = _offset(t, where)
         rate = _num(t, "rate_hz", 30.0, where)
-        if rate <= 0:
-            raise ConfigError(f"{where}: rate_hz must be > 0")
+        if not 0 < rate <= MAX_RATE_HZ:
+            raise ConfigError(f"{where}: rate_hz must be > 0 and at most {MAX_RATE_HZ:g}, "
+                              f"got {rate!r}")
         units.append(UnitOut(
-            unit_id=_unit_id(t, where), autopilot=t.get("autopilot"), rate_hz=rate,
-            messages=messages, mount_offset_m=tuple(float(v) for v in offset),
+            unit_id=_unit_id(t, where), autopilot=_autopilot(t, where), rate_hz=rate,
+            messages=messages, mount_offset_m=offset,
             z_m=_num(t, "z_m", 0.0, where), sign_autopilot=sign,
             mount_yaw_rad=_num(t, "mount_yaw_rad", 0.0, where),
         ))
@@ -146,6 +212,8 @@ def from_dict(data: dict, source: str = "swarm config", base: Path | None = None
         where = f"{source}: anchor[{i}]"
         _known_keys(t, "anchor", where)
         uid = _unit_id(t, where)
+        if uid in anchors:
+            raise ConfigError(f"{where}: anchor id {uid} appears twice")
         anchors[uid] = anchor_estimate(
             uid, _num(t, "x_m", None, where), _num(t, "y_m", None, where),
             _num(t, "phi_rad", None, where), _num(t, "sigma_xy_m", 0.01, where),
@@ -154,23 +222,35 @@ def from_dict(data: dict, source: str = "swarm config", base: Path | None = None
     ids = [u.unit_id for u in units]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"{source}: a unit id appears twice")
-    key_file = swarm.get("key_file")
-    tlog = swarm.get("tlog")
-    if base is not None:
-        key_file = None if key_file is None else str(base / key_file)
-        tlog = None if tlog is None else str(base / tlog)
-    fusion = {**HUB_FUSION_DEFAULTS, **data.get("fusion", {})}
+    if (units or anchors) and not anchors:
+        raise ConfigError(f"{source}: no [[anchor]]: fusion needs at least one unit of known "
+                          f"pose to place the others")
+    where = f"{source}: [swarm]"
+    key_file = _path(swarm, "key_file", where, base, writable=False)
+    tlog = _path(swarm, "tlog", where, base, writable=True)
+    listen = _listen(swarm, where)
+    status_period_s = _num(swarm, "status_period_s", 1.0, where)
+    if status_period_s < 0:
+        raise ConfigError(f"{where}: status_period_s must be >= 0 (0: no status lines)")
+    extra = data.get("fusion", {})
+    if not isinstance(extra, dict):
+        raise ConfigError(f"{source}: [fusion] must be a table")
+    fusion = {**HUB_FUSION_DEFAULTS, **extra}
     from colloc.fusion.engine import DEFAULTS as ENGINE_DEFAULTS
+    from colloc.fusion.engine import FusionEngine
 
     unknown = sorted(set(fusion) - set(ENGINE_DEFAULTS))
     if unknown:
         raise ConfigError(f"{source}: [fusion] unknown key {unknown[0]!r} "
                           f"(see colloc.fusion.engine.DEFAULTS)")
+    try:  # the engine's own checks (types, ranges), reported against this file
+        FusionEngine([1, 2], {}, **fusion)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: [fusion] {str(exc).removeprefix('FusionEngine: ')}") \
+            from None
     return SwarmConfig(
         units=units, anchors=anchors, fusion=fusion,
-        key_file=key_file,
-        listen=swarm.get("listen", DEFAULT_BIND), tlog=tlog,
-        status_period_s=_num(swarm, "status_period_s", 1.0, source),
+        key_file=key_file, listen=listen, tlog=tlog, status_period_s=status_period_s,
     )
 
 

@@ -15,7 +15,7 @@ from colloc.types import Observation
 
 
 def obs(i: int = 0, observer: int = 3, target: int = 4) -> Observation:
-    return Observation(observer, target, 1_000_000 + i, 5.5 + 0.01 * i, 0.25, 4e-4, 1e-5)
+    return Observation(observer, target, 1_000_000 + i, 5.5 + 0.01 * (i % 1000), 0.25, 4e-4, 1e-5)
 
 
 @pytest.fixture
@@ -80,8 +80,10 @@ def test_forged_future_timestamp_does_not_poison_the_stream(key, other_key):
     forger = ObservationPublisher(["udpout:127.0.0.1:9"], other_key, 3)
     forger.mav.signing.timestamp = signing_timestamp() + 10**12  # far future, same stream
     verifier = SignatureVerifier(key)
-    assert verifier.check(forger.encode(obs(0))) is Verdict.BAD_SIGNATURE
-    assert verifier.check(genuine.encode(obs(1))) is Verdict.ACCEPT
+    assert verifier.check(forger.encode(obs(0))) is Verdict.FUTURE_TIMESTAMP  # before any HMAC
+    forger.mav.signing.timestamp = signing_timestamp() + 3 * 100_000  # within the tolerance
+    assert verifier.check(forger.encode(obs(1))) is Verdict.BAD_SIGNATURE
+    assert verifier.check(genuine.encode(obs(2))) is Verdict.ACCEPT
 
 
 def test_stale_new_stream_is_rejected(key):
