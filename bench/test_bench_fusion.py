@@ -1,7 +1,8 @@
 """pytest-benchmark of the joint swarm solve, all-pairs observations, at 10, 50 and 200 units.
 
-The issue's target is <= 20 ms for 50 units on one core: run with OPENBLAS_NUM_THREADS=1
-(a multi-threaded BLAS on a busy machine spends more time waking threads than solving).
+The figures are for one core, as on a unit's computer that also runs the tracker: run with
+OPENBLAS_NUM_THREADS=1 (a multi-threaded BLAS on a busy machine spends more time waking threads
+than solving).
 """
 
 import numpy as np

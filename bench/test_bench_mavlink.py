@@ -1,6 +1,7 @@
 """MAVLink benchmarks (loopback). ``make bench`` runs them; the table: ``colloc bench mavlink``.
 
-COLLOC_BENCH_MAVLINK_DURATION sets the rate run's length (default 60 s, as the issue asks).
+COLLOC_BENCH_MAVLINK_DURATION sets the rate run's length (default 60 s: long enough for a
+rate error of 0.1 % to show as missed or extra messages).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """pytest-benchmark of the tracking filter: the cost of fusing one observation.
 
-The issue's budget is <= 20 us per observation through the Python API
+What a fusion node pays for each observation it receives, through the Python API
 (``FusionEngine.add_observation``: validation, anchor lookup, prediction to the capture time,
 range/bearing EKF update, gating). Each round fuses a fresh, in-order stream of observations of a
 unit moving in front of three static anchors; the reported time is per observation.

@@ -1,6 +1,7 @@
 """pytest-benchmark of the unit loop: 8 targets x 4096 particles, C backend, simulated sensors.
 
-The issue's target: the loop sustains >= 30 frames/s on this machine. The benchmark times one
+A unit must keep up with its camera (30 frames/s), so a step must fit in a frame period; the
+assertions check that on this machine. The benchmark times one
 ``UnitController.step()`` (frame read included: the simulator renders it); the table with the
 capture-to-observation latency (median, p99) is ``colloc bench unit`` (colloc/unitbench.py).
 """

@@ -16,7 +16,7 @@ shared by all its observations, so eq. 8-9 (which assumes independence) is overc
 Columns: position RMSE, mean position NEES (2 dof: 2.0 is consistent), RMSE over the CRLB of
 the joint problem (all observations; 1.0 is efficient, the paper method uses less data), and
 heading RMSE. The timing table runs in a child process with a single-threaded BLAS
-(OPENBLAS_NUM_THREADS=1 etc.): the issue's budget is for one core, and a multi-threaded BLAS on
+(OPENBLAS_NUM_THREADS=1 etc.): the figures are for one core, and a multi-threaded BLAS on
 a busy machine spends more time waking threads than solving 150x150 systems.
 """
 

@@ -171,7 +171,7 @@ class Score:
     frames: int
 
     def passes(self) -> bool:
-        """The issue's targets: <= 3 px, >= 95 %, >= 99 %, recovery within 10 frames."""
+        """Good enough for the unit: <= 3 px, >= 95 %, >= 99 %, recovery within 10 frames."""
         return (self.median_error_px <= 3.0 and self.detected_visible >= 0.95
                 and self.rejected_absent >= 0.99 and self.worst_recovery_frames <= 10)
 

@@ -18,8 +18,8 @@ def test_accuracy_targets_on_rendered_video(rendered):
     tracker = Tracker([("green", "red"), ("blue", "yellow")], particles=4096, seed=2)
     dets = [tracker.step(f) for f in frames]
     s = score([d[0] for d in dets], video)
-    # the targets: median error <= 3 px, >= 95 % detected when visible, >= 99 % not
-    # detected when absent, recovery within 10 frames of reappearing
+    # what the unit needs: the landmark's centre within 3 px (median), >= 95 % detected when
+    # visible, >= 99 % not detected when absent, recovery within 10 frames of reappearing
     assert s.median_error_px <= 3.0, s
     assert s.detected_visible >= 0.95, s
     assert s.rejected_absent >= 0.99, s
