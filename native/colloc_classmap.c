@@ -248,7 +248,7 @@ enum { MAP_BLOCK = 64 };
 /* hit[k] for k < len from the map bytes at the 8 offsets off[t * stride + k] of each particle
  * (even t: above pixels, bit 0; odd t: below pixels, bit 1); returns the hits. On 64-bit
  * little-endian CPUs two lanes' offsets come from one 8-byte read (offsets are >= 0): that moves
- * half of the offset reads from the load ports to the ALUs (-0.3..-0.5 ns/particle on Zen 3). */
+ * half of the offset reads from the load ports, which bound this loop, to the ALUs. */
 static inline uint32_t map_flags(const uint8_t *bits, const int32_t *off, uint32_t stride,
                                  uint32_t len, uint32_t *hit)
 {
@@ -332,7 +332,7 @@ __attribute__((target("avx2"))) static inline __m256i mrow(__m256 fy, __m256i y0
 /* MAP_BLOCK particles at a time, as weigh_map_scalar: the 8 map offsets of each (3 columns x 6
  * rows) in vector registers, 8 lanes a step, then 8 byte loads each from the cache-resident map
  * (a little faster than gathers on Zen 3). A block of offsets is stored well before it is read
- * back, so the reads do not wait for the stores to retire (blocks of 8: 6-10 % slower). */
+ * back, so the reads do not wait for the stores to retire (as they would in blocks of 8). */
 __attribute__((target("avx2"))) static uint32_t weigh_map_avx2(const classmap *m, uint32_t n,
                                                                const float *x, const float *y,
                                                                const float *s, uint32_t *hit)

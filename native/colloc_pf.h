@@ -106,7 +106,7 @@ colloc_status colloc_pf_init(const colloc_pf_params *params, uint32_t seed, uint
  * Speed (not results): start state, scratch and work at different offsets within a 4 KiB page,
  * e.g. 0, 2048 and 1024 bytes. The loops store to one buffer while loading from another at
  * nearly the same index; at equal page offsets the CPU takes the loads for reads of those
- * stores and waits ("4K aliasing": -1.3 ns/particle at N = 4096 on Zen 3). */
+ * stores and waits ("4K aliasing"; a power-of-two N puts every row at the same offset). */
 colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint32_t frame,
                              uint32_t targets, uint32_t particles, const colloc_image *image,
                              const uint8_t *classes, float *state, float *scratch,

@@ -186,7 +186,7 @@ void colloc_predict(const colloc_pf_params *p, uint32_t fkey, uint32_t g0, uint3
     uint32_t i = 0;
 #ifdef COLLOC_HAVE_AVX2
     /* level 1 only: on an AVX-512 CPU the compiler's 16-lane clone of the portable loop is
-     * faster than these 8 lanes (lost targets 20 % slower on a Xeon with them) */
+     * faster than these 8 lanes (twice the particles per instruction) */
     const int cpu = colloc_weigh_simd_level();
     if ((max_level < cpu ? max_level : cpu) == 1) {
         i = predict_avx2(p, fkey, g0, n, is_lost, w, h, in, out);

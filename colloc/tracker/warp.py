@@ -27,8 +27,9 @@ from colloc.tracker.warp_kernels import import_warp, kernels
 
 # Resample + reduce: threads per block and outputs per thread (a block owns block*per_thread
 # contiguous outputs). Warp runs CPU blocks as one thread (block_dim 1): long runs there.
-# On CUDA more outputs per thread pay once N fills the GPU (H100, dev G/s at 256 threads:
-# per-thread 4/8/16 gave 0.83/0.78/0.62 at N=64K, 7.38/7.67/6.46 at 1M, 10.6/11.2/11.5 at 4M).
+# On CUDA more outputs per thread pay once N fills the GPU (fewer blocks, so fewer bounds to
+# search); below that, more threads keep more of it busy. The steps come from tuning runs on
+# an H100 (docs/lab-notebook.md).
 _CUDA_THREADS = 256
 _CUDA_PER_THREAD = ((1 << 17, 4), (1 << 21, 8), (1 << 62, 16))  # (N up to, outputs/thread)
 _CPU_PER_THREAD = 1024
