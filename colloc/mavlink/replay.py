@@ -5,6 +5,11 @@ record of every estimate the hub's engine gave out. Replay builds a fresh engine
 config saved beside the log (``LOG.json``, or ``--config swarm.toml``), feeds it the same
 observations in the same order, asks it for the same estimates at the same times, and compares
 each field bit for bit (as IEEE-754 doubles; NaN equals NaN of the same bits).
+
+A log with a corrupt or truncated record (a bad byte, a hub killed mid-write) is replayed up to
+that record; the result says where it stopped (``stopped_at_byte``, ``stop_reason``). Exit
+status: 0 the whole log replayed bit-identical, 1 a mismatch, 2 identical up to where the log
+stopped being readable.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from pathlib import Path
 from colloc.errors import ConfigError, PacketError
 from colloc.mavlink import codec, dialect, swarm
 from colloc.mavlink.bus import pack
-from colloc.mavlink.tlog import read_tlog
+from colloc.mavlink.tlog import TlogCorrupt, read_records
 
 
 def _bits(x: float) -> bytes:
@@ -37,6 +42,9 @@ class ReplayResult:
     pose_mismatches: int = 0
     other_frames: int = 0
     engine_counters: dict = field(default_factory=dict)
+    stopped_at_byte: int | None = None  # the first unreadable record (None: read to the end)
+    stop_reason: str | None = None
+    bytes_not_replayed: int = 0
 
     @property
     def identical(self) -> bool:
@@ -137,12 +145,24 @@ def replay(log: str | Path, record: dict, engine_factory=None) -> ReplayResult:
     encoder = mod.MAVLink(None, srcSystem=HUB_SYSTEM_ID, srcComponent=HUB_COMPONENT_ID)
     res = ReplayResult()
     poses = _PoseCheck(record, res)
-    for _t, frame in read_tlog(log):
-        msg = codec.decode(frame)
-        mid = msg.get_msgId()
-        sysid = msg.get_srcSystem()
-        if mid == mod.MAVLINK_MSG_ID_COLLOC_OBSERVATION:
-            obs = codec.observation_from_message(msg, sysid)
+    records = read_records(log)
+    offset = 0
+    while True:
+        try:
+            offset, _t, frame = next(records)
+            msg = codec.decode(frame)
+            mid = msg.get_msgId()
+            sysid = msg.get_srcSystem()
+            obs = codec.observation_from_message(msg, sysid) \
+                if mid == mod.MAVLINK_MSG_ID_COLLOC_OBSERVATION else None
+        except StopIteration:
+            break
+        except PacketError as exc:  # what is before it was replayed; say where it stopped
+            res.stopped_at_byte = exc.offset if isinstance(exc, TlogCorrupt) else offset
+            res.stop_reason = str(exc)
+            res.bytes_not_replayed = Path(log).stat().st_size - res.stopped_at_byte
+            break
+        if obs is not None:
             res.observations += 1
             if not engine.add_observation(obs):
                 res.rejected += 1
@@ -183,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(f"{log}: {exc}") from None
     if args.json:
         print(json.dumps({**asdict(result), "identical": result.identical}))
+        if result.stopped_at_byte is not None:
+            return 2 if result.identical else 1
     else:
         print(f"{log}: {result.observations} observations ({result.rejected} rejected), "
               f"{result.outputs} estimates and {result.poses} pose frames re-computed, "
@@ -190,4 +212,8 @@ def main(argv: list[str] | None = None) -> int:
               + (" -> bit-identical" if result.identical else ""))
         if result.first_mismatch:
             print(f"first mismatch: {result.first_mismatch}")
+        if result.stopped_at_byte is not None:
+            print(f"{log}: stopped at byte {result.stopped_at_byte} ({result.stop_reason}): "
+                  f"the last {result.bytes_not_replayed} bytes were not replayed")
+            return 2 if result.identical else 1
     return 0 if result.identical else 1

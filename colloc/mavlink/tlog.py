@@ -102,6 +102,12 @@ class TlogCorrupt(PacketError):
 def read_tlog(path: str | os.PathLike) -> Iterator[tuple[int, bytes]]:
     """Yield (t_us, frame) for every frame in a .tlog; raise :class:`TlogCorrupt` (a
     PacketError) at the first record that cannot be read, after every good one before it."""
+    for _offset, t_us, frame in read_records(path):
+        yield t_us, frame
+
+
+def read_records(path: str | os.PathLike) -> Iterator[tuple[int, int, bytes]]:
+    """As :func:`read_tlog`, with each record's byte offset first: (offset, t_us, frame)."""
     data = open(path, "rb").read()  # noqa: SIM115 - logs are small enough to read at once
     i, n = 0, len(data)
     while i < n:
@@ -114,5 +120,5 @@ def read_tlog(path: str | os.PathLike) -> Iterator[tuple[int, bytes]]:
         length = frame_length(data, start)
         if length is None:
             raise TlogCorrupt(f"{path}: truncated frame at byte {start}", i)
-        yield t_us, data[start : start + length]
+        yield i, t_us, data[start : start + length]
         i = start + length
