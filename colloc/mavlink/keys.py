@@ -1,7 +1,9 @@
 """The swarm key: 32 secret bytes shared by every unit, kept in a key file.
 
 Key file format: 64 hex characters (optionally followed by a newline), or exactly 32 raw bytes.
-``python -m colloc.mavlink.keys generate PATH`` writes a fresh key with mode 0600.
+``python -m colloc.mavlink.keys generate PATH`` (``colloc key generate``) writes a fresh key
+with mode 0600, always (an existing file of another mode is replaced, not rewritten in place).
+Loading a key file that its group or others can read warns (:class:`KeyFileWarning`).
 """
 
 from __future__ import annotations
@@ -10,12 +12,18 @@ import argparse
 import binascii
 import os
 import secrets
+import stat
 import sys
+import warnings
 from pathlib import Path
 
 from colloc.errors import ConfigError
 
 KEY_LEN = 32
+
+
+class KeyFileWarning(UserWarning):
+    """A key file readable by its group or by others."""
 
 
 def key_from_passphrase(passphrase: str) -> bytes:
@@ -45,21 +53,37 @@ def load_key(path: str | os.PathLike) -> bytes:
     path = Path(path)
     try:
         data = path.read_bytes()
+        mode = stat.S_IMODE(path.stat().st_mode)
     except OSError as exc:
         raise ConfigError(f"cannot read key file {path}: {exc}") from None
+    if mode & 0o077:
+        warnings.warn(f"key file {path} is readable by others (mode {mode:04o}): anyone who "
+                      f"reads it can sign as any unit; chmod 600 {path}", KeyFileWarning,
+                      stacklevel=2)
     return parse_key(data, str(path))
 
 
 def generate_key(path: str | os.PathLike, overwrite: bool = False) -> bytes:
     """Write a new random key to ``path`` (hex, mode 0600) and return it."""
     path = Path(path)
+    if not path.parent.is_dir():
+        raise ConfigError(f"key file {path}: folder {path.parent} does not exist")
+    if path.is_dir():
+        raise ConfigError(f"key file {path} is a directory")
     if path.exists() and not overwrite:
         raise ConfigError(f"{path} exists; refusing to overwrite a swarm key")
     key = secrets.token_bytes(KEY_LEN)
-    flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC
-    fd = os.open(path, flags, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(key.hex() + "\n")
+    # a fresh 0600 file renamed over the old one: O_TRUNC would keep an old file's 0644
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        os.fchmod(fd, 0o600)  # whatever the umask
+        with os.fdopen(fd, "w") as f:
+            f.write(key.hex() + "\n")
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise ConfigError(f"cannot write key file {path}: {exc.strerror}") from None
     return key
 
 
@@ -72,13 +96,17 @@ def main(argv: list[str] | None = None) -> int:
     show = sub.add_parser("fingerprint", help="print a key file's sha256 fingerprint (not the key)")
     show.add_argument("path")
     args = parser.parse_args(argv)
-    if args.cmd == "generate":
-        generate_key(args.path, overwrite=args.force)
-        print(f"wrote {args.path}")
-    else:
-        import hashlib
+    try:
+        if args.cmd == "generate":
+            generate_key(args.path, overwrite=args.force)
+            print(f"wrote {args.path} (mode 0600)")
+        else:
+            import hashlib
 
-        print(hashlib.sha256(load_key(args.path)).hexdigest()[:16])
+            print(hashlib.sha256(load_key(args.path)).hexdigest()[:16])
+    except ConfigError as exc:
+        print(f"colloc key: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 

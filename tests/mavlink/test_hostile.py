@@ -103,6 +103,7 @@ def test_publisher_refuses_what_no_unit_can_measure(case, key, capsys):
 
 def _setup(tmp_path, key, unit_extra=""):
     (tmp_path / "swarm.key").write_text(key.hex())
+    (tmp_path / "swarm.key").chmod(0o600)
     ports = {"listen": free_udp_port(), "autopilot": free_udp_port()}
     path = tmp_path / "swarm.toml"
     path.write_text(CONFIG.format(unit_extra=unit_extra, **ports))

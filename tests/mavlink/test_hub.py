@@ -50,6 +50,7 @@ phi_rad = 0.0
 @pytest.fixture
 def setup(tmp_path, key):
     (tmp_path / "swarm.key").write_text(key.hex())
+    (tmp_path / "swarm.key").chmod(0o600)
     ports = {"listen": free_udp_port(), "autopilot": free_udp_port()}
 
     def write(fusion=""):

@@ -56,3 +56,36 @@ def test_passphrase_key_matches_sha256():
     import hashlib
 
     assert keys.key_from_passphrase("swarm") == hashlib.sha256(b"swarm").digest()
+
+
+def test_force_onto_a_0644_key_makes_it_0600(tmp_path):
+    """``--force`` used to keep an existing file's 0644."""
+    path = tmp_path / "swarm.key"
+    path.write_text("00" * 32)
+    path.chmod(0o644)
+    assert keys.main(["generate", "--force", str(path)]) == 0
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert keys.load_key(path) != bytes(32)
+    assert [p.name for p in tmp_path.iterdir()] == ["swarm.key"]  # no temporary left
+
+
+def test_a_key_readable_by_others_warns(tmp_path):
+    path = tmp_path / "swarm.key"
+    keys.generate_key(path)
+    path.chmod(0o640)
+    with pytest.warns(keys.KeyFileWarning, match="chmod 600"):
+        keys.load_key(path)
+    path.chmod(0o600)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        keys.load_key(path)
+
+
+def test_generate_into_a_missing_folder_is_a_clear_error(tmp_path, capsys):
+    with pytest.raises(ConfigError, match="does not exist"):
+        keys.generate_key(tmp_path / "no" / "swarm.key")
+    assert keys.main(["generate", str(tmp_path / "no" / "swarm.key")]) == 1
+    err = capsys.readouterr().err
+    assert "does not exist" in err and "Traceback" not in err

@@ -68,6 +68,7 @@ def sighting(target: int, t_us: int | None = None) -> Observation:
 @pytest.fixture
 def config(tmp_path, key):
     (tmp_path / "swarm.key").write_text(key.hex())
+    (tmp_path / "swarm.key").chmod(0o600)
     ports = {"listen": free_udp_port(), "autopilot": free_udp_port()}
 
     def write(lag=0.0):
