@@ -315,6 +315,9 @@ def print_table(report: dict, out=sys.stdout) -> None:
     lat = report["observation_latency_ms"]
     print(f"capture-to-hub latency of {lat['count']} observations: median "
           f"{_fmt(lat['median'], digits=1)} ms, p99 {_fmt(lat['p99'], digits=1)} ms", file=out)
+    for uid, code in report.get("dead_units", {}).items():
+        print(f"unit {uid}: DEAD (its process exited with {code}); the rows above show what "
+              f"the hub made without it", file=out)
     sent = report.get("forged_sent", {})
     print(f"spoofing robot {Forger.SPOOFED_ID}: unsigned or wrongly signed packets sent to the "
           f"autopilot {sent.get('autopilot', 0)}, dropped there {report['rejected_at_autopilot']};"
@@ -395,6 +398,8 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
     key = generate_key(key_path, overwrite=True)
     hub_port, ap_port = _free_udp_port(), _free_udp_port()
     tlog = out_dir / "hub.tlog"
+    for old in out_dir.glob("hub*.tlog*"):  # a fresh demo: the hub would start hub-1.tlog
+        old.unlink()
     swarm_path = out_dir / "swarm.toml"
     swarm_path.write_text(_swarm_toml(scn, key_path, hub_port, ap_port, tlog))
     sink = AutopilotSink(ap_port, key)
@@ -403,6 +408,7 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
     epoch_us = time.time_ns() // 1000 + 2_000_000  # world time 0, once every process is up
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{EPOCH_ENV: str(epoch_us)})
     procs = []
+    dead_units: dict[int, int] = {}
     with open(out_dir / "hub.log", "w") as hub_log:
         hub = subprocess.Popen([sys.executable, "-m", "colloc.hub", "--config", str(swarm_path),
                                 "--duration", str(duration_s + 6.0)],
@@ -428,10 +434,15 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
                 counts = {uid: len(v) for uid, v in sorted(sink.stats.poses.items())}
                 print(f"  t={(time.time_ns() // 1000 - epoch_us) / 1e6:5.1f} s  poses received "
                       f"per robot: {counts}", file=log, flush=True)
-                dead = [p for p in procs if p.poll() not in (None, 0)]
-                if dead:
-                    raise CollocError(f"a demo process exited with {dead[0].returncode}: "
-                                      f"see the logs in {out_dir}")
+                if hub.poll() not in (None, 0):
+                    raise CollocError(f"the hub exited with {hub.returncode}: see "
+                                      f"{out_dir / 'hub.log'}")
+                for u, p in zip(scn.units, procs[1:], strict=True):
+                    # the hub goes on without a unit, and so does the report (unit marked dead)
+                    if p.poll() not in (None, 0) and u.id not in dead_units:
+                        dead_units[u.id] = p.returncode
+                        print(f"  unit {u.id} exited with {p.returncode}: marked dead (see "
+                              f"{out_dir / f'unit{u.id}.log'})", file=log, flush=True)
         finally:
             forged_sent = forger.stop()
             for p in procs[1:]:
@@ -441,6 +452,7 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
     stats = sink.stop()
     report = analyse(stats, scn, epoch_us, seed, tlog)
     report["forged_sent"] = forged_sent
+    report["dead_units"] = {str(uid): code for uid, code in dead_units.items()}
     report["hub_bus"] = _hub_bus_counters(out_dir / "hub.log")
     report["plots"] = [str(p) for p in write_plots(report, scn, seed, epoch_us, out_dir)]
     return report
