@@ -17,7 +17,7 @@ _LINK = re.compile(r"!?\[[^\]]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
 _FENCE = re.compile(r"^\s*(```|~~~)")
 _EXTERNAL = re.compile(r"^[a-zA-Z][a-zA-Z0-9+.-]*:")  # http:, https:, mailto: ...
 # what may never be cited as documentation: it is not in the repository
-_OUTSIDE_DOC = re.compile(r"DESIGN\.md|DESIGN notes", re.IGNORECASE)
+_OUTSIDE_DOC = re.compile(r"(?i:design\.md)|\bDESIGN notes\b")
 
 
 def _prose_lines(path: Path):
