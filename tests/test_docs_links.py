@@ -62,21 +62,26 @@ def test_every_doc_is_found():
     assert {"README.md", "architecture.md", "CONTRACTS.md", "lab-notebook.md"} <= names
 
 
-@pytest.mark.parametrize("doc", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
-def test_relative_links_resolve_inside_the_repository(doc):
+def _broken_links(doc: Path, root: Path = ROOT) -> list[str]:
     bad = []
     for number, target in _links(doc):
         if _EXTERNAL.match(target):
             continue
         file_part, _, anchor = target.partition("#")
         dest = (doc.parent / file_part).resolve() if file_part else doc
-        where = f"{doc.relative_to(ROOT)}:{number}: {target}"
-        if not dest.is_relative_to(ROOT):
+        where = f"{doc.relative_to(root)}:{number}: {target}"
+        if not dest.is_relative_to(root):
             bad.append(f"{where} (outside the repository)")
         elif not dest.exists():
             bad.append(f"{where} (no such file)")
         elif anchor and dest.suffix == ".md" and anchor not in _anchors(dest):
             bad.append(f"{where} (no heading #{anchor} in {dest.name})")
+    return bad
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_relative_links_resolve_inside_the_repository(doc):
+    bad = _broken_links(doc)
     assert not bad, "broken links:\n" + "\n".join(bad)
 
 
@@ -103,9 +108,17 @@ def test_nothing_cites_a_design_file_outside_the_repository():
 
 
 def test_the_link_checker_sees_a_broken_link(tmp_path):
-    # the checker itself: a missing file, an escape from the repository and a bad anchor
-    doc = tmp_path / "x.md"
-    doc.write_text("# Top\n[a](missing.md) [b](../../etc/passwd) [c](#top) [d](#nowhere)\n"
+    # the checker itself: a missing file, an escape from the repository, a bad anchor; links in
+    # code are not links
+    repo = tmp_path / "repo"
+    (repo / "docs").mkdir(parents=True)
+    (repo / "docs" / "other.md").write_text("# Other part\n", encoding="utf-8")
+    doc = repo / "docs" / "x.md"
+    doc.write_text("# Top\n[a](missing.md) [b](../../outside.md) [c](#top) [d](#nowhere)\n"
+                   "[e](other.md#other-part) [f](https://example.org/x.md) `[g](nope.md)`\n"
                    "```\n[in code](ignored.md)\n```\n", encoding="utf-8")
-    assert [t for _, t in _links(doc)] == ["missing.md", "../../etc/passwd", "#top", "#nowhere"]
-    assert _anchors(doc) == {"top"}
+    (tmp_path / "outside.md").write_text("# Outside\n", encoding="utf-8")
+    bad = _broken_links(doc, repo)
+    assert [b.split(": ", 1)[1] for b in bad] == [
+        "missing.md (no such file)", "../../outside.md (outside the repository)",
+        "#nowhere (no heading #nowhere in x.md)"]
