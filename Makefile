@@ -15,8 +15,11 @@ $(VPY):
 	$(PY) -m venv $(VENV)
 	$(VPY) $(PIP_INSTALL) --upgrade pip
 
+# the test tools plus the optional ROS 2 and live-view extras, so their tests run (not skip);
+# `make test EXTRAS=test` leaves those two out
+EXTRAS ?= test,ros2,view
 setup: $(VPY)
-	$(VPY) $(PIP_INSTALL) -e '.[test]'
+	$(VPY) $(PIP_INSTALL) -e '.[$(EXTRAS)]'
 
 # the demo needs only the package itself (no test tools, no Warp)
 setup-run: $(VPY)

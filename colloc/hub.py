@@ -314,6 +314,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--key-file", help="override [swarm] key_file")
     parser.add_argument("--duration", type=float, help="stop after this many seconds")
     parser.add_argument("--quiet", action="store_true", help="no status lines")
+    from colloc import hub_extras  # --ros2, --view, --record: optional outputs
+
+    hub_extras.add_arguments(parser)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
         hub = _build(args)
@@ -321,14 +324,21 @@ def main(argv: list[str] | None = None) -> int:
         print(f"colloc-hub: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     try:
+        extras = hub_extras.attach(hub, args)
+    except CollocError as exc:
+        hub.close()
+        print(f"colloc-hub: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    try:
         try:
-            hub.run(args.duration)
+            hub_extras.run(hub, extras, args.duration)
         except KeyboardInterrupt:
             pass
         hub.finish()  # Ctrl-C (the demo's stop) ends the run; the last counts still print
     except KeyboardInterrupt:
         pass
     finally:
+        hub_extras.close(extras)
         hub.close()
     return 0
 

@@ -165,7 +165,7 @@ def _unit_id(table: dict, where: str) -> int:
 
 
 _KEYS = {
-    "": {"swarm", "fusion", "unit", "anchor"},
+    "": {"swarm", "fusion", "unit", "anchor", "ros2"},  # [ros2]: colloc.ros2.layout
     "swarm": {"key_file", "listen", "tlog", "status_period_s"},
     "unit": {"id", "autopilot", "rate_hz", "messages", "mount_offset_m", "mount_yaw_rad", "z_m",
              "sign_autopilot"},
