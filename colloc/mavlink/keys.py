@@ -66,8 +66,6 @@ def load_key(path: str | os.PathLike) -> bytes:
 def generate_key(path: str | os.PathLike, overwrite: bool = False) -> bytes:
     """Write a new random key to ``path`` (hex, mode 0600) and return it."""
     path = Path(path)
-    if not path.parent.is_dir():
-        raise ConfigError(f"key file {path}: folder {path.parent} does not exist")
     if path.is_dir():
         raise ConfigError(f"key file {path} is a directory")
     if path.exists() and not overwrite:
@@ -81,9 +79,10 @@ def generate_key(path: str | os.PathLike, overwrite: bool = False) -> bytes:
         with os.fdopen(fd, "w") as f:
             f.write(key.hex() + "\n")
         os.replace(tmp, path)
-    except OSError as exc:
+    except OSError:
+        # a missing folder: FileNotFoundError, which `colloc key` reports in one line
         tmp.unlink(missing_ok=True)
-        raise ConfigError(f"cannot write key file {path}: {exc.strerror}") from None
+        raise
     return key
 
 
@@ -96,17 +95,13 @@ def main(argv: list[str] | None = None) -> int:
     show = sub.add_parser("fingerprint", help="print a key file's sha256 fingerprint (not the key)")
     show.add_argument("path")
     args = parser.parse_args(argv)
-    try:
-        if args.cmd == "generate":
-            generate_key(args.path, overwrite=args.force)
-            print(f"wrote {args.path} (mode 0600)")
-        else:
-            import hashlib
+    if args.cmd == "generate":  # errors: colloc.cli prints them in one line
+        generate_key(args.path, overwrite=args.force)
+        print(f"wrote {args.path} (mode 0600)")
+    else:
+        import hashlib
 
-            print(hashlib.sha256(load_key(args.path)).hexdigest()[:16])
-    except ConfigError as exc:
-        print(f"colloc key: {exc}", file=sys.stderr)
-        return 1
+        print(hashlib.sha256(load_key(args.path)).hexdigest()[:16])
     return 0
 
 

@@ -84,8 +84,11 @@ def test_a_key_readable_by_others_warns(tmp_path):
 
 
 def test_generate_into_a_missing_folder_is_a_clear_error(tmp_path, capsys):
-    with pytest.raises(ConfigError, match="does not exist"):
+    from colloc.cli import main as colloc_main
+
+    with pytest.raises(FileNotFoundError):
         keys.generate_key(tmp_path / "no" / "swarm.key")
-    assert keys.main(["generate", str(tmp_path / "no" / "swarm.key")]) == 1
+    assert colloc_main(["key", "generate", str(tmp_path / "no" / "swarm.key")]) == 1
     err = capsys.readouterr().err
     assert "does not exist" in err and "Traceback" not in err
+    assert not (tmp_path / "no").exists()
