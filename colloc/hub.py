@@ -137,6 +137,7 @@ class Hub:
                     key=key if u.sign_autopilot else None, mount_offset_m=u.mount_offset_m,
                     mount_yaw_rad=u.mount_yaw_rad, z_m=u.z_m, source=self._source(u.unit_id),
                     clock_us=self.clock_us, tlog=self.tlog,
+                    autopilot_type=u.autopilot_type, origin_lla=u.origin_lla,
                 )
         self.last_fix_us: dict[int, int] = {}
         self.last_est: dict[int, PoseEstimate | None] = {}

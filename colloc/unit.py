@@ -149,7 +149,8 @@ def _summary(controller: UnitController) -> str:
 
 
 def build_local_fusion(unit_id: int, pose_out: str, fusion_path, key: bytes | None,
-                       mount_m=(0.0, 0.0, 0.0), mount_yaw_rad: float = 0.0):
+                       mount_m=(0.0, 0.0, 0.0), mount_yaw_rad: float = 0.0,
+                       autopilot_type: str = "generic", origin_lla=None):
     """A fusion node inside the unit (decentralised: no hub needed for this robot's pose).
 
     It listens to the swarm's observations (``[swarm] listen`` of ``fusion_path``, the units'
@@ -165,7 +166,8 @@ def build_local_fusion(unit_id: int, pose_out: str, fusion_path, key: bytes | No
     unit_ids = sorted(set(cfg.unit_ids) | {unit_id})  # fuse what the peers see of each other too
     own = swarm.UnitOut(unit_id=unit_id, autopilot=pose_out, mount_offset_m=tuple(mount_m),
                         z_m=float(mount_m[2]), sign_autopilot=key is not None,
-                        mount_yaw_rad=float(mount_yaw_rad))
+                        mount_yaw_rad=float(mount_yaw_rad), autopilot_type=autopilot_type,
+                        origin_lla=origin_lla)
     cfg.units = [own]
     cfg.tlog = None
     engine = FusionEngine(unit_ids, cfg.anchors, **cfg.fusion)
@@ -210,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
                 fusion_node = build_local_fusion(
                     cfg.unit_id, cfg.mavlink.pose_out, cfg.mavlink.fusion,
                     load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None,
-                    (m.x_m, m.y_m, m.z_m), m.yaw_rad)
+                    (m.x_m, m.y_m, m.z_m), m.yaw_rad, cfg.mavlink.autopilot_type,
+                    cfg.mavlink.origin_lla)
         else:
             if args.id is None:
                 parser.error("--sim needs --id")

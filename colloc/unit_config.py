@@ -8,6 +8,7 @@ documents every key, its unit and its default.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -82,6 +83,8 @@ class MavlinkConfig:
     system_id: int | None = None  # None = the unit id
     pose_out: str | None = None  # autopilot link for this robot's pose, e.g. udpout:...:14550
     fusion: Path | None = None  # swarm.toml (anchors, fusion options) for fusing on this unit
+    autopilot_type: str = "generic"  # pose_out.PROFILES (docs/autopilot.md)
+    origin_lla: tuple[float, float, float] | None = None  # EKF origin sent to an ArduPilot
 
 
 @dataclass(frozen=True)
@@ -186,6 +189,20 @@ class _Table:
 
 def _positive(v) -> bool:
     return v > 0
+
+
+def _origin_lla(table: _Table) -> tuple[float, float, float] | None:
+    """[mavlink] origin_lla = [lat_deg, lon_deg, alt_m]: the EKF origin sent to an ArduPilot."""
+    value = table.get("origin_lla", list, None)
+    if value is None:
+        return None
+    ok = len(value) == 3 and all(isinstance(v, int | float) and not isinstance(v, bool)
+                                 and math.isfinite(v) for v in value)
+    if not ok or not (-90 <= value[0] <= 90 and -180 <= value[1] <= 180) \
+            or (value[0], value[1]) == (0, 0):
+        raise table.error("origin_lla", f"must be [lat_deg, lon_deg, alt_m] (not 0, 0), "
+                                        f"got {value!r}")
+    return (float(value[0]), float(value[1]), float(value[2]))
 
 
 def _pair(table: _Table) -> tuple[str, str]:
@@ -329,6 +346,10 @@ def from_dict(data: dict, path: str | Path = "<unit config>") -> UnitConfig:
         system_id=mav.get("system_id", int, None, lambda v: 1 <= v <= 255, "must be 1..255"),
         pose_out=mav.get("pose_out", str, None, lambda v: ":" in v, "must be an endpoint URL"),
         fusion=mav.path_value("fusion"),
+        autopilot_type=mav.get("autopilot_type", str, "generic",
+                               lambda v: v in ("generic", "ardupilot", "px4"),
+                               "must be 'ardupilot', 'px4' or 'generic'"),
+        origin_lla=_origin_lla(mav),
     )
     if mavlink.pose_out and mavlink.fusion is None:
         raise mav.error("pose_out", "needs fusion = \"swarm.toml\" (the anchors to fuse with)")

@@ -84,7 +84,8 @@ class _PoseCheck:
             u = int(uid)
             self._streamers[u] = pose_out.PoseStreamer(
                 "", u, messages=tuple(spec["messages"]), mount_offset_m=spec["mount_offset_m"],
-                mount_yaw_rad=spec.get("mount_yaw_rad", 0.0), z_m=spec["z_m"], link=_NullLink())
+                mount_yaw_rad=spec.get("mount_yaw_rad", 0.0), z_m=spec["z_m"], link=_NullLink(),
+                autopilot_type=spec.get("autopilot_type", "generic"))
             self._encoders[u] = mod.MAVLink(None, srcSystem=u, srcComponent=self._component)
         self._last: dict = {}
         self._pending: dict = {u: deque() for u in self._streamers}
@@ -102,7 +103,9 @@ class _PoseCheck:
         if not pending:
             est = self._last.get(sysid)
             if est is not None:
-                pending.extend(self._streamers[sysid].build_messages(est))
+                # time_usec as recorded: the autopilot's time base (TIMESYNC) is not replayed
+                stamp = getattr(msg, "time_usec", getattr(msg, "usec", None))
+                pending.extend(self._streamers[sysid].build_messages(est, stamp))
         expected = pending.popleft() if pending else None
         if expected is not None:
             enc = self._encoders[sysid]

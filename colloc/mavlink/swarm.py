@@ -19,6 +19,8 @@ mount_offset_m = [0.10, 0.0, 0.25]     # forward, left, up of the sensor axis on
 mount_yaw_rad = 0.0                    # the sensor's zero direction vs the robot's forward (CCW)
 z_m = 0.0
 sign_autopilot = false
+autopilot_type = "generic"             # "ardupilot" | "px4" | "generic" (docs/autopilot.md)
+origin_lla = [-35.363262, 149.165237, 584.0]  # optional: EKF origin sent to an ArduPilot
 
 [[anchor]]                             # units of known pose
 id = 1
@@ -43,7 +45,7 @@ import numpy as np
 
 from colloc.errors import ConfigError
 from colloc.mavlink.bus import DEFAULT_BIND, parse_endpoint
-from colloc.mavlink.pose_out import MESSAGES
+from colloc.mavlink.pose_out import AUTOPILOT_TYPES, MESSAGES
 from colloc.types import Pose2, PoseEstimate
 
 # UDP delivers observations from several units slightly out of capture order: a short reorder
@@ -62,6 +64,8 @@ class UnitOut:
     z_m: float = 0.0
     sign_autopilot: bool = False
     mount_yaw_rad: float = 0.0
+    autopilot_type: str = "generic"  # pose_out.PROFILES: message set, frames, time base
+    origin_lla: tuple[float, float, float] | None = None  # EKF origin for an ArduPilot
 
 
 @dataclass
@@ -168,9 +172,31 @@ _KEYS = {
     "": {"swarm", "fusion", "unit", "anchor", "ros2"},  # [ros2]: colloc.ros2.layout
     "swarm": {"key_file", "listen", "tlog", "status_period_s"},
     "unit": {"id", "autopilot", "rate_hz", "messages", "mount_offset_m", "mount_yaw_rad", "z_m",
-             "sign_autopilot"},
+             "sign_autopilot", "autopilot_type", "origin_lla"},
     "anchor": {"id", "x_m", "y_m", "phi_rad", "sigma_xy_m", "sigma_phi_rad"},
 }
+
+
+def _autopilot_type(table: dict, where: str) -> str:
+    value = table.get("autopilot_type", "generic")
+    if value not in AUTOPILOT_TYPES:
+        raise ConfigError(f"{where}: autopilot_type must be one of {list(AUTOPILOT_TYPES)}, "
+                          f"got {value!r}")
+    return value
+
+
+def _origin(table: dict, where: str) -> tuple[float, float, float] | None:
+    value = table.get("origin_lla")
+    if value is None:
+        return None
+    ok = (isinstance(value, list) and len(value) == 3
+          and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                  for v in value))
+    if not ok or not (-90 <= value[0] <= 90 and -180 <= value[1] <= 180) \
+            or (value[0], value[1]) == (0, 0):
+        raise ConfigError(f"{where}: origin_lla must be [lat_deg, lon_deg, alt_m] "
+                          f"(not 0, 0), got {value!r}")
+    return (float(value[0]), float(value[1]), float(value[2]))
 
 
 def _known_keys(table, kind: str, where: str) -> dict:
@@ -206,6 +232,7 @@ def from_dict(data: dict, source: str = "swarm config", base: Path | None = None
             messages=messages, mount_offset_m=offset,
             z_m=_num(t, "z_m", 0.0, where), sign_autopilot=sign,
             mount_yaw_rad=_num(t, "mount_yaw_rad", 0.0, where),
+            autopilot_type=_autopilot_type(t, where), origin_lla=_origin(t, where),
         ))
     anchors = {}
     for i, t in enumerate(data.get("anchor", [])):
@@ -276,7 +303,8 @@ def to_record(cfg: SwarmConfig) -> dict:
         # how each streamed robot's pose messages were built (replay rebuilds them)
         "streams": {
             str(u.unit_id): {"messages": list(u.messages), "mount_offset_m": list(u.mount_offset_m),
-                             "mount_yaw_rad": u.mount_yaw_rad, "z_m": u.z_m}
+                             "mount_yaw_rad": u.mount_yaw_rad, "z_m": u.z_m,
+                             "autopilot_type": u.autopilot_type}
             for u in cfg.units if u.autopilot
         },
     }

@@ -272,7 +272,8 @@ def test_following_ekf_position_and_yaw_follow_the_simulator_truth(story):
     err = story.errors(t0, t1)
     assert len(err) > 100
     moved = [r for r in story.truth if t0 <= r[0] <= t1]
-    dist = sum(math.hypot(b[1] - a[1], b[2] - a[2]) for a, b in zip(moved, moved[1:]))
+    steps = zip(moved[:-1], moved[1:], strict=True)
+    dist = sum(math.hypot(b[1] - a[1], b[2] - a[2]) for a, b in steps)
     assert dist / (t1 - t0) > 0.3, "the rover did not drive"
     median, p95 = float(np.median(err)), float(np.percentile(err, 95))
     print(f"EKF vs truth while driving: median {median:.3f} m, p95 {p95:.3f} m, n={len(err)}")
