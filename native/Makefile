@@ -6,9 +6,10 @@ BUILD ?= build
 # same floating-point flags as the CFFI build (colloc/tracker/_build.py): parity needs them
 FPFLAGS = -ffp-contract=off -fno-math-errno -fno-trapping-math
 CFLAGS = -std=c11 -O2 -Wall -Wextra -Wpedantic -Werror $(FPFLAGS)
-SRC = colloc_classmap.c colloc_pf.c colloc_predict.c colloc_resample.c colloc_weigh.c
+SRC = colloc_classmap.c colloc_pf.c colloc_predict.c colloc_resample.c colloc_search.c \
+      colloc_weigh.c
 HDR = colloc_classmap.h colloc_pf.h colloc_pixel.h colloc_predict.h colloc_resample.h colloc_rng.h \
-      colloc_simd.h colloc_weigh.h
+      colloc_search.h colloc_simd.h colloc_weigh.h
 TEST = tests/test_colloc_pf.c
 
 .PHONY: all test asan aarch64 bench ab clean

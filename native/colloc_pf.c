@@ -15,6 +15,7 @@
 #include "colloc_predict.h"
 #include "colloc_resample.h"
 #include "colloc_rng.h"
+#include "colloc_search.h"
 #include "colloc_simd.h"
 #include "colloc_weigh.h"
 
@@ -82,6 +83,12 @@ colloc_status colloc_pf_check_params(const colloc_pf_params *p, uint32_t particl
         return COLLOC_ERR_PARAM;
     }
     if (!(p->min_hit_fraction >= 0.0f && p->min_hit_fraction <= 1.0f)) {
+        return COLLOC_ERR_PARAM;
+    }
+    if (!(p->search_fraction >= 0.0f && p->search_fraction <= 1.0f)) {
+        return COLLOC_ERR_PARAM;
+    }
+    if (p->search_fraction > 0.0f && (p->search_step_px == 0 || p->search_step_px > 4096)) {
         return COLLOC_ERR_PARAM;
     }
     if (p->weight_lo == 0 || p->weight_lo > p->weight_hi) {
@@ -266,6 +273,31 @@ colloc_status colloc_pf_classes(const uint16_t *lut, uint32_t targets, const uin
     return COLLOC_OK;
 }
 
+colloc_status colloc_pf_search(const colloc_pf_params *params, uint32_t seed, uint32_t frame,
+                               uint32_t t, uint32_t particles, const colloc_image *image,
+                               const uint8_t *classes, uint32_t *work, float *state,
+                               uint32_t *seeded)
+{
+    if (params == NULL || image == NULL || image->pixels == NULL || classes == NULL
+        || work == NULL || state == NULL || seeded == NULL) {
+        return COLLOC_ERR_NULL;
+    }
+    colloc_status st = check_sizes(t + 1, particles, image->width, image->height);
+    if (st != COLLOC_OK) {
+        return st;
+    }
+    if (image->row_stride < 3 * (size_t)image->width) {
+        return COLLOC_ERR_SIZE;
+    }
+    st = colloc_pf_check_params(params, particles);
+    if (st != COLLOC_OK) {
+        return st;
+    }
+    *seeded = colloc_search(params, colloc_frame_key(seed, frame), t * particles, particles,
+                            image, classes, work, state);
+    return COLLOC_OK;
+}
+
 colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint32_t frame,
                              uint32_t targets, uint32_t particles, const colloc_image *image,
                              const uint8_t *classes, float *state, float *scratch,
@@ -297,6 +329,11 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
         float *tstate = state + (size_t)t * 5 * n;
         colloc_predict(params, fkey, t * particles, particles, lost[t] != 0, w, h, tstate,
                        scratch, use_simd);
+        if (lost[t] && params->search_fraction > 0.0f) {
+            /* work is free until the weights: it holds the candidates */
+            (void)colloc_search(params, fkey, t * particles, particles, image,
+                                classes + (size_t)t * COLLOC_CLASS_BYTES, work, scratch);
+        }
         /* the resampling indices' half of work is free until resampling: the class map */
         const uint32_t hits = colloc_weigh(image, classes + (size_t)t * COLLOC_CLASS_BYTES,
                                            particles, scratch, scratch + n, scratch + 4 * n, cum,

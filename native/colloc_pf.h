@@ -29,7 +29,8 @@ enum {
     COLLOC_DET_FIELDS = 9,     /* u v spread_px scale_px hit_fraction detected cxx cxy cyy */
     COLLOC_PATTERN_POINTS = 4,
     COLLOC_MAX_IMAGE_SIDE = 1048576,
-    COLLOC_CLASS_BYTES = 32832 /* one target's class table: COLLOC_LUT_SIZE entries, then 64 pad */
+    COLLOC_CLASS_BYTES = 32832, /* one target's class table: COLLOC_LUT_SIZE entries, then 64 pad */
+    COLLOC_SEARCH_MAX_SIDE = 16383 /* grid points a side beyond which the search is skipped */
 };
 
 /* The test-pixel pattern (px, py) pairs, in units of the scale s. */
@@ -51,6 +52,10 @@ typedef struct {
     float min_hit_fraction;
     uint32_t weight_hi;
     uint32_t weight_lo;
+    /* the global search while lost (spec "Search"; appended, so that builds before it read the
+     * same leading fields): search_fraction 0 turns it off; else search_step_px in [1, 4096] */
+    float search_fraction;
+    uint32_t search_step_px;
 } colloc_pf_params;
 
 /* A BGR8 image: 3 bytes per pixel, rows row_stride bytes apart (row_stride >= 3 * width). */
@@ -92,13 +97,24 @@ colloc_status colloc_pf_check_params(const colloc_pf_params *params, uint32_t pa
 colloc_status colloc_pf_classes(const uint16_t *lut, uint32_t targets, const uint16_t *top_mask,
                                 const uint16_t *bottom_mask, uint8_t *classes);
 
+/* The global search of lost target t alone (what colloc_pf_step does after predict), for tests
+ * and backends that search on the host: candidates from the frame and the target's class table
+ * (classes: COLLOC_CLASS_BYTES), then particles t * N .. t * N + K - 1 re-drawn around them in
+ * state (the target's 5 rows of N floats; only columns [0, K) are written). work: 2 * N + 1
+ * uint32 (the candidates). *seeded is K, or 0 where nothing was written. */
+colloc_status colloc_pf_search(const colloc_pf_params *params, uint32_t seed, uint32_t frame,
+                               uint32_t t, uint32_t particles, const colloc_image *image,
+                               const uint8_t *classes, uint32_t *work, float *state,
+                               uint32_t *seeded);
+
 /* Spread T x N particles uniformly over a width x height image.
  * state: T * 5 * N floats (SoA per target: x[N] y[N] vx[N] vy[N] s[N]); lost: T bytes, set 1. */
 colloc_status colloc_pf_init(const colloc_pf_params *params, uint32_t seed, uint32_t targets,
                              uint32_t particles, uint32_t width, uint32_t height,
                              float *state, uint8_t *lost);
 
-/* One frame for every target: predict, weight, systematic resampling, estimate.
+/* One frame for every target: predict, search (lost targets), weight, systematic resampling,
+ * estimate.
  * classes: the T class tables from colloc_pf_classes.
  * state (T * 5 * N) and lost (T) are updated in place; scratch: 5 * N floats;
  * work: 2 * N + 1 uint32 (cumulative weights, then resampling indices);

@@ -27,7 +27,8 @@ ffibuilder.set_source(
     '#include "colloc_pf.h"',
     # setuptools wants paths relative to the project root
     sources=["native/colloc_classmap.c", "native/colloc_pf.c", "native/colloc_predict.c",
-             "native/colloc_resample.c", "native/colloc_weigh.c"],
+             "native/colloc_resample.c", "native/colloc_search.c",
+             "native/colloc_weigh.c"],
     include_dirs=["native"],
     # no FMA contraction: bit parity with NumPy/Warp; -fno-trapping-math only lets the predicated
     # reseed loop vectorise (IEEE results unchanged)
@@ -35,7 +36,7 @@ ffibuilder.set_source(
                         "-fno-trapping-math"],
     depends=["native/colloc_classmap.h", "native/colloc_pf.h", "native/colloc_pixel.h",
              "native/colloc_predict.h", "native/colloc_resample.h", "native/colloc_rng.h",
-             "native/colloc_simd.h", "native/colloc_weigh.h"],
+             "native/colloc_search.h", "native/colloc_simd.h", "native/colloc_weigh.h"],
 )
 
 if __name__ == "__main__":

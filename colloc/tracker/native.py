@@ -36,8 +36,9 @@ def c_params(params: PFParams):
     cp = ffi.new("colloc_pf_params *")
     for name in ("sigma_pos_px", "sigma_pos_lost_px", "sigma_vel_px", "velocity_damping",
                  "sigma_scale_rel", "spread_threshold_px", "min_hit_fraction",
-                 "reseed_fraction"):
+                 "reseed_fraction", "search_fraction"):
         setattr(cp, name, float(getattr(params, name)))
+    cp.search_step_px = int(params.search_step_px)
     cp.scale_min_px = float(params.scale_min_px)
     cp.scale_max_px = float(params.scale_max_px)
     cp.weight_hi = int(params.weight_hi)

@@ -39,6 +39,13 @@ class PFParams:
     # Tracker uses) takes the largest of up to 4096 that N allows.
     weight_hi: int = 256
     weight_lo: int = 1
+    # global search while lost (colloc.tracker.search): this fraction of a lost target's
+    # particles is re-drawn each frame around the colour transitions a grid of this step finds
+    # over the whole frame, so a landmark reappearing anywhere is tested on the frame it comes
+    # back. A 4 px grid still samples a far unit's landmark (about 6 px wide, 5 px per band at
+    # 9 m); 0 turns the search off.
+    search_fraction: float = 0.25
+    search_step_px: int = 4
 
     @classmethod
     def for_particles(cls, particles: int, **overrides) -> PFParams:
@@ -67,6 +74,11 @@ class PFParams:
                 f"got {particles} * {self.weight_hi}: lower weight_hi (e.g. "
                 f"PFParams(weight_hi={max(1, (2**31 - 1) // particles)}))"
             )
+        if not 0 <= self.search_fraction <= 1:
+            raise ValueError("search_fraction must be in [0, 1]")
+        if not (isinstance(self.search_step_px, (int, np.integer))
+                and 1 <= self.search_step_px <= 4096):
+            raise ValueError("search_step_px must be an integer in [1, 4096]")
         for name in ("sigma_pos_px", "sigma_pos_lost_px", "sigma_vel_px", "sigma_scale_rel",
                      "spread_threshold_px"):
             if not getattr(self, name) >= 0:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from colloc.tracker import rng
+from colloc.tracker import search as search_mod
 from colloc.tracker.backend import StateAccess, checked_step_inputs
 from colloc.tracker.params import INIT_FRAME, PATTERN, PFParams
 
@@ -54,6 +55,7 @@ class NumpyBackend(StateAccess):
         g = (np.arange(self.targets, dtype=np.uint64)[:, None] * self.particles
              + np.arange(self.particles, dtype=np.uint64)[None, :])
         self._g = (g & 0xFFFFFFFF).astype(np.uint32)  # (T, N) global particle index
+        self._config = None  # (lut, top, bottom, class tables) while the caller passes the same
 
     # --- kernel -------------------------------------------------------------------------
     def _uniform_reseed(self, keys):
@@ -102,6 +104,31 @@ class NumpyBackend(StateAccess):
         st[:, 0] = np.minimum(np.maximum(x, F32(0.0)), F32(self.width - 1))
         st[:, 1] = np.minimum(np.maximum(y, F32(0.0)), F32(self.height - 1))
         st[:, 2], st[:, 3], st[:, 4] = vx, vy, s
+
+    def _class_tables(self, lut, top_mask, bottom_mask) -> np.ndarray:
+        """(T, LUT_SIZE) uint8 class tables, kept while a read-only LUT and the same masks come."""
+        key = (top_mask.tobytes(), bottom_mask.tobytes())
+        c = self._config
+        if c is not None and c[0] is lut and c[1] == key:
+            return c[2]
+        tables = np.stack([search_mod.class_table(lut, int(top_mask[t]), int(bottom_mask[t]))
+                           for t in range(self.targets)])
+        if not lut.flags.writeable:
+            self._config = (lut, key, tables)
+        return tables
+
+    def _search(self, frame, lut, top_mask, bottom_mask, fkey) -> None:
+        """Spec "Search": a lost target's first K particles re-drawn around candidates."""
+        if self.params.search_fraction <= 0 or not self._lost.any():
+            return
+        tables = self._class_tables(lut, top_mask, bottom_mask)
+        for t in np.flatnonzero(self._lost):
+            got = search_mod.search(frame, tables[t], self.params, fkey, int(t), self.particles)
+            if got is not None:
+                k = got[0].size
+                self._state[t, 0, :k], self._state[t, 1, :k] = got[0], got[1]
+                self._state[t, 2:4, :k] = 0.0
+                self._state[t, 4, :k] = got[2]
 
     def _hits(self, frame, lut, top_mask, bottom_mask) -> np.ndarray:
         """(T, N) bool: every above pixel carries the top bit and every below pixel the bottom."""
@@ -161,6 +188,7 @@ class NumpyBackend(StateAccess):
         fkey = rng.frame_key(self.seed, int(frame_index))
         keys = rng.particle_key(fkey, self._g)
         self._predict(keys)
+        self._search(frame, lut, top_mask, bottom_mask, fkey)
         hit = self._hits(frame, lut, top_mask, bottom_mask)
         p = self.params
         weights = np.where(hit, np.uint32(p.weight_hi), np.uint32(p.weight_lo))

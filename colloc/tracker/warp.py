@@ -23,6 +23,7 @@ import numpy as np
 from colloc.tracker import rng
 from colloc.tracker.backend import checked_step_inputs
 from colloc.tracker.params import INIT_FRAME, LUT_SIZE, PATTERN, PFParams
+from colloc.tracker.search import HostSearch
 from colloc.tracker.warp_kernels import import_warp, kernels
 
 # Resample + reduce: threads per block and outputs per thread (a block owns block*per_thread
@@ -173,6 +174,16 @@ class WarpBackend:
         self._det_np = self._det_host.numpy()
         self._lut_cache = None
         self._mask_cache = None
+        # the global search of lost targets runs on the host (the frame is there first); its
+        # seeds go up with the frame and the predict kernel puts them in place
+        self._search = HostSearch(t, n, self.params)
+        self._seeds = wp.zeros(self._search.seeds.shape, dtype=wp.float32, device=d)
+        self._seed_count = wp.zeros(t, dtype=wp.int32, device=d)
+        self._seeds_host = self._host_twin(self._seeds)
+        self._seed_count_host = self._host_twin(self._seed_count)
+        self._seeds_np = self._seeds_host.numpy()
+        self._seed_count_np = self._seed_count_host.numpy()
+        self._lost_np = np.ones(t, dtype=np.uint8)  # host copy of the lost flags
         self._frame = self._frame_host = self._frame_np = self._bits_img = None
 
     # --- buffers --------------------------------------------------------------------------
@@ -207,6 +218,7 @@ class WarpBackend:
         if arr.shape != (self.targets,):
             raise ValueError(f"lost must have shape ({self.targets},), got {arr.shape}")
         self._lost.assign((arr != 0).astype(np.uint8))
+        self._lost_np[:] = arr != 0
 
     # --- kernel -----------------------------------------------------------------------------
     def init(self, width: int, height: int) -> None:
@@ -233,6 +245,7 @@ class WarpBackend:
                   inputs=[self._state_b, self._lost, int(rng.frame_key(self.seed, INIT_FRAME)),
                           self.particles, float(width), float(height),
                           float(np.float32(p.scale_min_px)), float(np.float32(p.scale_max_px))])
+        self._lost_np[:] = 1
         if self.graph_enabled and self._graph is None:
             with wp.ScopedCapture(device=self.device) as capture:
                 self._stages()
@@ -255,6 +268,8 @@ class WarpBackend:
         if d.is_cuda:
             wp.copy(self._frame, self._frame_host)
             wp.copy(self._ctrl, self._ctrl_host)
+            wp.copy(self._seed_count, self._seed_count_host)
+            wp.copy(self._seeds, self._seeds_host)
             mark("upload")
         if self.classify_frame:
             wp.launch(k.k_classify, dim=self.width * self.height, device=d,
@@ -269,7 +284,7 @@ class WarpBackend:
             float(f32(p.sigma_vel_px)), float(f32(p.velocity_damping)),
             float(f32(p.sigma_scale_rel)), float(f32(p.scale_min_px)),
             float(f32(p.scale_max_px)), float(f32(p.reseed_fraction)),
-            int(p.weight_hi), int(p.weight_lo)])
+            int(p.weight_hi), int(p.weight_lo), self._seeds, self._seed_count])
         mark("predict_weight")
         wp.utils.array_scan(self._weight, self._cum, inclusive=True)
         mark("scan")
@@ -320,6 +335,12 @@ class WarpBackend:
         # The one per-frame host copy: into pinned memory (CUDA) or the device array (CPU).
         np.copyto(self._frame_np, frame)
         self._ctrl_np[0] = rng.frame_key(self.seed, int(frame_index))
+        srch = self._search
+        srch.run(frame, lut, top_mask, bottom_mask, self.seed, int(frame_index), self._lost_np)
+        np.copyto(self._seed_count_np, srch.counts)
+        for t in np.flatnonzero(srch.counts):
+            self._seeds_np[t] = srch.seeds[t]
         self.launch()
         self._wp.synchronize_device(self.device)
+        self._lost_np[:] = self._det_np[:, 5] == 0.0
         return self._det_np.copy()

@@ -136,7 +136,9 @@ def kernels() -> types.SimpleNamespace:
                          pattern: wp.array(dtype=wp.vec2), n: int, width: int, height: int,
                          sigma_pos: float, sigma_pos_lost: float, sigma_vel: float,
                          damping: float, sigma_scale: float, s_min: float, s_max: float,
-                         reseed_fraction: float, w_hi: int, w_lo: int):
+                         reseed_fraction: float, w_hi: int, w_lo: int,
+                         seeds: wp.array3d(dtype=wp.float32),
+                         seed_count: wp.array(dtype=wp.int32)):
         tid = wp.tid()
         t = tid // n
         i = tid - t * n
@@ -169,6 +171,12 @@ def kernels() -> types.SimpleNamespace:
             s = s_min + uniform(draw(key, wp.uint32(8))) * (s_max - s_min)
         x = wp.min(wp.max(x, 0.0), fw - 1.0)
         y = wp.min(wp.max(y, 0.0), fh - 1.0)
+        if i < seed_count[t]:  # the search's seeds (host-drawn, spec "Search") replace predict's
+            x = seeds[t, 0, i]
+            y = seeds[t, 1, i]
+            vx = 0.0
+            vy = 0.0
+            s = seeds[t, 2, i]
         state_out[t, 0, i] = x
         state_out[t, 1, i] = y
         state_out[t, 2, i] = vx

@@ -5,7 +5,8 @@
  * SCENE=file: the frame and LUT from a file (`colloc bench tracker --save-scene file` writes
  * the table's scene), else `bench_colloc_pf.c`'s synthetic one; LOST=1: a pair that is not in
  * it, so the targets stay lost; T=k: k targets of that pair, as a unit tracks several (default
- * 1); SIMD=0 or 1: cap the instruction set as colloc_pf_simd does. The host's slow phases
+ * 1); SIMD=0 or 1: cap the instruction set as colloc_pf_simd does; SEARCH=0: the global
+ * search of lost targets off (builds before it ignore the field). The host's slow phases
  * (seconds long on the shared build boxes) then fall on every library alike, which separate
  * runs of two binaries cannot promise. Prints the median and 10th percentile frame time of
  * each, and says so if their particle states differ (they must not).
@@ -105,6 +106,9 @@ int main(int argc, char **argv)
         bottom[k] = lost_pair ? 8 : 2;
     }
     colloc_pf_params prm = harness_params(n);
+    if (getenv("SEARCH") != NULL && atoi(getenv("SEARCH")) == 0) {
+        prm.search_fraction = 0.0f;
+    }
     const colloc_image im = {img, w, h, (size_t)w * 3};
     uint8_t *classes = malloc((size_t)t * COLLOC_CLASS_BYTES);
     const scene_args args = {&prm, t, n, &im, lut, top, bottom, classes};

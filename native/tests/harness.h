@@ -47,7 +47,8 @@ static inline void scene_fill(uint8_t *img, uint16_t *lut, int present)
 static inline colloc_pf_params harness_params(uint32_t n)
 {
     const colloc_pf_params p = {4.0f, 8.0f, 1.0f, 0.95f, 0.05f, 3.0f, 60.0f, 0.05f, 25.0f, 0.01f,
-                                n <= 524287u ? 4096u : (uint32_t)(0x7fffffffu / n), 1};
+                                n <= 524287u ? 4096u : (uint32_t)(0x7fffffffu / n), 1,
+                                0.25f, 4};
     return p;
 }
 

@@ -21,7 +21,8 @@ enum { W = 160, H = 120, N = 2048 };
 
 static colloc_pf_params default_params(void)
 {
-    colloc_pf_params p = {2.0f, 12.0f, 1.0f, 0.8f, 0.05f, 3.0f, 40.0f, 0.1f, 10.0f, 0.02f, 256, 1};
+    colloc_pf_params p = {2.0f, 12.0f, 1.0f, 0.8f, 0.05f, 3.0f, 40.0f, 0.1f, 10.0f, 0.02f, 256, 1,
+                          0.0f, 4};
     return p;
 }
 
