@@ -15,10 +15,13 @@ at known positions) from the robots' own measurements of the *fixed landmarks*
 - the odometry's error rates (``characterise_odometry_noise``: speed and yaw-rate error per
   metre driven and radian turned, against the robot's own Vicon track, as the range model is;
   ``--default-odometry-noise``: the engine's defaults instead);
-- with ``--calibrate-time``, the camera's stamp latency.
-The robot-to-robot measurements that are scored are not used for any of it, so nothing is
-fitted to the scored data. ``--holdout`` characterises on the first half of the recording's
-landmark sightings only and scores the second half only.
+- with ``--calibrate-time``, the camera's stamp latency;
+- with ``--odometry-scale``, the odometry's speed and yaw-rate scale factors.
+The robot-to-robot measurements that are scored are not used for any of it. By default
+(held out) everything is characterised on the first half of the recording only and every
+mode is scored on the second half only (the filters still run from the start), so no Vicon
+of the scored span reaches a sensor model; ``--in-sample`` characterises and scores on the
+whole recording (optimistic).
 
 Modes, each scored against Vicon ground truth of the observed robot:
 - individual: each robot-to-robot measurement on its own (eq. 3-7), observer pose from truth.
@@ -29,7 +32,13 @@ Modes, each scored against Vicon ground truth of the observed robot:
   the robot's own wheel odometry drives the prediction (``--motion``); scored on a fixed grid.
 - anchored: robots 1 and 2 known (truth), all others estimated from the robot-to-robot
   observations alone (plus their own odometry with ``--motion odometry``); positions and
-  headings scored on the grid.
+  headings scored on the grid. The estimated robots' sensors never see their own Vicon: by
+  default (``--anchored-calibration anchors``) their cameras get the fleet model (one range
+  model fitted to the anchors' landmark sightings pooled, with the fleet's residual spread on
+  them as noise) and the error correlation and odometry rates are the anchors'; with
+  ``first-half`` (held out only) they are characterised on their own first-half Vicon, a
+  calibration session before the scored half.
+Filtered and anchored print their covariance consistency (NEES against Vicon), per robot too.
 With ``--landmarks`` the filtered and anchored modes also fuse the robots' sightings of the
 fixed landmarks (static anchors): no longer robot-to-robot only, reported separately.
 
@@ -43,6 +52,7 @@ estimate.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -64,7 +74,10 @@ from colloc.fusion.mrclam_sensors import (  # noqa: F401 - the characterisation,
     characterise_noise_per_observer,
     characterise_odometry_lag,
     characterise_odometry_noise,
+    characterise_odometry_scale,
     characterise_range,
+    fleet_model,
+    scale_odometry,
     shift_measurements,
     shift_odometry,
 )
@@ -303,12 +316,71 @@ def consistency(ds, tracks: dict) -> dict:
     return {"nees_mean": round(float(n.mean()), 3),
             "within_95": round(float(np.mean(n <= 5.991)), 4)}
 
+def characterise(ds: mrclam.Dataset, until_us: int | None, motion: str = "odometry",
+                 reference: tuple[int, ...] | None = None, range_calibration: bool = True,
+                 correlated: bool = True, odometry_noise: bool = True,
+                 odometry_scale: bool = False):
+    """The sensors' characterisation from the landmark sightings (and odometry) before
+    ``until_us``, using the ground truth of the ``reference`` robots only (default: all).
+    A robot outside ``reference`` gets the fleet's camera model (``characterise_range``) and,
+    as its noise, the fleet model's residual spread on the reference robots' sightings; the
+    error correlation and the odometry rates come from the reference robots alone; its
+    odometry scale factors are the reference robots' median.
+
+    Returns (the dataset with the odometry scale-corrected, range model or None, pooled
+    (range, bearing) tables, per-observer tables, FusionEngine options, odometry scales)."""
+    def ref_of(d):
+        return d if reference is None else dataclasses.replace(
+            d, robots=tuple(r for r in d.robots if r in reference))
+
+    scales = {}
+    if odometry_scale and motion == "odometry":
+        scales = characterise_odometry_scale(ds, until_us, reference=reference)
+        # each factor is kept only where it lowers the reference robots' error rate on the
+        # characterisation span (as the depth-vs-range choice): on Dataset 6's first half the
+        # yaw-rate factor does (0.21 -> 0.18 of the angle turned), the speed factor does not
+        raw = characterise_odometry_noise(ref_of(ds), until_us=until_us)
+        fit = characterise_odometry_noise(ref_of(scale_odometry(ds, scales)), until_us=until_us)
+        keep = [fit.get(k, math.inf) < raw.get(k, math.inf) for k in ("odo_k_v", "odo_k_w")]
+        scales = {r: (kv if keep[0] else 1.0, kw if keep[1] else 1.0)
+                  for r, (kv, kw) in scales.items()}
+        ds = scale_odometry(ds, scales)
+    ref_ds = ref_of(ds)
+    rmodel = characterise_range(ds, until_us, reference) if range_calibration else None
+    tables = characterise_noise(ref_ds, until_us=until_us, range_model=rmodel)
+    per_observer = tables
+    if range_calibration:
+        per_observer = characterise_noise_per_observer(ref_ds, until_us, rmodel)
+        others = [r for r in ds.robots if r not in ref_ds.robots]
+        if others:
+            fleet = characterise_noise(ref_ds, until_us=until_us,
+                                       range_model=fleet_model(rmodel, others[0]))
+            per_observer.update(dict.fromkeys(others, fleet))
+    config = characterise_correlation(ref_ds, until_us=until_us, range_model=rmodel) \
+        if correlated else {}
+    if odometry_noise and motion == "odometry":
+        # the rates left once the scales are corrected
+        config.update(characterise_odometry_noise(ref_ds, until_us=until_us))
+    return ds, rmodel, tables, per_observer, config, scales
+
+
 def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float = 0.25,
              anchors=(1, 2), robots=None, landmarks: bool = False, correlated: bool = True,
              calibrate_time: bool = False, range_calibration: bool = True,
-             holdout: bool = False, odometry_lag: bool = True, odometry_noise: bool = True):
+             holdout: bool = True, odometry_lag: bool = True, odometry_noise: bool = True,
+             anchored_calibration: str | None = None, odometry_scale: bool = False):
     """All four modes on one MRCLAM folder. Returns (summary dict, details for plots).
 
+    ``holdout`` (default): characterise everything (latency, range model, noise, correlation,
+    odometry rates) from the first half of the recording only, and score every mode on the
+    second half only (the filters still run from the start). False: characterise and score
+    on the whole recording (in-sample, optimistic).
+    ``anchored_calibration``: how the anchored mode's estimated robots (all but ``anchors``)
+    are characterised, never from their own ground truth over the scored span:
+    ``"first-half"`` (the held-out default) from their landmark sightings and Vicon in the
+    first half, a calibration session before the scored half; ``"anchors"`` (the in-sample
+    default, the only choice there) from the anchors' sensors alone, the estimated robots'
+    cameras given the fleet model and the odometry rates of the anchors' Creates.
     ``landmarks``: also fuse the robots' measurements of the fixed landmarks (static anchors)
     in the filtered and anchored modes (individual/collaborative never use them).
     ``correlated``: give the engine the error correlation characterised from the landmarks
@@ -317,31 +389,43 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
     ``range_calibration``: correct every range by the per-observer ``RangeModel`` calibrated
     from the landmark sightings (``characterise_range``); False uses the raw ranges.
     ``odometry_lag``: shift the odometry stamps by ``characterise_odometry_lag`` (motion
-    "odometry" only).
+    "odometry" only; no ground truth used).
+    ``odometry_scale``: correct each robot's odometry speed and yaw rate by the scale factors
+    of ``characterise_odometry_scale`` (motion "odometry" only; off by default: on Dataset 6
+    it lowers the yaw-rate error rate but not the held-out filtered error, see the README).
     ``odometry_noise``: give the engine the odometry error rates of
-    ``characterise_odometry_noise`` (motion "odometry" only; False: the engine's defaults).
-    ``holdout``: characterise everything (latency, range model, noise, correlation) from the
-    landmark sightings of the first half of the recording only, and score every mode on the
-    second half only (the filters still run from the start)."""
+    ``characterise_odometry_noise`` (motion "odometry" only; False: the engine's defaults)."""
+    if anchored_calibration is None:
+        anchored_calibration = "anchors"
+    if anchored_calibration not in ("first-half", "anchors"):
+        raise ConfigError(f"anchored_calibration must be 'first-half' or 'anchors', got "
+                          f"{anchored_calibration!r}")
+    if anchored_calibration == "first-half" and not holdout:
+        raise ConfigError("in-sample scoring (no hold-out) would calibrate the anchored "
+                          "robots on their own scored ground truth: use 'anchors'")
     ds = mrclam.load(path, robots)
     t_end = max(int(g.t_us[-1]) for g in ds.groundtruth.values())
     until = t_end // 2 if holdout else None
-    latency_us = characterise_latency(ds, until_us=until) if calibrate_time else 0
+    anchor_set = {a for a in anchors if a in ds.robots}
+    if not anchor_set:
+        raise ConfigError(f"{path}: none of the anchors {tuple(anchors)} is in the dataset")
+    # the stamp latency compares with ground truth: from the anchors' alone when the anchored
+    # robots may not see theirs
+    lat_ref = ds if anchored_calibration == "first-half" else dataclasses.replace(
+        ds, robots=tuple(sorted(anchor_set)))
+    latency_us = characterise_latency(lat_ref, until_us=until) if calibrate_time else 0
     ds = shift_measurements(ds, latency_us)
     odo_lag_us = characterise_odometry_lag(ds, until_us=until) \
         if odometry_lag and motion == "odometry" else 0
     ds = shift_odometry(ds, odo_lag_us)
-    rmodel = characterise_range(ds, until) if range_calibration else None
-    tables = characterise_noise(ds, until_us=until, range_model=rmodel)
-    per_observer = characterise_noise_per_observer(ds, until, rmodel) if range_calibration \
-        else tables
+    opts = {"motion": motion, "range_calibration": range_calibration,
+            "correlated": correlated, "odometry_noise": odometry_noise,
+            "odometry_scale": odometry_scale}
+    ds_in = ds
+    ds, rmodel, tables, per_observer, config, scales = characterise(ds_in, until, **opts)
     obs = robot_observations(ds, per_observer, range_model=rmodel)
     lm_obs = robot_observations(ds, per_observer, landmarks=True, range_model=rmodel) \
         if landmarks else []
-    config = characterise_correlation(ds, until_us=until, range_model=rmodel) \
-        if correlated else {}
-    if odometry_noise and motion == "odometry":
-        config.update(characterise_odometry_noise(ds, until_us=until))
     if not obs:
         raise ConfigError(f"{path}: no robot-to-robot measurements")
     ind = individual(ds, obs)
@@ -362,18 +446,39 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
         filtered.update(tr)
         for k, v in cnt.items():
             counters_f[k] = counters_f.get(k, 0) + v
-    summary["filtered"] = _score_tracks(ds, _from(filtered, t_from), False)
-    anchor_set = {a for a in anchors if a in ds.robots}
+    filtered_s = _from(filtered, t_from)
+    summary["filtered"] = _score_tracks(ds, filtered_s, False)
     estimated = [r for r in ds.robots if r not in anchor_set]
-    anchored, counters_a = run_engine(ds, obs, anchor_set, estimated, motion, hz, lm_obs,
-                                      config)
-    summary["anchored"] = _score_tracks(ds, _from(anchored, t_from), True)
-    details = {"ds": ds, "tables": tables,
-               "consistency": {"filtered": consistency(ds, _from(filtered, t_from)),
-                               "anchored": consistency(ds, _from(anchored, t_from))},
+    if anchored_calibration == "anchors":
+        ds_a, rmodel_a, _, per_a, config_a, scales_a = characterise(
+            ds_in, until, reference=tuple(sorted(anchor_set)), **opts)
+        obs_a = robot_observations(ds_a, per_a, range_model=rmodel_a)
+        lm_a = robot_observations(ds_a, per_a, landmarks=True, range_model=rmodel_a) \
+            if landmarks else []
+    else:
+        ds_a, rmodel_a, config_a, obs_a, lm_a, scales_a = ds, rmodel, config, obs, lm_obs, \
+            scales
+    anchored, counters_a = run_engine(ds_a, obs_a, anchor_set, estimated, motion, hz, lm_a,
+                                      config_a)
+    anchored_s = _from(anchored, t_from)
+    summary["anchored"] = _score_tracks(ds, anchored_s, True)
+    cons = {"filtered": consistency(ds, filtered_s), "anchored": consistency(ds, anchored_s)}
+    for mode, tracks in (("filtered", filtered_s), ("anchored", anchored_s)):
+        summary[mode]["nees_mean"] = cons[mode]["nees_mean"]
+        summary[mode]["per_robot"] = {
+            str(rid): {**_score_tracks(ds, {rid: tr}, False),
+                       **{k: v for k, v in consistency(ds, {rid: tr}).items()}}
+            for rid, tr in sorted(tracks.items())}
+    summary["setup"] = {"holdout": bool(holdout), "scored_from_s": round(t_from / 1e6, 1),
+                        "anchors": sorted(anchor_set), "anchored_calibration":
+                        anchored_calibration}
+    details = {"ds": ds, "tables": tables, "consistency": cons,
                "config": config, "latency_us": latency_us,
                "range_model": rmodel, "scored_from_us": t_from, "odometry_lag_us": odo_lag_us,
                "individual": ind, "collaborative": col, "filtered": filtered, "anchored": anchored,
+               "anchored_calibration": anchored_calibration, "anchored_range_model": rmodel_a,
+               "anchored_config": config_a, "odometry_scales": scales,
+               "anchored_odometry_scales": scales_a,
                "counters": {"filtered": counters_f, "anchored": counters_a}}
     return summary, details
 
@@ -444,33 +549,54 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--raw-odometry-time", action="store_true",
                         help="use the odometry stamps as logged (no lag estimated from the "
                              "landmark bearings)")
+    parser.add_argument("--odometry-scale", action="store_true",
+                        help="correct the odometry speeds and yaw rates by scale factors "
+                             "characterised against Vicon (kept where they lower the error rate)")
     parser.add_argument("--default-odometry-noise", action="store_true",
                         help="use the engine's default odometry error rates (not those "
                              "characterised against the robots' Vicon tracks)")
     parser.add_argument("--holdout", action="store_true",
-                        help="characterise from the landmark sightings of the first half of "
-                             "the recording only; score the second half only")
+                        help="(the default) characterise from the first half of the recording "
+                             "only; score the second half only")
+    parser.add_argument("--in-sample", action="store_true",
+                        help="characterise and score on the whole recording (optimistic: the "
+                             "sensors are characterised on the scored span)")
+    parser.add_argument("--anchored-calibration", choices=["first-half", "anchors"],
+                        help="anchored mode: characterise the estimated robots on the first "
+                             "half (held-out default) or from the anchors' sensors alone "
+                             "(fleet camera model; the in-sample default)")
     parser.add_argument("--landmarks", action="store_true",
                         help="also fuse robot-to-fixed-landmark measurements (static anchors) in "
                              "the filtered and anchored modes")
     args = parser.parse_args(argv)
     if not (args.grid_hz > 0 and math.isfinite(args.grid_hz) and args.window > 0):
         raise ConfigError("--grid-hz and --window must be > 0")
+    if args.holdout and args.in_sample:
+        raise ConfigError("--holdout and --in-sample exclude each other")
     if args.plots is not None and args.plots.exists() and not args.plots.is_dir():
         raise ConfigError(f"--plots {args.plots}: exists and is not a folder")
     summary, details = evaluate(args.dir, args.motion, args.grid_hz, args.window,
                                 tuple(args.anchors), landmarks=args.landmarks,
                                 correlated=not args.white, calibrate_time=args.calibrate_time,
-                                range_calibration=not args.raw_range, holdout=args.holdout,
+                                range_calibration=not args.raw_range,
+                                holdout=not args.in_sample,
+                                anchored_calibration=args.anchored_calibration,
                                 odometry_lag=not args.raw_odometry_time,
-                                odometry_noise=not args.default_odometry_noise)
+                                odometry_noise=not args.default_odometry_noise,
+                                odometry_scale=args.odometry_scale)
     if args.plots:
         for p in _plots(details, args.plots):
             print(f"wrote {p}", file=sys.stderr)
     if args.json:
         print(json.dumps(summary))
         return 0
-    print(f"{args.dir} (motion={args.motion}, grid {args.grid_hz:g} Hz)")
+    print_report(summary, details, f"{args.dir} (motion={args.motion}, grid {args.grid_hz:g} Hz)")
+    return 0
+
+
+def print_report(summary: dict, details: dict, title: str) -> None:
+    """The text report of ``evaluate``'s results (characterisation, table, NEES, counters)."""
+    print(title)
     rt, bt = details["tables"]
     print("noise from landmarks: range sigma " + " ".join(
         f"{d:.1f}m:{s:.3f}" for d, s in zip(rt.distance_m, rt.sigma, strict=True))
@@ -484,9 +610,29 @@ def main(argv: list[str] | None = None) -> int:
     if details["scored_from_us"]:
         print(f"hold-out: characterised before t = {details['scored_from_us'] / 1e6:.0f} s, "
               "scored after")
+    else:
+        print("in-sample: characterised and scored on the whole recording (optimistic)")
+    est = [r for r in details["ds"].robots if r not in summary["setup"]["anchors"]]
+    if details["anchored_calibration"] == "anchors":
+        rma = details["anchored_range_model"]
+        fleet = "" if rma is None else (f" (fleet camera model {rma.offset_m[est[0]]:+.3f}/"
+                                        f"{rma.scale[est[0]]:.3f}/"
+                                        f"{rma.bearing_offset_rad[est[0]]:+.4f})")
+        print(f"anchored: robots {est} characterised from the anchors' sensors alone{fleet}, "
+              "never from their own ground truth")
+    else:
+        print(f"anchored: robots {est} characterised on the first half only (their Vicon there "
+              "as a calibration session), never on the scored half")
     if details["odometry_lag_us"]:
         print(f"odometry stamps shifted by {details['odometry_lag_us'] / 1e3:+.0f} ms "
               "(its lag behind the camera, from landmark bearings and odometry alone)")
+    if details["odometry_scales"]:
+        print("odometry scale factors k_v/k_w (against Vicon): " + " ".join(
+            f"{r}:{kv:.3f}/{kw:.3f}" for r, (kv, kw) in sorted(details["odometry_scales"].items()))
+            + ("; anchored: " + " ".join(
+                f"{r}:{kv:.3f}/{kw:.3f}" for r, (kv, kw) in
+                sorted(details["anchored_odometry_scales"].items()))
+               if details["anchored_odometry_scales"] is not details["odometry_scales"] else ""))
     if details["latency_us"]:
         print(f"measurement stamps shifted by {details['latency_us'] / 1e3:+.0f} ms "
               "(latency from the landmarks)")
@@ -495,7 +641,8 @@ def main(argv: list[str] | None = None) -> int:
               "error rates against Vicon): "
               + ", ".join(f"{k}={v}" for k, v in details["config"].items()))
     print(f"{'mode':<14}{'count':>7}{'median_m':>10}{'p95_m':>9}{'max_m':>9}{'coverage':>10}")
-    for mode, s in summary.items():
+    for mode in ("individual", "collaborative", "filtered", "anchored"):
+        s = summary[mode]
         print(f"{mode:<14}{s['count']:>7}{_f(s['median_m']):>10}{_f(s['p95_m']):>9}"
               f"{_f(s['max_m']):>9}{_f(s['coverage']):>10}"
               + (f"   heading median {_f(s['heading_median_rad'])} rad"
@@ -504,9 +651,12 @@ def main(argv: list[str] | None = None) -> int:
         if c["nees_mean"] is not None:
             print(f"{mode} consistency vs Vicon: mean NEES {c['nees_mean']:.2f} (2 when honest), "
                   f"{100 * c['within_95']:.1f} % inside the 95 % bound")
+    for mode in ("filtered", "anchored"):
+        print(f"{mode} per robot: " + "; ".join(
+            f"{rid}: median {_f(r['median_m'])} p95 {_f(r['p95_m'])} cov {_f(r['coverage'])} "
+            f"NEES {_f(r['nees_mean'])}" for rid, r in summary[mode]["per_robot"].items()))
     for mode, cnt in details["counters"].items():
         print(f"{mode} counters: " + ", ".join(f"{k}={v}" for k, v in cnt.items() if v))
-    return 0
 
 
 def _f(v) -> str:

@@ -84,12 +84,19 @@ def _robust_affine(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
     return a, b, _mad((y - (a + b * x))[keep])
 
 
-def characterise_range(ds: mrclam.Dataset, until_us: int | None = None) -> RangeModel:
+def characterise_range(ds: mrclam.Dataset, until_us: int | None = None,
+                       reference: tuple[int, ...] | None = None) -> RangeModel:
     """Per-observer range calibration (``RangeModel``) from the landmark sightings before
     ``until_us``: the depth-vs-range choice by the smaller pooled robust spread of the affine
-    fit residuals, then each observer's offset and scale under that choice."""
+    fit residuals, then each observer's offset and scale under that choice.
+
+    ``reference``: the only robots whose ground truth may be used (default: all). Every other
+    robot of ``ds.robots`` gets the *fleet* model, one fit to the reference robots' sightings
+    pooled: its own camera is never compared with its own Vicon track."""
+    ref = tuple(ds.robots) if reference is None else tuple(r for r in reference
+                                                            if r in ds.robots)
     rows, boff = {}, {}
-    for rid in ds.robots:
+    for rid in ref:
         r, b, local = _landmark_residual_frame(ds, rid, until_us)
         if len(r) >= 30:
             rows[rid] = (r, b, np.hypot(local[:, 0], local[:, 1]))
@@ -108,8 +115,25 @@ def characterise_range(ds: mrclam.Dataset, until_us: int | None = None) -> Range
         fits[depth] = (float(np.median(spread)), fit)
     depth = fits[True][0] < fits[False][0]
     fit = fits[depth][1]
+    others = [r for r in ds.robots if r not in ref]
+    if others:
+        r, b, true_r = (np.concatenate(c) for c in zip(*rows.values(), strict=True))
+        a, k, _ = _robust_affine(true_r, r / np.cos(b) if depth else r)
+        pooled_b = round(float(np.median([boff[rid] for rid in rows])), 5)
+        for rid in others:
+            fit[rid] = (a, k)
+            boff[rid] = pooled_b
     return RangeModel(bool(depth), {r: round(a, 4) for r, (a, _) in fit.items()},
                       {r: round(k, 4) for r, (_, k) in fit.items()}, boff)
+
+
+def fleet_model(model: RangeModel, robot: int) -> RangeModel:
+    """The model with every robot given ``robot``'s entry (the fleet fit, for a robot that
+    has none of its own): its residual spread on the reference robots is the fleet's spread."""
+    ids = set(model.offset_m) | set(model.scale) | set(model.bearing_offset_rad)
+    return RangeModel(model.depth, dict.fromkeys(ids, model.offset_m.get(robot, 0.0)),
+                      dict.fromkeys(ids, model.scale.get(robot, 1.0)),
+                      dict.fromkeys(ids, model.bearing_offset_rad.get(robot, 0.0)))
 
 
 def characterise_latency(ds: mrclam.Dataset, span_s: float = 0.3, step_s: float = 0.01,
@@ -235,6 +259,72 @@ def characterise_odometry_noise(ds: mrclam.Dataset, until_us: int | None = None,
         if r.size >= 100:
             out[key] = round(float(np.sqrt(np.median(r * r) / 0.455)), 4)
     return out
+
+
+def characterise_odometry_scale(ds: mrclam.Dataset, until_us: int | None = None,
+                                window_s: float = 1.0,
+                                reference: tuple[int, ...] | None = None) -> dict:
+    """Each robot's wheel-odometry scale factors against its Vicon track, the way the camera
+    gets an offset and scale (a known reference, before ``until_us``): over ``window_s``
+    windows, true distance = k_v x odometry distance and true turn = k_w x odometry turn, by
+    least squares through the origin with iterated 4-MAD rejection (a wheel slipping or the
+    robot pushed is no scale error; windows moving < 5 cm or turning < 0.1 rad do not count;
+    wheel radius and track width errors are such scales). Robots outside ``reference`` (default
+    all) get the median of the reference robots' factors: their own truth is never used.
+    Returns {robot: (k_v, k_w)}; (1, 1) where too few windows qualify."""
+    ref = tuple(ds.robots) if reference is None else tuple(reference)
+    step_us = int(round(window_s * 1e6))
+    out = {}
+    for rid in ds.robots:
+        od, gt = ds.odometry.get(rid), ds.groundtruth[rid]
+        if rid not in ref or od is None or len(od.t_us) < 2:
+            continue
+        end = od.t_us[-1] if until_us is None else min(int(od.t_us[-1]), until_us)
+        t0 = np.arange(od.t_us[0], end - step_us, step_us, dtype=np.int64)
+        if t0.size < 100:
+            continue
+        t1 = t0 + step_us
+        xy0, p0, in0 = gt.at(t0)
+        xy1, p1, in1 = gt.at(t1)
+        dt = np.diff(od.t_us) * 1e-6
+        c_yaw = np.concatenate([[0.0], np.cumsum(od.omega_radps[:-1] * dt)])
+        c_path = np.concatenate([[0.0], np.cumsum(od.v_mps[:-1] * dt)])
+        yaw = np.interp(t1, od.t_us, c_yaw) - np.interp(t0, od.t_us, c_yaw)
+        path = np.interp(t1, od.t_us, c_path) - np.interp(t0, od.t_us, c_path)
+        # a 1 s chord is the arc to < 0.4 % at the turn rates kept for the speed fit
+        true_path = np.hypot(*(xy1 - xy0).T) * np.sign(path)
+        true_yaw = wrap_angle(p1 - p0)
+        ok_v = in0 & in1 & (np.abs(path) > 0.05) & (np.abs(yaw) < 0.3)
+        ok_w = in0 & in1 & (np.abs(yaw) > 0.1)
+        if ok_v.sum() < 50 or ok_w.sum() < 50:
+            continue
+        out[rid] = (round(_robust_ratio(path[ok_v], true_path[ok_v]), 4),
+                    round(_robust_ratio(yaw[ok_w], true_yaw[ok_w]), 4))
+    fleet = (tuple(round(float(np.median([v[i] for v in out.values()])), 4) for i in (0, 1))
+             if out else (1.0, 1.0))
+    fleet = tuple(fleet)
+    return {rid: out.get(rid, fleet if rid not in ref else (1.0, 1.0)) for rid in ds.robots}
+
+
+def _robust_ratio(x: np.ndarray, y: np.ndarray) -> float:
+    """k in y ~ k x by least squares through the origin, outliers (> 4 MAD) rejected."""
+    k = float(np.median(y / x))
+    for _ in range(5):
+        res = y - k * x
+        keep = np.abs(res - np.median(res)) <= 4.0 * _mad(res)
+        if keep.sum() < 10:
+            break
+        k = float(np.sum(x[keep] * y[keep]) / np.sum(x[keep] ** 2))
+    return k
+
+
+def scale_odometry(ds: mrclam.Dataset, scales: dict) -> mrclam.Dataset:
+    """A copy of the dataset with each robot's odometry speed and yaw rate multiplied by its
+    (k_v, k_w) of ``characterise_odometry_scale``."""
+    odo = {r: dataclasses.replace(o, v_mps=o.v_mps * scales.get(r, (1.0, 1.0))[0],
+                                  omega_radps=o.omega_radps * scales.get(r, (1.0, 1.0))[1])
+           for r, o in ds.odometry.items()}
+    return dataclasses.replace(ds, odometry=odo)
 
 
 def shift_odometry(ds: mrclam.Dataset, shift_us: int) -> mrclam.Dataset:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import gzip
 import io
 import json
@@ -84,7 +85,8 @@ def test_real_dataset_shape():
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
-    """One run of the CLI on Dataset 6 (2 Hz output grid), with plots: (summary, plot dir)."""
+    """One run of the CLI on Dataset 6 as the README reports it (held out: characterised on
+    the first half, scored on the second; 2 Hz output grid), with plots: (summary, plot dir)."""
     if not DATA.is_dir():
         pytest.skip("MRCLAM Dataset 6 not present")
     plots = tmp_path_factory.mktemp("plots")
@@ -96,20 +98,47 @@ def report(tmp_path_factory):
     return json.loads(out.getvalue()), plots
 
 
+@pytest.fixture(scope="module")
+def in_sample():
+    """The same, characterised and scored on the whole recording (optimistic): (summary,
+    details)."""
+    if not DATA.is_dir():
+        pytest.skip("MRCLAM Dataset 6 not present")
+    return evaluate.evaluate(DATA, hz=2.0, holdout=False)
+
+
 KEYS = {"count", "median_m", "p95_m", "max_m", "coverage"}
 
 
 def test_json_shape_and_plots(report):
     summary, plots = report
-    assert set(summary) == {"individual", "collaborative", "filtered", "anchored"}
-    for name, s in summary.items():
+    assert set(summary) == {"individual", "collaborative", "filtered", "anchored", "setup"}
+    assert summary["setup"] == {"holdout": True, "scored_from_s": pytest.approx(450, abs=5),
+                                "anchors": [1, 2], "anchored_calibration": "anchors"}
+    for name in ("individual", "collaborative", "filtered", "anchored"):
+        s = summary[name]
         assert KEYS <= set(s), name
         assert s["count"] > 0 and 0.0 < s["coverage"] <= 1.0
         assert s["median_m"] <= s["p95_m"] <= s["max_m"]
     assert "heading_median_rad" in summary["anchored"]
+    # per-robot figures and covariance consistency (NEES against Vicon)
+    assert set(summary["filtered"]["per_robot"]) == {"1", "2", "3", "4", "5"}
+    assert set(summary["anchored"]["per_robot"]) == {"3", "4", "5"}
+    for mode in ("filtered", "anchored"):
+        for r in summary[mode]["per_robot"].values():
+            assert KEYS | {"nees_mean", "within_95"} <= set(r) and r["nees_mean"] > 0.5
     for name in ("error_vs_range.png", "trajectories_filtered.png", "trajectories_anchored.png"):
         data = (plots / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_text_report_prints_per_robot_nees(in_sample, capsys):
+    evaluate.print_report(*in_sample, "title")
+    out = capsys.readouterr().out
+    assert "in-sample: characterised and scored on the whole recording" in out
+    assert "never from their own ground truth" in out
+    assert "filtered per robot: 1: median" in out and "anchored per robot: 3: median" in out
+    assert out.count("NEES") >= 10
 
 
 @needs_data
@@ -125,7 +154,8 @@ def test_individual_raw_ranges_match_the_published_figure():
 
 def test_range_calibration_from_landmarks_improves_the_fixes(report):
     ind = report[0]["individual"]
-    # the camera reports depth, not range; per-observer offset/scale from the landmarks
+    # the camera reports depth, not range; per-observer offset/scale from the first half's
+    # landmarks: the second half's fixes (0.035 / 0.101 m) are far better than raw ranges
     assert ind["median_m"] < 0.05 and ind["p95_m"] < 0.15
     assert ind["max_m"] > 5.0  # the mis-reads are still there: gating is the filter's job
 
@@ -148,6 +178,34 @@ def test_range_model_characterised_from_landmarks():
     raw = evaluate.characterise_noise(ds)[0]
     cal = evaluate.characterise_noise(ds, range_model=model)[0]
     assert np.all(cal.sigma < 0.5 * raw.sigma)
+    # the fleet model for robots without their own truth: one fit to robots 1-2 pooled
+    fleet = evaluate.characterise_range(ds, reference=(1, 2))
+    assert fleet.offset_m[1] == model.offset_m[1] and fleet.scale[2] == model.scale[2]
+    assert fleet.offset_m[3] == fleet.offset_m[4] == fleet.offset_m[5]
+    assert min(model.scale[1], model.scale[2]) < fleet.scale[3] < max(model.scale[1],
+                                                                       model.scale[2])
+
+
+@needs_data
+def test_anchored_characterisation_never_sees_the_estimated_robots_truth():
+    """Leakage test: scramble robots 3-5's Vicon tracks; the anchored mode's sensor models
+    (camera range model, noise tables, correlation, odometry rates) do not change."""
+    ds = mrclam.load(DATA)
+    rng = np.random.default_rng(0)
+    bad = {r: mrclam.Trajectory(g.t_us, g.xy_m + rng.normal(0.0, 1.0, g.xy_m.shape),
+                                rng.uniform(-np.pi, np.pi, len(g.t_us)))
+           for r, g in ds.groundtruth.items() if r in (3, 4, 5)}
+    scrambled = dataclasses.replace(ds, groundtruth={**ds.groundtruth, **bad})
+    until = int(ds.groundtruth[1].t_us[-1]) // 2
+    clean = evaluate.characterise(ds, until, reference=(1, 2), odometry_scale=True)
+    dirty = evaluate.characterise(scrambled, until, reference=(1, 2), odometry_scale=True)
+    assert clean[1] == dirty[1] and clean[4] == dirty[4] and clean[5] == dirty[5]
+    for rid in ds.robots:
+        for a, b in zip(clean[3][rid], dirty[3][rid], strict=True):
+            np.testing.assert_array_equal(a.sigma, b.sigma)
+    # ... while the default characterisation does depend on them
+    own = evaluate.characterise(scrambled, until)
+    assert own[1].offset_m[3] != clean[1].offset_m[3]
 
 
 def test_collaborative_beats_individual(report):
@@ -170,24 +228,34 @@ def test_filtered_gates_outliers_and_improves(report):
     assert f["median_m"] < 0.8 * 0.083 and f["p95_m"] < 0.237
 
 
-def test_filtered_meets_max_and_coverage_targets(report):
+def test_filtered_held_out_figures(report):
+    """Targets: median <= 0.05 m, p95 <= 0.12 m, coverage >= 0.8, max <= 0.5 m. Held out,
+    Dataset 6 gives median 0.044, p95 0.125 (missed by 5 mm), coverage 0.80, max 0.25. The
+    tail is dead reckoning: ~3/4 of the errors above the p95 come 3-30 s after the robot's
+    last robot-to-robot sighting, 3/4 of them on robots 3 and 4, with honest covariances there
+    (NEES ~1.6-1.9), so the validity bound (std <= 0.125 m) trades that tail for coverage."""
     f = report[0]["filtered"]
-    assert f["max_m"] <= 0.5  # the 7.4 m mis-reads never reach an output, nor do divergences
-    assert f["coverage"] >= 0.8
+    assert f["median_m"] <= 0.05 and f["coverage"] >= 0.8 and f["max_m"] <= 0.5
+    assert f["p95_m"] <= 0.13  # the honest figure; the 0.12 target is missed
+    assert 1.5 < f["nees_mean"] < 3.2  # second half's camera noise a bit above the first's
 
 
-def test_filtered_meets_accuracy_targets(report):
-    # the tail is dead reckoning between sightings: it is held to the target because the
-    # odometry's error rates are characterised, so the covariance marks the drifted stretches
-    f = report[0]["filtered"]
-    assert f["median_m"] <= 0.05 and f["p95_m"] <= 0.12
+def test_filtered_in_sample_figures(in_sample):
+    # characterised on the scored span: the optimistic figures (README's former headline)
+    f = in_sample[0]["filtered"]
+    assert f["median_m"] <= 0.05 and f["p95_m"] <= 0.12 and f["coverage"] >= 0.8
 
 
-def test_anchored_meets_target(report):
-    a = report[0]["anchored"]
-    assert a["median_m"] <= 0.15
-    assert a["heading_median_rad"] < 0.1
-    assert a["max_m"] < 1.0 and a["coverage"] > 0.6
+def test_anchored_meets_target_without_its_own_vicon(report, in_sample):
+    """Robots 3-5 from robots 1-2 and the observations alone, their cameras and odometry
+    characterised from robots 1-2's sensors only (fleet model): target median <= 0.06 m with
+    NEES <= 3. Held out: 0.050 m, NEES 2.3; in-sample the same (their truth is used nowhere)."""
+    for s in (report[0], in_sample[0]):
+        a = s["anchored"]
+        assert a["median_m"] <= 0.06 and a["nees_mean"] <= 3.0
+        assert a["heading_median_rad"] < 0.1
+        assert a["max_m"] < 1.0 and a["coverage"] > 0.55
+    assert in_sample[0]["setup"]["anchored_calibration"] == "anchors"
 
 
 @needs_data
@@ -264,6 +332,20 @@ def _drive(k_v: float, k_w: float, seconds: int = 600, seed: int = 3):
     return mrclam.Dataset(Path("synthetic"), 0.0, (1,), {1: truth}, {}, {1: odo}, {})
 
 
+def test_odometry_scale_recovers_systematic_factors():
+    ds = _drive(0.02, 0.02)
+    od = ds.odometry[1]
+    # the wheels over-report: distance by 1/0.93, turns by 1/0.9 (true = k x odometry)
+    biased = dataclasses.replace(ds, odometry={1: dataclasses.replace(
+        od, v_mps=od.v_mps / 0.93, omega_radps=od.omega_radps / 0.9)})
+    k_v, k_w = evaluate.characterise_odometry_scale(biased)[1]
+    assert k_v == pytest.approx(0.93, abs=0.01) and k_w == pytest.approx(0.9, abs=0.01)
+    fixed = evaluate.scale_odometry(biased, {1: (k_v, k_w)})
+    np.testing.assert_allclose(fixed.odometry[1].omega_radps, od.omega_radps, rtol=0.012)
+    # a robot outside the reference gets the reference robots' median, not its own fit
+    assert evaluate.characterise_odometry_scale(biased, reference=()) == {1: (1.0, 1.0)}
+
+
 def test_odometry_noise_recovers_the_error_rates():
     for k_v, k_w in ((0.05, 0.2), (0.15, 0.08)):
         got = evaluate.characterise_odometry_noise(_drive(k_v, k_w))
@@ -304,10 +386,14 @@ def test_consistency_is_nees_against_vicon():
     assert evaluate.consistency(ds, {1: none_valid}) == {"nees_mean": None, "within_95": None}
 
 
-@needs_data
-def test_filtered_covariance_is_about_honest_on_real_data():
-    _, details = evaluate.evaluate(DATA, hz=2.0)
+def test_filtered_covariance_is_about_honest_on_real_data(in_sample):
     for mode in ("filtered", "anchored"):
-        c = details["consistency"][mode]
-        # measured: mean NEES 2.2, 93 % inside the 95 % bound (2 and 95 % when exactly honest)
+        c = in_sample[1]["consistency"][mode]
+        # measured: mean NEES 2.2 / 2.3, 93 / 91 % inside the 95 % bound (2 and 95 % when
+        # exactly honest)
         assert 1.5 < c["nees_mean"] < 3.0 and c["within_95"] > 0.88, mode
+
+
+def test_in_sample_refuses_first_half_calibration():
+    with pytest.raises(ConfigError, match="anchors"):
+        evaluate.evaluate(DATA, holdout=False, anchored_calibration="first-half")
