@@ -265,3 +265,179 @@ def test_serial_autopilot_link_on_a_pty():
     assert junk == 0
     types = [codec.decode(f).get_type() for f in frames]
     assert types == ["HEARTBEAT", "ODOMETRY", "ODOMETRY"]
+
+
+# -- autopilot profiles (issue 14) -----------------------------------------------------------
+def test_ardupilot_profile_sends_what_handle_odometry_accepts():
+    # GCS_MAVLINK::handle_odometry returns unless frame_id LOCAL_FRD and child BODY_FRD
+    s = PoseStreamer("", 2, link=ListLink(), autopilot_type="ardupilot")
+    (odo,) = s.build_messages(est(vel=(0.3, 0.4)))
+    assert (odo.frame_id, odo.child_frame_id) == (20, 12)
+    assert (odo.x, odo.y) == (2.0, 1.0)
+    # velocity off by default: NaN, which EKF3's writeExtNavVelData drops
+    assert all(math.isnan(v) for v in (odo.vx, odo.vy, odo.vz))
+    assert 2 <= odo.quality <= 100
+    assert not any(math.isnan(v) for v in odo.q)
+    s2 = PoseStreamer("", 2, link=ListLink(), autopilot_type="ardupilot", send_velocity=True)
+    (odo2,) = s2.build_messages(est(vel=(0.3, 0.4), phi=0.0))
+    assert odo2.vx == pytest.approx(0.3) and odo2.vy == pytest.approx(-0.4)
+
+
+def test_profiles_choose_and_limit_frames():
+    assert PoseStreamer("", 2, link=ListLink()).frame_id == pose_out.MAV_FRAME_LOCAL_NED
+    assert PoseStreamer("", 2, link=ListLink(), autopilot_type="px4").frame_id == 20
+    px4_ned = PoseStreamer("", 2, link=ListLink(), autopilot_type="px4", frame="local_ned")
+    assert px4_ned.frame_id == 1
+    with pytest.raises(ConfigError, match="ardupilot.*local_frd"):
+        PoseStreamer("", 2, link=ListLink(), autopilot_type="ardupilot", frame="local_ned")
+    with pytest.raises(ConfigError, match="autopilot_type"):
+        PoseStreamer("", 2, link=ListLink(), autopilot_type="inav")
+    with pytest.raises(ConfigError, match="origin_lla"):
+        PoseStreamer("", 2, link=ListLink(), autopilot_type="ardupilot", origin_lla=(0, 0, 5))
+
+
+@pytest.mark.parametrize("kind", ["ardupilot", "px4"])
+def test_unknown_heading_goes_out_as_nan_and_keeps_position(kind):
+    s = PoseStreamer("", 2, link=ListLink(), autopilot_type=kind,
+                     messages=("odometry", "vision_position_estimate"))
+    unknown = np.diag([0.01, 0.01, math.pi**2])  # the engine's placeholder heading
+    odo, vpe = s.build_messages(est(phi=0.0, cov=unknown))
+    assert all(math.isnan(v) for v in odo.q) and math.isnan(vpe.yaw)
+    assert (odo.x, odo.y) == (2.0, 1.0) and odo.quality >= 2
+    # generic keeps the old placeholder (compatible)
+    g = PoseStreamer("", 2, link=ListLink())
+    (godo,) = g.build_messages(est(phi=0.0, cov=unknown))
+    assert not any(math.isnan(v) for v in godo.q)
+
+
+def test_coasting_quality_one_then_minus_one_and_only_after_a_valid_estimate():
+    s = PoseStreamer("", 2, link=ListLink(), autopilot_type="ardupilot",
+                     messages=("odometry", "vision_position_estimate"), coast_max_sigma_m=1.0)
+    # withdrawn before it was ever valid (an unconfirmed track): nothing usable
+    msgs = s.build_messages(est(valid=False))
+    assert [m.get_type() for m in msgs] == ["ODOMETRY"] and msgs[0].quality == -1
+    assert s.build_messages(est())[0].quality >= 2
+    coasted = s.build_messages(est(valid=False, cov=np.diag([0.09, 0.09, 0.01])))
+    assert [m.quality for m in coasted[:1]] == [1] and len(coasted) == 2  # VPE still sent
+    lost = s.build_messages(est(valid=False, cov=np.diag([4.0, 4.0, 0.01])))
+    assert lost[0].quality == -1 and len(lost) == 1
+    # once lost, coasting needs a valid estimate again
+    assert s.build_messages(est(valid=False, cov=np.diag([0.09, 0.09, 0.01])))[0].quality == -1
+    # a reset (re-initialised track) does not inherit the old track's validity
+    s.build_messages(est())
+    assert s.build_messages(est(valid=False, reset=1))[0].quality == -1
+
+
+def test_generic_quality_is_unchanged():
+    s = PoseStreamer("", 2, link=ListLink())
+    assert s.build_messages(est())[0].quality == pose_out.quality_from_sigma(
+        math.sqrt(0.025), 0.5)
+    assert s.build_messages(est(valid=False, cov=np.diag([0.09, 0.09, 0.01])))[0].quality == -1
+
+
+def test_timesync_answers_requests_and_estimates_the_offset():
+    from colloc.mavlink.timesync import TimeSync
+
+    ts = TimeSync()
+    assert ts.handle(0, 123, now_ns=5_000) == (5_000, 123)  # a request: answered at once
+    assert ts.offset_ns is None
+    offset = 7_000_000_000  # the autopilot's clock is 7 s ahead
+    rtts = [4_000_000, 1_000_000, 9_000_000, 2_000_000]
+    t = 1_000_000_000
+    for k, rtt in enumerate(rtts):
+        ts1 = ts.request(t)
+        # asymmetric legs on the slow samples: the fastest round trip is the one trusted
+        there = rtt // 2 if rtt < 3_000_000 else rtt // 4
+        assert ts.handle(ts1 + there + offset, ts1, now_ns=ts1 + rtt) is None
+        t += 100_000_000 * (k + 1)
+    assert ts.converged and ts.offset_ns == offset and ts.rtt_ns == 1_000_000
+    assert ts.to_autopilot_us(10) == 10 + offset // 1000
+    assert ts.handle(99, 424242, now_ns=t) is None and ts.rejected == 1  # not our request
+
+
+def test_streamer_talks_timesync_and_sets_the_origin_with_a_udp_autopilot(udp_port):
+    """A stand-in autopilot on a real UDP socket (pymavlink): HEARTBEAT, answers our TIMESYNC
+    with its boot clock, asks its own, and reports GPS_GLOBAL_ORIGIN once it gets one."""
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", dialect="common",
+                                      source_system=1, source_component=1)
+    boot = time.monotonic_ns()
+    clock = {"us": 1_700_000_000_000_000}
+    s = PoseStreamer(f"udpout:127.0.0.1:{udp_port}", 2, autopilot_type="ardupilot",
+                     origin_lla=(-35.363262, 149.165237, 584.0), clock_us=lambda: clock["us"],
+                     source=lambda t: est(t_us=t))
+    got = {"origin": None, "answers": 0, "odometry": []}
+    try:
+        t_end = time.monotonic() + 20.0
+        now = 0.0
+        while time.monotonic() < t_end and not (
+                got["origin"] and s.timesync.converged and got["answers"] and
+                got["odometry"] and got["odometry"][-1] < 10**15):
+            now += 0.02
+            clock["us"] += 20_000
+            s.run_pending(now)
+            time.sleep(0.002)
+            while (m := conn.recv_match(blocking=False)) is not None:
+                ap_ns = time.monotonic_ns() - boot + 1  # the autopilot's clock: since its boot
+                kind = m.get_type()
+                if kind == "HEARTBEAT":
+                    conn.mav.heartbeat_send(10, 3, 0, 0, 3)  # GROUND_ROVER, ARDUPILOTMEGA
+                    conn.mav.timesync_send(0, ap_ns)
+                elif kind == "TIMESYNC" and m.tc1 == 0:
+                    conn.mav.timesync_send(ap_ns, m.ts1)
+                elif kind == "TIMESYNC":
+                    got["answers"] += 1
+                elif kind == "SET_GPS_GLOBAL_ORIGIN":
+                    got["origin"] = (m.latitude, m.longitude, m.altitude)
+                    conn.mav.gps_global_origin_send(m.latitude, m.longitude, m.altitude, 0)
+                elif kind == "ODOMETRY":
+                    got["odometry"].append(m.time_usec)
+        assert got["origin"] == (-353632620, 1491652370, 584000)
+        assert s.autopilot_origin == pytest.approx((-35.363262, 149.165237, 584.0))
+        assert s.autopilot_sysid == 1 and got["answers"] >= 1
+        assert s.timesync.converged, (s.timesync.replies, s.timesync.rejected, s.received)
+        # time_usec moved into the autopilot's boot-time base (small), from UNIX-like before
+        assert got["odometry"][0] > 10**15 and got["odometry"][-1] < 10**15
+        n_origin = s.sent["set_gps_global_origin"]
+        for _ in range(100):  # the origin is known now: no more SET_GPS_GLOBAL_ORIGIN
+            now += 0.05
+            s.run_pending(now)
+        assert s.sent["set_gps_global_origin"] == n_origin
+    finally:
+        s.close()
+        conn.close()
+
+
+def test_swarm_toml_autopilot_type_and_origin(tmp_path):
+    from colloc.mavlink import swarm
+
+    base = {"anchor": [{"id": 1, "x_m": 0.0, "y_m": 0.0, "phi_rad": 0.0}]}
+    cfg = swarm.from_dict({**base, "unit": [{"id": 2, "autopilot_type": "ardupilot",
+                                             "origin_lla": [-35.36, 149.16, 584]}]})
+    assert cfg.units[0].autopilot_type == "ardupilot"
+    assert cfg.units[0].origin_lla == (-35.36, 149.16, 584.0)
+    assert swarm.from_dict({**base, "unit": [{"id": 2}]}).units[0].autopilot_type == "generic"
+    with pytest.raises(ConfigError, match=r"unit\[0\]: autopilot_type"):
+        swarm.from_dict({**base, "unit": [{"id": 2, "autopilot_type": "APM"}]})
+    with pytest.raises(ConfigError, match="origin_lla"):
+        swarm.from_dict({**base, "unit": [{"id": 2, "origin_lla": [1.0, 2.0]}]})
+
+
+def test_unit_toml_autopilot_type(tmp_path):
+    import tomllib
+    from pathlib import Path
+
+    from colloc import unit_config
+
+    example = Path(__file__).resolve().parents[2] / "docs" / "unit.example.toml"
+    data = tomllib.loads(example.read_text())
+    data["mavlink"] = {"autopilot_type": "px4", "origin_lla": [47.4, 8.5, 400.0]}
+    cfg = unit_config.from_dict(data, tmp_path / "unit.toml")
+    assert cfg.mavlink.autopilot_type == "px4" and cfg.mavlink.origin_lla == (47.4, 8.5, 400.0)
+    assert unit_config.from_dict({**data, "mavlink": {}}, tmp_path / "u.toml").mavlink \
+        .autopilot_type == "generic"
+    with pytest.raises(ConfigError, match=r"\[mavlink\] autopilot_type"):
+        unit_config.from_dict({**data, "mavlink": {"autopilot_type": "apm"}},
+                              tmp_path / "unit.toml")
+    with pytest.raises(ConfigError, match=r"\[mavlink\] origin_lla"):
+        unit_config.from_dict({**data, "mavlink": {"origin_lla": [0, 0, 1]}},
+                              tmp_path / "unit.toml")
