@@ -62,10 +62,15 @@ def solve(points: np.ndarray, range_table: NoiseTable, bearing_table: NoiseTable
 
 
 def anchor_toml(unit_id: int, pose, cov) -> str:
+    """The swarm.toml ``[[anchor]]`` block: the pose, the summary sigmas and the full 3x3
+    ``cov`` (the fusion uses it: a pose calibrated on landmarks has position and heading
+    strongly correlated, which changes the cross-range spread of its fixes, eq. 7)."""
     sigma_xy = math.sqrt(max(cov[0, 0], cov[1, 1]))
+    rows = ", ".join("[" + ", ".join(f"{v:.6e}" for v in row) + "]" for row in cov)
     return (f"[[anchor]]\nid = {unit_id}\nx_m = {pose[0]:.4f}\ny_m = {pose[1]:.4f}\n"
             f"phi_rad = {pose[2]:.5f}\nsigma_xy_m = {sigma_xy:.4f}\n"
-            f"sigma_phi_rad = {math.sqrt(cov[2, 2]):.5f}")
+            f"sigma_phi_rad = {math.sqrt(cov[2, 2]):.5f}\n"
+            f"cov = [{rows}]  # x_m, y_m, phi_rad (m^2, m rad, rad^2)")
 
 
 def main(argv: list[str]) -> int:

@@ -64,3 +64,23 @@ def test_bad_files_and_geometry(tmp_path):
     _write_points(one_spot, np.array([(3.0, 0.0)]), np.random.default_rng(2))
     with pytest.raises(EstimationError):
         solve(read_points(str(one_spot)), PAPER_RANGE[1], PAPER_BEARING[1], RADIUS_M)
+
+
+def test_anchor_block_carries_the_full_covariance_into_the_swarm_config(tmp_path):
+    """The printed [[anchor]] holds the 3x3 pose covariance, cross terms included, and
+    swarm.toml hands it to the fusion as it is (eq. 7 with J_s P_s J_s^T)."""
+    from colloc.mavlink.swarm import from_dict
+    from colloc.pose_calibration import anchor_toml
+
+    grid = np.array([(3.0, -1.0), (3.0, 1.0), (6.0, 0.0), (8.0, 2.0)])
+    path = tmp_path / "points.csv"
+    _write_points(path, grid, np.random.default_rng(1))
+    pose, cov = solve(read_points(str(path)), PAPER_RANGE[1], PAPER_BEARING[1], RADIUS_M)
+    anchor = tomllib.loads(anchor_toml(3, pose, cov))["anchor"][0]
+    np.testing.assert_allclose(anchor["cov"], cov, rtol=1e-6)
+    assert abs(cov[1, 2]) / np.sqrt(cov[1, 1] * cov[2, 2]) > 0.3  # correlated: worth keeping
+    est = from_dict({"anchor": [anchor]}).anchors[3]
+    np.testing.assert_allclose(est.cov, cov, rtol=1e-6)
+    for bad in ([[1.0, 0.0], [0.0, 1.0]], [[1, 2, 0], [2, 1, 0], [0, 0, 1]], "x"):
+        with pytest.raises(ConfigError, match="cov must be"):
+            from_dict({"anchor": [{**anchor, "cov": bad}]})

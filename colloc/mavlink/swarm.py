@@ -173,7 +173,7 @@ _KEYS = {
     "swarm": {"key_file", "listen", "tlog", "status_period_s"},
     "unit": {"id", "autopilot", "rate_hz", "messages", "mount_offset_m", "mount_yaw_rad", "z_m",
              "sign_autopilot", "autopilot_type", "origin_lla"},
-    "anchor": {"id", "x_m", "y_m", "phi_rad", "sigma_xy_m", "sigma_phi_rad"},
+    "anchor": {"id", "x_m", "y_m", "phi_rad", "sigma_xy_m", "sigma_phi_rad", "cov"},
 }
 
 
@@ -197,6 +197,20 @@ def _origin(table: dict, where: str) -> tuple[float, float, float] | None:
         raise ConfigError(f"{where}: origin_lla must be [lat_deg, lon_deg, alt_m] "
                           f"(not 0, 0), got {value!r}")
     return (float(value[0]), float(value[1]), float(value[2]))
+
+
+def _pose_cov(value, where: str) -> np.ndarray:
+    """An anchor's ``cov``: 3x3 over (x_m, y_m, phi_rad), symmetric positive semi-definite."""
+    try:
+        c = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        c = None
+    if c is None or c.shape != (3, 3) or not np.all(np.isfinite(c)) \
+            or np.any(np.abs(c - c.T) > 1e-9 * (1.0 + np.abs(c))) \
+            or np.linalg.eigvalsh(0.5 * (c + c.T))[0] < -1e-12 * (1.0 + np.abs(c).max()):
+        raise ConfigError(f"{where}: cov must be a symmetric positive semi-definite 3x3 "
+                          f"(x_m, y_m, phi_rad) of finite numbers, got {value!r}")
+    return 0.5 * (c + c.T)
 
 
 def _known_keys(table, kind: str, where: str) -> dict:
@@ -246,6 +260,8 @@ def from_dict(data: dict, source: str = "swarm config", base: Path | None = None
             _num(t, "phi_rad", None, where), _num(t, "sigma_xy_m", 0.01, where),
             _num(t, "sigma_phi_rad", 0.005, where),
         )
+        if "cov" in t:  # the full 3x3 (colloc calibrate-pose): position-heading cross terms
+            anchors[uid] = PoseEstimate(uid, 0, anchors[uid].pose, _pose_cov(t["cov"], where))
     ids = [u.unit_id for u in units]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"{source}: a unit id appears twice")
