@@ -328,26 +328,14 @@ class UnitController:
         return None
 
     def _landmark_returns(self, surface: list[float]) -> list[float]:
-        """The readings that came off the landmark. Where the beam spills past the cylinder
-        (off-centre, or wider than it far away) some readings come from the background behind:
-        longer, and far outside the sensor's noise. Readings are clustered (a gap wider than
-        4 sigma or 3 cm starts a new cluster); the landmark is the nearest cluster, and it must
-        hold at least half of the readings."""
-        if len(surface) < 3:
-            return surface
-        ordered = sorted(surface)
-        clusters = [[ordered[0]]]
-        for x in ordered[1:]:
-            gap = max(4.0 * float(self.range_table.sigma_at(x)), 0.03)
-            if x - clusters[-1][-1] > gap:
-                clusters.append([])
-            clusters[-1].append(x)
-        nearest = next((c for c in clusters if len(c) >= 2), clusters[0])
-        self.counters["lidar_outliers"] += len(surface) - len(nearest)
-        if len(nearest) < max(2, (len(surface) + 1) // 2):
-            self.counters["mixed_returns"] += 1
-            return []  # mostly background: no trustworthy range this time
-        return nearest
+        """The readings off the landmark (NoiseTable.landmark_returns), counting the rest."""
+        kept = self.range_table.landmark_returns(surface)
+        if len(surface) >= 3:
+            if kept:
+                self.counters["lidar_outliers"] += len(surface) - len(kept)
+            else:
+                self.counters["mixed_returns"] += 1  # mostly background: no range this time
+        return kept
 
     def _measure(self, state: TargetState, bearing_rad: float, t_capture_us: int,
                  v_px: float | None = None, rivals_v: list[float] = (),

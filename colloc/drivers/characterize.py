@@ -283,8 +283,9 @@ def main(argv: list[str]) -> int:
     src.add_argument("--replay", metavar="LOG", help="JSON lines of {distance_m, value}")
     p.add_argument("--sim-table", metavar="JSON",
                    help="noise table the simulator follows (default: paper sensor 1)")
-    p.add_argument("--pipeline", choices=("oracle", "tracker"), default="oracle",
-                   help="--sim bearing: table noise (oracle) or rendered frames + C tracker")
+    p.add_argument("--pipeline", choices=("oracle", "tracker", "unit"), default="oracle",
+                   help="--sim bearing: table noise (oracle), rendered frames + C tracker, or "
+                   "the whole simulated unit re-placing the landmark (colloc/sim/unit_tables.py)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="noise table JSON to write")
     p.add_argument("--plot", help="PNG to write (default: OUT with .png)")
@@ -323,10 +324,16 @@ def main(argv: list[str]) -> int:
                                   f"not {args.kind}")
         else:
             reference = (PAPER_RANGE if args.kind == "range" else PAPER_BEARING)[1]
-        data = collect_sim(args.kind, distances, samples, args.seed, reference,
-                           pipeline=args.pipeline, particles=args.particles)
-        sensor = args.sensor or (f"sim:{reference.sensor}" if args.pipeline == "oracle"
-                                 else "sim:rendered+tracker")
+        if args.kind == "bearing" and args.pipeline == "unit":
+            from colloc.sim.unit_tables import collect_unit_bearings
+
+            data = collect_unit_bearings(distances, samples, args.seed, args.particles)
+        else:
+            data = collect_sim(args.kind, distances, samples, args.seed, reference,
+                               pipeline=args.pipeline, particles=args.particles)
+        sensor = args.sensor or {"oracle": f"sim:{reference.sensor}",
+                                 "tracker": "sim:rendered+tracker",
+                                 "unit": "sim:unit-pipeline"}[args.pipeline]
     else:
         if args.camera.isdigit():
             args.camera = int(args.camera)

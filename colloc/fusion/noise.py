@@ -59,6 +59,25 @@ class NoiseTable:
         mu = float(x.mean())
         return mu, float(self.sigma_at(mu)) ** 2 / x.size
 
+    def landmark_returns(self, readings) -> list[float]:
+        """The range readings that came off the landmark, or [] when they are mostly background.
+
+        Where the beam spills past the cylinder (off-centre, or wider than it far away) some
+        readings come from the background behind: longer, and far outside the sensor's noise.
+        Readings are clustered (a gap wider than 4 sigma or 3 cm starts a new cluster); the
+        landmark is the nearest cluster of two or more, and it must hold at least half of the
+        readings. Fewer than 3 readings are returned as they are (nothing to cluster)."""
+        if len(readings) < 3:
+            return list(readings)
+        ordered = sorted(float(r) for r in readings)
+        clusters = [[ordered[0]]]
+        for x in ordered[1:]:
+            if x - clusters[-1][-1] > max(4.0 * float(self.sigma_at(x)), 0.03):
+                clusters.append([])
+            clusters[-1].append(x)
+        nearest = next((c for c in clusters if len(c) >= 2), clusters[0])
+        return nearest if len(nearest) >= max(2, (len(ordered) + 1) // 2) else []
+
     def to_dict(self) -> dict:
         rows = [
             {"distance_m": float(d), "sigma": float(s), "bias": float(b), "samples": int(n)}

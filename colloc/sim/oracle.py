@@ -1,17 +1,16 @@
 """A fast measurement step for the simulator: the unit's aim-and-measure cycle with detection
 taken from the world's truth instead of camera + tracker.
 
-It drives the same simulated servo and lidar as the full unit loop (speed limit, encoder
-quantisation, beam divergence and background leak, injected faults), and stands in for the
-tracker's pixel offset with the bearing characterisation table (Fig. 6): the bearing is
-``encoder angle + (true offset of the target from the shaft) + N(0, sigma_theta)``. Used where
+It drives the same simulated servo and lidar as the full unit loop (speed limit, beam
+divergence and background leak, the lidar's bias and steps, injected faults) and averages the
+same way (N lidar readings, one frame's bearing, the range table's bias removed). It stands in
+for camera + tracker + encoder with what the unit pipeline's characterisation measured: the
+bearing is ``true bearing + the unit's constant offset + N(0, sigma_theta(range))``. Used where
 thousands of measurements are needed (paper-stationary's 90 positions x trials, the swarm);
 ``colloc sim --measure unit`` runs colloc.unit.UnitController on rendered frames instead.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
@@ -37,7 +36,8 @@ class OracleUnit:
         self._k = 0
         self._last_brg: dict[int, tuple[float, float]] = {}
         self.counters = {"observations": 0, "occluded": 0, "out_of_range": 0, "absent": 0,
-                         "lidar_errors": 0, "servo_timeouts": 0, "unmeasured": 0}
+                         "lidar_errors": 0, "servo_timeouts": 0, "lidar_outliers": 0,
+                         "mixed_returns": 0, "unmeasured": 0}
 
     @property
     def target(self) -> int:
@@ -73,6 +73,7 @@ class OracleUnit:
         else:
             return []
         _, brg = self.world.truth(self.unit_id, self.target, t)
+        brg += self.rig.bearing_offset_rad  # where the unit's camera centres it
         last = self._last_brg.get(self.target)
         self._last_brg[self.target] = (t, brg)
         frame_s = 1.0 / self.world.scenario.camera.fps
@@ -99,32 +100,43 @@ class OracleUnit:
         return [] if obs is None else [obs]
 
     def bearing_samples(self, target_id: int, encoder_rad: float, n: int) -> np.ndarray:
-        """``n`` per-frame bearings (rad): encoder + the target's true offset from the shaft (what
-        the pixels show) + the tracker's noise, N(0, sigma_theta(range)) from the table."""
+        """``n`` single-frame bearings (rad) as the unit pipeline measures them: the target's
+        true bearing, this unit's constant offset (its believed principal point) and the noise
+        its characterisation found, N(0, sigma_theta(range)) from the unit's bearing table
+        (encoder steps, settling and the silhouette's pixels together). ``encoder_rad`` is
+        where the shaft reads; the offsets it leaves are part of that noise."""
+        del encoder_rad
         t = self.clock.now_s()
         rng_m, brg = self.world.truth(self.unit_id, target_id, t)
-        offset = wrap_angle(brg - self.rig.servo.true_angle(t))
         sb = float(self.rig.bearing_table.sigma_at(rng_m))
-        return encoder_rad + offset + sb * self.rng.standard_normal(n)
+        return brg + self.rig.bearing_offset_rad + sb * self.rng.standard_normal(n)
 
     def measure(self, target_id: int, encoder_rad: float) -> Observation | None:
-        """Sample lidar and bearing now, with the servo at ``encoder_rad`` (as read)."""
+        """Sample lidar and bearing now, as the unit does: ``samples`` lidar readings averaged
+        with the table's bias removed (eq. 1-2), one frame's bearing."""
         ranges = []
         for _ in range(self.samples):
             try:
                 ranges.append(self.rig.lidar.read().range_m)
             except (BusError, MeasurementError, DeviceTimeout):
                 self.counters["lidar_errors"] += 1
+        if ranges:
+            kept = self.rig.range_table.landmark_returns(ranges)
+            if kept:
+                self.counters["lidar_outliers"] += len(ranges) - len(kept)
+            else:
+                self.counters["mixed_returns"] += 1
+            ranges = kept
         if not ranges:
             self.counters["unmeasured"] += 1
             return None
-        r_mean = float(np.mean(ranges))
-        sb = float(self.rig.bearing_table.sigma_at(r_mean))
-        bearings = self.bearing_samples(target_id, encoder_rad, self.samples)
-        b_mean = wrap_angle(math.atan2(np.sin(bearings).mean(), np.cos(bearings).mean()))
-        sr = float(self.rig.range_table.sigma_at(r_mean))
+        mean_m, var_m2 = self.rig.range_table.mean_and_variance(ranges)
+        mean_m -= float(self.rig.range_table.bias_at(mean_m))
+        range_m = max(0.0, mean_m) + self.radius
+        bearing = float(self.bearing_samples(target_id, encoder_rad, 1)[0])
+        sb = float(self.rig.bearing_table.sigma_at(range_m))
         self.counters["observations"] += 1
         return Observation(
             observer_id=self.unit_id, target_id=target_id, t_capture_us=self.clock.now_us(),
-            range_m=r_mean + self.radius, bearing_rad=b_mean,
-            var_range_m2=sr * sr / len(ranges), var_bearing_rad2=sb * sb / self.samples)
+            range_m=range_m, bearing_rad=wrap_angle(bearing),
+            var_range_m2=var_m2, var_bearing_rad2=sb * sb)

@@ -209,6 +209,8 @@ class Renderer:
                 self._cylinder(img, cF, cL, lm.radius_m,
                                [(lm.base_m, mid, bottom), (mid, lm.base_m + lm.height_m, top)],
                                lf)
+        if self.cam.blur_sigma_px > 0:  # the lens' spread: edges fall over a pixel or two
+            img = cv2.GaussianBlur(img, (0, 0), self.cam.blur_sigma_px)
         if abs(gain - 1.0) > 1e-3:
             img = cv2.convertScaleAbs(img, alpha=gain)
         if self.noise:

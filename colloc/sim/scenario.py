@@ -41,6 +41,14 @@ class CameraSpec:
     noise_sigma: float = 3.0  # pixel noise, grey levels
     lighting_amplitude: float = 0.15  # relative brightness swing over lighting_period_s
     lighting_period_s: float = 40.0
+    # Error budget (docs/error-budget.md). Blur: defocus and the lens' spread on a low-cost USB
+    # camera, about a pixel wide (assumed; the paper's See3CAM has no published MTF).
+    blur_sigma_px: float = 0.6
+    # Intrinsics calibration error, drawn once per unit: what the unit believes differs from the
+    # lens it has. A checkerboard calibration typically leaves ~0.5 % on the focal length and
+    # 1-2 px on the principal point (assumed typical OpenCV results, not a datasheet figure).
+    fx_error_rel: float = 0.005
+    cx_error_px: float = 1.5
 
 
 @dataclass(frozen=True)
@@ -49,6 +57,9 @@ class LandmarkSpec:
     height_m: float = 0.20
     base_m: float = 0.25  # bottom of the lower colour above the ground
     body_radius_m: float = 0.10  # the unit's dark body below the landmark (occludes too)
+    # A landmark "manually placed at known positions" (paper VI.A) sits a few mm off the mark:
+    # the scored truth is the mark, the landmark is here (per axis, per placement)
+    placement_sigma_m: float = 0.003
 
 
 @dataclass(frozen=True)
@@ -61,12 +72,23 @@ class LidarSpec:
     max_range_m: float = 40.0
     height_m: float = 0.30  # beam height: through the landmark
     samples: int = 10  # readings averaged per observation (eq. 1-2)
+    # LIDAR-Lite v3 datasheet: the distance register counts whole centimetres ("resolution
+    # +/-1 cm"), and the accuracy is +/-2.5 cm beyond 1 m: each unit gets a constant bias drawn
+    # uniformly in +/- bias_max_m (its characterisation measures it, as on the bench)
+    resolution_m: float = 0.01
+    bias_max_m: float = 0.025
+    # laser axis vs camera axis: "mechanically aligned" (paper IV.A) to about half a mrad
+    # (assumed: 0.1 mm over a 20 cm bracket); per unit, constant
+    boresight_sigma_rad: float = 0.0005
 
 
 @dataclass(frozen=True)
 class ServoSpec:
     max_speed_rad_s: float = 3.0  # XL430 no-load ~ 57 rpm at 11.1 V
-    counts_per_rev: int = 4096
+    counts_per_rev: int = 4096  # XL430 e-Manual: 0-4095 per revolution
+    # the position loop stops within about a count of the goal (P-only default gains leave a
+    # small steady-state error; assumed 0.5 count sigma); the encoder then reads it quantised
+    settle_sigma_counts: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -179,7 +201,9 @@ def _nonneg(v):
     return None if v >= 0 else "must be >= 0"
 
 
-_MAY_BE_ZERO = {"noise_sigma", "lighting_amplitude", "base_m", "height_m"}
+_MAY_BE_ZERO = {"noise_sigma", "lighting_amplitude", "base_m", "height_m", "blur_sigma_px",
+                "fx_error_rel", "cx_error_px", "placement_sigma_m", "resolution_m", "bias_max_m",
+                "boresight_sigma_rad", "settle_sigma_counts"}
 
 
 def _dataclass_from(reader: _Reader, cls, kinds: dict):
@@ -229,8 +253,12 @@ def _check_trajectory(r: _Reader) -> dict:
             isinstance(p, list) and len(p) in (2, 3) for p in v) else
             "must be a non-empty array of [x_m, y_m] or [x_m, y_m, phi_rad]")
         r.get("dwell_s", float, 2.0, _positive)
+        # optional per-station dwell (e.g. longer at survey marks); default dwell_s for all
+        r.get("dwells_s", tuple, None, lambda v: None if len(v) == len(pts) and all(
+            isinstance(x, (int, float)) and x > 0 for x in v) else
+            "must hold one positive dwell per position")
         t["positions"] = pts
-        r.unknown({"kind", "positions", "dwell_s"})
+        r.unknown({"kind", "positions", "dwell_s", "dwells_s"})
     return t
 
 
@@ -289,14 +317,17 @@ def parse(data: dict, path: Path) -> Scenario:
     camera = _dataclass_from(r.sub("camera"), CameraSpec, {
         "width_px": int, "height_px": int, "hfov_deg": float, "fps": float, "height_m": float,
         "background": tuple, "noise_sigma": float, "lighting_amplitude": float,
-        "lighting_period_s": float})
+        "lighting_period_s": float, "blur_sigma_px": float, "fx_error_rel": float,
+        "cx_error_px": float})
     landmark = _dataclass_from(r.sub("landmark"), LandmarkSpec, {
-        "radius_m": float, "height_m": float, "base_m": float, "body_radius_m": float})
+        "radius_m": float, "height_m": float, "base_m": float, "body_radius_m": float,
+        "placement_sigma_m": float})
     lidar = _dataclass_from(r.sub("lidar"), LidarSpec, {
         "divergence_rad": float, "full_return_width_m": float, "max_range_m": float,
-        "height_m": float, "samples": int})
+        "height_m": float, "samples": int, "resolution_m": float, "bias_max_m": float,
+        "boresight_sigma_rad": float})
     servo = _dataclass_from(r.sub("servo"), ServoSpec, {
-        "max_speed_rad_s": float, "counts_per_rev": int})
+        "max_speed_rad_s": float, "counts_per_rev": int, "settle_sigma_counts": float})
     raw_units = r.get("unit", list, check=lambda v: None if v else "need at least one [[unit]]")
     units = tuple(_parse_unit(path, u, i) for i, u in enumerate(raw_units))
     ids = [u.id for u in units]

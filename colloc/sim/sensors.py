@@ -111,9 +111,12 @@ class SimServo:
         self._lost_reply()
         now = self.clock.now_s()
         self._a0, self._t0 = self.true_angle(now), now
-        # Goal Position is an integer count, as on the XL430
+        # Goal Position is an integer count, as on the XL430; the position loop stops a little
+        # off it (settle_sigma_counts), and the encoder reads the shaft where it stopped
         goal = round(float(np.clip(wrap_angle(angle_rad), -math.pi, math.pi)) / self.step_rad)
-        self._goal = goal * self.step_rad
+        settle = self.spec.settle_sigma_counts * float(self.rng.standard_normal()) \
+            if self.spec.settle_sigma_counts > 0 else 0.0
+        self._goal = (goal + settle) * self.step_rad
 
     def present_angle(self) -> tuple[float, int]:
         self._lost_reply()
@@ -130,25 +133,36 @@ class SimLidar:
 
     The beam's footprint is ``divergence_rad * d`` wide; the landmark returns a usable echo over
     ``full_return_width_m``. While the footprint fits, every reading is the surface distance with
-    the table's noise and bias. Wider, a share of the readings (the share of the footprint off the
-    landmark) come from whatever lies behind: the next landmark or the wall. Nothing in reach but
-    walls: the wall distance; nothing within ``max_range_m``: MeasurementError.
+    the device's noise (``table``: paper Fig. 5), this unit's constant ``bias_m`` and the
+    register's 1 cm steps; the beam points ``boresight_rad`` off the camera's axis. Wider, a
+    share of the readings (the share of the footprint off the landmark) come from whatever lies
+    behind: the next landmark or the wall. Nothing in reach but walls: the wall distance;
+    nothing within ``max_range_m``: MeasurementError.
     """
 
     def __init__(self, world, unit_id: int, servo: SimServo, clock: SimClock,
                  table: NoiseTable, spec: LidarSpec | None = None,
-                 rng: np.random.Generator | None = None, faults: tuple[FaultSpec, ...] = ()):
+                 rng: np.random.Generator | None = None, faults: tuple[FaultSpec, ...] = (),
+                 bias_m: float = 0.0, boresight_rad: float = 0.0):
         if table.kind != "range":
             raise ValueError(f"SimLidar needs a range noise table, got {table.kind!r}")
         self.world, self.unit_id, self.servo, self.clock = world, unit_id, servo, clock
         self.table, self.faults = table, faults
         self.spec = spec if spec is not None else LidarSpec()
         self.rng = rng if rng is not None else np.random.default_rng(unit_id)
+        self.bias_m, self.boresight_rad = float(bias_m), float(boresight_rad)
         self.counters = {"bus_errors": 0, "no_signal": 0, "background": 0}
 
-    def _noisy(self, distance_m):
-        d = distance_m + float(self.table.bias_at(distance_m))
-        return max(0.0, d + float(self.table.sigma_at(distance_m)) * self.rng.standard_normal())
+    def noisy(self, distance_m: float) -> float:
+        """One reading of a surface at ``distance_m`` filling the beam (a flat panel): the
+        device's noise and bias at that distance, this unit's own bias, whole centimetres."""
+        d = distance_m + float(self.table.bias_at(distance_m)) + self.bias_m
+        d += float(self.table.sigma_at(distance_m)) * self.rng.standard_normal()
+        res = self.spec.resolution_m
+        if res > 0:
+            d = round(d / res) * res
+        return max(0.0, d)
+
 
     def on_target_share(self, hit, beam_w_m: float) -> float:
         """Share of the footprint [lateral +- beam/2] on the echoing strip of the landmark."""
@@ -168,20 +182,20 @@ class SimLidar:
             self.counters["no_signal"] += 1
             raise MeasurementError("simulated lidar: no valid signal")
         me = self.world.pose(self.unit_id, t)
-        angle = me.phi_rad + self.servo.true_angle(t)
+        angle = me.phi_rad + self.servo.true_angle(t) + self.boresight_rad
         u = self.rng.random()
         for hit in self.world.beam_hits(self.unit_id, angle, t, reach_m=1.0):
             beam_w = max(1e-6, self.spec.divergence_rad * hit.centre_m)
             share = self.on_target_share(hit, beam_w)
             if u < share:
-                return RangeReading(self._noisy(hit.surface_m), t_us)
+                return RangeReading(self.noisy(hit.surface_m), t_us)
             u = (u - share) / max(1e-12, 1.0 - share)  # the rest of the beam goes on behind
         wall = self.world.wall_distance(me.x_m, me.y_m, angle)
         if wall > self.spec.max_range_m:
             self.counters["no_signal"] += 1
             raise MeasurementError("simulated lidar: no return within range")
         self.counters["background"] += 1
-        return RangeReading(self._noisy(wall), t_us)
+        return RangeReading(self.noisy(wall), t_us)
 
     def close(self) -> None:
         pass

@@ -1,12 +1,16 @@
 """paper-stationary (Figs. 7-9): two fixed units estimate a landmark at known positions,
-individually (eq. 3-7) and collaboratively (eq. 8-9).
+individually (eq. 3-7) and collaboratively (eq. 8-9), scored the paper's way.
 
-At each position the landmark is placed ``trials`` times; every placement gives one
-observation per unit (``samples`` lidar and bearing readings, eq. 1-2). A single placement's
-error is one random draw: with independent errors the fused estimate beats *both* individual
-ones in only about half the draws, although it is better in expectation. So the error reported
-per position is the RMS over the placements (the expected error there); the share over single
-placements is reported alongside (``collaborative_better_share_single``).
+First the units' poses come from a survey (colloc.sim.survey: sightings of marks, Gauss-Newton),
+as in the paper; then the landmark is placed by hand at each of the 90 marks (a few mm off
+each), and every unit measures it ``trials`` times. The paper's figure is one estimate per unit
+and position: the **single-placement** error (the first observation of each unit there) is
+what ``*_single_*`` and the plots report, against the mark. Repeated observations of one
+placement give the RMS over trials alongside (the expected error there: with independent
+errors the fused estimate beats *both* units in about half of the single draws, although it is
+better in expectation). Consistency: each estimate's NEES against the mark, with the placement
+error's covariance added to the estimate's; and each observation's range/bearing NEES per
+degree of freedom (bearing in the world frame, through the surveyed heading).
 """
 
 from __future__ import annotations
@@ -21,11 +25,13 @@ from colloc.fusion.gaussian import polar_to_position
 from colloc.sim.loop import make_units, run_ticks
 from colloc.sim.scenario import Scenario
 from colloc.sim.sensors import SimClock
+from colloc.sim.survey import marks_of, survey, with_survey_first
 from colloc.sim.world import World
+from colloc.types import wrap_angle
 
 
 def individual_estimate(world: World, obs, t_s: float):
-    """Eq. 3-7 from an observer of known pose: (xy (2,), cov (2, 2))."""
+    """Eq. 3-7 from an observer whose pose is taken from the world's truth: (xy (2,), cov)."""
     me = world.pose(obs.observer_id, t_s)
     return polar_to_position(obs.range_m, obs.bearing_rad, obs.var_range_m2,
                              obs.var_bearing_rad2, (me.x_m, me.y_m), me.phi_rad)
@@ -33,6 +39,11 @@ def individual_estimate(world: World, obs, t_s: float):
 
 def _rms(e):
     return float(np.sqrt(np.mean(np.square(e)))) if len(e) else None
+
+
+def _nees(xy, cov, mark, place_var):
+    e = np.asarray(xy) - mark
+    return float(e @ np.linalg.solve(np.asarray(cov) + place_var * np.eye(2), e))
 
 
 def _collect(units, clock, target, need, fps, deadline_s):
@@ -47,80 +58,141 @@ def _collect(units, clock, target, need, fps, deadline_s):
     return got
 
 
+def _observation_nees(world, obs, t_s, surveyed):
+    """(range, bearing) squared normalised errors of one observation: range centre to centre,
+    bearing in the world frame through the surveyed heading (its variance added)."""
+    rng_m, _ = world.truth(obs.observer_id, obs.target_id, t_s)
+    me, tg = world.pose(obs.observer_id, t_s), world.pose(obs.target_id, t_s)
+    true_world = math.atan2(tg.y_m - me.y_m, tg.x_m - me.x_m)
+    sp = surveyed[obs.observer_id]
+    e_b = wrap_angle(sp.pose[2] + obs.bearing_rad - true_world)
+    return ((obs.range_m - rng_m) ** 2 / obs.var_range_m2,
+            e_b ** 2 / (obs.var_bearing_rad2 + sp.cov[2, 2]))
+
+
 def run_stationary(sc: Scenario, seed: int = 0, trials: int | None = None,
                    samples: int | None = None, mode: str = "oracle", tables=None,
-                   particles: int = 1024) -> dict:
+                   particles: int = 4096, progress=None) -> dict:
     ev = sc.evaluation
     if ev.get("kind") != "stationary":
         raise ConfigError(f"{sc.path}: evaluation.kind must be 'stationary' for this runner")
     target = int(ev.get("target", 0))
     reliable_m = float(ev.get("reliable_m", 8.3))
     trials = int(ev.get("trials", 16) if trials is None else trials)
-    world = World(sc, seed)
     spec = sc.unit(target)
     if spec.trajectory["kind"] != "stations":
         raise ConfigError(f"{sc.path}: unit {target} needs trajectory.kind = 'stations'")
-    dwell = float(spec.trajectory["dwell_s"])
+    marks = [tuple(float(v) for v in p[:2]) for p in spec.trajectory["positions"]]
+    survey_marks = marks_of(sc)
+    sc = with_survey_first(sc, target, survey_marks)
+    world = World(sc, seed)
     clock = SimClock(stepped=True)
-    units, _ = make_units(world, clock, seed, mode, {u: [target] for u in world.unit_ids},
-                          samples, particles, tables)
+    units, rigs = make_units(world, clock, seed, mode, {u: [target] for u in world.unit_ids},
+                             samples, particles, tables)
     observers = sorted(units)
-    positions, errs_single = [], []
-    for k in range(world.station_count(target)):
-        t0 = k * dwell
+    fps = sc.camera.fps
+    surveyed = survey(units, clock, world, target, survey_marks, fps)
+    place_var = sc.landmark.placement_sigma_m ** 2
+    positions, obs_nees = [], []
+    k0 = len(survey_marks)
+    for k, mark_xy in enumerate(marks):
+        t0, t1 = world.station_window(target, k0 + k)
         clock.advance(max(0.0, t0 + 1e-3 - clock.now_s()))
-        got = _collect(units, clock, target, trials, sc.camera.fps, t0 + dwell)
-        truth = world.pose(target, t0)
-        txy = np.array([truth.x_m, truth.y_m])
+        got = _collect(units, clock, target, trials, fps, t1)
+        mark = np.array(mark_xy)
+        me = [world.pose(u, t0) for u in observers]
+        dist = [math.hypot(mark[0] - p.x_m, mark[1] - p.y_m) for p in me]
+        for uid in observers:
+            obs_nees += [(max(dist),) + _observation_nees(world, o, t, surveyed)
+                         for t, o in got[uid]]
         n = min(len(v) for v in got.values())
-        ind = {uid: [individual_estimate(world, o, t) for t, o in got[uid][:n]]
-               for uid in observers}
-        e_ind = {uid: [float(np.linalg.norm(x - txy)) for x, _ in ind[uid]] for uid in observers}
-        e_col, col_xy = [], []
-        for i in range(n):
-            x, _ = information_fusion(np.array([ind[u][i][0] for u in observers]),
-                                      np.array([ind[u][i][1] for u in observers]))
-            col_xy.append(x)
-            e_col.append(float(np.linalg.norm(x - txy)))
-        dist = [math.hypot(truth.x_m - world.pose(u, t0).x_m, truth.y_m - world.pose(u, t0).y_m)
-                for u in observers]
-        row = {
-            "index": k, "true_xy_m": [truth.x_m, truth.y_m],
+        ind = {uid: [surveyed[uid].estimate(o) for _, o in got[uid][:n]] for uid in observers}
+        e_ind = {uid: [float(np.linalg.norm(x - mark)) for x, _ in ind[uid]] for uid in observers}
+        col = [information_fusion(np.array([ind[u][i][0] for u in observers]),
+                                  np.array([ind[u][i][1] for u in observers]))
+               for i in range(n)]
+        e_col = [float(np.linalg.norm(x - mark)) for x, _ in col]
+        positions.append({
+            "index": k, "true_xy_m": list(mark_xy),
             "distance_m": [round(d, 4) for d in dist], "placements": n,
+            "observations": [len(got[u]) for u in observers],
+            "individual_single_error_m": [e_ind[u][0] if n else None for u in observers],
+            "collaborative_single_error_m": e_col[0] if n else None,
             "individual_error_m": [_rms(e_ind[u]) for u in observers],
             "collaborative_error_m": _rms(e_col),
-            "individual_xy_m": [np.mean([x for x, _ in ind[u]], axis=0).tolist() if n else None
+            "individual_xy_m": [ind[u][0][0].tolist() if n else None for u in observers],
+            "collaborative_xy_m": col[0][0].tolist() if n else None,
+            "individual_nees": [[_nees(x, c, mark, place_var) for x, c in ind[u]]
                                 for u in observers],
-            "collaborative_xy_m": np.mean(col_xy, axis=0).tolist() if n else None,
-        }
-        positions.append(row)
-        errs_single.append((max(dist), e_ind, e_col))
+            "collaborative_nees": [_nees(x, c, mark, place_var) for x, c in col],
+        })
+        if progress is not None:
+            progress(k + 1, len(marks))
     return {"scenario": sc.name, "seed": seed, "mode": mode, "observers": observers,
             "trials": trials, "positions": positions,
-            "summary": summarise(positions, errs_single, observers, reliable_m),
+            "survey": {str(u): {"pose": s.pose.tolist(), "cov": s.cov.tolist(), "marks": s.marks,
+                                "error": _survey_error(world, u, s)}
+                       for u, s in surveyed.items()},
+            "summary": summarise(positions, observers, reliable_m, obs_nees),
             "counters": {str(u): dict(units[u].counters) for u in observers}}
 
 
-def summarise(positions, errs_single, observers, reliable_m) -> dict:
-    inside = [p for p in positions if p["placements"] and max(p["distance_m"]) <= reliable_m]
+def _survey_error(world, uid, s):
+    truth = world.pose(uid, 0.0)
+    return {"position_m": float(math.hypot(s.pose[0] - truth.x_m, s.pose[1] - truth.y_m)),
+            "heading_rad": float(wrap_angle(s.pose[2] - truth.phi_rad))}
+
+
+def _stats(values):
+    v = [x for x in values if x is not None]
+    return (max(v) if v else None), (float(np.mean(v)) if v else None)
+
+
+def summarise(positions, observers, reliable_m, obs_nees=()) -> dict:
+    measured = [p for p in positions if p["placements"]]
+    inside = [p for p in measured if max(p["distance_m"]) <= reliable_m]
+    beyond = [p for p in measured if max(p["distance_m"]) > reliable_m]
     if not inside:
         raise ConfigError(f"no measured position lies within reliable_m = {reliable_m} m")
-    better = [p["collaborative_error_m"] < min(p["individual_error_m"]) for p in inside]
-    single = [c < min(e[u][i] for u in observers)
-              for d, e, col in errs_single if d <= reliable_m for i, c in enumerate(col)]
-    beyond = [p for p in positions if p["placements"] and max(p["distance_m"]) > reliable_m]
+    js = range(len(observers))
+
+    def per_sensor(rows, key):
+        return [_stats([p[key][j] for p in rows]) for j in js]
+
+    single_in, single_out = per_sensor(inside, "individual_single_error_m"), \
+        per_sensor(beyond, "individual_single_error_m")
+    col_in = _stats([p["collaborative_single_error_m"] for p in inside])
+    rms_in = per_sensor(inside, "individual_error_m")
+    better_rms = [p["collaborative_error_m"] < min(p["individual_error_m"]) for p in inside]
+    better_single = [p["collaborative_single_error_m"] < min(p["individual_single_error_m"])
+                     for p in inside]
+    nees_ind = [x for p in inside for j in js for x in p["individual_nees"][j]]
+    nees_col = [x for p in inside for x in p["collaborative_nees"]]
+    on = np.array([(r, b) for d, r, b in obs_nees if d <= reliable_m]).reshape(-1, 2)
     return {
+        "positions_total": len(positions),
+        "positions_measured": len(measured),
         "positions": len(inside),
         "reliable_m": reliable_m,
-        "individual_max_m": [max(p["individual_error_m"][j] for p in inside)
-                             for j in range(len(observers))],
+        # the paper's figure: one placement, one estimate per unit (Figs. 8-9)
+        "individual_single_max_m": [s[0] for s in single_in],
+        "individual_single_mean_m": [s[1] for s in single_in],
+        "collaborative_single_max_m": col_in[0],
+        "collaborative_single_mean_m": col_in[1],
+        "beyond_individual_single_mean_m": [s[1] for s in single_out],
+        "collaborative_better_share_single": sum(better_single) / len(better_single),
+        # RMS over the repeated observations of each placement
+        "individual_max_m": [s[0] for s in rms_in],
+        "individual_mean_m": [s[1] for s in rms_in],
         "collaborative_max_m": max(p["collaborative_error_m"] for p in inside),
-        "collaborative_better_share": sum(better) / len(better),
-        "collaborative_better_share_single": (sum(single) / len(single)) if single else None,
-        "individual_mean_m": [float(np.mean([p["individual_error_m"][j] for p in inside]))
-                              for j in range(len(observers))],
         "collaborative_mean_m": float(np.mean([p["collaborative_error_m"] for p in inside])),
+        "collaborative_better_share": sum(better_rms) / len(better_rms),
         "beyond_positions": len(beyond),
-        "beyond_individual_mean_m": [float(np.mean([p["individual_error_m"][j] for p in beyond]))
-                                     for j in range(len(observers))] if beyond else [],
+        "beyond_individual_mean_m": [s[1] for s in per_sensor(beyond, "individual_error_m")],
+        # consistency: 2 for a 2-D estimate whose covariance is honest
+        "individual_nees_mean": float(np.mean(nees_ind)) if nees_ind else None,
+        "collaborative_nees_mean": float(np.mean(nees_col)) if nees_col else None,
+        # per degree of freedom, 1 when honest (every observation within reliable_m)
+        "observation_nees_range": float(on[:, 0].mean()) if len(on) else None,
+        "observation_nees_bearing": float(on[:, 1].mean()) if len(on) else None,
     }

@@ -111,8 +111,15 @@ class _Trajectory:
             k = np.asarray(t["keyframes"], dtype=float)
             self.kt, self.kxy, self.kphi = k[:, 0], k[:, 1:3], k[:, 3]
         elif self.kind == "stations":
-            self.positions = [tuple(float(v) for v in p) for p in t["positions"]]
-            self.dwell = float(t["dwell_s"])
+            # placed by hand at each mark: a few mm off it (the scored truth is the mark)
+            sigma = scenario.landmark.placement_sigma_m
+            self.positions = []
+            for i, p in enumerate(t["positions"]):
+                off = np.random.default_rng([seed, spec.id, i, 0x91ACE]).standard_normal(2)
+                self.positions.append((float(p[0]) + sigma * off[0], float(p[1]) + sigma * off[1],
+                                       *(float(v) for v in p[2:])))
+            dwells = t.get("dwells_s") or [float(t["dwell_s"])] * len(self.positions)
+            self.starts = np.concatenate([[0.0], np.cumsum(np.asarray(dwells, dtype=float))])
 
     def _waypoint(self, index):
         rng = np.random.default_rng([self.seed, self.uid, index])
@@ -137,7 +144,7 @@ class _Trajectory:
             f = (t_s - self.kt[i]) / (self.kt[i + 1] - self.kt[i])
             xy = self.kxy[i] + f * (self.kxy[i + 1] - self.kxy[i])
             return Pose2(float(xy[0]), float(xy[1]), _lerp_angle(self.kphi[i], self.kphi[i + 1], f))
-        i = min(int(t_s // self.dwell), len(self.positions) - 1)
+        i = min(int(np.searchsorted(self.starts, t_s, side="right")) - 1, len(self.positions) - 1)
         p = self.positions[i]
         return Pose2(p[0], p[1], p[2] if len(p) == 3 else 0.0)
 
@@ -196,6 +203,13 @@ class World:
     def station_count(self, unit_id: int) -> int:
         traj = self._traj[unit_id]
         return len(traj.positions) if traj.kind == "stations" else 1
+
+    def station_window(self, unit_id: int, index: int) -> tuple[float, float]:
+        """[start_s, end_s) of station ``index`` of a stations trajectory."""
+        traj = self._traj[unit_id]
+        if traj.kind != "stations" or not 0 <= index < len(traj.positions):
+            raise IndexError(f"unit {unit_id} has no station {index}")
+        return float(traj.starts[index]), float(traj.starts[index + 1])
 
     def wall_distance(self, x_m: float, y_m: float, angle_rad: float) -> float:
         """Distance from (x, y) along ``angle_rad`` to the area's walls (inf if outside)."""

@@ -28,7 +28,7 @@ def test_clock_steps_and_refuses_to_go_back():
 
 def test_servo_speed_limit_moving_flag_and_quantisation():
     clock = SimClock()
-    s = SimServo(clock, ServoSpec(max_speed_rad_s=2.0))
+    s = SimServo(clock, ServoSpec(max_speed_rad_s=2.0, settle_sigma_counts=0.0))
     assert isinstance(s, PanServo)
     s.set_goal_angle(1.0)
     clock.advance(0.1)
@@ -44,6 +44,25 @@ def test_servo_speed_limit_moving_flag_and_quantisation():
     s.set_goal_angle(-0.5)  # a new goal mid-way starts from where the shaft is
     clock.advance(0.25)
     assert s.true_angle() == pytest.approx(round(1.0 / COUNT) * COUNT - 0.5, abs=1e-9)
+
+
+def test_servo_settles_off_the_goal_and_the_encoder_reads_it_in_whole_counts():
+    clock = SimClock()
+    s = SimServo(clock, ServoSpec(settle_sigma_counts=0.5), rng=np.random.default_rng(3))
+    off, read_err = [], []
+    for k in range(400):
+        goal = 0.3 + 0.001 * k
+        s.set_goal_angle(goal)
+        clock.advance(1.0)
+        assert not s.is_moving()
+        goal_counts = round(goal / COUNT)
+        off.append(s.true_angle() / COUNT - goal_counts)
+        angle, _ = s.present_angle()
+        assert angle / COUNT == pytest.approx(round(angle / COUNT), abs=1e-9)
+        read_err.append((angle - s.true_angle()) / COUNT)
+    assert np.std(off) == pytest.approx(0.5, rel=0.15)  # the settling error, in counts
+    assert max(np.abs(read_err)) <= 0.5 + 1e-9  # the encoder rounds to the nearest count
+    assert np.std(read_err) == pytest.approx(np.sqrt(1 / 12), rel=0.15)
 
 
 def test_servo_lost_replies_raise_and_are_counted():

@@ -67,7 +67,11 @@ def test_stations_hold_each_position_for_the_dwell():
     assert w.station_count(3) == 90
     assert w.pose(3, 0.1) == w.pose(3, 1.9)
     assert w.pose(3, 2.1) != w.pose(3, 1.9)
-    assert (w.pose(3, 1e6).x_m, w.pose(3, 1e6).y_m) == pytest.approx((10.0, 2.75))
+    # placed by hand: a few mm off each mark, the same placement for the whole dwell
+    assert (w.pose(3, 1e6).x_m, w.pose(3, 1e6).y_m) == pytest.approx((10.0, 2.75), abs=0.015)
+    offsets = np.array([[w.pose(3, 2.0 * k + 1).x_m - m[0], w.pose(3, 2.0 * k + 1).y_m - m[1]]
+                        for k, m in enumerate(sc.unit(3).trajectory["positions"])])
+    assert np.std(offsets) == pytest.approx(sc.landmark.placement_sigma_m, rel=0.25)
 
 
 def test_truth_and_twist():
