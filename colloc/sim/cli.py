@@ -32,7 +32,12 @@ def _parser():
     p.add_argument("--samples", type=int, help="lidar/bearing readings per observation")
     p.add_argument("--particles", type=int, default=4096, help="--measure unit: per target")
     p.add_argument("--mavlink-out", metavar="URL",
-                   help="stream the estimates as MAVLink (udpout:HOST:PORT), paced on sim time")
+                   help="stream the estimates as MAVLink (udpout:HOST:PORT, tcp:HOST:PORT), "
+                        "paced on the wall clock (an autopilot runs in real time)")
+    p.add_argument("--fast", action="store_true",
+                   help="--mavlink-out: as fast as the simulation runs (sim time, not paced)")
+    p.add_argument("--autopilot-type", choices=("generic", "ardupilot", "px4"),
+                   default="generic", help="--mavlink-out: the pose profile (docs/autopilot.md)")
     return p
 
 
@@ -70,7 +75,8 @@ def run(args) -> dict:
                 from colloc.mavlink.sim_out import open_sim_out
 
                 ids = [u.id for u in dynamic.select_units(sc, args.units).units if not u.anchor]
-                out = open_sim_out(args.mavlink_out, ids)
+                out = open_sim_out(args.mavlink_out, ids, realtime=not args.fast,
+                                   autopilot_type=args.autopilot_type)
             if kind == "track":
                 result = dynamic.run_track(sc, duration_s=args.duration, pose_out=out, **common)
             else:

@@ -441,3 +441,34 @@ def test_unit_toml_autopilot_type(tmp_path):
     with pytest.raises(ConfigError, match=r"\[mavlink\] origin_lla"):
         unit_config.from_dict({**data, "mavlink": {"origin_lla": [0, 0, 1]}},
                               tmp_path / "unit.toml")
+
+
+def test_sim_out_realtime_waits_for_the_wall_clock_and_fast_does_not(udp_port):
+    from colloc.mavlink.sim_out import open_sim_out
+
+    wall = {"t": 100.0}
+    slept = []
+
+    def sleep(dt):
+        slept.append(dt)
+        wall["t"] += dt
+
+    e = {2: PoseEstimate(2, 0, Pose2(0.0, 0.0, 0.0), np.eye(3) * 1e-3)}
+    paced = open_sim_out(f"udpout:127.0.0.1:{udp_port}", [2], realtime=True, sleep=sleep,
+                         monotonic=lambda: wall["t"])
+    fast = open_sim_out(f"udpout:127.0.0.1:{udp_port}", [2], sleep=sleep,
+                        monotonic=lambda: wall["t"])
+    try:
+        for k in range(100):  # 10 simulated seconds in 0.1 s steps, computed "instantly"
+            paced.step(100_000 * k, e)
+        assert wall["t"] == pytest.approx(100.0 + 9.9) and len(slept) == 99
+        wall["t"] += 5.0  # the simulation falls 5 s behind: it is not slowed further
+        paced.step(100_000 * 100, e)
+        assert paced.behind_s == pytest.approx(4.9)
+        slept.clear()
+        for k in range(100):
+            fast.step(100_000 * k, e)
+        assert slept == []
+    finally:
+        paced.close()
+        fast.close()

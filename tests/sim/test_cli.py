@@ -50,7 +50,7 @@ def test_mavlink_out_reaches_a_real_socket(capsys):
     port = sock.getsockname()[1]
     try:
         _run(capsys, ["swarm", "--units", "4", "--duration", "6", "--json",
-                      "--mavlink-out", f"udpout:127.0.0.1:{port}"])
+                      "--mavlink-out", f"udpout:127.0.0.1:{port}", "--fast"])
         mav = common.MAVLink(None)
         names = set()
         sysids = set()
