@@ -116,10 +116,11 @@ class Hub:
             self.tlog = TlogWriter(chosen)
             Path(chosen + ".json").write_text(json.dumps(swarm.to_record(cfg), indent=1))
             signing_state = tlog_path + ".signing"  # one per configured log, across sessions
-        # a small batch per step keeps pose deadlines while a burst is drained
+        # a small batch per step keeps pose deadlines while a burst is drained: 32
+        # observations cost the engine a few ms (256 took longer than a 30 Hz period)
         try:
             self.listener = ObservationListener(
-                cfg.listen, key, tlog=self.tlog, max_datagrams=256, accept_types=_hub_types(),
+                cfg.listen, key, tlog=self.tlog, max_datagrams=32, accept_types=_hub_types(),
                 capture_window_s=(CAPTURE_PAST_S, CAPTURE_FUTURE_S), clock_us=self.clock_us,
                 signing_state=signing_state)
         except CollocError:
