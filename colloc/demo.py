@@ -387,7 +387,7 @@ def _stop(proc: subprocess.Popen, wait_s: float = 5.0) -> None:
 
 
 def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_path: Path,
-        log=sys.stdout) -> dict:
+        log=sys.stdout, hub_args: tuple[str, ...] = (), extra_env: dict | None = None) -> dict:
     from colloc.mavlink.keys import generate_key
     from colloc.sim import scenario as scenario_mod
 
@@ -406,12 +406,13 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
     sink.start()
     forger = Forger(hub_port, ap_port)
     epoch_us = time.time_ns() // 1000 + 2_000_000  # world time 0, once every process is up
-    env = dict(os.environ, PYTHONUNBUFFERED="1", **{EPOCH_ENV: str(epoch_us)})
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **{EPOCH_ENV: str(epoch_us)},
+               **(extra_env or {}))
     procs = []
     dead_units: dict[int, int] = {}
     with open(out_dir / "hub.log", "w") as hub_log:
         hub = subprocess.Popen([sys.executable, "-m", "colloc.hub", "--config", str(swarm_path),
-                                "--duration", str(duration_s + 6.0)],
+                                "--duration", str(duration_s + 6.0), *hub_args],
                                stdout=hub_log, stderr=subprocess.STDOUT, env=env)
         procs.append(hub)
         for u in scn.units:
@@ -473,6 +474,15 @@ def validate(args) -> Path:
     if kind != "swarm":
         raise ConfigError(f"--scenario {args.scenario}: the demo runs swarm scenarios, not "
                           f"{kind!r}")
+    if getattr(args, "view", None) is not None or getattr(args, "record", None):
+        from colloc.view.live import import_rerun
+
+        import_rerun()  # the extra is there, or a ConfigError that says how to get it
+        if args.view is not None and not 1024 <= args.view < 65535:
+            raise ConfigError(f"--view {args.view}: a port from 1024 to 65534 (data on PORT+1)")
+        if args.record and not Path(args.record).resolve().parent.is_dir():
+            raise ConfigError(f"--record {args.record}: folder "
+                              f"{Path(args.record).resolve().parent} does not exist")
     out_dir = Path(args.out).resolve()
     if out_dir.exists() and not out_dir.is_dir():
         raise ConfigError(f"--out {args.out}: exists and is not a folder")
@@ -480,6 +490,26 @@ def validate(args) -> Path:
     if blocker is not None and not blocker.is_dir():
         raise ConfigError(f"--out {args.out}: {blocker} is a file, not a folder")
     return out_dir
+
+
+def _view_setup(args, log):
+    """--view: this process serves the viewer and the hub sends to it (with the world's truth);
+    --record: the hub saves the recording. Returns (hub arguments, environment, server)."""
+    if args.view is None and not args.record:
+        return (), None, None
+    import uuid
+
+    from colloc.view import live
+
+    recording_id = str(uuid.uuid4())
+    hub_args = ["--sim-truth", str(args.scenario), "--sim-seed", str(args.seed)]
+    server = None
+    if args.view is not None:
+        server = live.serve(args.view, recording_id, out=log)
+        hub_args += ["--view", server[1]]
+    if args.record:
+        hub_args += ["--record", str(Path(args.record).resolve())]
+    return tuple(hub_args), {live.RECORDING_ENV: recording_id}, server
 
 
 def main(argv: list[str]) -> int:
@@ -491,14 +521,21 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--scenario", default=str(DEMO_SCENARIO), help="a swarm scenario file")
     parser.add_argument("--json", action="store_true",
                         help="print the report as one JSON document (all else on stderr)")
+    parser.add_argument("--view", nargs="?", const=9090, type=int, metavar="PORT",
+                        help="live view in the browser (pip install 'colloc[view]'): served on "
+                             "PORT (default 9090; data on PORT+1), the URL printed")
+    parser.add_argument("--record", metavar="FILE.rrd",
+                        help="save the live view as a Rerun recording (`rerun FILE.rrd`)")
     args = parser.parse_args(argv)
     out_dir = validate(args)
     # with --json stdout carries the JSON document only
     log = sys.stderr if args.json else sys.stdout
+    hub_args, extra_env, server = _view_setup(args, log)
     print(f"colloc demo: {Path(args.scenario).name}, each unit a colloc-unit --sim process, "
           f"signed MAVLink on loopback, {args.duration:.0f} s; output in {out_dir}", file=log,
           flush=True)
-    report = run(args.duration, out_dir, args.seed, args.particles, Path(args.scenario), log=log)
+    report = run(args.duration, out_dir, args.seed, args.particles, Path(args.scenario), log=log,
+                 hub_args=hub_args, extra_env=extra_env)
     robots = {uid: {k: v for k, v in r.items() if not k.startswith("_")}
               for uid, r in report["robots"].items()}
     (out_dir / "report.json").write_text(json.dumps({**report, "robots": robots}, indent=1))
@@ -507,4 +544,11 @@ def main(argv: list[str]) -> int:
     else:
         print_table(report)
         print(f"plots: {', '.join(report['plots'])}; report: {out_dir / 'report.json'}")
+    if server is not None and sys.stdin.isatty():  # a person is watching: keep the map up
+        print(f"live view still at {server[2]} -- Ctrl-C to quit", file=log, flush=True)
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            pass
     return 0
