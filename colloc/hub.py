@@ -43,7 +43,7 @@ _STATE_NAMES = {0: "idle", 1: "search", 2: "track", 3: "lost", 4: "FAULT"}
 # reorder buffer and every later observation behind it
 CAPTURE_PAST_S = 10.0
 CAPTURE_FUTURE_S = 2.0
-POLL_BUDGET_S = 0.01  # at most this much receiving between pose deadlines
+POLL_BUDGET_S = 0.005  # at most about this much receiving per turn
 
 
 def _hub_types() -> frozenset[int]:
@@ -167,7 +167,10 @@ class Hub:
         now = time.monotonic()
         wait = max(0.0, min([max_wait_s, *(d - now for d in deadlines)]))
         fused = 0
-        self.listener.poll(wait, budget_s=POLL_BUDGET_S)
+        # what is due goes out before the receiving: a flood must not make a pose late
+        self.listener.wait(wait)
+        self._send_due()
+        self.listener.poll(0.0, budget_s=POLL_BUDGET_S)
         # in arrival order, which is the tlog's: replay feeds the engine the same sequence
         for obs in self.listener.arrivals:
             if not isinstance(obs, Observation):
@@ -192,16 +195,20 @@ class Hub:
                     self.last_fix_us[uid] = max(self.last_fix_us.get(uid, 0), obs.t_capture_us)
             else:
                 self.rejected += 1
-        now = time.monotonic()
-        for uid, streamer in self.streamers.items():
-            if streamer.run_pending(now):
-                self._pose_rate[uid].add(now)
+        now = self._send_due()
         if self.tlog is not None:
             self.tlog.maybe_flush()  # a kill -9 loses at most the flush period
         if self.cfg.status_period_s > 0 and now >= self._next_status:
             self._next_status = now + self.cfg.status_period_s
             self.print_status(now)
         return fused
+
+    def _send_due(self) -> float:
+        now = time.monotonic()
+        for uid, streamer in self.streamers.items():
+            if streamer.run_pending(now):
+                self._pose_rate[uid].add(now)
+        return now
 
     def _message(self, msg) -> None:
         kind, sender = msg.get_type(), msg.get_srcSystem()

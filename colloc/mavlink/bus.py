@@ -366,6 +366,12 @@ class ObservationListener:
             out.append(obs)
             self.arrivals.append(obs)
 
+    def wait(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for a datagram; True if one is there (nothing is read)."""
+        if timeout_s <= 0.0:
+            return False
+        return bool(select.select([self._sock], [], [], timeout_s)[0])
+
     def poll(self, timeout_s: float = 0.0, budget_s: float | None = None) -> list[Observation]:
         """Read what has arrived (waiting up to ``timeout_s`` for the first datagram), for at
         most ``budget_s`` of work once reading (what is left stays queued for the next poll)."""
@@ -387,7 +393,7 @@ class ObservationListener:
                 self.counters["oversize"] += 1  # a unit sends one frame a datagram
             for frame in frames:
                 self._handle(frame, out)
-            if end is not None and i % 8 == 7 and time.monotonic() > end:
+            if end is not None and i % 4 == 3 and time.monotonic() > end:
                 break
         if self._verifier is not None:
             self._verifier.maybe_save()

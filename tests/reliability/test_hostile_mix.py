@@ -138,7 +138,10 @@ def test_hub_under_the_hostile_mix(tmp_path):
         out_json = tmp_path / "attack.json"
         attacker = subprocess.Popen(
             [sys.executable, str(HERE / "hostile_traffic.py"), str(ports["listen"]), key.hex(),
-             str(cap_file), str(ATTACK_S), str(out_json)], stderr=subprocess.PIPE)
+             str(cap_file), str(ATTACK_S), str(out_json)], stderr=subprocess.PIPE,
+            # it stands for another machine: on this (small, shared) host it must not take the
+            # hub's share of the CPU, or the test measures the scheduler, not the hub
+            preexec_fn=lambda: os.nice(10))
         t_start = time.monotonic()
         while attacker.poll() is None:
             hub.step()
