@@ -121,6 +121,9 @@ class Ros2Bridge:
         self._period_s = 1.0 / self.cfg.rate_hz
         self._next_pose = self._next_markers = self._next_diag = time.monotonic()
         self._last: dict[int, object] = {}
+        # as the autopilot streams: the robot's reference point, not the sensor's axis
+        self._mounts = {u.unit_id: (u.mount_offset_m, u.mount_yaw_rad, u.z_m)
+                        for u in hub.cfg.units}
 
     # wheel odometry in ---------------------------------------------------------------------
     def _odometry_callback(self, uid: int):
@@ -171,21 +174,26 @@ class Ros2Bridge:
         from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
         from nav_msgs.msg import Odometry
 
+        from colloc.mavlink.pose_out import robot_pose_from_sensor
+
         transforms = []
         for uid in self.robots:
             est = self.hub.estimate(uid, t_us)  # recorded in the tlog: replay makes it too
             if est is None or not est.valid:
                 continue  # no fix, or lost: nothing a ROS consumer should fuse
-            self._last[uid] = est
-            phi = float(est.pose.phi_rad)
+            self._last[uid] = est  # the sensor's pose: where its landmark is (markers)
+            offset, mount_yaw, z_m = self._mounts.get(uid, ((0.0, 0.0, 0.0), 0.0, 0.0))
+            pose2, cov3 = robot_pose_from_sensor(est, offset, mount_yaw)
+            phi = float(pose2.phi_rad)
             qx, qy, qz, qw = layout.yaw_quaternion(phi)
-            cov = layout.covariance_6x6(est.cov)
+            cov = layout.covariance_6x6(cov3)
             odo = Odometry()
             _stamp(odo.header.stamp, est.t_us)
             odo.header.frame_id = self.cfg.map_frame
             odo.child_frame_id = self.cfg.frame(uid)
             p = odo.pose.pose
-            p.position.x, p.position.y = float(est.pose.x_m), float(est.pose.y_m)
+            p.position.x, p.position.y, p.position.z = (float(pose2.x_m), float(pose2.y_m),
+                                                        float(z_m))
             p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = qx, qy, qz, qw
             odo.pose.covariance = cov
             vx, vy = layout.body_velocity(est.vel_mps, phi)
@@ -205,6 +213,7 @@ class Ros2Bridge:
                 tf.child_frame_id = odo.child_frame_id
                 tf.transform.translation.x = p.position.x
                 tf.transform.translation.y = p.position.y
+                tf.transform.translation.z = p.position.z
                 tf.transform.rotation = p.orientation
                 transforms.append(tf)
         if transforms:

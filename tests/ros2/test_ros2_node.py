@@ -26,6 +26,7 @@ KEY = bytes(range(32))
 ANCHORS = {1: (0.0, 0.0, 0.0), 2: (4.0, 0.0, math.pi / 2)}
 ROBOT, TRUTH = 3, (2.0, 1.5, 0.3)
 RATE_HZ = 20.0
+MOUNT_FORWARD_M = 0.1  # the unit sits 10 cm ahead of the robot's reference point
 
 CONFIG = """
 [swarm]
@@ -40,6 +41,7 @@ base_frame = "{{robot}}/base_link"
 
 [[unit]]
 id = 3
+mount_offset_m = [{mount}, 0.0, 0.0]
 
 [[anchor]]
 id = 1
@@ -86,7 +88,8 @@ def test_ros2_node_publishes_poses_frames_covariance_rate(tmp_path, monkeypatch)
     port = _free_port()
     (tmp_path / "swarm.key").write_text(KEY.hex())
     (tmp_path / "swarm.toml").write_text(CONFIG.format(port=port, rate=RATE_HZ,
-                                                       phi2=ANCHORS[2][2]))
+                                                       phi2=ANCHORS[2][2],
+                                                       mount=MOUNT_FORWARD_M))
     # a DDS domain of its own: other ROS tests on this machine must not cross-talk
     env = dict(os.environ, ROS_DOMAIN_ID=str(1 + os.getpid() % 100),
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
@@ -149,9 +152,12 @@ def test_ros2_node_publishes_poses_frames_covariance_rate(tmp_path, monkeypatch)
     last = odom[-1]
     # REP-105 frames, as configured
     assert last.header.frame_id == "map" and last.child_frame_id == f"robot{ROBOT}/base_link"
-    # values: exact sightings from two anchors put the robot at its true pose
+    # values: exact sightings from two anchors put the unit at its true pose; the message
+    # carries the robot's reference point, the mount offset behind it
     p = last.pose.pose
-    assert math.hypot(p.position.x - TRUTH[0], p.position.y - TRUTH[1]) < 0.05
+    robot_xy = (TRUTH[0] - MOUNT_FORWARD_M * math.cos(TRUTH[2]),
+                TRUTH[1] - MOUNT_FORWARD_M * math.sin(TRUTH[2]))
+    assert math.hypot(p.position.x - robot_xy[0], p.position.y - robot_xy[1]) < 0.03
     yaw = 2 * math.atan2(p.orientation.z, p.orientation.w)
     assert abs(math.remainder(yaw - TRUTH[2], 2 * math.pi)) < 0.05
     # the fused covariance in ROS's 6x6 layout over (x, y, z, roll, pitch, yaw)
