@@ -257,24 +257,28 @@ def test_a_hub_restarted_on_an_existing_tlog_starts_a_new_one(config, key, capsy
         assert result["identical"] and result["observations"] > 5
 
 
-def test_kill_9_loses_at_most_the_flush_period(config, key):
+def test_kill_9_loses_at_most_the_flush_period(tmp_path, key):
     """A real SIGKILL of a hub process: every observation it took more than the flush period
-    (200 ms) before the kill is in the tlog."""
-    tmp, ports, write = config
-    path = write()
+    (200 ms) before the kill is in the tlog. No pose streams: nothing written after the
+    observations pushes them out of the file buffer (it used to hold up to 8 kB)."""
+    (tmp_path / "swarm.key").write_text(key.hex())
+    (tmp_path / "swarm.key").chmod(0o600)
+    port = free_udp_port()
+    path = tmp_path / "swarm.toml"
+    path.write_text(CONFIG.format(lag=0.0, listen=port, autopilot=9).replace(
+        'autopilot = "udpout:127.0.0.1:9"\n', ""))
+    tlog = tmp_path / "hub.tlog"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "colloc.hub", "--config", str(path),
                              "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            env=env, cwd=str(tmp))
-    pub = ObservationPublisher([f"udpout:127.0.0.1:{ports['listen']}"], key, system_id=1)
-    tlog = tmp / "hub.tlog"
+                            env=env, cwd=str(tmp_path))
+    pub = ObservationPublisher([f"udpout:127.0.0.1:{port}"], key, system_id=1)
     try:
         deadline = time.monotonic() + 60.0  # the child's imports, on a loaded machine
-        while time.monotonic() < deadline and not (tlog.exists() and tlog.stat().st_size):
+        while time.monotonic() < deadline and not (tmp_path / "hub.tlog.json").exists():
             assert proc.poll() is None, proc.stderr.read()
-            pub.send(sighting(2))  # until it listens (its first pose records get flushed)
             time.sleep(0.05)
-        assert tlog.stat().st_size > 0
+        time.sleep(1.0)  # the sidecar is written just before the hub binds its socket
         sent = [sighting(2, now_us() + i) for i in range(30)]
         for obs in sent:
             pub.send(obs)
