@@ -366,7 +366,13 @@ def _build(args) -> Hub:
     key = load_key(cfg.key_file) if cfg.key_file else None
     if key is None:
         print("colloc-hub: no key_file: accepting UNSIGNED observations", file=sys.stderr)
-    return Hub(cfg, key=key, out=None if args.quiet else sys.stdout, tlog_path=args.tlog)
+    hub = Hub(cfg, key=key, out=None if args.quiet else sys.stdout, tlog_path=args.tlog)
+    lst = hub.listener
+    if lst.rcvbuf_bytes < lst.rcvbuf_requested:  # Linux reports twice what it keeps
+        print(f"colloc-hub: UDP receive buffer {lst.rcvbuf_bytes // 2048} kB, asked for "
+              f"{lst.rcvbuf_requested // 1024} kB: a burst past it is dropped by the kernel "
+              f"(counted, status line 'kernel'); raise net.core.rmem_max", file=sys.stderr)
+    return hub
 
 
 if __name__ == "__main__":

@@ -262,6 +262,7 @@ class ObservationListener:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         # several fusion nodes on one host share the broadcast port
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.rcvbuf_requested = rcvbuf_bytes
         self.rcvbuf_bytes = self._size_rcvbuf(rcvbuf_bytes)
         try:
             if ep.kind == "mcast":
