@@ -82,7 +82,7 @@ def cross_track(p, a, b) -> float:
 
 
 def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 150.0,
-        reach_m: float = 0.4, seed: int = 14, log=print) -> dict:
+        reach_m: float = 0.4, seed: int = 14, log=print, model: str = "rover-skid") -> dict:
     from colloc.mavlink.pose_out import PoseStreamer
     from colloc.mavlink.swarm import anchor_estimate
     from colloc.sitl import HOME_LLA, Sitl
@@ -92,7 +92,7 @@ def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 15
                                               for uid, (x, y, phi) in ANCHORS.items()})
     corners = [(0.0, 0.0), (side_m, 0.0), (side_m, side_m), (0.0, side_m)]  # (north, east)
     rec = {"truth": [], "ekf": [], "colloc": [], "leg": []}
-    with Sitl(workdir, params=SITL_PARAMS, model="rover-skid") as s:
+    with Sitl(workdir, params=SITL_PARAMS, model=model) as s:
         streamer = PoseStreamer(f"tcp:127.0.0.1:{s.companion_port}", ROBOT,
                                 autopilot_type="ardupilot", origin_lla=HOME_LLA,
                                 source=lambda t_us: engine.estimate(ROBOT, t_us))

@@ -337,6 +337,7 @@ def write_plots(report: dict, scn, seed: int, epoch_us: int, out_dir: Path) -> l
     fig, ax = plt.subplots(figsize=(8, 6.5))
     fig2, (ax_e, ax_y) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    unknown_drawn = False
     for k, (uid, r) in enumerate(report["robots"].items()):
         colour = colours[k % len(colours)]
         rows = r["_rows"]
@@ -361,13 +362,23 @@ def write_plots(report: dict, scn, seed: int, epoch_us: int, out_dir: Path) -> l
                                  color=colour, lw=0.8))
         t = np.array([row[0] for row in rows])
         ax_e.plot(t, [row[1] for row in rows], ".", ms=2, color=colour, label=label)
-        ax_y.plot(t, np.degrees([row[2] for row in rows]), ".", ms=2, color=colour)
+        # a pose whose yaw sigma says "unknown" has a meaningless yaw error: drawn apart, not as
+        # a heading error (the table counts only the claimed ones)
+        known = np.array([row[3].yaw_sigma_rad < HEADING_CLAIMED_RAD for row in rows])
+        yaw_deg = np.degrees([row[2] for row in rows])
+        ax_y.plot(t[known], yaw_deg[known], ".", ms=2, color=colour)
+        if (~known).any():
+            ax_y.plot(t[~known], yaw_deg[~known], "x", ms=3, color="0.6",
+                      label="yaw unknown (sigma > 45 deg)" if not unknown_drawn else None)
+            unknown_drawn = True
     ax.set(xlabel="x (east) [m]", ylabel="y (north) [m]", aspect="equal",
            title="colloc demo: truth, fused poses and 2-sigma covariance ellipses")
     ax.legend(fontsize=7, loc="best")
     ax_e.set(ylabel="position error [m]", title="error of the poses received by the autopilot")
     ax_y.set(xlabel="world time [s]", ylabel="heading error [deg]")
     ax_e.legend(fontsize=7)
+    if unknown_drawn:
+        ax_y.legend(fontsize=7)
     paths = [out_dir / "map.png", out_dir / "error_over_time.png"]
     fig.savefig(paths[0], dpi=110, bbox_inches="tight")
     fig2.savefig(paths[1], dpi=110, bbox_inches="tight")
@@ -513,7 +524,14 @@ def _view_setup(args, log):
 
 
 def main(argv: list[str]) -> int:
+    if any(a == "--autopilot" or a.startswith("--autopilot=") for a in argv):
+        from colloc import autopilot_demo  # a robot as an ArduPilot SITL vehicle (issue 14)
+
+        return autopilot_demo.main(argv)
     parser = argparse.ArgumentParser(prog="colloc demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--autopilot", choices=["ardupilot"],
+                        help="instead: one robot as an ArduPilot Rover SITL vehicle driving a "
+                             "square in GUIDED on colloc's pose (colloc.autopilot_demo)")
     parser.add_argument("--duration", type=float, default=50.0, help="seconds of world time")
     parser.add_argument("--out", default="colloc-demo", help="folder for logs, tlog and plots")
     parser.add_argument("--seed", type=int, default=0)
