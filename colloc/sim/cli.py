@@ -41,6 +41,9 @@ def _parser():
     return p
 
 
+PLOTTED = ("stationary", "track", "swarm")  # the kinds colloc.sim.plots draws
+
+
 def _positive(name, value):
     if value is not None and value <= 0:
         raise ConfigError(f"--{name} must be > 0, got {value}")
@@ -57,6 +60,9 @@ def run(args) -> dict:
         raise ConfigError(f"--mavlink-out streams moving units' poses (track, swarm), not {kind!r}")
     if args.plots and Path(args.plots).exists() and not Path(args.plots).is_dir():
         raise ConfigError(f"--plots {args.plots}: exists and is not a folder")
+    if args.plots and kind not in PLOTTED:  # said before the run, not silently after it
+        raise ConfigError(f"--plots: {kind!r} scenarios have no figures (plotted: "
+                          f"{', '.join(PLOTTED)}); its numbers are in the output")
     common = {"seed": args.seed, "mode": args.measure, "particles": args.particles}
     out = None
     try:

@@ -8,6 +8,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import colloc
@@ -192,3 +193,72 @@ def test_progress_bar_only_on_a_terminal_and_never_with_json():
     assert "colloc sim [" in text and "100%" in text and text.endswith("\r\x1b[K")
     progress.update(1, 2)  # no bar open: nothing happens
     assert stream.getvalue() == text
+
+
+def test_sim_plots_for_a_kind_without_figures_is_said_up_front(tmp_path, capsys):
+    _clear_error(["sim", "intercal", "--plots", str(tmp_path / "p")], capsys,
+                 "'intercal' scenarios have no figures")
+    assert not (tmp_path / "p").exists()
+
+
+def test_progress_bar_on_a_terminal_for_sim():
+    """stderr on a pseudo-terminal (a person watching): the bar is drawn there, stdout is clean."""
+    import os
+    import pty
+
+    primary, secondary = pty.openpty()
+    try:
+        run = subprocess.run([sys.executable, "-m", "colloc", "sim", "paper-zigzag",
+                              "--duration", "2"], stdout=subprocess.PIPE, stderr=secondary,
+                             text=True, timeout=120)
+        os.close(secondary)
+        secondary = None
+        err = b""
+        while True:
+            try:
+                chunk = os.read(primary, 65536)
+            except OSError:  # EIO: the writer is gone and everything was read
+                break
+            if not chunk:
+                break
+            err += chunk
+    finally:
+        if secondary is not None:
+            os.close(secondary)
+        os.close(primary)
+    assert run.returncode == 0
+    assert b"colloc sim [" in err and b"%" in err
+    assert "\r" not in run.stdout and run.stdout.startswith("scenario paper-zigzag")
+
+
+def test_demo_heading_plot_sets_unknown_yaw_apart(tmp_path, monkeypatch):
+    import math
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.axes import Axes
+
+    from colloc import demo
+    from colloc.sim import scenario
+
+    labels = []
+    original = Axes.plot
+
+    def plot(self, *args, **kwargs):
+        labels.append(kwargs.get("label"))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(Axes, "plot", plot)
+    scn = scenario.load(demo.DEMO_SCENARIO)
+
+    def row(t_s, yaw_sigma_rad):
+        s = demo.PoseSample(0, 0, 1.0, 1.0, 0.0, np.eye(2) * 1e-4, yaw_sigma_rad, 0, 0)
+        return (t_s, 0.01, math.radians(120.0), s, np.zeros(2))
+
+    rows = [row(9.0, 3.0), row(10.0, 0.01)]  # first yaw unknown (sigma ~ pi), then known
+    report = {"robots": {u.id: {"anchor": u.anchor, "_rows": rows if u.id == 3 else []}
+                         for u in scn.units}}
+    paths = demo.write_plots(report, scn, 0, 0, tmp_path)
+    assert all(p.stat().st_size > 1000 for p in paths)
+    assert labels.count("yaw unknown (sigma > 45 deg)") == 1
