@@ -91,19 +91,26 @@ class JumpVideo:
 def measure(video: JumpVideo, tracker, tol_px: float | None = None) -> list[Jump]:
     """Run ``tracker`` (a fresh ``colloc.tracker.Tracker``, pair 0 the landmark) over ``video``;
     one Jump per reappearance."""
+    return measure_many(video, [tracker], tol_px)[0]
+
+
+def measure_many(video: JumpVideo, trackers, tol_px: float | None = None) -> list[list[Jump]]:
+    """``measure`` for several trackers on the same frames (each frame rendered once)."""
     tol = max(3.0, video.radius_px) if tol_px is None else tol_px
-    found: dict[int, int] = {}
+    found: list[dict[int, int]] = [{} for _ in trackers]
     for i in range(len(video)):
-        det = tracker.step(video.frame(i))[0]
+        frame = video.frame(i)
         t = video.truth(i)
-        if i < video.hold or t is None:
-            continue
-        k, r = divmod(i - video.hold, video.period)
-        if k not in found and det.detected and math.hypot(det.u - t[0], det.v - t[1]) <= tol:
-            found[k] = r - video.away
+        for tracker, got in zip(trackers, found, strict=True):
+            det = tracker.step(frame)[0]
+            if i < video.hold or t is None:
+                continue
+            k, r = divmod(i - video.hold, video.period)
+            if k not in got and det.detected and math.hypot(det.u - t[0], det.v - t[1]) <= tol:
+                got[k] = r - video.away
     limit = video.hold  # never found while it stayed: counted as its whole stay (censored)
-    return [Jump(video.photo, video.radius_px, *video.positions[k + 1], found.get(k, limit))
-            for k in range(video.jumps)]
+    return [[Jump(video.photo, video.radius_px, *video.positions[k + 1], got.get(k, limit))
+             for k in range(video.jumps)] for got in found]
 
 
 def summary(jumps: list[Jump]) -> dict:
@@ -114,13 +121,23 @@ def summary(jumps: list[Jump]) -> dict:
 
 
 def run(make_tracker, seeds=(0,), radii=RADII_PX, photos=PHOTOS, jumps: int = 6,
-        hold: int = 40) -> list[Jump]:
+        hold: int = 40, pair=("green", "red")) -> list[Jump]:
     """Every (seed, photo, radius) video through a fresh tracker from ``make_tracker()``."""
-    out = []
+    return run_many([make_tracker], seeds, radii, photos, jumps, hold, pair)[0]
+
+
+def run_many(makers, seeds=(0,), radii=RADII_PX, photos=PHOTOS, jumps: int = 6,
+             hold: int = 40, pair=("green", "red")) -> list[list[Jump]]:
+    """``run`` for several tracker factories on the same videos."""
+    out: list[list[Jump]] = [[] for _ in makers]
     for seed in seeds:
         for photo in photos:
             for r in radii:
-                out += measure(JumpVideo(photo, r, seed, jumps=jumps, hold=hold), make_tracker())
+                video = JumpVideo(photo, r, seed, jumps=jumps, hold=hold, top=pair[0],
+                                  bottom=pair[1])
+                for acc, got in zip(out, measure_many(video, [m() for m in makers]),
+                                    strict=True):
+                    acc += got
     return out
 
 
@@ -138,6 +155,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--jumps", type=int, default=6)
     ap.add_argument("--no-search", action="store_true", help="turn the global search off")
+    ap.add_argument("--pair", default="green/red", help="the landmark's top/bottom colours")
     args = ap.parse_args(argv)
 
     def make():
@@ -150,9 +168,11 @@ def main(argv=None) -> int:
 
             params = replace(params or PFParams.for_particles(args.particles),
                              search_fraction=0.0)
-        return Tracker(particles=args.particles, backend=args.backend, seed=7, params=params)
+        return Tracker([pair], particles=args.particles, backend=args.backend, seed=7,
+                       params=params)
 
-    jumps = run(make, seeds=range(args.seeds), jumps=args.jumps)
+    pair = tuple(args.pair.split("/"))
+    jumps = run(make, seeds=range(args.seeds), jumps=args.jumps, pair=pair)
     out = summary(jumps)
     out["by_radius"] = {str(r): summary([j for j in jumps if j.radius_px == r]) for r in RADII_PX}
     out["by_photo"] = {p: summary([j for j in jumps if j.photo == p]) for p in PHOTOS}

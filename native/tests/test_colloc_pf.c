@@ -231,6 +231,55 @@ static void test_tracks_transition(void)
     free_fixture(&f);
 }
 
+/* The global search of a lost target: seeds in the block's grid cells, none without a
+ * transition, and the landmark found in a few frames from a uniform start. */
+static void test_search(void)
+{
+    fixture f = make_fixture(1), empty = make_fixture(0);
+    colloc_pf_params p = default_params();
+    p.search_fraction = 0.25f;
+    const colloc_image im = {f.img, W, H, (size_t)W * 3}, im0 = {empty.img, W, H, (size_t)W * 3};
+    uint32_t seeded = 99;
+    for (size_t i = 0; i < 5 * (size_t)N; ++i) {
+        f.scratch[i] = -1.0f;
+    }
+    CHECK(colloc_pf_search(&p, 7, 3, 0, N, &im, f.classes, f.cum, f.scratch, &seeded)
+          == COLLOC_OK);
+    CHECK(seeded == N / 4);
+    int inside = 1;
+    for (uint32_t i = 0; i < seeded; ++i) {
+        /* grid columns 70..86 and row 58 (green) over 62 (red) see the block */
+        inside &= f.scratch[i] >= 68.0f && f.scratch[i] < 88.0f;
+        inside &= f.scratch[N + i] >= 58.0f && f.scratch[N + i] < 62.0f;
+        inside &= f.scratch[2 * N + i] == 0.0f && f.scratch[3 * N + i] == 0.0f;
+        inside &= f.scratch[4 * N + i] >= p.scale_min_px && f.scratch[4 * N + i] <= p.scale_max_px;
+    }
+    CHECK(inside);
+    CHECK(f.scratch[seeded] == -1.0f && f.scratch[4 * N + seeded] == -1.0f); /* only [0, K) */
+    CHECK(colloc_pf_search(&p, 7, 3, 0, N, &im0, empty.classes, f.cum, f.scratch, &seeded)
+          == COLLOC_OK);
+    CHECK(seeded == 0);
+    CHECK(colloc_pf_search(&p, 7, 3, 0, N, &im, f.classes, NULL, f.scratch, &seeded)
+          == COLLOC_ERR_NULL);
+    colloc_pf_params bad = p;
+    bad.search_step_px = 0;
+    CHECK(colloc_pf_search(&bad, 7, 3, 0, N, &im, f.classes, f.cum, f.scratch, &seeded)
+          == COLLOC_ERR_PARAM);
+    bad.search_fraction = 0.0f; /* off: the step does not matter, nothing is written */
+    CHECK(colloc_pf_search(&bad, 7, 3, 0, N, &im, f.classes, f.cum, f.scratch, &seeded)
+          == COLLOC_OK);
+    CHECK(seeded == 0);
+    /* a uniform start finds the block within 3 frames (test_tracks_transition allows 30) */
+    CHECK(colloc_pf_init(&p, 9, 2, N, W, H, f.state, f.lost) == COLLOC_OK);
+    f.det[5] = 0.0;
+    for (uint32_t frame = 0; frame < 3 && f.det[5] != 1.0; ++frame) {
+        CHECK(step(&f, &p, frame, 2) == COLLOC_OK);
+    }
+    CHECK(f.det[5] == 1.0 && fabs(f.det[0] - 80.0) < 3.0 && fabs(f.det[1] - 60.0) < 3.0);
+    free_fixture(&f);
+    free_fixture(&empty);
+}
+
 /* Every SIMD level (AVX2, AVX-512F) gives the portable loop's states and detections, bit for
  * bit, with N a multiple of the vector widths and not (the tails of every loop run). */
 static void test_simd_matches_scalar(void)
@@ -388,6 +437,7 @@ int main(void)
     test_init_ranges();
     test_identity_on_equal_weights();
     test_tracks_transition();
+    test_search();
     test_simd_matches_scalar();
     test_classmap_matches_direct();
     test_classmap_step_parity();

@@ -127,7 +127,9 @@ def test_native_backend_checks_and_status(scene):
 @pytest.mark.parametrize("bad", [dict(weight_hi=2.5), dict(velocity_damping=float("nan")),
                                  dict(scale_max_px=float("nan")), dict(sigma_pos_px=-1.0),
                                  dict(scale_min_px=0.0), dict(reseed_fraction=1.5),
-                                 dict(scale_max_px=1e6), dict(weight_lo=0)])
+                                 dict(scale_max_px=1e6), dict(weight_lo=0),
+                                 dict(search_fraction=-0.1), dict(search_fraction=1.5),
+                                 dict(search_step_px=0), dict(search_step_px=2.0)])
 def test_bad_params_are_refused(bad):
     with pytest.raises(ConfigError):
         Tracker(particles=100, params=PFParams(**bad))
