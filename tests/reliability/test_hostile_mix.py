@@ -187,12 +187,12 @@ def test_hub_under_the_hostile_mix(tmp_path):
             expected[counter] = expected.get(counter, 0) + per * sent[kind]
     got = {k: c[k] for k in expected}
     # a truncated frame's tail bytes may hold a 0xFE and a small length: a MAVLink 1 "frame"
-    # that is split out and ignored, and the junk after it one more malformed run
+    # that is split out and ignored, and any junk after it one more malformed run
     embedded = got["ignored_type"] - expected["ignored_type"]
-    assert 0 <= embedded <= sent["truncated"] // 20
-    assert got["malformed"] - expected["malformed"] == embedded
+    junk_after = got["malformed"] - expected["malformed"]
+    assert 0 <= junk_after <= embedded <= sent["truncated"] // 20
     expected["ignored_type"] += embedded
-    expected["malformed"] += embedded
+    expected["malformed"] += junk_after
     if kernel == 0:
         assert got == expected, (got, expected)
         assert c["accepted"] == genuine[0]
@@ -220,3 +220,69 @@ def test_hub_under_the_hostile_mix(tmp_path):
     out = os.environ.get("COLLOC_RELIABILITY_JSON")
     if out:
         Path(out).write_text(json.dumps(figures, indent=1))
+
+
+BLAST = r"""
+import socket, sys, time
+sys.path.insert(0, sys.argv[4])
+from hostile_traffic import Mix
+port, rate, seconds = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+blob = Mix(bytes(32), [b"x"]).frame("oversize")
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+t0, k = time.monotonic(), 0
+while time.monotonic() < t0 + seconds:
+    while k < int((time.monotonic() - t0) * rate) + 1:
+        s.sendto(blob, ("127.0.0.1", port))
+        k += 1
+    time.sleep(0.002)
+print(k)
+"""
+
+
+@pytest.mark.timeout(60)
+def test_200_oversize_fake_signed_datagrams_a_second_keep_the_pose_rate(tmp_path):
+    """65 kB datagrams of fake-signed frames at 200/s used to drop the stream to 0.6 Hz."""
+    key = bytes(range(32))
+    (tmp_path / "swarm.key").write_text(key.hex())
+    (tmp_path / "swarm.key").chmod(0o600)
+    ports = {"listen": _port(), "ap2": _port(), "ap3": _port()}
+    (tmp_path / "swarm.toml").write_text(CONFIG.format(rate=RATE_HZ, **ports))
+    hub = Hub(swarm.load(tmp_path / "swarm.toml"), key=key, out=None)
+    sinks = {2: Sink(ports["ap2"]), 3: Sink(ports["ap3"])}
+    for s in sinks.values():
+        s.start()
+    pub = ObservationPublisher([f"udpout:127.0.0.1:{ports['listen']}"], key, system_id=1)
+    try:
+        for _ in range(3):
+            for target in (2, 3):
+                pub.send(_sighting(target))
+            hub.step(0.02)
+        blaster = subprocess.Popen([sys.executable, "-c", BLAST, str(ports["listen"]), "200",
+                                    "3", str(HERE)], stdout=subprocess.PIPE, text=True,
+                                   preexec_fn=lambda: os.nice(10))
+        t_start, t_next = time.monotonic(), 0.0
+        while blaster.poll() is None:
+            if time.monotonic() >= t_next:  # the anchor keeps seeing both robots
+                t_next = time.monotonic() + 0.05
+                for target in (2, 3):
+                    pub.send(_sighting(target))
+            hub.step()
+        t_end = time.monotonic()
+        sent = int(blaster.stdout.read())
+        blaster.stdout.close()
+        for _ in range(20):
+            hub.step(0.01)
+    finally:
+        pub.close()
+        hub.close()
+        for s in sinks.values():
+            s.stop()
+    c = hub.listener.counters
+    kernel = hub.listener.kernel_drops() or 0
+    assert sent >= 500 and c["oversize"] + kernel == sent
+    assert c["bad_signature"] == 64 * c["oversize"] and c["accepted"] > 100
+    rates = {uid: sum(1 for t, m in sink.poses if m.get_type() == "ODOMETRY"
+                      and t_start + 0.2 <= t <= t_end - 0.2) / (t_end - t_start - 0.4)
+             for uid, sink in sinks.items()}
+    print(f"200 oversize datagrams/s: {sent} sent, {kernel} kernel drops, pose rate {rates}")
+    assert all(abs(r - RATE_HZ) <= 0.05 * RATE_HZ for r in rates.values()), rates
