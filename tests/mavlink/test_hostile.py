@@ -312,3 +312,58 @@ def test_fusion_error_is_counted_and_the_hub_keeps_streaming(tmp_path, key):
         hub.close()
     assert hub.fusion_errors == 1 and hub.drops()["fusion_errors"] == 1
     assert hub.streamers[2].sent["odometry"] > 5
+
+
+def _fuzz_value(rng, ftype: str, now: int):
+    if ftype == "float":
+        pool = [math.nan, math.inf, -math.inf, 0.0, -0.0, 1e-45, 1e30, -1e30, -1.0, 3.0e38]
+        return pool[rng.integers(len(pool))] if rng.random() < 0.5 else float(
+            rng.normal(0.0, 10.0))
+    if ftype == "uint64_t":
+        return int([0, 1, now, now + 3600 * 10**6, now - 10**6, 2**64 - 1][rng.integers(6)])
+    bits = {"uint8_t": 8, "uint32_t": 32}[ftype]
+    return int(rng.integers(0, 2**bits))
+
+
+def test_fuzzed_frames_of_every_accepted_type_never_crash_the_hub(tmp_path, key):
+    """Correctly signed COLLOC_OBSERVATION / ODOMETRY / UNIT_STATUS with random field values
+    (NaN, inf, 0, huge, wrong ids, any time) from every unit id: nothing escapes, nothing
+    non-finite is sent, every frame is counted once."""
+    path, ports = _setup(tmp_path, key)
+    hub = Hub(swarm.load(path), key=key, out=io.StringIO())
+    autopilot = ObservationListener(f"udpin:127.0.0.1:{ports['autopilot']}", None)
+    mod = dialect.load()
+    kinds = [mod.MAVLink_colloc_observation_message, mod.MAVLink_colloc_odometry_message,
+             mod.MAVLink_colloc_unit_status_message]
+    mavs = {sysid: signed_mav(key, sysid) for sysid in (1, 2, 3, 200)}
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rng = np.random.default_rng(15)
+    got, n = [], 0
+    try:
+        for _ in range(40):
+            for _ in range(50):
+                mav = mavs[int(rng.choice(list(mavs)))]
+                cls = kinds[rng.integers(len(kinds))]
+                values = [_fuzz_value(rng, t, now_us()) for t in cls.fieldtypes]
+                if rng.random() < 0.5:  # often claim to be the sender: the value checks run
+                    for name in ("observer", "unit_id"):
+                        if name in cls.fieldnames:
+                            values[cls.fieldnames.index(name)] = mav.srcSystem
+                sock.sendto(pack(mav, cls(*values)), ("127.0.0.1", ports["listen"]))
+                n += 1
+            # and genuine sightings, so there is a pose to corrupt
+            sock.sendto(raw_observation_frame(mavs[1], now_us(), 5.0, math.atan2(4, 3), 1e-4,
+                                              1e-5), ("127.0.0.1", ports["listen"]))
+            n += 1
+            hub.step(0.01)
+            hub.print_status(time.monotonic())
+            autopilot.poll()
+            got += autopilot.messages
+        hub.finish()
+    finally:
+        sock.close()
+        hub.close()
+        autopilot.close()
+    assert sum(hub.listener.counters.values()) == n
+    assert hub.listener.counters["accepted"] >= 40 and hub.fusion_errors == 0
+    assert got and all(_finite_pose(m) for m in got)
