@@ -54,7 +54,7 @@ def unix_us() -> int:
 class Story:
     """Drives SITL + colloc and keeps what the tests look at."""
 
-    def __init__(self, s: sitl_mod.Sitl):
+    def __init__(self, s: sitl_mod.Sitl, **streamer_options):
         self.s = s
         self.rng = np.random.default_rng(14)
         anchors = {uid: anchor_estimate(uid, x, y, phi, 0.01, 0.005)
@@ -63,7 +63,8 @@ class Story:
         self.link = GateLink(f"tcp:127.0.0.1:{s.companion_port}")
         self.streamer = PoseStreamer(
             "", ROBOT, autopilot_type="ardupilot", origin_lla=sitl_mod.HOME_LLA,
-            source=lambda t_us: self.engine.estimate(ROBOT, t_us), link=self.link)
+            source=lambda t_us: self.engine.estimate(ROBOT, t_us), link=self.link,
+            **streamer_options)
         self.observe = True
         self.rc = None
         self.k = 0
@@ -71,10 +72,17 @@ class Story:
         self.ekf: list[tuple[float, float, float]] = []  # (t_local_s, n, e)
         self.att: list[tuple[float, float]] = []  # (t_local_s, yaw)
         self.flags: list[tuple[float, int]] = []
+        self.innovation: list[tuple[float, float]] = []  # EKF_STATUS_REPORT pos_horiz_variance
         self.first_pose_s: float | None = None
         self.first_origin_heard_s: float | None = None
         self.qualities: list[tuple[float, int]] = []
-        self.link.on_odometry = lambda m: self.qualities.append((time.monotonic(), m.quality))
+        self.resets: list[tuple[float, int]] = []
+        self.link.on_odometry = self._sent
+
+    def _sent(self, m) -> None:
+        now = time.monotonic()
+        self.qualities.append((now, m.quality))
+        self.resets.append((now, m.reset_counter))
 
     # -- measurement: colloc units seeing the simulated rover ---------------------------------
     def _measure(self, t_us: int, n: float, e: float, yaw: float) -> None:
@@ -113,6 +121,7 @@ class Story:
                     self.att.append((now, m.yaw))
                 elif kind == "EKF_STATUS_REPORT":
                     self.flags.append((now, m.flags))
+                    self.innovation.append((now, m.pos_horiz_variance))
                 elif kind == "GPS_GLOBAL_ORIGIN" and self.first_origin_heard_s is None:
                     self.first_origin_heard_s = now
             if self.rc is not None and now >= next_rc:
@@ -296,7 +305,18 @@ def test_observations_stop_15_s_then_the_ekf_recovers(story):
           f"{sorted({hex(f) for f in story.flags_between(t_loss, t_back)})}")
     print(f"coasting quality 1 for {first_minus - next(t for t, v in q if v == 1):.1f} s, "
           f"then -1 for {t_back - first_minus:.1f} s")
-    # back: valid again and the EKF on colloc's position
+    # what docs/autopilot.md says: the EKF dead-reckons and gives up horizontal position
+    assert any(not _pos_ok(f) for f in story.flags_between(first_minus, t_back))
+    texts = [x for t, x in story.results["statustext"] if t_loss <= t <= t_end]
+    print(f"STATUSTEXT during loss and recovery: {texts}")
+    # back: the engine re-initialised the track, so the sent reset_counter went up
+    r_before = [r for t, r in story.resets if t < t_back][-1]
+    r_after = [r for t, r in story.resets if t > t_back + 5.0][0]
+    assert r_after > r_before
+    back = [t for t, n, e in story.ekf if t > t_back and (tr := story.truth_at(t)) is not None
+            and math.hypot(n - tr[0], e - tr[1]) < 0.15]
+    print(f"EKF within 0.15 m {back[0] - t_back:.2f} s after observations resumed "
+          f"(reset_counter {r_before} -> {r_after})")
     err = story.errors(t_back + 5.0, t_end)
     assert len(err) > 20 and float(np.percentile(err, 95)) <= 0.15
     assert all(_pos_ok(f) for f in story.flags_between(t_back + 5.0, t_end))
