@@ -472,3 +472,73 @@ def test_sim_out_realtime_waits_for_the_wall_clock_and_fast_does_not(udp_port):
     finally:
         paced.close()
         fast.close()
+
+
+def test_hub_with_the_ardupilot_profile_streams_its_frames_and_replays_them(tmp_path):
+    """swarm.toml autopilot_type = "ardupilot" -> the hub's streamer (LOCAL_FRD, TIMESYNC with
+    a stand-in autopilot, time_usec in its clock) -> tlog -> replay rebuilds every frame."""
+    import io
+    import json
+
+    from mavhelpers import StandInEngine, free_udp_port
+
+    from colloc.hub import Hub
+    from colloc.mavlink import replay, swarm
+    from colloc.mavlink.bus import ObservationPublisher
+    from colloc.types import Observation
+
+    listen, ap_port = free_udp_port(), free_udp_port()
+    (tmp_path / "swarm.toml").write_text(f"""
+[swarm]
+listen = "udpin:127.0.0.1:{listen}"
+tlog = "hub.tlog"
+[[unit]]
+id = 2
+autopilot = "udpout:127.0.0.1:{ap_port}"
+autopilot_type = "ardupilot"
+origin_lla = [47.397742, 8.545594, 488.0]
+[[anchor]]
+id = 1
+x_m = 1.0
+y_m = 1.0
+phi_rad = 0.0
+""")
+    cfg = swarm.load(tmp_path / "swarm.toml")
+    hub = Hub(cfg, engine=StandInEngine(cfg.unit_ids, cfg.anchors), out=io.StringIO())
+    ap = mavutil.mavlink_connection(f"udpin:127.0.0.1:{ap_port}", dialect="common",
+                                    source_system=1, source_component=1)
+    pub = ObservationPublisher([f"udpout:127.0.0.1:{listen}"], None, system_id=1)
+    boot = time.monotonic_ns()
+    odo, origin = [], None
+    try:
+        end = time.monotonic() + 2.5
+        t_obs = 0.0
+        while time.monotonic() < end:
+            if time.monotonic() >= t_obs:
+                t_obs = time.monotonic() + 0.02
+                pub.send(Observation(1, 2, time.time_ns() // 1000, 5.0, 0.6435, 1e-4, 1e-5))
+            hub.step(max_wait_s=0.005)
+            while (m := ap.recv_match(blocking=False)) is not None:
+                ap_ns = time.monotonic_ns() - boot + 1
+                if m.get_type() == "HEARTBEAT":
+                    ap.mav.heartbeat_send(10, 3, 0, 0, 3)
+                elif m.get_type() == "TIMESYNC" and m.tc1 == 0:
+                    ap.mav.timesync_send(ap_ns, m.ts1)
+                elif m.get_type() == "SET_GPS_GLOBAL_ORIGIN":
+                    origin = (m.latitude, m.longitude)
+                elif m.get_type() == "ODOMETRY":
+                    odo.append(m)
+    finally:
+        hub.close()
+        pub.close()
+        ap.close()
+    assert origin == (473977420, 85455940)
+    assert odo and all((m.frame_id, m.child_frame_id) == (20, 12) for m in odo)
+    assert odo[0].time_usec > 10**15 > odo[-1].time_usec  # UNIX first, then ArduPilot's clock
+    record = json.loads((tmp_path / "hub.tlog.json").read_text())
+    assert record["streams"]["2"]["autopilot_type"] == "ardupilot"
+    res = replay.replay(tmp_path / "hub.tlog", record, engine_factory=StandInEngine)
+    assert res.poses >= len(odo) and res.pose_mismatches == 0, res.first_mismatch
+    record["streams"]["2"]["autopilot_type"] = "generic"  # the frames really are compared
+    res_g = replay.replay(tmp_path / "hub.tlog", record, engine_factory=StandInEngine)
+    assert res_g.pose_mismatches == res_g.poses > 0
