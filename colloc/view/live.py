@@ -65,8 +65,10 @@ def serve(web_port: int, recording_id: str, out=sys.stderr):
     rr = import_rerun()
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
     try:
+        # the server keeps what was logged for viewers that connect later; bounded, since a
+        # hub runs for hours (oldest data dropped first)
         grpc_url = rr.serve_grpc(grpc_port=web_port + 1, recording=rec,
-                                 default_blueprint=blueprint())
+                                 default_blueprint=blueprint(), server_memory_limit="256MiB")
         rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url)
     except Exception as exc:  # rerun raises plain exceptions for a port in use
         raise ConfigError(f"--view {web_port}: cannot serve the viewer there "
