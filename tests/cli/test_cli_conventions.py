@@ -262,3 +262,10 @@ def test_demo_heading_plot_sets_unknown_yaw_apart(tmp_path, monkeypatch):
     paths = demo.write_plots(report, scn, 0, 0, tmp_path)
     assert all(p.stat().st_size > 1000 for p in paths)
     assert labels.count("yaw unknown (sigma > 45 deg)") == 1
+
+
+def test_demo_view_without_the_extra_says_so_before_starting(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "rerun", None)
+    _clear_error(["demo", "--view", "--out", str(tmp_path / "d")], capsys,
+                 "pip install 'colloc[view]'")
+    assert not (tmp_path / "d").exists()

@@ -63,3 +63,21 @@ def test_the_core_never_imports_rclpy():
     code = ("import sys, colloc.hub, colloc.hub_extras, colloc.ros2.layout, colloc.cli; "
             "assert 'rclpy' not in sys.modules and 'rerun' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_without_the_extras_the_hub_says_what_to_install(monkeypatch, tmp_path):
+    import sys
+    import types
+
+    from colloc import hub_extras
+
+    monkeypatch.setitem(sys.modules, "rclpy", None)  # import rclpy -> ImportError
+    monkeypatch.setitem(sys.modules, "rerun", None)
+    (tmp_path / "swarm.toml").write_text("")
+    hub = types.SimpleNamespace()
+    with pytest.raises(ConfigError, match=r"pip install 'colloc\[ros2\]'"):
+        hub_extras.attach(hub, types.SimpleNamespace(ros2=True, view=None, record=None,
+                                                     config=str(tmp_path / "swarm.toml")))
+    with pytest.raises(ConfigError, match=r"pip install 'colloc\[view\]'"):
+        hub_extras.attach(hub, types.SimpleNamespace(ros2=False, view="9090", record=None,
+                                                     config=str(tmp_path / "swarm.toml")))
