@@ -31,6 +31,7 @@ from colloc.mavlink import dialect, swarm
 from colloc.mavlink.bus import DROP_NAMES, ObservationListener, pack
 from colloc.mavlink.keys import load_key
 from colloc.mavlink.pose_out import PoseStreamer
+from colloc.mavlink.signing import FUTURE_TOLERANCE_S
 from colloc.mavlink.tlog import TlogWriter, fresh_path
 from colloc.types import Observation, PoseEstimate
 
@@ -122,7 +123,7 @@ class Hub:
             self.listener = ObservationListener(
                 cfg.listen, key, tlog=self.tlog, max_datagrams=32, accept_types=_hub_types(),
                 capture_window_s=(CAPTURE_PAST_S, CAPTURE_FUTURE_S), clock_us=self.clock_us,
-                signing_state=signing_state)
+                signing_state=signing_state, future_tolerance_s=FUTURE_TOLERANCE_S)
         except CollocError:
             if self.tlog is not None:
                 self.tlog.close()

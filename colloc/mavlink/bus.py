@@ -238,7 +238,10 @@ class ObservationListener:
     id and, with ``capture_window_s = (past_s, future_s)``, whose capture time is within that
     window around ``clock_us()``. Genuine non-observation messages (unit status...) go to
     ``messages``; with ``accept_types`` (message ids), other types are dropped and counted
-    before any HMAC. Only what passes every check is written to ``tlog``.
+    before any HMAC. With ``future_tolerance_s``, a signing timestamp further ahead of the
+    clock is refused (the peers' clocks must be synchronised: the hub's units are; an
+    autopilot's may not be, so the default is no bound). Only what passes every check is
+    written to ``tlog``.
     """
 
     def __init__(
@@ -255,6 +258,7 @@ class ObservationListener:
         capture_window_s: tuple[float, float] | None = None,
         clock_us: Callable[[], int] | None = None,
         signing_state: str | None = None,
+        future_tolerance_s: float | None = None,
     ):
         ep = parse_endpoint(bind)
         if ep.kind not in ("udpin", "mcast"):
@@ -278,7 +282,8 @@ class ObservationListener:
         self._sock.setblocking(False)
         self.port = self._sock.getsockname()[1]
         self._inode = os.fstat(self._sock.fileno()).st_ino
-        self._verifier = SignatureVerifier(key, clock, state_path=signing_state) \
+        self._verifier = SignatureVerifier(key, clock, state_path=signing_state,
+                                           future_tolerance_s=future_tolerance_s) \
             if key is not None else None
         self._max = max_datagrams
         self._max_frames = max_frames_per_datagram

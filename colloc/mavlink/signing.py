@@ -91,11 +91,13 @@ class SignatureVerifier:
     """
 
     def __init__(self, key: bytes, clock=time.time, *,
-                 future_tolerance_s: float = FUTURE_TOLERANCE_S, state_path: str | None = None,
-                 save_period_s: float = SAVE_PERIOD_S):
+                 future_tolerance_s: float | None = FUTURE_TOLERANCE_S,
+                 state_path: str | None = None, save_period_s: float = SAVE_PERIOD_S):
         self._key = check_key(key)
         self._clock = clock
-        self._future_ticks = int(future_tolerance_s * _TICKS_PER_S)
+        # None: no bound (a peer whose clock is not ours, e.g. an autopilot's boot-time stamps)
+        self._future_ticks = 1 << 62 if future_tolerance_s is None else int(
+            future_tolerance_s * _TICKS_PER_S)
         self._streams: dict[tuple[int, int, int], int] = {}
         self._newest = 0
         self.state_path = state_path

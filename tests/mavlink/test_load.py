@@ -91,7 +91,7 @@ def test_far_future_fake_signed_frames_cost_no_hmac(key, monkeypatch):
     monkeypatch.setattr(signing.hashlib, "sha256", lambda b: calls.append(1) or real(b))
     mav = signed_mav(bytes(32))
     mav.signing.timestamp = signing_timestamp() + 10**10
-    lst = ObservationListener("udpin:127.0.0.1:0", key)
+    lst = ObservationListener("udpin:127.0.0.1:0", key, future_tolerance_s=5.0)  # as the hub
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         for _ in range(50):
