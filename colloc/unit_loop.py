@@ -111,7 +111,11 @@ class UnitController:
         would (``_consistency``); without it, targets sharing an image column are not measured.
     max_bearing_jump_rad, max_bearing_rate_rad_s : float
         A detection farther than jump + rate x (time since) from the target's last measured
-        bearing is taken as false (targets move, the robot turns).
+        bearing is taken as false (targets move, the robot turns), unless the target has been
+        out of sight for ``reacquire_after_s``.
+    dither_rad : float
+        After each observation the servo steps this far, alternately one way and back (about
+        an encoder count; 0 turns it off), so repeated observations are independent draws.
     """
 
     def __init__(self, unit_id: int, tracker, servo: PanServo, lidar: Rangefinder,
@@ -129,7 +133,8 @@ class UnitController:
                  max_bearing_rate_rad_s: float = 0.2, opportunity_s: float = 2.0,
                  transition_dz_m: float | None = None,
                  camera_factory: Callable[[], FrameSource] | None = None,
-                 reopen_interval_s: float = 1.0):
+                 reopen_interval_s: float = 1.0, dither_rad: float = 2 * math.pi / 4096,
+                 reacquire_after_s: float = 0.5):
         if not targets:
             raise ValueError("a unit needs at least one target")
         if unit_id in targets:
@@ -163,6 +168,9 @@ class UnitController:
         self.max_bearing_jump_rad = max_bearing_jump_rad
         self.max_bearing_rate_rad_s = max_bearing_rate_rad_s
         self.opportunity_us = int(opportunity_s * 1e6)
+        self.dither_rad = dither_rad
+        self.reacquire_us = int(reacquire_after_s * 1e6)
+        self._dither_sign = 1.0
         self.transition_dz_m = transition_dz_m
         # () -> (t_us, v_mps, omega_radps) or None (none fresh): the robot's own wheel odometry
         # where it is wired (the simulator's; on hardware the robot base's, not colloc's sensors)
@@ -569,6 +577,13 @@ class UnitController:
                 self._end_visit(t_us, False, "lidar gave no valid range")
             return []
         self.latencies_us.append(self.clock() - t_us)
+        if self.dither_rad > 0:
+            # Nudge the shaft about an encoder count before the next measurement: the encoder's
+            # steps and the silhouette's pixel grid then fall differently, so repeated
+            # observations of a still target carry independent bearing errors, as fusion
+            # (which averages them) assumes. Unnudged, every one repeats the first one's error.
+            self._dither_sign = -self._dither_sign
+            self._set_goal(angle + self._dither_sign * self.dither_rad)
         self._visit_measured += 1
         if self._visit_measured >= self.measurements_per_visit:
             self._end_visit(t_us, True)
@@ -590,16 +605,24 @@ class UnitController:
         }
 
     def _implausible(self, tid: int, bearing_rad: float | None, now_us: int) -> bool:
-        """A detection farther from where that target was measured moments ago than it can have
-        moved is a false one (a background stripe above another landmark). The bound grows
-        with the time since: targets move and this unit's robot turns (``max_bearing_rate``)."""
+        """A detection farther from where that target was seen (or measured) moments ago than it
+        can have moved is a false one (a background stripe above another landmark). The bound
+        grows with the time since: targets move and this unit's robot turns
+        (``max_bearing_rate``). A target out of sight for ``reacquire_after_s`` may have been
+        carried anywhere (a landmark placed by hand, a robot that drove off): no bound then; the
+        range, size and row checks at measuring still apply."""
         state = self.targets[tid]
-        if bearing_rad is None or state.last_measured_us is None \
-                or state.measured_bearing_rad is None:
+        if bearing_rad is None or state.last_seen_us is None \
+                or now_us - state.last_seen_us > self.reacquire_us:
             return False
-        dt_s = max(0.0, (now_us - state.last_measured_us) / 1e6)
+        ref_us, ref_rad = state.last_seen_us, state.last_bearing_rad
+        if state.last_measured_us is not None and state.last_measured_us >= ref_us:
+            ref_us, ref_rad = state.last_measured_us, state.measured_bearing_rad
+        if ref_rad is None:
+            return False
+        dt_s = max(0.0, (now_us - ref_us) / 1e6)
         bound = self.max_bearing_jump_rad + self.max_bearing_rate_rad_s * dt_s
-        return abs(wrap_angle(bearing_rad - state.measured_bearing_rad)) > bound
+        return abs(wrap_angle(bearing_rad - ref_rad)) > bound
 
     def _screen(self, detected: dict, angle: float | None, now_us: int) -> tuple[set, set]:
         """(false, ambiguous) target ids. False: implausible given a recent measurement.

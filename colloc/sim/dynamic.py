@@ -19,9 +19,9 @@ from colloc.fusion.engine import FusionEngine
 from colloc.sim.loop import make_units, run_ticks
 from colloc.sim.scenario import Scenario
 from colloc.sim.sensors import SimClock
-from colloc.sim.stationary import individual_estimate
+from colloc.sim.survey import survey_observers
 from colloc.sim.world import World
-from colloc.types import PoseEstimate, wrap_angle
+from colloc.types import Pose2, PoseEstimate, wrap_angle
 
 ANCHOR_COV = np.diag([1e-6, 1e-6, 1e-6])  # surveyed anchors: 1 mm, 1 mrad
 
@@ -46,9 +46,16 @@ def _static(u) -> bool:
     return u.trajectory["kind"] == "static"
 
 
-def _engine(world: World, sc: Scenario, motion: str = "cv") -> FusionEngine:
-    anchors = {u.id: PoseEstimate(u.id, 0, world.pose(u.id, 0.0), ANCHOR_COV)
-               for u in sc.units if u.anchor and _static(u)}
+def _engine(world: World, sc: Scenario, motion: str = "cv", surveyed=None) -> FusionEngine:
+    """The engine with the static anchors: from the survey where given, else from truth."""
+    anchors = {}
+    for u in sc.units:
+        if u.anchor and _static(u):
+            if surveyed is not None and u.id in surveyed:
+                s = surveyed[u.id]
+                anchors[u.id] = PoseEstimate(u.id, 0, Pose2(*(float(v) for v in s.pose)), s.cov)
+            else:
+                anchors[u.id] = PoseEstimate(u.id, 0, world.pose(u.id, 0.0), ANCHOR_COV)
     return FusionEngine(world.unit_ids, anchors, motion=motion)
 
 
@@ -156,16 +163,21 @@ def run_swarm(sc: Scenario, seed: int = 0, units_n: int | None = None,
 
 
 def run_track(sc: Scenario, seed: int = 0, duration_s: float | None = None,
-              mode: str = "oracle", window_s: float = 1.0, particles: int = 1024,
+              mode: str = "oracle", window_s: float | None = None, particles: int = 1024,
               pose_out=None) -> dict:
     """paper-zigzag: fixed units track a moving landmark; individual (eq. 3-7), collaborative
-    (eq. 8-9 on each unit's latest observation within ``window_s``) and FusionEngine tracks."""
+    (eq. 8-9 on each unit's latest observation within ``window_s``, default half a frame: the
+    same frame's; at 0.1 m/s the target moves 3 mm a frame, as much as the errors) and
+    FusionEngine tracks.
+    The units' poses come from a survey first (colloc.sim.survey), as in the paper."""
     target = int(sc.evaluation.get("target", 0))
     duration_s = sc.duration_s if duration_s is None else duration_s
+    window_s = 0.5 / sc.camera.fps if window_s is None else window_s
+    surveyed = survey_observers(sc, seed, target, mode, particles)
     world, clock = World(sc, seed), SimClock(stepped=True)
     units, _ = make_units(world, clock, seed, mode, {u: [target] for u in world.unit_ids},
                           particles=particles)
-    engine = _engine(world, sc)
+    engine = _engine(world, sc, surveyed=surveyed)
     observers = sorted(units)
     latest: dict[int, tuple] = {}
     points = {"truth": [], "individual": {u: [] for u in observers}, "collaborative": [],
@@ -177,7 +189,7 @@ def run_track(sc: Scenario, seed: int = 0, duration_s: float | None = None,
         engine.add_observation(obs)
         truth = world.pose(target, t_s)
         txy = np.array([truth.x_m, truth.y_m])
-        xy, cov = individual_estimate(world, obs, t_s)
+        xy, cov = surveyed[obs.observer_id].estimate(obs)
         latest[obs.observer_id] = (t_s, xy, cov)
         points["individual"][obs.observer_id].append([t_s, *xy.tolist()])
         errs["individual"][obs.observer_id].append(float(np.linalg.norm(xy - txy)))
@@ -212,6 +224,8 @@ def run_track(sc: Scenario, seed: int = 0, duration_s: float | None = None,
             "observations": [len(errs["individual"][u]) for u in observers],
         },
         "track": points,
+        "survey": {str(u): {"pose": v.pose.tolist(), "cov": v.cov.tolist(), "marks": v.marks}
+                   for u, v in surveyed.items()},
         "counters": {str(u): dict(units[u].counters) for u in observers},
         "engine_counters": dict(engine.counters),
     }

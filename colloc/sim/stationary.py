@@ -58,16 +58,33 @@ def _collect(units, clock, target, need, fps, deadline_s):
     return got
 
 
-def _observation_nees(world, obs, t_s, surveyed):
-    """(range, bearing) squared normalised errors of one observation: range centre to centre,
-    bearing in the world frame through the surveyed heading (its variance added)."""
-    rng_m, _ = world.truth(obs.observer_id, obs.target_id, t_s)
+def _observation_residual(world, obs, t_s, surveyed):
+    """(range error m, world bearing error rad, unit-frame bearing error rad, variances) of one
+    observation: range centre to centre; world bearing through the surveyed heading (what
+    fusion uses); unit-frame bearing against the true bearing from the unit's heading (it holds
+    the unit's constant offset, which the survey absorbs into the heading)."""
+    rng_m, brg_unit = world.truth(obs.observer_id, obs.target_id, t_s)
     me, tg = world.pose(obs.observer_id, t_s), world.pose(obs.target_id, t_s)
     true_world = math.atan2(tg.y_m - me.y_m, tg.x_m - me.x_m)
     sp = surveyed[obs.observer_id]
-    e_b = wrap_angle(sp.pose[2] + obs.bearing_rad - true_world)
-    return ((obs.range_m - rng_m) ** 2 / obs.var_range_m2,
-            e_b ** 2 / (obs.var_bearing_rad2 + sp.cov[2, 2]))
+    return (obs.range_m - rng_m, wrap_angle(sp.pose[2] + obs.bearing_rad - true_world),
+            wrap_angle(obs.bearing_rad - brg_unit), obs.var_range_m2, obs.var_bearing_rad2)
+
+
+def _observation_nees(rows, reliable_m):
+    """Per degree of freedom, 1 when honest: range against truth; bearing with each unit's
+    constant offset (its mean error) taken out, since that part lives in the surveyed heading
+    (whose own consistency the survey's covariance states)."""
+    rows = [r for r in rows if r[1] <= reliable_m]
+    if not rows:
+        return None, None
+    nr = [e_r**2 / v_r for _, _, e_r, _, _, v_r, _ in rows]
+    nb = []
+    for uid in {r[0] for r in rows}:
+        mine = [r for r in rows if r[0] == uid]
+        offset = float(np.mean([r[4] for r in mine]))
+        nb += [(r[4] - offset) ** 2 / r[6] for r in mine]
+    return float(np.mean(nr)), float(np.mean(nb))
 
 
 def run_stationary(sc: Scenario, seed: int = 0, trials: int | None = None,
@@ -103,7 +120,7 @@ def run_stationary(sc: Scenario, seed: int = 0, trials: int | None = None,
         me = [world.pose(u, t0) for u in observers]
         dist = [math.hypot(mark[0] - p.x_m, mark[1] - p.y_m) for p in me]
         for uid in observers:
-            obs_nees += [(max(dist),) + _observation_nees(world, o, t, surveyed)
+            obs_nees += [(uid, max(dist)) + _observation_residual(world, o, t, surveyed)
                          for t, o in got[uid]]
         n = min(len(v) for v in got.values())
         ind = {uid: [surveyed[uid].estimate(o) for _, o in got[uid][:n]] for uid in observers}
@@ -134,6 +151,8 @@ def run_stationary(sc: Scenario, seed: int = 0, trials: int | None = None,
                                 "error": _survey_error(world, u, s)}
                        for u, s in surveyed.items()},
             "summary": summarise(positions, observers, reliable_m, obs_nees),
+            # per observation: observer, distance of the farther unit, range and bearing error
+            "residuals": [[u, round(d, 4), e_r, e_b] for u, d, e_r, e_b, *_ in obs_nees],
             "counters": {str(u): dict(units[u].counters) for u in observers}}
 
 
@@ -168,7 +187,7 @@ def summarise(positions, observers, reliable_m, obs_nees=()) -> dict:
                      for p in inside]
     nees_ind = [x for p in inside for j in js for x in p["individual_nees"][j]]
     nees_col = [x for p in inside for x in p["collaborative_nees"]]
-    on = np.array([(r, b) for d, r, b in obs_nees if d <= reliable_m]).reshape(-1, 2)
+    obs_nees_range, obs_nees_bearing = _observation_nees(obs_nees, reliable_m)
     return {
         "positions_total": len(positions),
         "positions_measured": len(measured),
@@ -193,6 +212,6 @@ def summarise(positions, observers, reliable_m, obs_nees=()) -> dict:
         "individual_nees_mean": float(np.mean(nees_ind)) if nees_ind else None,
         "collaborative_nees_mean": float(np.mean(nees_col)) if nees_col else None,
         # per degree of freedom, 1 when honest (every observation within reliable_m)
-        "observation_nees_range": float(on[:, 0].mean()) if len(on) else None,
-        "observation_nees_bearing": float(on[:, 1].mean()) if len(on) else None,
+        "observation_nees_range": obs_nees_range,
+        "observation_nees_bearing": obs_nees_bearing,
     }

@@ -18,8 +18,9 @@ import numpy as np
 from colloc.errors import ConfigError, EstimationError
 from colloc.fusion.calibrate import calibrate_pose
 from colloc.fusion.gaussian import polar_to_position
-from colloc.sim.loop import run_ticks
+from colloc.sim.loop import make_units, run_ticks
 from colloc.sim.scenario import Scenario
+from colloc.sim.sensors import SimClock
 
 # Marks in front of two units at the hall's end (x along the hall): spread in range and
 # bearing (all within both cameras' view), so the fit is well conditioned, and kept apart
@@ -103,3 +104,25 @@ def survey(units: dict, clock, world, target: int, marks, fps: float,
         pose, cov = calibrate_pose(xy, r, b, vr, vb)
         out[uid] = SurveyedPose(uid, pose, cov, len({m for m, _ in got}))
     return out
+
+
+def survey_observers(sc: Scenario, seed: int, target: int, mode: str = "oracle",
+                     particles: int = 4096, samples: int | None = None,
+                     survey_dwell_s: float = SURVEY_DWELL_S) -> dict[int, SurveyedPose]:
+    """The survey on its own, before an experiment whose target moves: the same units (the
+    same hardware draws: they are keyed on seed and unit id) watch the target landmark stand
+    at the survey marks, then their poses are fitted."""
+    from colloc.sim.world import World
+
+    marks = marks_of(sc)
+    units = []
+    for u in sc.units:
+        if u.id == target:
+            u = replace(u, trajectory={"kind": "stations", "dwell_s": survey_dwell_s,
+                                       "positions": [list(m) for m in marks]})
+        units.append(u)
+    survey_sc = replace(sc, units=tuple(units), faults=())
+    world, clock = World(survey_sc, seed), SimClock(stepped=True)
+    measurers, _ = make_units(world, clock, seed, mode,
+                              {u: [target] for u in world.unit_ids}, samples, particles)
+    return survey(measurers, clock, world, target, marks, survey_sc.camera.fps)

@@ -21,8 +21,13 @@ def test_collaboration_beats_both_units_within_8_3_m(stationary):
     assert s["collaborative_max_m"] < min(s["individual_max_m"])
     # sensor 2 (the smaller range sigma) is the better one, as in the paper
     assert s["individual_mean_m"][1] < s["individual_mean_m"][0]
-    # single placements are single draws: collaboration wins about half of them
-    assert 0.3 < s["collaborative_better_share_single"] < 0.7
+    # single placements are single draws: the two units, 0.6 m apart, see the landmark from
+    # nearly one direction, so their errors line up and the fused one beats both in a minority
+    # of the draws, though it is better in expectation (the RMS share above)
+    assert 0.05 < s["collaborative_better_share_single"] < s["collaborative_better_share"]
+    # what each unit reports is what it makes
+    assert 0.8 <= s["observation_nees_range"] <= 1.25
+    assert 0.8 <= s["observation_nees_bearing"] <= 1.25
 
 
 def test_error_grows_past_8_3_m(stationary):
