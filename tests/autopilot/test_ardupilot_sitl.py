@@ -29,10 +29,10 @@ from colloc.mavlink.pose_out import PoseStreamer
 from colloc.mavlink.swarm import anchor_estimate
 from colloc.types import Observation, wrap_angle
 
-pytestmark = pytest.mark.skipif(
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(
     sitl_mod.binary() is None,
     reason="ArduPilot Rover SITL not found: set COLLOC_ARDUPILOT_SITL=<path to ardurover> "
-           f"(default {sitl_mod.DEFAULT_BINARY})")
+           f"(default {sitl_mod.DEFAULT_BINARY})")]
 
 ROBOT = 2
 # colloc world = x east, y north (the EKF origin is the SITL home)

@@ -50,6 +50,7 @@ def test_summary_scores_the_square():
     assert "not closed" in demo.table(r)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(sitl_mod.binary() is None, reason="ArduPilot Rover SITL not found "
                     "(COLLOC_ARDUPILOT_SITL)")
 @pytest.mark.skipif(os.environ.get("COLLOC_SITL_LONG") != "1",
