@@ -397,6 +397,15 @@ def _stop(proc: subprocess.Popen, wait_s: float = 5.0) -> None:
             proc.wait()
 
 
+def _mark_dead(scn, unit_procs, dead_units: dict, out_dir: Path, log) -> None:
+    """The hub goes on without a unit, and so does the report (the unit marked dead)."""
+    for u, p in zip(scn.units, unit_procs, strict=True):
+        if p.poll() not in (None, 0) and u.id not in dead_units:
+            dead_units[u.id] = p.returncode
+            print(f"  unit {u.id} exited with {p.returncode}: marked dead (see "
+                  f"{out_dir / f'unit{u.id}.log'})", file=log, flush=True)
+
+
 def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_path: Path,
         log=sys.stdout, hub_args: tuple[str, ...] = (), extra_env: dict | None = None) -> dict:
     from colloc.mavlink.keys import generate_key
@@ -449,12 +458,8 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
                 if hub.poll() not in (None, 0):
                     raise CollocError(f"the hub exited with {hub.returncode}: see "
                                       f"{out_dir / 'hub.log'}")
-                for u, p in zip(scn.units, procs[1:], strict=True):
-                    # the hub goes on without a unit, and so does the report (unit marked dead)
-                    if p.poll() not in (None, 0) and u.id not in dead_units:
-                        dead_units[u.id] = p.returncode
-                        print(f"  unit {u.id} exited with {p.returncode}: marked dead (see "
-                              f"{out_dir / f'unit{u.id}.log'})", file=log, flush=True)
+                _mark_dead(scn, procs[1:], dead_units, out_dir, log)
+            _mark_dead(scn, procs[1:], dead_units, out_dir, log)  # also one that died last
         finally:
             forged_sent = forger.stop()
             for p in procs[1:]:
