@@ -74,6 +74,8 @@ class Story:
         self.flags: list[tuple[float, int]] = []
         self.innovation: list[tuple[float, float]] = []  # EKF_STATUS_REPORT pos_horiz_variance
         self.first_pose_s: float | None = None
+        self.ap_ms = None  # the autopilot's clock: the newest time_boot_ms seen
+        self.first_pose_ap_ms = self.extnav_ap_ms = None
         self.first_origin_heard_s: float | None = None
         self.qualities: list[tuple[float, int]] = []
         self.resets: list[tuple[float, int]] = []
@@ -119,6 +121,15 @@ class Story:
                     self.ekf.append((now, m.x, m.y))
                 elif kind == "ATTITUDE":
                     self.att.append((now, m.yaw))
+                elif kind == "STATUSTEXT" and "using external nav" in m.text \
+                        and self.extnav_ap_ms is None:
+                    self.extnav_ap_ms = self.ap_ms
+                if hasattr(m, "time_boot_ms"):
+                    self.ap_ms = m.time_boot_ms
+                    if self.first_pose_s is not None and self.first_pose_ap_ms is None:
+                        # the first pose went out before any timed message: back-date by the
+                        # wall time since (short, so the clocks' rates hardly matter)
+                        self.first_pose_ap_ms = m.time_boot_ms - 1000 * (now - self.first_pose_s)
                 elif kind == "EKF_STATUS_REPORT":
                     self.flags.append((now, m.flags))
                     self.innovation.append((now, m.pos_horiz_variance))
@@ -129,6 +140,7 @@ class Story:
                 next_rc = now + 0.1
             if self.streamer.run_pending() and self.first_pose_s is None:
                 self.first_pose_s = time.monotonic()
+                self.first_pose_ap_ms = self.ap_ms
             if until is not None and until():
                 return
 
@@ -206,6 +218,7 @@ def story(tmp_path_factory):
             st.run(40.0, until=lambda: any("using external nav" in t for _, t in s.statustext))
             t_ext = next((t for t, x in s.statustext if "using external nav" in x), None)
             r["first_pose_s"], r["extnav_s"] = st.first_pose_s, t_ext
+            r["ap_ms"] = (st.first_pose_ap_ms, st.extnav_ap_ms)
             st.run(3.0)
             r["flags_after_acceptance"] = st.flags_between(time.monotonic() - 1.5, 1e18)
             r["origin"] = st.streamer.autopilot_origin
@@ -248,8 +261,12 @@ def story(tmp_path_factory):
 def test_acceptance_ekf3_uses_colloc_within_5_s_of_the_first_pose(story):
     r = story.results
     assert r["extnav_s"] is not None, "EKF3 never reported using external nav data"
-    # the EKF's own start-up (IMU calibration, tilt alignment) is inside this bound
-    assert r["extnav_s"] - r["first_pose_s"] <= 5.0 + 2.0  # + margin for a loaded host
+    # in the autopilot's own (simulated) time, so a slow host does not stretch it; the EKF's
+    # start-up (IMU calibration, tilt alignment) is inside the bound
+    first_ms, ext_ms = r["ap_ms"]
+    print(f"EKF3 using external nav {(ext_ms - first_ms) / 1000:.2f} s (autopilot time) "
+          f"after the first pose")
+    assert (ext_ms - first_ms) / 1000.0 <= 5.0 + 0.2  # + the 10 Hz time stamps' granularity
     flags = r["flags_after_acceptance"]
     assert flags and all(_pos_ok(f) for f in flags), [hex(f) for f in flags]
 
