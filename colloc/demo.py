@@ -515,17 +515,22 @@ def _view_setup(args, log):
         return (), None, None
     import uuid
 
+    from colloc.sim import scenario as scenario_mod
     from colloc.view import live
+    from colloc.view.unit_view import URL_ENV
 
     recording_id = str(uuid.uuid4())
     hub_args = ["--sim-truth", str(args.scenario), "--sim-seed", str(args.seed)]
+    env = {live.RECORDING_ENV: recording_id}
     server = None
     if args.view is not None:
-        server = live.serve(args.view, recording_id, out=log)
+        cameras = [u.id for u in scenario_mod.load(args.scenario).units]
+        server = live.serve(args.view, recording_id, out=log, cameras=cameras)
         hub_args += ["--view", server[1]]
+        env[URL_ENV] = server[1]  # the units send their camera frames there
     if args.record:
         hub_args += ["--record", str(Path(args.record).resolve())]
-    return tuple(hub_args), {live.RECORDING_ENV: recording_id}, server
+    return tuple(hub_args), env, server
 
 
 def main(argv: list[str]) -> int:

@@ -236,6 +236,9 @@ def main(argv: list[str] | None = None) -> int:
     except CollocError as exc:
         print(f"colloc-unit: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
+    from colloc.view.unit_view import attach_from_env  # no rerun import unless asked for
+
+    attach_from_env(controller, controller.unit_id)  # $COLLOC_VIEW_URL: camera in the live view
     start = time.monotonic()
     next_status = start + args.status_every
     next_health, last = start + 1.0, (start, 0, 0)

@@ -15,7 +15,9 @@ What is drawn, on the timeline ``time`` (the hub's clock, UNIX seconds):
 - ``map/world/rays``: the observations of the last moment, from observer along its measured
   bearing for its measured range;
 - ``error/<id>/position_m`` and ``sigma/<id>/position_m`` (and ``.../heading_deg``) over time;
-- ``events``: fault counters that went up, units that stopped or came back, robots lost.
+- ``events``: fault counters that went up, units that stopped or came back, robots lost;
+- ``camera/<id>``: each unit's frames with the tracker's detections and particles, when the units
+  send them (colloc.view.unit_view; the demo's units do).
 """
 
 from __future__ import annotations
@@ -59,7 +61,7 @@ def viewer_url(web_port: int, grpc_url: str) -> str:
     return f"http://127.0.0.1:{web_port}/?url={quote(grpc_url, safe='')}"
 
 
-def serve(web_port: int, recording_id: str, out=sys.stderr):
+def serve(web_port: int, recording_id: str, out=sys.stderr, cameras=()):
     """Rerun's gRPC server (on ``web_port + 1``) and web viewer (on ``web_port``) in this
     process. Returns (recording stream, gRPC URL other processes send to, viewer URL)."""
     rr = import_rerun()
@@ -68,7 +70,8 @@ def serve(web_port: int, recording_id: str, out=sys.stderr):
         # the server keeps what was logged for viewers that connect later; bounded, since a
         # hub runs for hours (oldest data dropped first)
         grpc_url = rr.serve_grpc(grpc_port=web_port + 1, recording=rec,
-                                 default_blueprint=blueprint(), server_memory_limit="256MiB")
+                                 default_blueprint=blueprint(cameras),
+                                 server_memory_limit="256MiB")
         rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url)
     except Exception as exc:  # rerun raises plain exceptions for a port in use
         raise ConfigError(f"--view {web_port}: cannot serve the viewer there "
@@ -78,17 +81,22 @@ def serve(web_port: int, recording_id: str, out=sys.stderr):
     return rec, grpc_url, url
 
 
-def blueprint():
+def blueprint(cameras=()):
+    """The layout: the map beside error, sigma and events; below, one view per unit camera
+    (``cameras``: unit ids whose frames come, see colloc.view.unit_view)."""
     import rerun.blueprint as rrb
 
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial2DView(origin="/map", name="map"),
-            rrb.Vertical(rrb.TimeSeriesView(origin="/error", name="error"),
-                         rrb.TimeSeriesView(origin="/sigma", name="reported sigma"),
-                         rrb.TextLogView(origin="/events", name="events")),
-            column_shares=[3, 2]),
-        collapse_panels=True)
+    top = rrb.Horizontal(
+        rrb.Spatial2DView(origin="/map", name="map"),
+        rrb.Vertical(rrb.TimeSeriesView(origin="/error", name="error"),
+                     rrb.TimeSeriesView(origin="/sigma", name="reported sigma"),
+                     rrb.TextLogView(origin="/events", name="events")),
+        column_shares=[3, 2])
+    if not cameras:
+        return rrb.Blueprint(top, collapse_panels=True)
+    row = rrb.Horizontal(*[rrb.Spatial2DView(origin=f"/camera/{uid}", name=f"unit {uid} camera")
+                           for uid in cameras])
+    return rrb.Blueprint(rrb.Vertical(top, row, row_shares=[3, 1]), collapse_panels=True)
 
 
 def ellipse_points(x: float, y: float, cov_xy, k_sigma: float = 2.0) -> np.ndarray:
@@ -188,7 +196,9 @@ class LiveView:
         if target and target.isdigit() and sinks:
             sinks.insert(0, rr.GrpcSink(grpc_url))  # serving and recording: both get it all
         if sinks:
-            rr.set_sinks(*sinks, default_blueprint=blueprint(), recording=rec)
+            # sending to another's server (the demo's): its layout stands, ours would replace it
+            layout = None if target and not target.isdigit() else blueprint()
+            rr.set_sinks(*sinks, default_blueprint=layout, recording=rec)
         truth = None
         if getattr(args, "sim_truth", None):
             from colloc.sim.sensors import EPOCH_ENV
