@@ -42,6 +42,9 @@ SITL_PARAMS = {
     "SERVO3_FUNCTION": 74,
     "WP_SPEED": 0.8,
     "WP_RADIUS": 0.3,
+    # the path controller's position gain: at the default 0.2 the rover ran 0.3 m beside each
+    # leg after a pivot (p95 0.27-0.30 m); 1.2 gave p95 0.18 m (docs/autopilot.md)
+    "PSC_POS_P": 1.2,
 }
 GUIDED = 15  # Rover custom mode
 POSITION_ONLY = 0b110111111000  # SET_POSITION_TARGET type_mask: use x, y, z
