@@ -60,4 +60,4 @@ def test_rover_drives_the_square_on_colloc_alone(tmp_path):
     print(demo.table(r))
     assert r["lap_s"] is not None, r["sitl_log_tail"]
     assert r["autopilot_vs_truth"]["p95_m"] <= 0.15
-    assert r["cross_track_all"]["p95_m"] <= 0.35  # target 0.3: see docs/autopilot.md
+    assert r["cross_track_all"]["p95_m"] <= 0.3  # the target (runs here: 0.16-0.18)
