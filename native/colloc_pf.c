@@ -293,8 +293,8 @@ colloc_status colloc_pf_search(const colloc_pf_params *params, uint32_t seed, ui
     if (st != COLLOC_OK) {
         return st;
     }
-    *seeded = colloc_search(params, colloc_frame_key(seed, frame), t * particles, particles,
-                            image, classes, work, state);
+    *seeded = colloc_search(params, colloc_frame_key(seed, frame), frame, t * particles,
+                            particles, image, classes, work, state, use_simd);
     return COLLOC_OK;
 }
 
@@ -331,8 +331,9 @@ colloc_status colloc_pf_step(const colloc_pf_params *params, uint32_t seed, uint
                        scratch, use_simd);
         if (lost[t] && params->search_fraction > 0.0f) {
             /* work is free until the weights: it holds the candidates */
-            (void)colloc_search(params, fkey, t * particles, particles, image,
-                                classes + (size_t)t * COLLOC_CLASS_BYTES, work, scratch);
+            (void)colloc_search(params, fkey, frame, t * particles, particles, image,
+                                classes + (size_t)t * COLLOC_CLASS_BYTES, work, scratch,
+                                use_simd);
         }
         /* the resampling indices' half of work is free until resampling: the class map */
         const uint32_t hits = colloc_weigh(image, classes + (size_t)t * COLLOC_CLASS_BYTES,

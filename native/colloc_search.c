@@ -2,10 +2,11 @@
  * is the same in NumPy).
  *
  * A grid of step S over the whole frame is classified with the target's class table; a grid
- * point with the top colour whose lower neighbour has the bottom colour is a candidate. The
- * scan reads one pixel per grid point (the lower one only where the upper has the top colour,
- * which few pixels do), so it costs about (W / S) * (H / S) table reads per lost target and
- * frame, whatever N. Candidates are packed (j << 18 | i << 4 | h), h the band-height estimate.
+ * point with the top colour whose lower neighbour has the bottom colour is a candidate. Each
+ * frame scans every other row of upper points (rows of the frame's parity: a transition is
+ * between one row pair, so it is seen within two frames, at half the cost). The scan reads one
+ * pixel per point (the lower one only where the upper has the top colour, which few pixels
+ * do), so it costs about (W / S) * (H / 2S) table reads per lost target and frame, whatever N. Candidates are packed (j << 18 | i << 4 | h), h the band-height estimate.
  */
 #include "colloc_search.h"
 
@@ -14,6 +15,8 @@
 
 #include "colloc_pixel.h"
 #include "colloc_rng.h"
+#include "colloc_simd.h"
+#include "colloc_weigh.h"
 
 enum { RUN_CAP = 8 };
 
@@ -47,8 +50,146 @@ static uint32_t band_rows(const colloc_image *img, const uint8_t *cls, uint32_t 
     return up < down ? up : down;
 }
 
-uint32_t colloc_search(const colloc_pf_params *p, uint32_t fkey, uint32_t g0, uint32_t n,
-                       const colloc_image *img, const uint8_t *cls, uint32_t *cand, float *st)
+/* Bits k of the result: grid points i0 + k (k < 8) of the row at `row` have the top colour. The
+ * portable form of top8_avx2, for the row's tail. */
+static inline uint32_t top_bits_scalar(const uint8_t *row, uint32_t i0, uint32_t count,
+                                       uint32_t step, const uint8_t *cls)
+{
+    uint32_t bits = 0;
+    for (uint32_t k = 0; k < count; ++k) {
+        bits |= (uint32_t)(cls[lut_index(row + 3 * (size_t)(i0 + k) * step)] & 1U) << k;
+    }
+    return bits;
+}
+
+#ifdef COLLOC_HAVE_AVX2
+/* top_bits_scalar for 8 points: one gather of the 8 pixels (4 bytes each, b g r and the next
+ * byte: the row is never the image's last, so the read stays inside), the 8 table indices in
+ * vector lanes, then 8 byte reads (cheaper than a second gather on Zen 3). */
+__attribute__((target("avx2"))) static inline uint32_t top8_avx2(const uint8_t *p, __m256i offs,
+                                                                const uint8_t *cls)
+{
+    const __m256i v = _mm256_i32gather_epi32((const int *)(const void *)p, offs, 1);
+    /* idx = (b >> 3) << 10 | (g >> 3) << 5 | (r >> 3), bytes (b, g, r, next) */
+    const __m256i idx = _mm256_or_si256(
+        _mm256_or_si256(_mm256_and_si256(_mm256_slli_epi32(v, 7), _mm256_set1_epi32(0x7c00)),
+                        _mm256_and_si256(_mm256_srli_epi32(v, 6), _mm256_set1_epi32(0x3e0))),
+        _mm256_and_si256(_mm256_srli_epi32(v, 19), _mm256_set1_epi32(0x1f)));
+    uint64_t q[4] __attribute__((aligned(32)));
+    _mm256_store_si256((__m256i *)(void *)q, idx);
+    uint32_t bits = 0;
+    for (int k = 0; k < 4; ++k) {
+        bits |= (uint32_t)(cls[(uint32_t)q[k]] & 1U) << (2 * k);
+        bits |= (uint32_t)(cls[q[k] >> 32] & 1U) << (2 * k + 1);
+    }
+    return bits;
+}
+
+/* top8_avx2 for step 4 (points 12 bytes apart): four 16-byte reads hold two points each, a
+ * byte shuffle puts each point's b g r in a 32-bit lane (lanes 0 1 4 5 2 3 6 7 of the result
+ * hold points 0-7 in that order), no gather. Reads end 3 bytes past point 7: inside the image,
+ * as the row is never its last. */
+__attribute__((target("avx2"))) static inline uint32_t top8_step4_avx2(const uint8_t *p,
+                                                                      const uint8_t *cls)
+{
+    const __m256i lo = _mm256_setr_epi8(0, 1, 2, -1, 12, 13, 14, -1, -1, -1, -1, -1, -1, -1, -1,
+                                        -1, 0, 1, 2, -1, 12, 13, 14, -1, -1, -1, -1, -1, -1, -1,
+                                        -1, -1);
+    const __m256i hi = _mm256_setr_epi8(-1, -1, -1, -1, -1, -1, -1, -1, 0, 1, 2, -1, 12, 13, 14,
+                                        -1, -1, -1, -1, -1, -1, -1, -1, -1, 0, 1, 2, -1, 12, 13,
+                                        14, -1);
+    const __m256i a = _mm256_inserti128_si256(
+        _mm256_castsi128_si256(_mm_loadu_si128((const __m128i *)(const void *)p)),
+        _mm_loadu_si128((const __m128i *)(const void *)(p + 24)), 1);
+    const __m256i b = _mm256_inserti128_si256(
+        _mm256_castsi128_si256(_mm_loadu_si128((const __m128i *)(const void *)(p + 48))),
+        _mm_loadu_si128((const __m128i *)(const void *)(p + 72)), 1);
+    const __m256i v = _mm256_or_si256(_mm256_shuffle_epi8(a, lo), _mm256_shuffle_epi8(b, hi));
+    const __m256i idx = _mm256_or_si256(
+        _mm256_or_si256(_mm256_and_si256(_mm256_slli_epi32(v, 7), _mm256_set1_epi32(0x7c00)),
+                        _mm256_and_si256(_mm256_srli_epi32(v, 6), _mm256_set1_epi32(0x3e0))),
+        _mm256_srli_epi32(v, 19));
+    uint64_t q[4] __attribute__((aligned(32)));
+    _mm256_store_si256((__m256i *)(void *)q, idx);
+    /* lanes 0 1 | 2 3 | 4 5 | 6 7 are points 0 1 | 4 5 | 2 3 | 6 7 */
+    return (uint32_t)(cls[(uint32_t)q[0]] & 1U) | (uint32_t)(cls[q[0] >> 32] & 1U) << 1
+           | (uint32_t)(cls[(uint32_t)q[1]] & 1U) << 4 | (uint32_t)(cls[q[1] >> 32] & 1U) << 5
+           | (uint32_t)(cls[(uint32_t)q[2]] & 1U) << 2 | (uint32_t)(cls[q[2] >> 32] & 1U) << 3
+           | (uint32_t)(cls[(uint32_t)q[3]] & 1U) << 6 | (uint32_t)(cls[q[3] >> 32] & 1U) << 7;
+}
+#endif
+
+typedef struct {
+    const colloc_image *img;
+    const uint8_t *cls;
+    uint32_t step, nx, ny, cap, j0; /* j0: the first upper row, the frame's parity */
+    uint32_t *cand;
+} scan_ctx;
+
+/* The candidates among grid points i0 + k of row j whose bits k (top colour) are set: the lower
+ * point's bottom colour, then the band height. Returns the new candidate count. */
+static inline uint32_t take(const scan_ctx *c, const uint8_t *row, uint32_t j, uint32_t i0,
+                            uint32_t bits, uint32_t m)
+{
+    const size_t down = (size_t)c->step * c->img->row_stride;
+    while (bits != 0 && m < c->cap) {
+        uint32_t k = 0;
+        while (!(bits >> k & 1U)) {
+            ++k;
+        }
+        bits &= bits - 1;
+        const uint32_t i = i0 + k;
+        if (c->cls[lut_index(row + 3 * (size_t)i * c->step + down)] & 2) {
+            c->cand[m++] = j << 18 | i << 4 | band_rows(c->img, c->cls, c->step, c->ny, i, j);
+        }
+    }
+    return m;
+}
+
+static inline const uint8_t *grid_row(const scan_ctx *c, uint32_t j)
+{
+    const uint32_t off = c->step / 2;
+    return c->img->pixels + (size_t)(off + j * c->step) * c->img->row_stride + 3 * (size_t)off;
+}
+
+/* Groups of 8 points: their top bits, then the bottom test where one is set (few are). */
+static uint32_t scan_scalar(const scan_ctx *c)
+{
+    uint32_t m = 0;
+    for (uint32_t j = c->j0; j + 1 < c->ny && m < c->cap; j += 2) {
+        const uint8_t *row = grid_row(c, j);
+        for (uint32_t i0 = 0; i0 < c->nx && m < c->cap; i0 += 8) {
+            const uint32_t count = c->nx - i0 < 8 ? c->nx - i0 : 8;
+            m = take(c, row, j, i0, top_bits_scalar(row, i0, count, c->step, c->cls), m);
+        }
+    }
+    return m;
+}
+
+#ifdef COLLOC_HAVE_AVX2
+__attribute__((target("avx2"))) static uint32_t scan_avx2(const scan_ctx *c)
+{
+    const int s3 = (int)(3 * c->step);
+    const __m256i offs = _mm256_setr_epi32(0, s3, 2 * s3, 3 * s3, 4 * s3, 5 * s3, 6 * s3, 7 * s3);
+    const uint32_t full = c->nx - c->nx % 8;
+    uint32_t m = 0;
+    for (uint32_t j = c->j0; j + 1 < c->ny && m < c->cap; j += 2) {
+        const uint8_t *row = grid_row(c, j);
+        for (uint32_t i0 = 0; i0 < c->nx && m < c->cap; i0 += 8) {
+            const uint8_t *p = row + 3 * (size_t)i0 * c->step;
+            const uint32_t bits = i0 >= full ? top_bits_scalar(row, i0, c->nx - i0, c->step, c->cls)
+                                  : c->step == 4 ? top8_step4_avx2(p, c->cls)
+                                                 : top8_avx2(p, offs, c->cls);
+            m = take(c, row, j, i0, bits, m);
+        }
+    }
+    return m;
+}
+#endif
+
+uint32_t colloc_search(const colloc_pf_params *p, uint32_t fkey, uint32_t frame, uint32_t g0,
+                       uint32_t n, const colloc_image *img, const uint8_t *cls, uint32_t *cand,
+                       float *st, int max_level)
 {
     const uint32_t step = p->search_step_px;
     /* K = floor(search_fraction * N), the product in double (as the NumPy reference) */
@@ -60,21 +201,17 @@ uint32_t colloc_search(const colloc_pf_params *p, uint32_t fkey, uint32_t g0, ui
     if (ny < 2 || nx == 0 || nx > COLLOC_SEARCH_MAX_SIDE || ny > COLLOC_SEARCH_MAX_SIDE) {
         return 0;
     }
-    const uint32_t off = step / 2, cap = 2 * n;
-    const size_t down = (size_t)step * img->row_stride;
-    uint32_t m = 0;
-    for (uint32_t j = 0; j + 1 < ny && m < cap; ++j) {
-        const uint8_t *row = img->pixels + (size_t)(off + j * step) * img->row_stride + 3 * off;
-        for (uint32_t i = 0; i < nx; ++i) {
-            const uint8_t *px = row + 3 * (size_t)i * step;
-            if ((cls[lut_index(px)] & 1) && (cls[lut_index(px + down)] & 2)) {
-                cand[m++] = j << 18 | i << 4 | band_rows(img, cls, step, ny, i, j);
-                if (m == cap) {
-                    break;
-                }
-            }
-        }
-    }
+    const uint32_t off = step / 2;
+    const scan_ctx ctx = {img, cls, step, nx, ny, 2 * n, frame & 1U, cand};
+    uint32_t m;
+#ifdef COLLOC_HAVE_AVX2
+    const int cpu = colloc_weigh_simd_level();
+    /* a gather's offsets (up to 21 * step) are int32: any step <= 4096 fits */
+    m = (max_level < cpu ? max_level : cpu) >= 1 ? scan_avx2(&ctx) : scan_scalar(&ctx);
+#else
+    (void)max_level;
+    m = scan_scalar(&ctx);
+#endif
     if (m == 0) {
         return 0;
     }

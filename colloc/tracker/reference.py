@@ -117,13 +117,14 @@ class NumpyBackend(StateAccess):
             self._config = (lut, key, tables)
         return tables
 
-    def _search(self, frame, lut, top_mask, bottom_mask, fkey) -> None:
+    def _search(self, frame, lut, top_mask, bottom_mask, fkey, frame_index: int) -> None:
         """Spec "Search": a lost target's first K particles re-drawn around candidates."""
         if self.params.search_fraction <= 0 or not self._lost.any():
             return
         tables = self._class_tables(lut, top_mask, bottom_mask)
         for t in np.flatnonzero(self._lost):
-            got = search_mod.search(frame, tables[t], self.params, fkey, int(t), self.particles)
+            got = search_mod.search(frame, tables[t], self.params, fkey, int(t), self.particles,
+                                    frame_index)
             if got is not None:
                 k = got[0].size
                 self._state[t, 0, :k], self._state[t, 1, :k] = got[0], got[1]
@@ -188,7 +189,7 @@ class NumpyBackend(StateAccess):
         fkey = rng.frame_key(self.seed, int(frame_index))
         keys = rng.particle_key(fkey, self._g)
         self._predict(keys)
-        self._search(frame, lut, top_mask, bottom_mask, fkey)
+        self._search(frame, lut, top_mask, bottom_mask, fkey, int(frame_index))
         hit = self._hits(frame, lut, top_mask, bottom_mask)
         p = self.params
         weights = np.where(hit, np.uint32(p.weight_hi), np.uint32(p.weight_lo))

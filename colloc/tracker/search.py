@@ -40,10 +40,12 @@ def class_grid(frame: np.ndarray, classes: np.ndarray, step: int) -> np.ndarray:
     return classes[idx]
 
 
-def candidates(cls: np.ndarray, cap: int) -> np.ndarray:
+def candidates(cls: np.ndarray, cap: int, parity: int = 0) -> np.ndarray:
     """Packed candidates (j << 18 | i << 4 | h) in row-major order, at most ``cap``.
 
-    (i, j) is a candidate where grid point (i, j) has the top bit and (i, j + 1) the bottom bit;
+    (i, j) is a candidate where grid point (i, j) has the top bit and (i, j + 1) the bottom bit,
+    for the upper rows j of the frame's ``parity`` (j % 2 == parity: a transition lies between
+    one row pair, so it is seen within two frames at half the cost);
     h = min(top run up from j, bottom run down from j + 1), each counted to RUN_CAP."""
     ny, nx = cls.shape
     if ny < 2:
@@ -51,6 +53,7 @@ def candidates(cls: np.ndarray, cap: int) -> np.ndarray:
     top = (cls & 1) != 0
     bottom = (cls & 2) != 0
     cand = top[:-1] & bottom[1:]
+    cand[(parity & 1) ^ 1::2] = False
     jj, ii = np.nonzero(cand)  # row-major order
     jj, ii = jj[:cap], ii[:cap]
     up = np.zeros(jj.shape, dtype=np.int64)
@@ -93,16 +96,18 @@ def seeds(packed: np.ndarray, step: int, k_seeds: int, fkey, g0: int, width: int
     return x, y, s
 
 
-def search(frame: np.ndarray, classes: np.ndarray, params, fkey, t: int, particles: int):
-    """Seeds (x, y, s) for target ``t`` on this frame (``classes``: its class table, the LUT
-    index -> bit 0 top | bit 1 bottom), or None (search off, grid too small, no candidate)."""
+def search(frame: np.ndarray, classes: np.ndarray, params, fkey, t: int, particles: int,
+           frame_index: int):
+    """Seeds (x, y, s) for target ``t`` on frame ``frame_index`` (``classes``: its class table,
+    the LUT index -> bit 0 top | bit 1 bottom), or None (search off, grid too small, no
+    candidate)."""
     step = int(params.search_step_px)
     k_seeds = seed_count(params.search_fraction, particles)
     h, w = frame.shape[:2]
     xs, ys = grid(w, h, step)
     if k_seeds == 0 or ys.size < 2 or xs.size == 0 or max(xs.size, ys.size) > MAX_SIDE:
         return None
-    packed = candidates(class_grid(frame, classes, step), 2 * particles)
+    packed = candidates(class_grid(frame, classes, step), 2 * particles, frame_index & 1)
     return seeds(packed, step, k_seeds, fkey, t * particles, w, h,
                  params.scale_min_px, params.scale_max_px)
 
@@ -179,7 +184,8 @@ class HostSearch:
             if self._lib is not None:
                 got = self._run_c(frame, tables[t], seed, frame_index, t)
             else:
-                got = search(frame, tables[t], self.params, fkey, t, self.particles)
+                got = search(frame, tables[t], self.params, fkey, t, self.particles,
+                             frame_index)
             if got is not None:
                 k = got[0].size
                 self.seeds[t, 0, :k], self.seeds[t, 1, :k], self.seeds[t, 2, :k] = got

@@ -243,7 +243,7 @@ static void test_search(void)
     for (size_t i = 0; i < 5 * (size_t)N; ++i) {
         f.scratch[i] = -1.0f;
     }
-    CHECK(colloc_pf_search(&p, 7, 3, 0, N, &im, f.classes, f.cum, f.scratch, &seeded)
+    CHECK(colloc_pf_search(&p, 7, 2, 0, N, &im, f.classes, f.cum, f.scratch, &seeded)
           == COLLOC_OK);
     CHECK(seeded == N / 4);
     int inside = 1;
@@ -256,23 +256,27 @@ static void test_search(void)
     }
     CHECK(inside);
     CHECK(f.scratch[seeded] == -1.0f && f.scratch[4 * N + seeded] == -1.0f); /* only [0, K) */
-    CHECK(colloc_pf_search(&p, 7, 3, 0, N, &im0, empty.classes, f.cum, f.scratch, &seeded)
+    /* the transition is between grid rows 14 and 15: odd frames scan the other row pairs */
+    CHECK(colloc_pf_search(&p, 7, 3, 0, N, &im, f.classes, f.cum, f.scratch, &seeded)
           == COLLOC_OK);
     CHECK(seeded == 0);
-    CHECK(colloc_pf_search(&p, 7, 3, 0, N, &im, f.classes, NULL, f.scratch, &seeded)
+    CHECK(colloc_pf_search(&p, 7, 2, 0, N, &im0, empty.classes, f.cum, f.scratch, &seeded)
+          == COLLOC_OK);
+    CHECK(seeded == 0);
+    CHECK(colloc_pf_search(&p, 7, 2, 0, N, &im, f.classes, NULL, f.scratch, &seeded)
           == COLLOC_ERR_NULL);
     colloc_pf_params bad = p;
     bad.search_step_px = 0;
-    CHECK(colloc_pf_search(&bad, 7, 3, 0, N, &im, f.classes, f.cum, f.scratch, &seeded)
+    CHECK(colloc_pf_search(&bad, 7, 2, 0, N, &im, f.classes, f.cum, f.scratch, &seeded)
           == COLLOC_ERR_PARAM);
     bad.search_fraction = 0.0f; /* off: the step does not matter, nothing is written */
-    CHECK(colloc_pf_search(&bad, 7, 3, 0, N, &im, f.classes, f.cum, f.scratch, &seeded)
+    CHECK(colloc_pf_search(&bad, 7, 2, 0, N, &im, f.classes, f.cum, f.scratch, &seeded)
           == COLLOC_OK);
     CHECK(seeded == 0);
-    /* a uniform start finds the block within 3 frames (test_tracks_transition allows 30) */
+    /* a uniform start finds the block within 4 frames (test_tracks_transition allows 30) */
     CHECK(colloc_pf_init(&p, 9, 2, N, W, H, f.state, f.lost) == COLLOC_OK);
     f.det[5] = 0.0;
-    for (uint32_t frame = 0; frame < 3 && f.det[5] != 1.0; ++frame) {
+    for (uint32_t frame = 0; frame < 4 && f.det[5] != 1.0; ++frame) {
         CHECK(step(&f, &p, frame, 2) == COLLOC_OK);
     }
     CHECK(f.det[5] == 1.0 && fabs(f.det[0] - 80.0) < 3.0 && fabs(f.det[1] - 60.0) < 3.0);

@@ -55,16 +55,31 @@ TABLE = search.class_table(LUT, 1, 2)
 @pytest.mark.parametrize("n,frac,step", [(256, 0.25, 4), (1000, 0.1, 3), (64, 1.0, 1),
                                          (4096, 0.25, 5), (300, 0.5, 2)])
 @pytest.mark.parametrize("scene", ["block", "stripes", "stripes_fine"])
-def test_c_search_equals_numpy(n, frac, step, scene):
+@pytest.mark.parametrize("simd", [0, 2])  # the portable scan and the best the CPU has
+def test_c_search_equals_numpy(n, frac, step, scene, simd):
+    had = lib.colloc_pf_simd(-1)
+    lib.colloc_pf_simd(simd)
+    try:
+        check_c_search_equals_numpy(n, frac, step, scene)
+    finally:
+        lib.colloc_pf_simd(had)
+
+
+def check_c_search_equals_numpy(n, frac, step, scene):
     if scene == "block":
         frame, _ = block_scene(width=203, height=117, centre=(200, 60), half_width=6, band=9)
     else:  # many candidates: more than the K seeds, and past the 2 N cap for small N
         frame = striped(203, 117, 3 if scene == "stripes_fine" else 7)
     params = replace(PFParams.for_particles(n), search_fraction=frac, search_step_px=step)
-    for t, frame_index in ((0, 0), (3, 17)):
+    found = 0
+    for t, frame_index in ((0, 0), (3, 17), (1, 5), (2, 8)):  # both row parities
         got_c = c_search(frame, TABLE, params, 11, frame_index, t, n)
-        got_np = search.search(frame, TABLE, params, rng.frame_key(11, frame_index), t, n)
-        assert got_c is not None and got_np is not None
+        got_np = search.search(frame, TABLE, params, rng.frame_key(11, frame_index), t, n,
+                               frame_index)
+        assert (got_c is None) == (got_np is None)
+        if got_np is None:
+            continue
+        found += 1
         for a, b in zip(got_c, got_np, strict=True):
             assert a.dtype == b.dtype == np.float32
             np.testing.assert_array_equal(a.view(np.uint32), b.view(np.uint32))
@@ -72,6 +87,7 @@ def test_c_search_equals_numpy(n, frac, step, scene):
         assert x.size == search.seed_count(frac, n)
         assert x.min() >= 0 and x.max() <= frame.shape[1] - 1 and y.max() <= frame.shape[0] - 1
         assert s.min() >= params.scale_min_px and s.max() <= params.scale_max_px
+    assert found >= 2
 
 
 def test_search_finds_the_landmark_and_nothing_without_one():
@@ -79,13 +95,15 @@ def test_search_finds_the_landmark_and_nothing_without_one():
     frame[64:70, 246:254] = (40, 200, 40)  # green over red, transition at row 70
     frame[70:76, 246:254] = (30, 30, 210)
     params = PFParams.for_particles(1024)
-    x, y, s = search.search(frame, TABLE, params, rng.frame_key(1, 2), 0, 1024)
+    x, y, s = search.search(frame, TABLE, params, rng.frame_key(1, 2), 0, 1024, 2)
     # grid columns 246 and 250 see it, row 66 green over row 70 red: seeds in those cells
     assert np.all((x >= 244) & (x < 252)) and np.all((y >= 66) & (y < 70))
     assert s.max() <= 2 * 4 / 0.75 + 1e-4  # bands one grid row tall: s bounded by the band
-    assert search.search(frame, search.class_table(LUT, 2, 1), params, 0, 0, 1024) is None
+    assert search.search(frame, search.class_table(LUT, 2, 1), params, 0, 0, 1024, 2) is None
+    # grid row 66 is even: on odd frames the other rows are scanned
+    assert search.search(frame, TABLE, params, 0, 0, 1024, 3) is None
     off = replace(params, search_fraction=0.0)
-    assert search.search(frame, TABLE, off, 0, 0, 1024) is None
+    assert search.search(frame, TABLE, off, 0, 0, 1024, 2) is None
     assert c_search(frame, TABLE, off, 0, 0, 0, 1024) is None
     flat = np.zeros((1, 320, 3), dtype=np.uint8)  # under two grid rows: no search
     assert c_search(flat, TABLE, params, 0, 0, 0, 1024) is None
