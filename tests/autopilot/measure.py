@@ -5,7 +5,8 @@ curve at ~0.5 m/s on colloc's pose (FusionEngine on SIMSTATE truth, the paper's 
 
 Variants: default (ODOMETRY, VISO_DELAY_MS 0, TIMESYNC stamps), vpe (VISION_POSITION_ESTIMATE),
 delay80 (VISO_DELAY_MS 80), velocity (ODOMETRY velocity + EK3_SRC1_VELXY 6), unix_stamps
-(time_usec in our clock instead of ArduPilot's). Prints EKF-vs-truth median/p95 and the median
+(time_usec in our clock instead of ArduPilot's), baud57600 (SERIAL1_BAUD 57: SITL's default).
+Prints EKF-vs-truth median/p95 and the median
 of EKF_STATUS_REPORT's pos_horiz_variance (EKF3's normalised position innovation). Not a test:
 about 40 s per variant.
 """
@@ -32,6 +33,7 @@ VARIANTS = {
     "delay80": ({"VISO_DELAY_MS": 80}, {}),
     "velocity": ({"EK3_SRC1_VELXY": 6}, {"send_velocity": True}),
     "unix_stamps": ({}, {"unix_stamps": True}),
+    "baud57600": ({"SERIAL1_BAUD": 57}, {}),
 }
 
 
