@@ -347,7 +347,7 @@ class UnitController:
 
     def _measure(self, state: TargetState, bearing_rad: float, t_capture_us: int,
                  v_px: float | None = None, rivals_v: list[float] = (),
-                 width_px: float | None = None):
+                 width_px: float | None = None, aim_offset_rad: float = 0.0):
         surface = []
         for _ in range(self.lidar_samples):
             try:
@@ -363,7 +363,11 @@ class UnitController:
         # eq. 1-2: the mean of N readings, variance sigma(mean)^2 / N; the table's bias removed
         mean_m, var_m2 = self.range_table.mean_and_variance(surface)
         mean_m -= float(self.range_table.bias_at(mean_m))
-        range_m = max(0.0, mean_m) + self.landmark_radius_m
+        # The beam meets the cylinder ``aim_offset`` off its axis (the unit measures within the
+        # centring tolerance), where the surface lies sqrt(r^2 - l^2) before the axis, not r
+        r = self.landmark_radius_m
+        lateral_m = (max(0.0, mean_m) + r) * math.sin(min(abs(aim_offset_rad), math.pi / 2))
+        range_m = max(0.0, mean_m) + math.sqrt(max(0.0, r * r - lateral_m * lateral_m))
         why = None if v_px is None or range_m <= 0 else \
             self._consistency(range_m, v_px, width_px, list(rivals_v))
         if why is not None:
@@ -571,7 +575,7 @@ class UnitController:
                 self._end_visit(t_us, False, "ambiguous: another pair in the same column")
             return []
         obs = self._measure(state, angle + alpha, t_us, float(detected[self.current].v),
-                            rivals_v, self._widths.get(self.current))
+                            rivals_v, self._widths.get(self.current), alpha)
         if obs is None:
             if self._visit_attempts >= self.max_attempts_per_visit:
                 self._end_visit(t_us, False, "lidar gave no valid range")
