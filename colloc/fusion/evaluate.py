@@ -507,18 +507,21 @@ def _plots(details, outdir: Path) -> list[Path]:
     plt.close(fig)
     written.append(p)
     for mode in ("filtered", "anchored"):
-        tracks = details[mode]
-        fig, ax = plt.subplots(figsize=(8, 6))
-        for k, (rid, (grid, xy, _, valid, _)) in enumerate(sorted(tracks.items())):
+        tracks = sorted(details[mode].items())
+        # one panel per robot (all five in one axes are a tangle), a robot's colour fixed by
+        # its id so it is the same in every figure
+        fig, axes = plt.subplots(1, len(tracks), figsize=(3.2 * len(tracks), 3.6),
+                                 sharex=True, sharey=True, squeeze=False)
+        for ax, (rid, (grid, xy, _, valid, _)) in zip(axes[0], tracks, strict=True):
             gxy, _, _ = ds.groundtruth[rid].at(grid)
-            colour = f"C{k}"
-            ax.plot(gxy[:, 0], gxy[:, 1], color=colour, lw=0.6, alpha=0.5)
-            ax.scatter(xy[valid, 0], xy[valid, 1], s=1.5, color=colour, label=f"robot {rid}")
-        ax.set_aspect("equal")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.set_title(f"{ds.path.name}: {mode} estimates (dots) vs truth (lines), cf. Fig. 10")
-        ax.legend(markerscale=6)
+            colour = f"C{(rid - 1) % 10}"
+            ax.plot(gxy[:, 0], gxy[:, 1], color="0.55", lw=0.5)
+            ax.scatter(xy[valid, 0], xy[valid, 1], s=1.0, color=colour)
+            ax.set_aspect("equal")
+            ax.set_title(f"robot {rid}", color=colour)
+            ax.set_xlabel("x [m]")
+        axes[0][0].set_ylabel("y [m]")
+        fig.suptitle(f"{ds.path.name}: {mode} estimates (dots) vs truth (grey), cf. Fig. 10")
         p = outdir / f"trajectories_{mode}.png"
         fig.savefig(p, dpi=110, bbox_inches="tight")
         plt.close(fig)
