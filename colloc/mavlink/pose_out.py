@@ -703,7 +703,8 @@ class PoseStreamer:
                 try:
                     ready, _, _ = select.select([fd], [], [], min(wait, 0.1))
                 except (OSError, ValueError):
-                    ready = []
+                    fileno = None  # no select on this link (closed, no fd): plain waits
+                    continue
                 if ready:
                     self.poll_link()
                     continue
