@@ -36,6 +36,11 @@ from colloc.types import Observation, unix_us, wrap_angle
 SERVO_LIMIT_RAD = math.pi  # position mode: one revolution, no wrap through the back
 SWEEP_LIMIT_RAD = math.pi - 0.01  # sweep ends, inside the limit (-pi wraps to +pi)
 _SERVO_ERRORS = (DeviceTimeout, ServoError, PacketError, BusError)
+# A bearing is given up on for the rest of a visit once its ranges failed the size/row checks
+# this often: one failure is also what the true landmark gives now and then far away (its
+# transition row is a few pixels there, the tolerance 3 px), and ignoring it sent the unit
+# sweeping for seconds with the landmark in the middle of its view.
+REJECTIONS_TO_IGNORE = 3
 _TRACK_STATE = {"idle": 0, "search": 1, "track": 2, "lost": 3, "fault": 4}
 _LIDAR_ERRORS = {BusError: "lidar_bus_errors", MeasurementError: "lidar_no_signal",
                  DeviceTimeout: "lidar_timeouts"}
@@ -450,9 +455,9 @@ class UnitController:
         if t_us - self._visit_start_us > self.visit_timeout_us:
             self._end_visit(t_us, False, "visit timed out")
             return []
-        if self.current in offsets and angle is not None and any(
+        if self.current in offsets and angle is not None and sum(
                 abs(wrap_angle(angle + offsets[self.current] - r)) < self.max_bearing_jump_rad / 4
-                for r in self._rejected_rad):
+                for r in self._rejected_rad) >= REJECTIONS_TO_IGNORE:
             del offsets[self.current]  # the false pair again: keep searching elsewhere
         self.mode = "track" if self.current in offsets else "search"
         if self.current in offsets:
