@@ -11,7 +11,7 @@ from standin import Detection, StandinTracker
 from colloc.errors import CameraError, DeviceTimeout
 from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE
 from colloc.unit import build_sim_unit
-from colloc.unit_loop import UnitController
+from colloc.unit_loop import REJECTIONS_TO_IGNORE, UnitController
 
 PAIRS = [("blue", "yellow"), ("magenta", "green")]
 TRUTH = {2: (math.hypot(3.0, 1.0), math.atan2(1.0, 3.0)),
@@ -328,8 +328,13 @@ def test_same_column_pairs_resolved_by_the_row_or_skipped():
     tracker.now = {2: (320.0, 200.0), 3: (321.0, 215.0)}
     assert ctl.step() == []
     assert ctl.counters["range_mismatch"] == 1
-    # ... and that bearing is then ignored for target 2 for the rest of the visit
-    assert ctl.step() == [] and ctl.lidar.reads == 1
+    # ... and once it failed 3 times, that bearing is ignored for target 2 for the rest of the
+    # visit (a single failure is also what the true landmark gives now and then far away)
+    for _ in range(REJECTIONS_TO_IGNORE - 1):
+        assert ctl.step() == []
+    assert ctl.counters["range_mismatch"] == REJECTIONS_TO_IGNORE
+    reads = ctl.lidar.reads
+    assert ctl.step() == [] and ctl.lidar.reads == reads
     # the genuine one is measured when it is the current target
     ctl, tracker = _scripted_controller(range_m=3.0, dz=0.15)
     ctl.current = 3
