@@ -53,11 +53,11 @@ static uint32_t band_rows(const colloc_image *img, const uint8_t *cls, uint32_t 
 /* Bits k of the result: grid points i0 + k (k < 8) of the row at `row` have the top colour. The
  * portable form of top8_avx2, for the row's tail. */
 static inline uint32_t top_bits_scalar(const uint8_t *row, uint32_t i0, uint32_t count,
-                                       uint32_t step, const uint8_t *cls)
+                                       uint32_t step, const uint8_t *cls, uint32_t sh)
 {
     uint32_t bits = 0;
     for (uint32_t k = 0; k < count; ++k) {
-        bits |= (uint32_t)(cls[lut_index(row + 3 * (size_t)(i0 + k) * step)] & 1U) << k;
+        bits |= (uint32_t)(cls[lut_index(row + 3 * (size_t)(i0 + k) * step)] >> sh & 1U) << k;
     }
     return bits;
 }
@@ -67,7 +67,7 @@ static inline uint32_t top_bits_scalar(const uint8_t *row, uint32_t i0, uint32_t
  * byte: the row is never the image's last, so the read stays inside), the 8 table indices in
  * vector lanes, then 8 byte reads (cheaper than a second gather on Zen 3). */
 __attribute__((target("avx2"))) static inline uint32_t top8_avx2(const uint8_t *p, __m256i offs,
-                                                                const uint8_t *cls)
+                                                                const uint8_t *cls, uint32_t sh)
 {
     const __m256i v = _mm256_i32gather_epi32((const int *)(const void *)p, offs, 1);
     /* idx = (b >> 3) << 10 | (g >> 3) << 5 | (r >> 3), bytes (b, g, r, next) */
@@ -79,8 +79,8 @@ __attribute__((target("avx2"))) static inline uint32_t top8_avx2(const uint8_t *
     _mm256_store_si256((__m256i *)(void *)q, idx);
     uint32_t bits = 0;
     for (int k = 0; k < 4; ++k) {
-        bits |= (uint32_t)(cls[(uint32_t)q[k]] & 1U) << (2 * k);
-        bits |= (uint32_t)(cls[q[k] >> 32] & 1U) << (2 * k + 1);
+        bits |= (uint32_t)(cls[(uint32_t)q[k]] >> sh & 1U) << (2 * k);
+        bits |= (uint32_t)(cls[q[k] >> 32] >> sh & 1U) << (2 * k + 1);
     }
     return bits;
 }
@@ -90,7 +90,8 @@ __attribute__((target("avx2"))) static inline uint32_t top8_avx2(const uint8_t *
  * hold points 0-7 in that order), no gather. Reads end 3 bytes past point 7: inside the image,
  * as the row is never its last. */
 __attribute__((target("avx2"))) static inline uint32_t top8_step4_avx2(const uint8_t *p,
-                                                                      const uint8_t *cls)
+                                                                      const uint8_t *cls,
+                                                                      uint32_t sh)
 {
     const __m256i lo = _mm256_setr_epi8(0, 1, 2, -1, 12, 13, 14, -1, -1, -1, -1, -1, -1, -1, -1,
                                         -1, 0, 1, 2, -1, 12, 13, 14, -1, -1, -1, -1, -1, -1, -1,
@@ -112,10 +113,12 @@ __attribute__((target("avx2"))) static inline uint32_t top8_step4_avx2(const uin
     uint64_t q[4] __attribute__((aligned(32)));
     _mm256_store_si256((__m256i *)(void *)q, idx);
     /* lanes 0 1 | 2 3 | 4 5 | 6 7 are points 0 1 | 4 5 | 2 3 | 6 7 */
-    return (uint32_t)(cls[(uint32_t)q[0]] & 1U) | (uint32_t)(cls[q[0] >> 32] & 1U) << 1
-           | (uint32_t)(cls[(uint32_t)q[1]] & 1U) << 4 | (uint32_t)(cls[q[1] >> 32] & 1U) << 5
-           | (uint32_t)(cls[(uint32_t)q[2]] & 1U) << 2 | (uint32_t)(cls[q[2] >> 32] & 1U) << 3
-           | (uint32_t)(cls[(uint32_t)q[3]] & 1U) << 6 | (uint32_t)(cls[q[3] >> 32] & 1U) << 7;
+#define BIT_AT(e, pos) ((uint32_t)((e) >> sh & 1U) << (pos))
+    return BIT_AT(cls[(uint32_t)q[0]], 0) | BIT_AT(cls[q[0] >> 32], 1)
+           | BIT_AT(cls[(uint32_t)q[1]], 4) | BIT_AT(cls[q[1] >> 32], 5)
+           | BIT_AT(cls[(uint32_t)q[2]], 2) | BIT_AT(cls[q[2] >> 32], 3)
+           | BIT_AT(cls[(uint32_t)q[3]], 6) | BIT_AT(cls[q[3] >> 32], 7);
+#undef BIT_AT
 }
 #endif
 
@@ -126,22 +129,28 @@ typedef struct {
     uint32_t *cand;
 } scan_ctx;
 
-/* The candidates among grid points i0 + k of row j whose bits k (top colour) are set: the lower
- * point's bottom colour, then the band height. Returns the new candidate count. */
-static inline uint32_t take(const scan_ctx *c, const uint8_t *row, uint32_t j, uint32_t i0,
-                            uint32_t bits, uint32_t m)
+static inline uint32_t lowest_bit(uint32_t bits)
 {
-    const size_t down = (size_t)c->step * c->img->row_stride;
+#if defined(__GNUC__) || defined(__clang__)
+    return (uint32_t)__builtin_ctz(bits);
+#else
+    uint32_t k = 0;
+    while (!(bits >> k & 1U)) {
+        ++k;
+    }
+    return k;
+#endif
+}
+
+/* Append the candidates i0 + k (bits k set: top colour above, bottom colour below) of row j,
+ * with their band heights, up to the cap. Returns the new candidate count. */
+static inline uint32_t take(const scan_ctx *c, uint32_t j, uint32_t i0, uint32_t bits,
+                            uint32_t m)
+{
     while (bits != 0 && m < c->cap) {
-        uint32_t k = 0;
-        while (!(bits >> k & 1U)) {
-            ++k;
-        }
+        const uint32_t i = i0 + lowest_bit(bits);
         bits &= bits - 1;
-        const uint32_t i = i0 + k;
-        if (c->cls[lut_index(row + 3 * (size_t)i * c->step + down)] & 2) {
-            c->cand[m++] = j << 18 | i << 4 | band_rows(c->img, c->cls, c->step, c->ny, i, j);
-        }
+        c->cand[m++] = j << 18 | i << 4 | band_rows(c->img, c->cls, c->step, c->ny, i, j);
     }
     return m;
 }
@@ -155,12 +164,17 @@ static inline const uint8_t *grid_row(const scan_ctx *c, uint32_t j)
 /* Groups of 8 points: their top bits, then the bottom test where one is set (few are). */
 static uint32_t scan_scalar(const scan_ctx *c)
 {
+    const size_t down = (size_t)c->step * c->img->row_stride;
     uint32_t m = 0;
     for (uint32_t j = c->j0; j + 1 < c->ny && m < c->cap; j += 2) {
         const uint8_t *row = grid_row(c, j);
         for (uint32_t i0 = 0; i0 < c->nx && m < c->cap; i0 += 8) {
             const uint32_t count = c->nx - i0 < 8 ? c->nx - i0 : 8;
-            m = take(c, row, j, i0, top_bits_scalar(row, i0, count, c->step, c->cls), m);
+            uint32_t bits = top_bits_scalar(row, i0, count, c->step, c->cls, 0);
+            if (bits != 0) {
+                bits &= top_bits_scalar(row + down, i0, count, c->step, c->cls, 1);
+                m = take(c, j, i0, bits, m);
+            }
         }
     }
     return m;
@@ -172,20 +186,53 @@ __attribute__((target("avx2"))) static uint32_t scan_avx2(const scan_ctx *c)
     const int s3 = (int)(3 * c->step);
     const __m256i offs = _mm256_setr_epi32(0, s3, 2 * s3, 3 * s3, 4 * s3, 5 * s3, 6 * s3, 7 * s3);
     const uint32_t full = c->nx - c->nx % 8;
+    const size_t down = (size_t)c->step * c->img->row_stride;
+    /* a lower row's group reads 1 byte past its last point: where that is past the image (its
+     * last pixel), the group goes through the scalar loop */
+    const uint8_t *end = c->img->pixels + (size_t)(c->img->height - 1) * c->img->row_stride
+                         + 3 * (size_t)c->img->width;
     uint32_t m = 0;
     for (uint32_t j = c->j0; j + 1 < c->ny && m < c->cap; j += 2) {
         const uint8_t *row = grid_row(c, j);
         for (uint32_t i0 = 0; i0 < c->nx && m < c->cap; i0 += 8) {
             const uint8_t *p = row + 3 * (size_t)i0 * c->step;
-            const uint32_t bits = i0 >= full ? top_bits_scalar(row, i0, c->nx - i0, c->step, c->cls)
-                                  : c->step == 4 ? top8_step4_avx2(p, c->cls)
-                                                 : top8_avx2(p, offs, c->cls);
-            m = take(c, row, j, i0, bits, m);
+            uint32_t bits;
+            if (i0 >= full || (size_t)(end - (p + down)) < 3 * 7 * (size_t)c->step + 4) {
+                const uint32_t count = c->nx - i0 < 8 ? c->nx - i0 : 8;
+                bits = top_bits_scalar(row, i0, count, c->step, c->cls, 0);
+                bits &= bits ? top_bits_scalar(row + down, i0, count, c->step, c->cls, 1) : 0;
+            } else if (c->step == 4) {
+                bits = top8_step4_avx2(p, c->cls, 0);
+                bits &= bits ? top8_step4_avx2(p + down, c->cls, 1) : 0;
+            } else {
+                bits = top8_avx2(p, offs, c->cls, 0);
+                bits &= bits ? top8_avx2(p + down, offs, c->cls, 1) : 0;
+            }
+            if (bits != 0) {
+                m = take(c, j, i0, bits, m);
+            }
         }
     }
     return m;
 }
 #endif
+
+/* Draws 9, 10, 11 of particles g0 .. g0 + k - 1 as uniforms into u9, u10, u11, and zero
+ * velocities: a loop the compiler vectorises (the hash chains dominate the seeding). */
+COLLOC_CLONES
+static void seed_draws(uint32_t fkey, uint32_t g0, uint32_t k, float *restrict u9,
+                       float *restrict u10, float *restrict u11, float *restrict vx,
+                       float *restrict vy)
+{
+    for (uint32_t i = 0; i < k; ++i) {
+        const uint32_t key = colloc_particle_key(fkey, g0 + i);
+        u9[i] = colloc_uniform(colloc_draw(key, 9));
+        u10[i] = colloc_uniform(colloc_draw(key, 10));
+        u11[i] = colloc_uniform(colloc_draw(key, 11));
+        vx[i] = 0.0f;
+        vy[i] = 0.0f;
+    }
+}
 
 uint32_t colloc_search(const colloc_pf_params *p, uint32_t fkey, uint32_t frame, uint32_t g0,
                        uint32_t n, const colloc_image *img, const uint8_t *cls, uint32_t *cand,
@@ -217,19 +264,28 @@ uint32_t colloc_search(const colloc_pf_params *p, uint32_t fkey, uint32_t frame,
     }
     float *x = st, *y = st + n, *vx = st + 2 * (size_t)n, *vy = st + 3 * (size_t)n;
     float *s = st + 4 * (size_t)n;
+    seed_draws(fkey, g0, k_seeds, x, y, s, vx, vy);
     const float fs = (float)step, s_min = p->scale_min_px, s_max = p->scale_max_px;
     const float x_max = (float)(img->width - 1), y_max = (float)(img->height - 1);
-    uint32_t r = 0; /* i mod m, counted (no division per seed) */
+    /* pick = i mod m (m < K) or floor(i * m / K) (m >= K), both counted without a division:
+     * q * K + rem = i * m with rem < K */
+    uint32_t r = 0, q = 0, rem = 0;
     for (uint32_t i = 0; i < k_seeds; ++i) {
-        const uint32_t pick = m >= k_seeds ? (uint32_t)((uint64_t)i * m / k_seeds) : r;
-        r = r + 1 == m ? 0 : r + 1;
+        uint32_t pick;
+        if (m >= k_seeds) {
+            pick = q;
+            rem += m;
+            while (rem >= k_seeds) {
+                rem -= k_seeds;
+                ++q;
+            }
+        } else {
+            pick = r;
+            r = r + 1 == m ? 0 : r + 1;
+        }
         const uint32_t c = cand[pick], h = c & 15U, gi = (c >> 4) & 0x3fffU, gj = c >> 18;
-        const uint32_t key = colloc_particle_key(fkey, g0 + i);
-        const float u9 = colloc_uniform(colloc_draw(key, 9));
-        const float u10 = colloc_uniform(colloc_draw(key, 10));
-        const float u11 = colloc_uniform(colloc_draw(key, 11));
-        float px = (float)(gi * step + off) + (u9 - 0.5f) * fs;
-        float py = (float)(gj * step + off) + u10 * fs;
+        float px = (float)(gi * step + off) + (x[i] - 0.5f) * fs;
+        float py = (float)(gj * step + off) + y[i] * fs;
         float s_hi = (float)((h + 1) * step) / 0.75f;
         s_hi = s_hi < s_max ? s_hi : s_max;
         float d = s_hi - s_min;
@@ -240,9 +296,7 @@ uint32_t colloc_search(const colloc_pf_params *p, uint32_t fkey, uint32_t frame,
         py = py < y_max ? py : y_max;
         x[i] = px;
         y[i] = py;
-        vx[i] = 0.0f;
-        vy[i] = 0.0f;
-        s[i] = s_min + u11 * d;
+        s[i] = s_min + s[i] * d;
     }
     return k_seeds;
 }
