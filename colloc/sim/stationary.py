@@ -89,7 +89,7 @@ def _observation_nees(rows, reliable_m):
 
 def run_stationary(sc: Scenario, seed: int = 0, trials: int | None = None,
                    samples: int | None = None, mode: str = "oracle", tables=None,
-                   particles: int = 4096, progress=None) -> dict:
+                   particles: int = 4096) -> dict:
     ev = sc.evaluation
     if ev.get("kind") != "stationary":
         raise ConfigError(f"{sc.path}: evaluation.kind must be 'stationary' for this runner")
@@ -143,8 +143,6 @@ def run_stationary(sc: Scenario, seed: int = 0, trials: int | None = None,
                                 for u in observers],
             "collaborative_nees": [_nees(x, c, mark, place_var) for x, c in col],
         })
-        if progress is not None:
-            progress(k + 1, len(marks))
     return {"scenario": sc.name, "seed": seed, "mode": mode, "observers": observers,
             "trials": trials, "positions": positions,
             "survey": {str(u): {"pose": s.pose.tolist(), "cov": s.cov.tolist(), "marks": s.marks,

@@ -76,8 +76,8 @@ def bearing_errors(distance_m: float, samples: int, seed: int = 0, particles: in
     return np.array(errors)
 
 
-def collect_unit_bearings(distances_m, samples: int, seed: int = 0, particles: int = 4096,
-                          progress=None) -> dict[float, tuple[np.ndarray, float]]:
+def collect_unit_bearings(distances_m, samples: int, seed: int = 0,
+                          particles: int = 4096) -> dict[float, tuple[np.ndarray, float]]:
     """{distance: (bearing errors, 0.0)}, the form ``table_from_samples`` reads: sigma is the
     errors' spread, bias their mean."""
     rows = {}
@@ -86,6 +86,4 @@ def collect_unit_bearings(distances_m, samples: int, seed: int = 0, particles: i
         if e.size < 2:
             raise RuntimeError(f"the simulated unit measured fewer than 2 placements at {d:g} m")
         rows[float(d)] = (e, 0.0)
-        if progress is not None:
-            progress(float(d), e)
     return rows
