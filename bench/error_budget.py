@@ -14,9 +14,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from colloc.sim import unit_tables
+from colloc.experiments import unit_tables
+from colloc.experiments.stationary import run_stationary
 from colloc.sim.scenario import load
-from colloc.sim.stationary import run_stationary
 
 OFF = {
     "none (all terms on)": {},

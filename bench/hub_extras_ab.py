@@ -21,8 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from colloc.mavlink.bus import ObservationPublisher
-from colloc.types import Observation
+from colloc.base.types import Observation
+from colloc.transport.bus import ObservationPublisher
 
 KEY = bytes(range(32))
 ROBOTS = {3: (2.0, 1.5), 4: (1.0, 2.0)}
@@ -56,7 +56,7 @@ def run(extra: str, seconds: float, folder: Path) -> tuple[float, float]:
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", autopilot))
     sink.settimeout(0.01)
-    argv = [sys.executable, "-m", "colloc.hub", "--config", str(config), "--quiet",
+    argv = [sys.executable, "-m", "colloc.hub.node", "--config", str(config), "--quiet",
             "--duration", str(seconds + 5)]
     if extra == "--view":
         argv += ["--view", str(_free(socket.SOCK_STREAM))]

@@ -8,10 +8,10 @@ than solving).
 import numpy as np
 import pytest
 
+from colloc.base.types import Pose2, PoseEstimate
+from colloc.bench.fusion import var_bearing, var_range
 from colloc.fusion import montecarlo as mc
-from colloc.fusion.benchtable import var_bearing, var_range
 from colloc.fusion.joint import solve_swarm
-from colloc.types import Pose2, PoseEstimate
 
 
 def _problem(n, seed=7):

@@ -10,11 +10,11 @@ import os
 
 import pytest
 
+from colloc.base.types import Observation
+from colloc.bench.mavlink import BENCH_KEY, bench_flood, bench_rate, bench_throughput
 from colloc.mavlink import codec
-from colloc.mavlink.benchtable import BENCH_KEY, bench_flood, bench_rate, bench_throughput
-from colloc.mavlink.bus import ObservationPublisher
 from colloc.mavlink.signing import SignatureVerifier
-from colloc.types import Observation
+from colloc.transport.bus import ObservationPublisher
 
 DURATION_S = float(os.environ.get("COLLOC_BENCH_MAVLINK_DURATION", "60"))
 

@@ -13,8 +13,8 @@ import math
 import numpy as np
 import pytest
 
+from colloc.base.types import Observation, Pose2, PoseEstimate, wrap_angle
 from colloc.fusion.engine import FusionEngine
-from colloc.types import Observation, Pose2, PoseEstimate, wrap_angle
 
 ANCHORS = {1: (-3.0, -3.0, 0.3), 2: (9.0, -3.0, 2.0), 3: (3.0, 8.0, -1.5)}
 N_OBS = 2000

@@ -4,7 +4,7 @@ detector on the same 640x480 frame. `colloc bench tracker` prints the ratio tabl
 import cv2
 import pytest
 
-from colloc.tracker.benchtable import OpenCvDetector, backend_stepper, scene
+from colloc.bench.tracker import OpenCvDetector, backend_stepper, scene
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,7 @@
 A unit must keep up with its camera (30 frames/s), so a step must fit in a frame period; the
 assertions check that on this machine. The benchmark times one
 ``UnitController.step()`` (frame read included: the simulator renders it); the table with the
-capture-to-observation latency (median, p99) is ``colloc bench unit`` (colloc/unitbench.py).
+capture-to-observation latency (median, p99) is ``colloc bench unit`` (colloc/bench/unit.py).
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ import tempfile
 
 import pytest
 
-from colloc.unit import build_sim_unit, build_tracker
-from colloc.unitbench import _PAIRS, ring_scenario, run
+from colloc.bench.unit import _PAIRS, ring_scenario, run
+from colloc.unit.runtime import build_sim_unit, build_tracker
 
 FRAME_S = 1 / 30
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from colloc.sim.benchtable import _ring
+from colloc.bench.sim import _ring
 from colloc.sim.render import Renderer
 from colloc.sim.world import World
 

@@ -2,6 +2,6 @@
 
 import sys
 
-from colloc.cli import main
+from colloc.apps.cli import main
 
 sys.exit(main())

@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from colloc.colour_calibration import calibrate, fit_range, parse_roi, to_toml
-from colloc.errors import ConfigError
+from colloc.apps.colour_calibration import calibrate, fit_range, parse_roi, to_toml
+from colloc.base.errors import ConfigError
+from colloc.bench.testvideo import load_photo
 from colloc.tracker import Tracker
-from colloc.tracker.testvideo import load_photo
 
 
 def _scene(rng):
@@ -68,7 +68,7 @@ def test_cli_prints_a_table_that_parses(tmp_path):
     path = tmp_path / "frame.png"
     cv2.imwrite(str(path), frame)
     out = subprocess.run(
-        [sys.executable, "-m", "colloc.cli", "colours", "calibrate", str(path),
+        [sys.executable, "-m", "colloc.apps.cli", "colours", "calibrate", str(path),
          "--top-roi", "304,184,32,32", "--bottom-roi", "304,224,32,32", "--names", "teal,wine"],
         capture_output=True, text=True, check=True)
     table = tomllib.loads(out.stdout)["colours"]

@@ -7,13 +7,13 @@ import sys
 
 import pytest
 
-from colloc.demo import Forger
+from colloc.apps.demo import Forger
 
 
 @pytest.mark.timeout(240)
 def test_demo_runs_end_to_end(tmp_path):
     out = tmp_path / "demo"
-    run = subprocess.run([sys.executable, "-m", "colloc.cli", "demo", "--duration", "30",
+    run = subprocess.run([sys.executable, "-m", "colloc.apps.cli", "demo", "--duration", "30",
                           "--out", str(out), "--particles", "2048"],
                          capture_output=True, text=True, timeout=200)
     assert run.returncode == 0, run.stderr[-2000:]
@@ -40,6 +40,7 @@ def test_demo_runs_end_to_end(tmp_path):
     assert robots[str(Forger.SPOOFED_ID)]["position_error_m"]["max"] < 5.0
     assert (out / "map.png").stat().st_size > 10_000
     assert (out / "error_over_time.png").stat().st_size > 10_000
-    replay = subprocess.run([sys.executable, "-m", "colloc.cli", "replay", str(out / "hub.tlog")],
+    replay = subprocess.run([sys.executable, "-m", "colloc.apps.cli", "replay",
+                             str(out / "hub.tlog")],
                             capture_output=True, text=True, timeout=120)
     assert replay.returncode == 0 and "bit-identical" in replay.stdout, replay.stdout

@@ -5,10 +5,10 @@ from pathlib import Path
 
 import pytest
 
-from colloc import unit_config
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 from colloc.fusion.engine import DEFAULTS, FusionEngine
-from colloc.mavlink import swarm
+from colloc.hub import swarm
+from colloc.unit import config as unit_config
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 

@@ -7,9 +7,9 @@ import tomllib
 import numpy as np
 import pytest
 
-from colloc.errors import ConfigError, EstimationError
-from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE
-from colloc.pose_calibration import read_points, solve
+from colloc.apps.pose_calibration import read_points, solve
+from colloc.base.errors import ConfigError, EstimationError
+from colloc.base.noise import PAPER_BEARING, PAPER_RANGE
 
 TRUE_POSE = np.array([0.4, -0.3, 0.35])
 RADIUS_M = 0.053
@@ -42,7 +42,7 @@ def test_cli_prints_an_anchor_block(tmp_path):
     grid = np.array([(3.0, -1.0), (3.0, 1.0), (6.0, 0.0), (8.0, 2.0)])
     path = tmp_path / "points.csv"
     _write_points(path, grid, np.random.default_rng(1))
-    out = subprocess.run([sys.executable, "-m", "colloc.cli", "calibrate-pose", str(path),
+    out = subprocess.run([sys.executable, "-m", "colloc.apps.cli", "calibrate-pose", str(path),
                           "--unit-id", "2"], capture_output=True, text=True, check=True)
     anchor = tomllib.loads(out.stdout)["anchor"][0]
     assert anchor["id"] == 2
@@ -69,8 +69,8 @@ def test_bad_files_and_geometry(tmp_path):
 def test_anchor_block_carries_the_full_covariance_into_the_swarm_config(tmp_path):
     """The printed [[anchor]] holds the 3x3 pose covariance, cross terms included, and
     swarm.toml hands it to the fusion as it is (eq. 7 with J_s P_s J_s^T)."""
-    from colloc.mavlink.swarm import from_dict
-    from colloc.pose_calibration import anchor_toml
+    from colloc.apps.pose_calibration import anchor_toml
+    from colloc.hub.swarm import from_dict
 
     grid = np.array([(3.0, -1.0), (3.0, 1.0), (6.0, 0.0), (8.0, 2.0)])
     path = tmp_path / "points.csv"

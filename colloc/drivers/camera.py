@@ -18,9 +18,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from colloc.base.errors import CameraError
+from colloc.base.types import unix_us
 from colloc.drivers.interfaces import Frame
-from colloc.errors import CameraError
-from colloc.types import unix_us
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm")
 

@@ -11,7 +11,7 @@ import enum
 import math
 from dataclasses import dataclass
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 
 MODEL_NUMBER_XL430_W250 = 1060
 COUNTS_PER_REV = 4096

@@ -10,7 +10,7 @@ params + 4 in a status packet (its ERR byte). Inside INST..PARAMS every ``FF FF 
 0x8005, initial value 0, not reflected, no final xor ("123456789" -> 0xFEE8).
 
 The parser is garbage tolerant and incremental. Whatever bytes it is fed, the only exception
-that can escape it is :class:`colloc.errors.PacketError` (tests fuzz it to hold that promise).
+that can escape it is :class:`colloc.base.errors.PacketError` (tests fuzz it to hold that promise).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import enum
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
-from colloc.errors import PacketError
+from colloc.base.errors import PacketError
 
 HEADER = b"\xff\xff\xfd\x00"
 _SYNC = b"\xff\xff\xfd"

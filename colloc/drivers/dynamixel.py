@@ -22,12 +22,12 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
+from colloc.base.errors import BusError, ConfigError, DeviceTimeout, PacketError, ServoError
+from colloc.base.types import unix_us, wrap_angle
 from colloc.drivers import dxl_control_table as ct
 from colloc.drivers import dxl_protocol as proto
 from colloc.drivers.dxl_control_table import HardwareError, OperatingMode
 from colloc.drivers.dxl_protocol import ErrorCode, StatusPacket
-from colloc.errors import BusError, ConfigError, DeviceTimeout, PacketError, ServoError
-from colloc.types import unix_us, wrap_angle
 
 try:  # pyserial's tcflush on a vanished tty raises termios.error, which is no OSError
     import termios

@@ -25,11 +25,11 @@ import tty
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
+from colloc.base.errors import ConfigError, PacketError
 from colloc.drivers import dxl_control_table as ct
 from colloc.drivers import dxl_protocol as proto
 from colloc.drivers.dxl_control_table import HardwareError, OperatingMode
 from colloc.drivers.dxl_protocol import BROADCAST_ID, ErrorCode, Instruction
-from colloc.errors import ConfigError, PacketError
 
 _CLEAR_MULTI_TURN = b"\x01\x44\x58\x4c\x22"  # Clear's option 1 and its fixed key bytes
 _WRITABLE = bytearray(ct.TABLE_SIZE)  # 1 where a byte belongs to an RW field

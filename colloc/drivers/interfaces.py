@@ -1,9 +1,9 @@
 """The interfaces the unit runtime talks to. Real drivers and the simulator both implement them.
 
-Times are microseconds on the clock passed to the runtime (Unix-epoch ``colloc.types.unix_us``
+Times are microseconds on the clock passed to the runtime (Unix-epoch ``colloc.base.types.unix_us``
 on hardware, since stamps cross processes and robots; simulated time in the simulator).
-Everything here may raise the CollocError subclasses of ``colloc.errors``; the unit catches them,
-counts them and carries on.
+Everything here may raise the CollocError subclasses of ``colloc.base.errors``; the unit catches
+them, counts them and carries on.
 """
 
 from __future__ import annotations

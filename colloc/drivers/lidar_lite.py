@@ -18,9 +18,9 @@ from enum import IntFlag
 
 from smbus2 import i2c_msg
 
+from colloc.base.errors import BusError, DeviceTimeout, MeasurementError
+from colloc.base.types import unix_us
 from colloc.drivers.interfaces import RangeReading
-from colloc.errors import BusError, DeviceTimeout, MeasurementError
-from colloc.types import unix_us
 
 DEFAULT_ADDRESS = 0x62
 

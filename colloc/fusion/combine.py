@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
-from colloc.errors import EstimationError
+from colloc.base.errors import EstimationError
 
 
 def _check(means, covs) -> tuple[np.ndarray, np.ndarray]:

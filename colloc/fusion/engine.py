@@ -42,9 +42,9 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
+from colloc.base.types import Pose2, PoseEstimate
 from colloc.fusion import track as tk
-from colloc.types import Pose2, PoseEstimate
 
 DEFAULTS = {
     "motion": "cv",  # "cv" | "odometry"

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from colloc.errors import EstimationError
-from colloc.fusion.noise import NoiseTable
+from colloc.base.errors import EstimationError
+from colloc.base.noise import NoiseTable
 
 
 def _finite(name: str, a: np.ndarray) -> np.ndarray:

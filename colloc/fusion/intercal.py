@@ -11,11 +11,11 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from colloc.errors import EstimationError
+from colloc.base.errors import EstimationError
+from colloc.base.types import Observation, Pose2, PoseEstimate, wrap_angle
 from colloc.fusion.combine import information_fusion
 from colloc.fusion.gaussian import polar_to_position
 from colloc.fusion.joint import solve_swarm
-from colloc.types import Observation, Pose2, PoseEstimate, wrap_angle
 
 
 def _arrays(*pairs):

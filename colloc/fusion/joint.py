@@ -27,9 +27,9 @@ import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
 
-from colloc.errors import EstimationError
+from colloc.base.errors import EstimationError
+from colloc.base.types import Observation, Pose2, PoseEstimate, wrap_angle
 from colloc.fusion.joint_init import UnplacedUnits, initial_poses
-from colloc.types import Observation, Pose2, PoseEstimate, wrap_angle
 
 # variance reported for a heading no observation constrains (uniform on the circle)
 UNOBSERVED_HEADING_VAR_RAD2 = np.pi**2 / 3.0

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from colloc.errors import EstimationError
-from colloc.types import wrap_angle
+from colloc.base.errors import EstimationError
+from colloc.base.types import wrap_angle
 
 
 class UnplacedUnits(EstimationError):

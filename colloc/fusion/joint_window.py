@@ -11,9 +11,9 @@ import math
 from collections import deque
 from collections.abc import Iterable, Mapping
 
-from colloc.errors import ConfigError, EstimationError
+from colloc.base.errors import ConfigError, EstimationError
+from colloc.base.types import Observation, Pose2, PoseEstimate
 from colloc.fusion.joint import JointSolution, solve_swarm
-from colloc.types import Observation, Pose2, PoseEstimate
 
 _COUNTERS = ("accepted", "rejected_invalid", "rejected_unknown_unit", "rejected_too_old",
              "solves", "failed_solves")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from colloc.types import Observation, Pose2, PoseEstimate, wrap_angle
+from colloc.base.types import Observation, Pose2, PoseEstimate, wrap_angle
 
 
 def random_poses(rng: np.random.Generator, n: int, side_m: float = 10.0,

@@ -33,7 +33,7 @@ HEADING_UNKNOWN_VAR = math.pi**2  # stands for "no information" on phi (uniform-
 
 
 def wrap(a: float) -> float:
-    """Wrap a float angle to (-pi, pi] (scalar fast path of colloc.types.wrap_angle)."""
+    """Wrap a float angle to (-pi, pi] (scalar fast path of colloc.base.types.wrap_angle)."""
     a = math.fmod(a + math.pi, _TWO_PI)
     if a <= 0.0:
         a += _TWO_PI

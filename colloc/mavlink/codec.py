@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import math
 
-from colloc.errors import PacketError
+from colloc.base.errors import PacketError
+from colloc.base.types import Observation
 from colloc.mavlink import dialect
-from colloc.types import Observation
 
 MAGIC_V1 = 0xFE
 MAGIC_V2 = 0xFD

@@ -22,7 +22,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 
 XML_PATH = Path(__file__).with_name("colloc.xml")
 GENERATED_DIR = Path(__file__).with_name("generated")

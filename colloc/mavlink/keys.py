@@ -17,7 +17,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 
 KEY_LEN = 32
 
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     show = sub.add_parser("fingerprint", help="print a key file's sha256 fingerprint (not the key)")
     show.add_argument("path")
     args = parser.parse_args(argv)
-    if args.cmd == "generate":  # errors: colloc.cli prints them in one line
+    if args.cmd == "generate":  # errors: colloc.apps.cli prints them in one line
         generate_key(args.path, overwrite=args.force)
         print(f"wrote {args.path} (mode 0600)")
     else:

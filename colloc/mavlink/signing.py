@@ -27,7 +27,7 @@ import os
 import struct
 import time
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 
 # signing timestamps count 10 us ticks since 2015-01-01T00:00:00Z (MAVLink 2 spec)
 _EPOCH_2015_S = 1420070400

@@ -15,7 +15,7 @@ import threading
 import time
 from collections.abc import Iterator
 
-from colloc.errors import ConfigError, PacketError
+from colloc.base.errors import ConfigError, PacketError
 from colloc.mavlink.codec import MAGIC_V1, MAGIC_V2, frame_length
 
 _STAMP = struct.Struct(">Q")

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 
 # variance given to what a planar estimate does not estimate (z, roll, pitch): large, the ROS
 # convention for "do not use" (REP-145 style consumers such as robot_localization ignore it)

@@ -1,7 +1,7 @@
 """The hub's ROS 2 face: ``colloc-ros2 --config swarm.toml`` (or ``colloc-hub --ros2``).
 
-A :class:`Ros2Bridge` wraps a running :class:`colloc.hub.Hub`: after each turn of the hub's loop
-it publishes, per robot (every unit that is not an anchor),
+A :class:`Ros2Bridge` wraps a running :class:`colloc.hub.node.Hub`: after each turn of the hub's
+loop it publishes, per robot (every unit that is not an anchor),
 
 - ``/<robot>/colloc/odom`` nav_msgs/Odometry and ``/<robot>/colloc/pose``
   geometry_msgs/PoseWithCovarianceStamped: frame ``map`` (the anchors' frame, REP-105), child
@@ -23,7 +23,7 @@ import math
 import sys
 import time
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 from colloc.ros2 import layout
 
 LANDMARK_RADIUS_M = 0.053
@@ -135,9 +135,9 @@ class Ros2Bridge:
     def feed_odometry(self, uid: int, t_us: int, v_mps: float, omega_radps: float) -> None:
         """As a unit's COLLOC_ODOMETRY: through the tlog first (float32 fields, as replay will
         decode them), then the engine."""
-        from colloc.hub import feed_odometry
+        from colloc.hub.node import feed_odometry
         from colloc.mavlink import codec
-        from colloc.mavlink.bus import pack
+        from colloc.transport.bus import pack
 
         if not (math.isfinite(v_mps) and math.isfinite(omega_radps)):
             return
@@ -174,7 +174,7 @@ class Ros2Bridge:
         from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
         from nav_msgs.msg import Odometry
 
-        from colloc.mavlink.pose_out import robot_pose_from_sensor
+        from colloc.transport.pose_out import robot_pose_from_sensor
 
         transforms = []
         for uid in self.robots:
@@ -291,7 +291,7 @@ class Ros2Bridge:
     def publish_diagnostics(self, t_us: int) -> None:
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
-        from colloc.hub import _STATE_NAMES
+        from colloc.hub.node import _STATE_NAMES
 
         statuses = []
         for uid in self.hub.cfg.unit_ids:
@@ -328,13 +328,3 @@ class Ros2Bridge:
         self.node.destroy_node()
         if self._own_context and self._rclpy.ok():
             self._rclpy.shutdown()
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``colloc-ros2``: ``colloc-hub --ros2`` under its own name."""
-    from colloc.hub import main as hub_main
-
-    argv = sys.argv[1:] if argv is None else argv
-    return hub_main(["--ros2", *argv])
-if __name__ == "__main__":
-    sys.exit(main())

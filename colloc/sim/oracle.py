@@ -7,17 +7,17 @@ same way (N lidar readings, one frame's bearing, the range table's bias removed)
 for camera + tracker + encoder with what the unit pipeline's characterisation measured: the
 bearing is ``true bearing + the unit's constant offset + N(0, sigma_theta(range))``. Used where
 thousands of measurements are needed (paper-stationary's 90 positions x trials, the swarm);
-``colloc sim --measure unit`` runs colloc.unit.UnitController on rendered frames instead.
+``colloc sim --measure unit`` runs colloc.unit.runtime.UnitController on rendered frames instead.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from colloc.errors import BusError, DeviceTimeout, MeasurementError
+from colloc.base.errors import BusError, DeviceTimeout, MeasurementError
+from colloc.base.types import Observation, wrap_angle
 from colloc.sim.rig import SimRig
 from colloc.sim.world import World
-from colloc.types import Observation, wrap_angle
 
 
 class OracleUnit:

@@ -17,7 +17,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 from colloc.sim.scenario import CameraSpec, LandmarkSpec
 
 # Named landmark colours as OpenCV HSV (H in 0-180): saturated and bright, each well inside

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE, NoiseTable
+from colloc.base.noise import PAPER_BEARING, PAPER_RANGE, NoiseTable
 from colloc.sim.scenario import Scenario
 from colloc.sim.sensors import SimCamera, SimClock, SimLidar, SimServo
 from colloc.sim.world import World
@@ -68,7 +68,7 @@ def characterise_range(lidar: SimLidar, seed: int,
                        distances_m=PANEL_DISTANCES_M, samples: int = PANEL_SAMPLES) -> NoiseTable:
     """Paper IV.C on a bench copy of ``lidar`` (same bias, own noise stream): ``samples``
     readings of a flat panel at each distance; sigma and bias per distance."""
-    from colloc.drivers.characterize import table_from_samples
+    from colloc.base.noise import table_from_samples
 
     bench = SimLidar(lidar.world, lidar.unit_id, lidar.servo, lidar.clock, lidar.table,
                      lidar.spec, np.random.default_rng([seed, lidar.unit_id, 0xBE7C4]),

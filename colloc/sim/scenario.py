@@ -21,7 +21,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 
 SCENARIO_DIR = Path(__file__).with_name("scenarios")
 TRAJECTORY_KINDS = ("static", "zigzag", "waypoints", "scripted", "stations")

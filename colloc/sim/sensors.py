@@ -14,11 +14,11 @@ import time
 
 import numpy as np
 
+from colloc.base.errors import BusError, CameraError, DeviceTimeout, MeasurementError
+from colloc.base.noise import NoiseTable
+from colloc.base.types import wrap_angle
 from colloc.drivers.interfaces import Frame, RangeReading
-from colloc.errors import BusError, CameraError, DeviceTimeout, MeasurementError
-from colloc.fusion.noise import NoiseTable
 from colloc.sim.scenario import FaultSpec, LidarSpec, ServoSpec
-from colloc.types import wrap_angle
 
 EPOCH_ENV = "COLLOC_SIM_EPOCH_US"
 

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
+from colloc.base.types import Pose2, wrap_angle
 from colloc.sim.scenario import Scenario, UnitSpec
-from colloc.types import Pose2, wrap_angle
 
 
 def _lerp_angle(a, b, f):

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 from colloc.tracker.params import LUT_SIZE
 
 MAX_COLOURS = 16  # bits of a uint16 mask

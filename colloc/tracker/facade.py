@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 from colloc.tracker import colours as colours_mod
 from colloc.tracker.params import DET_FIELDS, PFParams
 

@@ -19,7 +19,7 @@ STATE_ROWS = ("x", "y", "vx", "vy", "s")
 class PFParams:
     """Tunables of the filter; pixels and frames are the units."""
 
-    # Tuned on colloc.tracker.testvideo (10 seeds, N = 4096, weight_hi = 4096): median error
+    # Tuned on colloc.bench.testvideo (10 seeds, N = 4096, weight_hi = 4096): median error
     # 1.1-1.9 px, >= 96 % of visible frames detected, no false detection, recovery <= 2 frames.
     sigma_pos_px: float = 4.0  # fills the landmark's valid region, so the mean is its centre
     sigma_pos_lost_px: float = 8.0

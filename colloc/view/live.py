@@ -31,7 +31,7 @@ from urllib.parse import quote
 
 import numpy as np
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 
 APP_ID = "colloc"
 RECORDING_ENV = "COLLOC_VIEW_RECORDING"  # one recording shared by the demo and its hub
@@ -294,7 +294,7 @@ class LiveView:
             rr.log("map/world/rays", rr.Clear(recursive=False), recording=self.rec)
 
     def _log_status(self) -> None:
-        from colloc.hub import _STATE_NAMES
+        from colloc.hub.node import _STATE_NAMES
 
         for uid, st in self.hub.unit_status.items():
             faults = (st.lidar_faults, st.servo_faults, st.camera_faults)

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import sitl as sitl_mod  # noqa: E402
 import test_ardupilot_sitl as T  # noqa: E402
 
-from colloc.mavlink import pose_out  # noqa: E402
+from colloc.transport import pose_out  # noqa: E402
 
 VARIANTS = {
     "default": ({}, {}),

@@ -4,7 +4,7 @@ One SITL process runs the whole story once (module fixture), and each test check
 boot and acceptance, the EKF origin colloc sets, TIMESYNC, following while driving, the
 observations stopping for 15 s, the link dropping for 15 s. The pose is colloc's own: simulated
 colloc units (two anchors and the robot's unit) measure range and bearing from the simulator's
-truth (SIMSTATE) with the paper's noise tables (colloc.fusion.noise), a FusionEngine fuses them,
+truth (SIMSTATE) with the paper's noise tables (colloc.base.noise), a FusionEngine fuses them,
 and a PoseStreamer with ``autopilot_type = "ardupilot"`` sends the engine's estimate over SITL's
 SERIAL1 (TCP). Waits are on messages; bounds are generous for a loaded 2-core host. Times that
 the targets are about are taken in the autopilot's own clock where they can be.
@@ -23,11 +23,11 @@ import numpy as np
 import pytest
 import sitl as sitl_mod
 
+from colloc.base.noise import PAPER_BEARING, PAPER_RANGE
+from colloc.base.types import Observation, wrap_angle
 from colloc.fusion.engine import FusionEngine
-from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE
-from colloc.mavlink.pose_out import PoseStreamer
-from colloc.mavlink.swarm import anchor_estimate
-from colloc.types import Observation, wrap_angle
+from colloc.hub.swarm import anchor_estimate
+from colloc.transport.pose_out import PoseStreamer
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(
     sitl_mod.binary() is None,
@@ -177,7 +177,7 @@ class GateLink:
 
     def __init__(self, url: str):
         from colloc.mavlink import codec
-        from colloc.mavlink.pose_out import _Link
+        from colloc.transport.pose_out import _Link
 
         self._link = _Link(url)
         self._codec = codec

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import sitl as sitl_mod
 
-from colloc import autopilot_demo as demo
+from colloc.apps import autopilot_demo as demo
 from colloc.fusion.engine import FusionEngine
-from colloc.mavlink.swarm import anchor_estimate
+from colloc.hub.swarm import anchor_estimate
 
 
 def test_cross_track_is_the_distance_to_the_segment():

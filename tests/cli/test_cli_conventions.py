@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import colloc
-from colloc import cli, progress
+from colloc.apps import cli
+from colloc.base import progress
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -72,13 +73,13 @@ def test_output_into_a_missing_folder(tmp_path, capsys):
 
 
 def test_hub_tlog_into_a_missing_folder(tmp_path):
-    from colloc import demo
+    from colloc.apps import demo
 
     (tmp_path / "swarm.toml").write_text(demo._swarm_toml(
         __import__("colloc.sim.scenario", fromlist=["load"]).load(demo.DEMO_SCENARIO),
         tmp_path / "k.key", 14550, 14551, tmp_path / "hub.tlog"))
     (tmp_path / "k.key").write_text("00" * 32 + "\n")
-    run = subprocess.run([sys.executable, "-m", "colloc.hub", "--config",
+    run = subprocess.run([sys.executable, "-m", "colloc.apps.hub", "--config",
                           str(tmp_path / "swarm.toml"), "--tlog", str(tmp_path / "no" / "h.tlog"),
                           "--duration", "0.1"], capture_output=True, text=True, timeout=60)
     assert run.returncode == 1 and "Traceback" not in run.stderr
@@ -117,7 +118,7 @@ def test_track_warp_device_that_is_not_here(tmp_path, capsys):
 
 
 def test_characterize_bearing_pair_takes_top_slash_bottom(tmp_path, capsys):
-    from colloc.drivers.characterize import parse_pair_option
+    from colloc.experiments.characterize import parse_pair_option
 
     assert parse_pair_option("green/red") == ("green", "red")
     assert parse_pair_option("green,red") == ("green", "red")  # the old spelling still works
@@ -152,7 +153,7 @@ def test_demo_validates_before_starting_processes(tmp_path, capsys, monkeypatch)
 
 
 def test_demo_json_is_the_only_thing_on_stdout(tmp_path, capsys, monkeypatch):
-    from colloc import demo
+    from colloc.apps import demo
 
     def fake_run(duration_s, out_dir, seed, particles, scenario_path, log=sys.stdout, **kw):
         print("  t= 10.0 s  poses received per robot: {}", file=log)
@@ -239,7 +240,7 @@ def test_demo_heading_plot_sets_unknown_yaw_apart(tmp_path, monkeypatch):
     matplotlib.use("Agg")
     from matplotlib.axes import Axes
 
-    from colloc import demo
+    from colloc.apps import demo
     from colloc.sim import scenario
 
     labels = []

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from colloc.base.errors import CameraError
 from colloc.drivers.camera import (
     DeviceSource,
     EndOfStream,
@@ -18,7 +19,6 @@ from colloc.drivers.camera import (
     open_device,
 )
 from colloc.drivers.interfaces import Frame, FrameSource
-from colloc.errors import CameraError
 
 W, H = 160, 120
 

@@ -4,8 +4,8 @@ import math
 
 import pytest
 
+from colloc.base.errors import ConfigError
 from colloc.drivers import dxl_control_table as ct
-from colloc.errors import ConfigError
 
 
 def test_addresses_the_project_relies_on():

@@ -5,12 +5,12 @@ import time
 
 import pytest
 
+from colloc.base.errors import BusError, ConfigError, DeviceTimeout, PacketError, ServoError
 from colloc.drivers.dxl_control_table import HardwareError, OperatingMode
 from colloc.drivers.dxl_protocol import ErrorCode
 from colloc.drivers.dynamixel import Dynamixel, DynamixelPanServo
 from colloc.drivers.emulate import XL430Emulator
 from colloc.drivers.interfaces import PanServo
-from colloc.errors import BusError, ConfigError, DeviceTimeout, PacketError, ServoError
 
 # generous latency: eight engineers share two cores, and a late reply must not fail a test
 LATENCY_S = 0.5
@@ -208,7 +208,7 @@ def test_pan_servo_open_and_close(emu):
     assert emu.servo(1).table[64] == 1
     servo.close()
     assert emu.servo(1).table[64] == 0
-    # the unit runtime's spelling (colloc/unit.py): servo_id=
+    # the unit runtime's spelling (colloc/unit/runtime.py): servo_id=
     servo = DynamixelPanServo.open(emu.port_path, baud=57600, servo_id=2,
                                    bus_kwargs={"latency_s": LATENCY_S})
     assert servo.dxl_id == 2 and emu.servo(2).table[64] == 1

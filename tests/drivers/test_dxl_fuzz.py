@@ -2,9 +2,9 @@
 
 import random
 
+from colloc.base.errors import PacketError
 from colloc.drivers import dxl_protocol as p
 from colloc.drivers.dxl_protocol import ErrorCode
-from colloc.errors import PacketError
 
 CASES = 100_000
 

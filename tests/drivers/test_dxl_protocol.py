@@ -2,9 +2,9 @@
 
 import pytest
 
+from colloc.base.errors import PacketError
 from colloc.drivers import dxl_protocol as p
 from colloc.drivers.dxl_protocol import ErrorCode, Instruction
-from colloc.errors import PacketError
 
 
 def h(text: str) -> bytes:

@@ -134,7 +134,7 @@ def test_faults_are_injected_and_counted():
 
 
 def test_cli_prints_pty_path_and_serves_until_interrupted():
-    proc = subprocess.Popen([sys.executable, "-m", "colloc.cli", "emulate", "xl430", "--ids",
+    proc = subprocess.Popen([sys.executable, "-m", "colloc.apps.cli", "emulate", "xl430", "--ids",
                              "3,4", "--no-pace"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:

@@ -7,6 +7,7 @@ import threading
 
 import pytest
 
+from colloc.base.errors import BusError, DeviceTimeout, MeasurementError
 from colloc.drivers.fake_bus import FakeLidarBus
 from colloc.drivers.lidar_lite import (
     CMD_MEASURE,
@@ -21,7 +22,6 @@ from colloc.drivers.lidar_lite import (
     LidarLite,
     decode_status,
 )
-from colloc.errors import BusError, DeviceTimeout, MeasurementError
 
 
 def test_reads_metres_and_stamps_capture_time():

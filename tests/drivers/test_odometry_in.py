@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from colloc.drivers.odometry_in import MavlinkWheelOdometry
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
+from colloc.transport.odometry_in import MavlinkWheelOdometry
 
 KEY = bytes(range(32))
 FRD, LOCAL_NED = 12, 1

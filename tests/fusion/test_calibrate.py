@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from colloc.errors import EstimationError
+from colloc.base.errors import EstimationError
+from colloc.base.types import wrap_angle
 from colloc.fusion.calibrate import calibrate_pose
-from colloc.types import wrap_angle
 
 TRUE = np.array([1.5, -0.5, 0.7])
 GRID = np.array([[3.0, 1.0], [4.0, 3.0], [2.0, 4.0], [0.0, 3.5], [5.0, 0.0]])

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from colloc.errors import EstimationError
+from colloc.base.errors import EstimationError
 from colloc.fusion.combine import covariance_intersection, information_fusion
 
 

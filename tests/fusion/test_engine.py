@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
+from colloc.base.types import Observation, Pose2, PoseEstimate, wrap_angle
 from colloc.fusion.engine import FusionEngine
-from colloc.types import Observation, Pose2, PoseEstimate, wrap_angle
 
 ANCHORS = {1: (-3.0, -3.0, 0.3), 2: (9.0, -3.0, 2.0), 3: (3.0, 8.0, -1.5)}
 VAR_R, VAR_B = 0.03**2, 0.005**2

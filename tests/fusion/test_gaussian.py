@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from colloc.errors import EstimationError
+from colloc.base.errors import EstimationError
+from colloc.base.noise import NoiseTable
 from colloc.fusion.gaussian import measurement_from_samples, polar_to_position
-from colloc.fusion.noise import NoiseTable
 
 
 def test_eq6_exact_values():
@@ -170,8 +170,8 @@ def test_calibrated_observer_cross_range_sigma_matches_monte_carlo():
     saw, so the fit shifts the position to compensate. Monte-Carlo over whole calibrations:
     the full 3x3 form gives the cross-range sigma of a later fix within a few %, ahead of and
     behind the unit; the paper's form (cross terms dropped) is far off both ways."""
+    from colloc.base.types import wrap_angle
     from colloc.fusion.calibrate import calibrate_pose
-    from colloc.types import wrap_angle
 
     true = np.array([1.0, 2.0, 0.3])
     vr, vb = 0.02**2, 0.004**2

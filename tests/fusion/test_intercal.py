@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from colloc.errors import EstimationError
+from colloc.base.errors import EstimationError
+from colloc.base.types import Observation, Pose2, PoseEstimate
 from colloc.fusion import montecarlo as mc
 from colloc.fusion.intercal import (
     fuse_mutual_range,
@@ -12,7 +13,6 @@ from colloc.fusion.intercal import (
     intercalibrate,
     orientation_from_mutual,
 )
-from colloc.types import Observation, Pose2, PoseEstimate
 
 VR, VB = 0.02**2, 0.008**2
 

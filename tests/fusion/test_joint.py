@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from colloc.errors import EstimationError
+from colloc.base.errors import EstimationError
+from colloc.base.types import Observation, Pose2, PoseEstimate
 from colloc.fusion import montecarlo as mc
 from colloc.fusion.joint import UNOBSERVED_HEADING_VAR_RAD2, crlb, solve_swarm
-from colloc.types import Observation, Pose2, PoseEstimate
 
 VR, VB = 0.03**2, 0.01**2
 

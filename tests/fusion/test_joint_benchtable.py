@@ -1,6 +1,6 @@
 """`colloc bench fusion` runs end to end on a tiny budget and prints both tables."""
 
-from colloc.fusion import benchtable
+from colloc.bench import fusion as benchtable
 
 
 def test_benchtable_main_prints_tables(capfd):
@@ -16,8 +16,8 @@ def test_benchtable_main_prints_tables(capfd):
 def test_paper_estimates_cover_every_unknown_unit():
     import numpy as np
 
+    from colloc.base.types import Pose2, PoseEstimate
     from colloc.fusion import montecarlo as mc
-    from colloc.types import Pose2, PoseEstimate
 
     rng = np.random.default_rng(3)
     p = mc.random_poses(rng, 4, min_sep_m=1.0)

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
+from colloc.base.types import Observation, Pose2, PoseEstimate
 from colloc.fusion import montecarlo as mc
 from colloc.fusion.joint_window import SwarmWindow
-from colloc.types import Observation, Pose2, PoseEstimate
 
 VR, VB = 0.02**2, 0.005**2
 

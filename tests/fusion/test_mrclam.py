@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from colloc.errors import ConfigError
-from colloc.fusion import evaluate, mrclam
-from colloc.types import wrap_angle
+from colloc.base.errors import ConfigError
+from colloc.base.types import wrap_angle
+from colloc.experiments import evaluate, mrclam
 
 DATA = Path(__file__).resolve().parents[2] / "../shared/data/mrclam/MRCLAM_Dataset6"
 if not DATA.is_dir():

@@ -7,7 +7,7 @@ import socket
 
 import numpy as np
 
-from colloc.types import Pose2, PoseEstimate
+from colloc.base.types import Pose2, PoseEstimate
 
 
 def free_udp_port() -> int:

@@ -7,11 +7,11 @@ import time
 
 import pytest
 
-from colloc.errors import ConfigError, PacketError
+from colloc.base.errors import ConfigError, PacketError
+from colloc.base.types import Observation
 from colloc.mavlink import codec
-from colloc.mavlink.bus import ObservationListener, ObservationPublisher, parse_endpoint
 from colloc.mavlink.signing import SignatureVerifier, Verdict, signing_timestamp
-from colloc.types import Observation
+from colloc.transport.bus import ObservationListener, ObservationPublisher, parse_endpoint
 
 
 def obs(i: int = 0, observer: int = 3, target: int = 4) -> Observation:
@@ -126,7 +126,7 @@ def test_observer_must_match_system_id(listener, key):
             pub.send(obs(observer=5, target=4))
         # forge the mismatch below the publisher's check: a key holder lying about observer
         msg = codec.observation_message(pub.mav, obs(observer=5, target=4))
-        from colloc.mavlink.bus import pack
+        from colloc.transport.bus import pack
 
         pub._send_frame(pack(pub.mav, msg))
         assert drain(listener, 1, timeout_s=0.3) == []
@@ -175,7 +175,7 @@ def test_unsigned_mode_accepts_unsigned_frames():
 
 
 def test_broadcast_default_endpoint_reaches_a_listener(key):
-    from colloc.mavlink.bus import DEFAULT_ENDPOINT
+    from colloc.transport.bus import DEFAULT_ENDPOINT
 
     lst = ObservationListener("udpin:0.0.0.0:0", key)
     try:

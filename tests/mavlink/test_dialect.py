@@ -8,9 +8,9 @@ import textwrap
 
 import pytest
 
+from colloc.base.types import Observation
 from colloc.mavlink import dialect
-from colloc.mavlink.bus import ObservationPublisher
-from colloc.types import Observation
+from colloc.transport.bus import ObservationPublisher
 
 OUR_IDS = ("COLLOC_OBSERVATION", "COLLOC_UNIT_STATUS", "COLLOC_FUSED_POSE")
 

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from mavhelpers import free_udp_port
 
-from colloc.hub import Hub
-from colloc.mavlink import swarm
-from colloc.mavlink.bus import ObservationPublisher
-from colloc.mavlink.pose_out import enu_to_ned
-from colloc.types import Observation
+from colloc.base.types import Observation
+from colloc.hub import swarm
+from colloc.hub.node import Hub
+from colloc.transport.bus import ObservationPublisher
+from colloc.transport.pose_out import enu_to_ned
 
 sim_world = pytest.importorskip("colloc.sim.world")
 sim_scenario = pytest.importorskip("colloc.sim.scenario")

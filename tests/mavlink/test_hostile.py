@@ -13,15 +13,16 @@ import numpy as np
 import pytest
 from mavhelpers import free_udp_port
 
-from colloc.errors import ConfigError
+from colloc.apps.hub import main as hub_main
+from colloc.base.errors import ConfigError
+from colloc.base.types import Observation, Pose2, PoseEstimate
 from colloc.fusion.engine import FusionEngine
-from colloc.hub import Hub
-from colloc.hub import main as hub_main
-from colloc.mavlink import codec, dialect, swarm
-from colloc.mavlink.bus import ObservationListener, ObservationPublisher, pack
-from colloc.mavlink.pose_out import PoseStreamer
+from colloc.hub import swarm
+from colloc.hub.node import Hub
+from colloc.mavlink import codec, dialect
 from colloc.mavlink.signing import setup_signing
-from colloc.types import Observation, Pose2, PoseEstimate
+from colloc.transport.bus import ObservationListener, ObservationPublisher, pack
+from colloc.transport.pose_out import PoseStreamer
 
 CONFIG = """
 [swarm]

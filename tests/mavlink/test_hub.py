@@ -12,13 +12,14 @@ import numpy as np
 import pytest
 from mavhelpers import StandInEngine, free_udp_port
 
-from colloc.errors import ConfigError
-from colloc.hub import Hub
-from colloc.hub import main as hub_main
-from colloc.mavlink import codec, replay, swarm
-from colloc.mavlink.bus import ObservationListener, ObservationPublisher
+from colloc.apps.hub import main as hub_main
+from colloc.base.errors import ConfigError
+from colloc.base.types import Observation
+from colloc.hub import replay, swarm
+from colloc.hub.node import Hub
+from colloc.mavlink import codec
 from colloc.mavlink.tlog import read_tlog
-from colloc.types import Observation
+from colloc.transport.bus import ObservationListener, ObservationPublisher
 
 CONFIG = """
 [swarm]
@@ -232,7 +233,7 @@ def test_status_redraws_in_place_on_a_tty(setup, key):
 
 
 def test_colloc_cli_dispatches_replay(setup, key, capsys):
-    from colloc.cli import main as colloc_main
+    from colloc.apps.cli import main as colloc_main
 
     tmp, ports, write = setup
     cfg = swarm.load(write())

@@ -4,7 +4,7 @@ import stat
 
 import pytest
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 from colloc.mavlink import keys
 
 
@@ -84,7 +84,7 @@ def test_a_key_readable_by_others_warns(tmp_path):
 
 
 def test_generate_into_a_missing_folder_is_a_clear_error(tmp_path, capsys):
-    from colloc.cli import main as colloc_main
+    from colloc.apps.cli import main as colloc_main
 
     with pytest.raises(FileNotFoundError):
         keys.generate_key(tmp_path / "no" / "swarm.key")

@@ -11,11 +11,11 @@ import pytest
 from mavhelpers import free_udp_port
 from test_hostile import raw_observation_frame, signed_mav
 
-from colloc.hub import _Rate
+from colloc.base.types import Observation
+from colloc.hub.node import _Rate
 from colloc.mavlink import codec
-from colloc.mavlink.bus import ObservationListener, ObservationPublisher
 from colloc.mavlink.signing import signing_timestamp
-from colloc.types import Observation
+from colloc.transport.bus import ObservationListener, ObservationPublisher
 
 
 def now_us() -> int:

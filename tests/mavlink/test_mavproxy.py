@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from colloc.base.types import Observation, Pose2, PoseEstimate
 from colloc.mavlink import dialect
-from colloc.mavlink.bus import ObservationListener, ObservationPublisher
-from colloc.mavlink.pose_out import PoseStreamer
-from colloc.types import Observation, Pose2, PoseEstimate
+from colloc.transport.bus import ObservationListener, ObservationPublisher
+from colloc.transport.pose_out import PoseStreamer
 
 MAVPROXY = os.environ.get("COLLOC_MAVPROXY")
 pytestmark = pytest.mark.skipif(not MAVPROXY, reason="set COLLOC_MAVPROXY=<path to mavproxy.py>")

@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from colloc.mavlink.pose_out import PoseStreamer
-from colloc.types import Pose2, PoseEstimate
+from colloc.base.types import Pose2, PoseEstimate
+from colloc.transport.pose_out import PoseStreamer
 
 mavsdk = pytest.importorskip("mavsdk")
 

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from colloc.errors import ConfigError
-from colloc.mavlink import pose_out
-from colloc.mavlink.pose_out import PoseStreamer, enu_to_ned
-from colloc.types import Pose2, PoseEstimate
+from colloc.base.errors import ConfigError
+from colloc.base.types import Pose2, PoseEstimate
+from colloc.transport import pose_out
+from colloc.transport.pose_out import PoseStreamer, enu_to_ned
 
 
 class ListLink:
@@ -336,7 +336,7 @@ def test_generic_quality_is_unchanged():
 
 
 def test_timesync_answers_requests_and_estimates_the_offset():
-    from colloc.mavlink.timesync import TimeSync
+    from colloc.transport.timesync import TimeSync
 
     ts = TimeSync()
     assert ts.handle(0, 123, now_ns=5_000) == (5_000, 123)  # a request: answered at once
@@ -408,7 +408,7 @@ def test_streamer_talks_timesync_and_sets_the_origin_with_a_udp_autopilot(udp_po
 
 
 def test_swarm_toml_autopilot_type_and_origin(tmp_path):
-    from colloc.mavlink import swarm
+    from colloc.hub import swarm
 
     base = {"anchor": [{"id": 1, "x_m": 0.0, "y_m": 0.0, "phi_rad": 0.0}]}
     cfg = swarm.from_dict({**base, "unit": [{"id": 2, "autopilot_type": "ardupilot",
@@ -426,7 +426,7 @@ def test_unit_toml_autopilot_type(tmp_path):
     import tomllib
     from pathlib import Path
 
-    from colloc import unit_config
+    from colloc.unit import config as unit_config
 
     example = Path(__file__).resolve().parents[2] / "docs" / "unit.example.toml"
     data = tomllib.loads(example.read_text())
@@ -444,7 +444,7 @@ def test_unit_toml_autopilot_type(tmp_path):
 
 
 def test_sim_out_realtime_waits_for_the_wall_clock_and_fast_does_not(udp_port):
-    from colloc.mavlink.sim_out import open_sim_out
+    from colloc.transport.sim_out import open_sim_out
 
     wall = {"t": 100.0}
     slept = []
@@ -482,10 +482,10 @@ def test_hub_with_the_ardupilot_profile_streams_its_frames_and_replays_them(tmp_
 
     from mavhelpers import StandInEngine, free_udp_port
 
-    from colloc.hub import Hub
-    from colloc.mavlink import replay, swarm
-    from colloc.mavlink.bus import ObservationPublisher
-    from colloc.types import Observation
+    from colloc.base.types import Observation
+    from colloc.hub import replay, swarm
+    from colloc.hub.node import Hub
+    from colloc.transport.bus import ObservationPublisher
 
     listen, ap_port = free_udp_port(), free_udp_port()
     (tmp_path / "swarm.toml").write_text(f"""

@@ -8,11 +8,11 @@ import time
 import numpy as np
 import pytest
 
-from colloc.errors import PacketError
+from colloc.base.errors import PacketError
+from colloc.base.types import Pose2, PoseEstimate
 from colloc.mavlink import codec, dialect
-from colloc.mavlink.sim_out import open_sim_out
 from colloc.mavlink.tlog import TlogWriter, read_tlog
-from colloc.types import Pose2, PoseEstimate
+from colloc.transport.sim_out import open_sim_out
 
 
 def test_sim_out_streams_each_robot_on_sim_time(udp_port, tmp_path):

@@ -17,14 +17,15 @@ from pathlib import Path
 import pytest
 from mavhelpers import free_udp_port
 
+from colloc.apps.hub import main as hub_main
+from colloc.base.types import Observation
 from colloc.fusion.engine import FusionEngine
-from colloc.hub import Hub
-from colloc.hub import main as hub_main
-from colloc.mavlink import codec, replay, swarm
-from colloc.mavlink.bus import ObservationListener, ObservationPublisher
+from colloc.hub import replay, swarm
+from colloc.hub.node import Hub
+from colloc.mavlink import codec
 from colloc.mavlink.signing import SignatureVerifier, Verdict, signing_timestamp
 from colloc.mavlink.tlog import read_tlog
-from colloc.types import Observation
+from colloc.transport.bus import ObservationListener, ObservationPublisher
 
 CONFIG = """
 [swarm]
@@ -269,7 +270,7 @@ def test_kill_9_loses_at_most_the_flush_period(tmp_path, key):
         'autopilot = "udpout:127.0.0.1:9"\n', ""))
     tlog = tmp_path / "hub.tlog"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "colloc.hub", "--config", str(path),
+    proc = subprocess.Popen([sys.executable, "-m", "colloc.apps.hub", "--config", str(path),
                              "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             env=env, cwd=str(tmp_path))
     pub = ObservationPublisher([f"udpout:127.0.0.1:{port}"], key, system_id=1)

@@ -17,8 +17,8 @@ import sys
 import time
 
 from colloc.mavlink import codec, dialect
-from colloc.mavlink.bus import pack
 from colloc.mavlink.signing import setup_signing, signing_timestamp
+from colloc.transport.bus import pack
 
 # kind -> (datagrams per second, listener counter, counts per datagram)
 MIX = {

@@ -40,10 +40,10 @@ print(elapsed)
 
 
 def measure(rate: float, seconds: float = 3.0) -> dict:
-    from colloc.hub import Hub
-    from colloc.mavlink import swarm
-    from colloc.mavlink.bus import ObservationListener, ObservationPublisher
-    from colloc.types import Observation
+    from colloc.base.types import Observation
+    from colloc.hub import swarm
+    from colloc.hub.node import Hub
+    from colloc.transport.bus import ObservationListener, ObservationPublisher
 
     key = bytes(range(32))
     tmp = Path(tempfile.mkdtemp())

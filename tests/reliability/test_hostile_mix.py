@@ -22,10 +22,10 @@ from pathlib import Path
 
 import pytest
 
-from colloc.hub import Hub
-from colloc.mavlink import replay, swarm
-from colloc.mavlink.bus import ObservationListener, ObservationPublisher
-from colloc.types import Observation
+from colloc.base.types import Observation
+from colloc.hub import replay, swarm
+from colloc.hub.node import Hub
+from colloc.transport.bus import ObservationListener, ObservationPublisher
 
 HERE = Path(__file__).resolve().parent
 ATTACK_S = float(os.environ.get("COLLOC_RELIABILITY_S", "6"))

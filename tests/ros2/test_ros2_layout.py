@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 from colloc.ros2 import layout
 
 
@@ -47,7 +47,7 @@ def test_bad_ros2_tables(table, text):
 
 
 def test_swarm_toml_with_a_ros2_table_loads(tmp_path):
-    from colloc.mavlink import swarm
+    from colloc.hub import swarm
 
     path = tmp_path / "swarm.toml"
     path.write_text('[ros2]\nrate_hz = 5.0\n\n[[anchor]]\nid = 1\nx_m = 0.0\ny_m = 0.0\n'
@@ -60,7 +60,8 @@ def test_the_core_never_imports_rclpy():
     import subprocess
     import sys
 
-    code = ("import sys, colloc.hub, colloc.hub_extras, colloc.ros2.layout, colloc.cli; "
+    code = ("import sys, colloc.hub.node, colloc.apps.hub, colloc.apps.hub_extras, "
+            "colloc.ros2.layout, colloc.apps.cli; "
             "assert 'rclpy' not in sys.modules and 'rerun' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
@@ -69,7 +70,7 @@ def test_without_the_extras_the_hub_says_what_to_install(monkeypatch, tmp_path):
     import sys
     import types
 
-    from colloc import hub_extras
+    from colloc.apps import hub_extras
 
     monkeypatch.setitem(sys.modules, "rclpy", None)  # import rclpy -> ImportError
     monkeypatch.setitem(sys.modules, "rerun", None)

@@ -18,9 +18,9 @@ import pytest
 rclpy = pytest.importorskip("rclpy", reason="ROS 2 extra not installed: pip install "
                                              "'colloc[ros2]' (rclpy from the package index)")
 
-from colloc.mavlink.bus import ObservationPublisher  # noqa: E402
+from colloc.base.types import Observation  # noqa: E402
 from colloc.ros2 import layout  # noqa: E402
-from colloc.types import Observation  # noqa: E402
+from colloc.transport.bus import ObservationPublisher  # noqa: E402
 
 KEY = bytes(range(32))
 ANCHORS = {1: (0.0, 0.0, 0.0), 2: (4.0, 0.0, math.pi / 2)}

@@ -6,9 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from colloc.drivers import characterize
-from colloc.errors import ConfigError
-from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE, NoiseTable
+from colloc.base.errors import ConfigError
+from colloc.base.noise import PAPER_BEARING, PAPER_RANGE, NoiseTable
+from colloc.experiments import characterize
 
 
 @pytest.mark.parametrize("kind, ref, samples", [("range", PAPER_RANGE[1], 600),
@@ -107,7 +107,7 @@ def test_hardware_mode_prompts_and_reads(monkeypatch):
 
 
 def test_sim_bearing_through_the_real_tracker(tmp_path):
-    pytest.importorskip("colloc.unit")
+    pytest.importorskip("colloc.unit.runtime")
     out = tmp_path / "bt.json"
     characterize.main(["bearing", "--sim", "--pipeline", "tracker", "--distances", "2,4",
                        "--samples", "20", "--particles", "1024", "--out", str(out)])

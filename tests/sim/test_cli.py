@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-from colloc.errors import ConfigError
-from colloc.sim import cli
+from colloc.apps import sim as cli
+from colloc.base.errors import ConfigError
 
 
 def _run(capsys, argv):
@@ -79,15 +79,15 @@ def test_option_errors(tmp_path):
 
 
 def test_colloc_entry_point_reports_config_errors():
-    out = subprocess.run([sys.executable, "-m", "colloc.cli", "sim", "nope"],
+    out = subprocess.run([sys.executable, "-m", "colloc.apps.cli", "sim", "nope"],
                          capture_output=True, text=True)
     assert out.returncode == 1 and "ConfigError" in out.stderr and "swarm" in out.stderr
 
 
 def test_unit_mode_runs_the_real_unit_controller():
-    pytest.importorskip("colloc.unit")
+    pytest.importorskip("colloc.unit.runtime")
     pytest.importorskip("colloc.tracker")
-    from colloc.sim.dynamic import run_track
+    from colloc.experiments.dynamic import run_track
     from colloc.sim.scenario import load
 
     r = run_track(load("paper-zigzag"), seed=0, duration_s=6.0, mode="unit", particles=512)

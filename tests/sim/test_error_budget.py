@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
+from colloc.experiments.stationary import run_stationary
 from colloc.sim.rig import build_rigs, characterise_range
 from colloc.sim.scenario import load
 from colloc.sim.sensors import SimClock
-from colloc.sim.stationary import run_stationary
 from colloc.sim.world import World
 
 

@@ -7,8 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from colloc.experiments.stationary import run_stationary
 from colloc.sim.scenario import SCENARIO_DIR, parse
-from colloc.sim.stationary import run_stationary
 
 
 def _small_paper_stationary():

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from simhelpers import static
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 from colloc.sim.render import COLOUR_HSV, Renderer, colour_bgr
 from colloc.sim.world import World
 

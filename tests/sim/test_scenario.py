@@ -2,7 +2,7 @@
 
 import pytest
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 from colloc.sim.scenario import available, load
 
 GOOD = """

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from simhelpers import static
 
+from colloc.base.errors import BusError, CameraError, DeviceTimeout, MeasurementError
+from colloc.base.noise import PAPER_RANGE
 from colloc.drivers.interfaces import FrameSource, PanServo, Rangefinder
-from colloc.errors import BusError, CameraError, DeviceTimeout, MeasurementError
-from colloc.fusion.noise import PAPER_RANGE
 from colloc.sim.render import Renderer
 from colloc.sim.scenario import FaultSpec, ServoSpec
 from colloc.sim.sensors import SimCamera, SimClock, SimLidar, SimServo

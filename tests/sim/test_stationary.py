@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from colloc.sim.dynamic import run_swarm, run_track
-from colloc.sim.intercal_eval import run_intercal
+from colloc.experiments.dynamic import run_swarm, run_track
+from colloc.experiments.intercal import run_intercal
+from colloc.experiments.stationary import run_stationary
 from colloc.sim.scenario import load
-from colloc.sim.stationary import run_stationary
 
 
 @pytest.fixture(scope="module")

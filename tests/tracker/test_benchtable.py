@@ -1,6 +1,6 @@
 """`colloc bench tracker` runs end to end (tiny timing budget; no timed assertions here)."""
 
-from colloc.tracker import benchtable
+from colloc.bench import tracker as benchtable
 
 
 def test_bench_table_runs_and_has_every_row(capsys):

@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from colloc.errors import CameraError, ConfigError
-from colloc.tracker import cli
-from colloc.tracker.testvideo import TestVideo, write_avi
+from colloc.apps import track as cli
+from colloc.base.errors import CameraError, ConfigError
+from colloc.bench.testvideo import TestVideo, write_avi
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 from colloc.tracker import colours as C
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from _scenes import block_scene
 
-from colloc.errors import ConfigError
+from colloc.base.errors import ConfigError
 from colloc.tracker import Detection, Tracker
 from colloc.tracker.native import NativeBackend, NativeError, lib
 from colloc.tracker.params import PFParams

@@ -9,10 +9,11 @@ import pytest
 from _scenes import block_scene
 from colloc.tracker._colloc_pf import ffi, lib
 
-from colloc.tracker import Tracker, native, refind, rng, search
+from colloc.bench import refind
+from colloc.tracker import Tracker, native, rng, search
 from colloc.tracker.colours import NAMED, build_lut
 from colloc.tracker.params import PFParams
-from colloc.unit_loop import unit_pf_params
+from colloc.unit.loop import unit_pf_params
 
 
 def c_search(frame, table, params, seed, frame_index, t, n):

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from colloc.bench.testvideo import TestVideo, score
 from colloc.tracker import Tracker
-from colloc.tracker.testvideo import TestVideo, score
 
 
 @pytest.fixture(scope="module", params=[0, 1])

@@ -240,8 +240,8 @@ def test_facade_warp_equals_c_on_rendered_video():
     # Through the public Tracker on the project's rendered test video (occlusion, absence,
     # brightness changes): Warp-cpu and C give the same detections frame by frame.
     pytest.importorskip("skimage")
+    from colloc.bench.testvideo import TestVideo
     from colloc.tracker import Tracker
-    from colloc.tracker.testvideo import TestVideo
 
     if _native_backend() is None:
         pytest.skip("C backend not built")

@@ -7,9 +7,9 @@ import threading
 
 import pytest
 
-from colloc.mavlink.bus import ObservationListener
 from colloc.mavlink.keys import generate_key
-from colloc.unit import main
+from colloc.transport.bus import ObservationListener
+from colloc.unit.runtime import main
 
 
 def test_sim_unit_publishes_signed_observations_over_udp(scene, tmp_path, capsys):

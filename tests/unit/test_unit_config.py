@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from colloc.errors import ConfigError
-from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE
-from colloc.unit_config import load, noise_tables
+from colloc.base.errors import ConfigError
+from colloc.base.noise import PAPER_BEARING, PAPER_RANGE
+from colloc.unit.config import load, noise_tables
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "docs" / "unit.example.toml"
 
@@ -126,8 +126,8 @@ def test_noise_table_paths(tmp_path):
 
 def test_colours_table_from_colloc_colours_calibrate(tmp_path):
     """What `colloc colours calibrate` prints pastes into unit.toml and reaches the tracker."""
-    from colloc import unit_config
-    from colloc.unit_loop import build_tracker
+    from colloc.unit import config as unit_config
+    from colloc.unit.loop import build_tracker
 
     path = tmp_path / "unit.toml"
     path.write_text('[unit]\nid = 1\ntop = "mygreen"\nbottom = "red"\n'

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from standin import Detection, StandinTracker
 
-from colloc.errors import CameraError, DeviceTimeout
-from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE
-from colloc.unit import build_sim_unit
-from colloc.unit_loop import REJECTIONS_TO_IGNORE, UnitController
+from colloc.base.errors import CameraError, DeviceTimeout
+from colloc.base.noise import PAPER_BEARING, PAPER_RANGE
+from colloc.unit.loop import REJECTIONS_TO_IGNORE, UnitController
+from colloc.unit.runtime import build_sim_unit
 
 PAIRS = [("blue", "yellow"), ("magenta", "green")]
 TRUTH = {2: (math.hypot(3.0, 1.0), math.atan2(1.0, 3.0)),

@@ -15,12 +15,12 @@ from colloc.drivers.camera import EndOfStream
 from colloc.drivers.emulate import XL430Emulator
 from colloc.drivers.fake_bus import FakeLidarBus
 from colloc.drivers.lidar_lite import Status
-from colloc.mavlink.bus import ObservationListener
 from colloc.mavlink.keys import generate_key
 from colloc.sim import scenario as scenario_mod
 from colloc.sim.render import Renderer
 from colloc.sim.world import World
-from colloc.unit import build_hardware_unit
+from colloc.transport.bus import ObservationListener
+from colloc.unit.runtime import build_hardware_unit
 
 SURFACE_M = 3.0
 RADIUS_M = 0.053

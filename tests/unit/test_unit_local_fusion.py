@@ -17,7 +17,7 @@ from colloc.sim import scenario as scenario_mod
 from colloc.sim.sensors import EPOCH_ENV
 from colloc.sim.world import World
 
-SCENARIO = Path(__file__).resolve().parents[2] / "colloc" / "demo_swarm.toml"
+SCENARIO = Path(__file__).resolve().parents[2] / "colloc" / "apps" / "demo_swarm.toml"
 
 
 def _port() -> int:
@@ -47,7 +47,8 @@ def test_unit_streams_its_own_fused_pose_without_a_hub(tmp_path):
     procs = []
     try:
         for uid in (1, 2, 3):
-            cmd = [sys.executable, "-m", "colloc.unit", "--sim", str(SCENARIO), "--id", str(uid),
+            cmd = [sys.executable, "-m", "colloc.unit.runtime", "--sim", str(SCENARIO),
+                   "--id", str(uid),
                    "--endpoint", f"udpout:127.0.0.1:{bus}", "--key", str(key_path),
                    "--duration", "40", "--status-every", "0"]
             if uid == 3:

@@ -1,9 +1,9 @@
-"""colloc.unitbench: its scenario and its figures (no timing asserted)."""
+"""colloc.bench.unit: its scenario and its figures (no timing asserted)."""
 
 from __future__ import annotations
 
+from colloc.bench.unit import main, ring_scenario, run
 from colloc.sim import scenario as scenario_mod
-from colloc.unitbench import main, ring_scenario, run
 
 
 def test_ring_scenario_has_the_peers_around_unit_1(tmp_path):

@@ -18,8 +18,8 @@ import pytest
 
 pytest.importorskip("rerun", reason="view extra not installed: pip install 'colloc[view]'")
 
-from colloc.mavlink.bus import ObservationPublisher  # noqa: E402
-from colloc.types import Observation  # noqa: E402
+from colloc.base.types import Observation  # noqa: E402
+from colloc.transport.bus import ObservationPublisher  # noqa: E402
 from colloc.view import live  # noqa: E402
 
 KEY = bytes(range(32))
@@ -68,7 +68,7 @@ def test_hub_view_serves_and_records(tmp_path):
     (tmp_path / "swarm.key").write_text(KEY.hex())
     (tmp_path / "swarm.toml").write_text(CONFIG.format(port=port))
     record = tmp_path / "hub.rrd"
-    hub = subprocess.Popen([sys.executable, "-m", "colloc.hub", "--config", "swarm.toml",
+    hub = subprocess.Popen([sys.executable, "-m", "colloc.apps.hub", "--config", "swarm.toml",
                             "--quiet", "--duration", "60", "--view", str(web), "--record",
                             str(record)], cwd=tmp_path, stdout=subprocess.PIPE,
                            stderr=subprocess.STDOUT, text=True)

@@ -7,8 +7,8 @@ import pytest
 
 rr = pytest.importorskip("rerun", reason="view extra not installed: pip install 'colloc[view]'")
 
+from colloc.bench.testvideo import TestVideo  # noqa: E402
 from colloc.tracker import Tracker  # noqa: E402
-from colloc.tracker.testvideo import TestVideo  # noqa: E402
 from colloc.view import unit_view  # noqa: E402
 
 

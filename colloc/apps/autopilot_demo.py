@@ -1,0 +1,233 @@
+"""``colloc demo --autopilot ardupilot``: a robot driven by a real autopilot on colloc's pose.
+
+One robot is an ArduPilot Rover SITL vehicle (skid-steer) with no GPS and no compass: its EKF3
+takes position and heading only from colloc (``autopilot_type = "ardupilot"``, SERIAL1 over TCP).
+colloc's side is its fusion chain with simulated measurements: three anchor units and the
+robot's own unit measure range and bearing from the simulator's truth (SIMSTATE) with the
+paper's noise tables (colloc.base.noise), in a round-robin of the six pairs at the SIMSTATE
+rate; a FusionEngine fuses them; the PoseStreamer sends the engine's estimate. The robot is put
+in GUIDED and sent the corners of a square one after another (SET_POSITION_TARGET_LOCAL_NED);
+a corner counts as reached when the *autopilot's* estimate is within ``reach_m`` of it.
+
+The table: colloc's estimate vs truth, the autopilot's estimate vs truth, the cross-track error
+of the true path from each side of the square (all of it, and away from the corners, where a
+turn necessarily leaves the line), and the laps. This demo measures with the units' simulated
+measurement model, not the full camera/tracker units of ``colloc demo``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from colloc.base.errors import CollocError, ConfigError
+from colloc.base.noise import PAPER_BEARING, PAPER_RANGE
+from colloc.base.types import Observation, wrap_angle
+from colloc.fusion.engine import FusionEngine
+
+ROBOT = 2
+# colloc world: x east, y north; origin = the EKF origin (SITL's home)
+ANCHORS = {1: (-4.0, -4.0, math.pi / 4), 3: (9.0, -4.0, 3 * math.pi / 4),
+           4: (2.5, 10.0, -math.pi / 2)}
+SITL_PARAMS = {
+    "VISO_DELAY_MS": 0,  # colloc stamps at send time, already predicted forward
+    "SERIAL1_BAUD": 921,
+    "SERVO1_FUNCTION": 73,  # skid steering (throttle left / right): pivots at the corners
+    "SERVO3_FUNCTION": 74,
+    "WP_SPEED": 0.8,
+    "WP_RADIUS": 0.3,
+    # the path controller's position gain: at the default 0.2 the rover ran 0.3 m beside each
+    # leg after a pivot (p95 0.27-0.30 m); 1.2 gave p95 0.18 m (docs/autopilot.md)
+    "PSC_POS_P": 1.2,
+}
+GUIDED = 15  # Rover custom mode
+POSITION_ONLY = 0b110111111000  # SET_POSITION_TARGET type_mask: use x, y, z
+
+
+class TruthUnits:
+    """colloc units measuring the simulated vehicle: one pair per call, round-robin over
+    anchor -> robot (position) and robot -> anchor (the robot's heading)."""
+
+    def __init__(self, anchors=ANCHORS, robot_id: int = ROBOT, seed: int = 14):
+        self.anchors, self.robot_id = dict(anchors), robot_id
+        self.pairs = [(a, robot_id) for a in anchors] + [(robot_id, a) for a in anchors]
+        self.rng = np.random.default_rng(seed)
+        self._k = 0
+
+    def measure(self, t_us: int, north_m: float, east_m: float, yaw_rad: float) -> Observation:
+        robot = (east_m, north_m, wrap_angle(math.pi / 2 - yaw_rad))
+        o, t = self.pairs[self._k % len(self.pairs)]
+        self._k += 1
+        op = robot if o == self.robot_id else self.anchors[o]
+        tp = robot if t == self.robot_id else self.anchors[t]
+        dx, dy = tp[0] - op[0], tp[1] - op[1]
+        dist = math.hypot(dx, dy)
+        sensor = 1 + (o % 2)  # both of the paper's sensors in the swarm
+        sr = float(PAPER_RANGE[sensor].sigma_at(dist))
+        sb = float(PAPER_BEARING[sensor].sigma_at(dist))
+        brg = wrap_angle(math.atan2(dy, dx) - op[2] + sb * self.rng.standard_normal())
+        return Observation(o, t, t_us, dist + sr * self.rng.standard_normal(), brg, sr**2, sb**2)
+
+
+def cross_track(p, a, b) -> float:
+    """Distance of point p from the segment a-b (all (north, east))."""
+    ax, ay = a
+    dx, dy = b[0] - ax, b[1] - ay
+    L2 = dx * dx + dy * dy
+    u = 0.0 if L2 == 0 else max(0.0, min(1.0, ((p[0] - ax) * dx + (p[1] - ay) * dy) / L2))
+    return math.hypot(p[0] - ax - u * dx, p[1] - ay - u * dy)
+
+
+def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 150.0,
+        reach_m: float = 0.4, seed: int = 14, log=print, model: str = "rover-skid") -> dict:
+    from colloc.apps.sitl import HOME_LLA, Sitl
+    from colloc.hub.swarm import anchor_estimate
+    from colloc.transport.pose_out import PoseStreamer
+
+    units = TruthUnits(seed=seed)
+    engine = FusionEngine([ROBOT, *ANCHORS], {uid: anchor_estimate(uid, x, y, phi, 0.01, 0.005)
+                                              for uid, (x, y, phi) in ANCHORS.items()})
+    corners = [(0.0, 0.0), (side_m, 0.0), (side_m, side_m), (0.0, side_m)]  # (north, east)
+    rec = {"truth": [], "ekf": [], "colloc": [], "leg": []}
+    with Sitl(workdir, params=SITL_PARAMS, model=model) as s:
+        streamer = PoseStreamer(f"tcp:127.0.0.1:{s.companion_port}", ROBOT,
+                                autopilot_type="ardupilot", origin_lla=HOME_LLA,
+                                source=lambda t_us: engine.estimate(ROBOT, t_us))
+        leg = {"k": None}
+
+        def pump(seconds: float, until=None) -> bool:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                m = s.pump(0.005)
+                now = time.monotonic()
+                if m is not None:
+                    kind = m.get_type()
+                    if kind == "SIMSTATE":
+                        n, e, yaw = s.truth_ned()
+                        t_us = time.time_ns() // 1000
+                        engine.add_observation(units.measure(t_us, n, e, yaw))
+                        rec["truth"].append((now, n, e))
+                        est = engine.estimate(ROBOT, t_us)
+                        if est is not None and est.valid:
+                            rec["colloc"].append((now, est.pose.y_m, est.pose.x_m, n, e))
+                        if leg["k"] is not None:
+                            rec["leg"].append((leg["k"], n, e))
+                    elif kind == "LOCAL_POSITION_NED" and (tr := s.truth_ned()) is not None:
+                        rec["ekf"].append((now, m.x, m.y, tr[0], tr[1]))
+                streamer.run_pending()
+                if until is not None and until():
+                    return True
+            return False
+
+        try:
+            if not pump(60.0, lambda: any("using external nav" in t for _, t in s.statustext)):
+                raise ConfigError("EKF3 never used colloc's pose (see sitl.log in "
+                                  f"{workdir})")
+            log("EKF3 is using colloc's pose (external nav); GUIDED, arming")
+            pump(2.0)
+            s.gcs.mav.set_mode_send(1, 1, GUIDED)
+            pump(1.0)
+            s.arm()
+            t_start = time.monotonic()
+            reached = []
+            deadline = t_start + timeout_s
+            for lap in range(laps):
+                for k in range(1, len(corners) + 1):
+                    target = corners[k % len(corners)]
+                    leg["k"] = (lap * len(corners)) + k - 1
+                    ok = False
+                    while time.monotonic() < deadline and not ok:
+                        s.gcs.mav.set_position_target_local_ned_send(
+                            0, 1, 1, 1, POSITION_ONLY, target[0], target[1], 0.0,
+                            0, 0, 0, 0, 0, 0, 0, 0)
+                        ok = pump(1.0, lambda t=target: (p := s.ekf_ned()) is not None and
+                                  math.hypot(p[0] - t[0], p[1] - t[1]) < reach_m)
+                    if not ok:
+                        break
+                    reached.append(time.monotonic() - t_start)
+                    log(f"corner {target} reached at {reached[-1]:.1f} s (autopilot's estimate)")
+            leg["k"] = None
+            pump(2.0)
+        finally:
+            streamer.close()
+        log_tail = s.log_tail(400)
+    n_legs = laps * len(corners)
+    return summarise(rec, corners, reached, n_legs, log_tail)
+
+
+def summarise(rec, corners, reached, n_legs, log_tail="") -> dict:
+    def stats(v):
+        v = np.asarray(v, float)
+        return ({"median_m": float(np.median(v)), "p95_m": float(np.percentile(v, 95)),
+                 "max_m": float(np.max(v)), "n": int(v.size)} if v.size else {"n": 0})
+
+    ekf = [math.hypot(a - c, b - d) for _, a, b, c, d in rec["ekf"]]
+    col = [math.hypot(a - c, b - d) for _, a, b, c, d in rec["colloc"]]
+    xt_all, xt_mid = [], []
+    for k, n, e in rec["leg"]:
+        a, b = corners[k % len(corners)], corners[(k + 1) % len(corners)]
+        d = cross_track((n, e), a, b)
+        xt_all.append(d)
+        # a turn at a corner leaves the line by construction: "away" = 1 m from both ends
+        if min(math.hypot(n - a[0], e - a[1]), math.hypot(n - b[0], e - b[1])) > 1.0:
+            xt_mid.append(d)
+    return {"corners_reached": len(reached), "corners": n_legs,
+            "lap_s": reached[-1] if len(reached) == n_legs else None,
+            "colloc_vs_truth": stats(col), "autopilot_vs_truth": stats(ekf),
+            "cross_track_all": stats(xt_all), "cross_track_away_from_corners": stats(xt_mid),
+            "sitl_log_tail": log_tail if len(reached) < n_legs else ""}
+
+
+def table(r: dict) -> str:
+    lines = [f"{'':32s} {'median':>8s} {'p95':>8s} {'max':>8s}"]
+    for key, name in (("colloc_vs_truth", "colloc estimate vs truth"),
+                      ("autopilot_vs_truth", "autopilot (EKF3) vs truth"),
+                      ("cross_track_all", "cross-track, whole square"),
+                      ("cross_track_away_from_corners", "cross-track, >1 m from corners")):
+        v = r[key]
+        if v.get("n"):
+            lines.append(f"{name:32s} {v['median_m']:8.3f} {v['p95_m']:8.3f} {v['max_m']:8.3f}")
+    lap = "not closed" if r["lap_s"] is None else f"closed in {r['lap_s']:.1f} s"
+    lines.append(f"corners reached {r['corners_reached']}/{r['corners']}: square {lap}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="colloc demo --autopilot ardupilot", description=__doc__
+                                .splitlines()[0])
+    p.add_argument("--autopilot", choices=["ardupilot"], required=True)
+    p.add_argument("--out", default="colloc-demo-autopilot", help="folder for SITL's files")
+    p.add_argument("--side", type=float, default=5.0, help="side of the square, m")
+    p.add_argument("--laps", type=int, default=1)
+    p.add_argument("--seed", type=int, default=14)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    args = p.parse_args(argv)
+    if not 1.0 <= args.side <= 20.0 or args.laps < 1:
+        raise ConfigError("--side must be 1..20 m and --laps >= 1")
+    from colloc.apps.sitl import binary
+
+    if binary() is None:
+        print("colloc demo --autopilot: no ArduPilot SITL binary (set COLLOC_ARDUPILOT_SITL)",
+              file=sys.stderr)
+        return 1
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        r = run(out, side_m=args.side, laps=args.laps, seed=args.seed,
+                log=(lambda *_: None) if args.json else print)
+    except CollocError as exc:
+        print(f"colloc demo: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    (out / "report.json").write_text(json.dumps(r, indent=1))
+    if args.json:
+        json.dump(r, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        print(table(r))
+    return 0 if r["lap_s"] is not None else 2

@@ -1,0 +1,3 @@
+"""Benchmarks and their tables (``colloc bench NAME``) and the synthetic test video.
+Dev tooling: only the applications layer (``colloc bench``, ``colloc track --make-demo``) and
+the tests import it."""

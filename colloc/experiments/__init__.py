@@ -1,0 +1,9 @@
+"""Experiments: runs that put the runtime to work and score it.
+
+- ``loop``: a scenario stepped in simulated time (``UnitController`` or ``OracleUnit``);
+- ``stationary``, ``dynamic``, ``survey``, ``intercal``: the paper's experiments;
+- ``unit_tables``: the simulated unit's noise tables through its own pipeline;
+- ``characterize``: ``colloc characterize`` (sensor noise tables, paper IV.C);
+- ``mrclam``, ``mrclam_sensors``, ``evaluate``: fusion on UTIAS MRCLAM (``colloc eval``);
+- ``plots``: figures.
+"""

@@ -1,0 +1,8 @@
+"""Transport (runtime layer): MAVLink links between units, hub and autopilots.
+
+- ``bus``: ObservationPublisher / ObservationListener (signed, UDP broadcast on 14660 by default);
+- ``pose_out``: PoseStreamer (ODOMETRY / VISION_POSITION_ESTIMATE + HEARTBEAT), enu_to_ned;
+- ``timesync``: TIMESYNC answered and originated;
+- ``odometry_in``: wheel odometry read from the autopilot link;
+- ``sim_out``: pose streams of a simulated swarm.
+"""

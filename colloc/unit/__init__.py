@@ -1,0 +1,3 @@
+"""One sensor unit (runtime layer): ``config`` (unit.toml), ``loop`` (``UnitController``:
+search, track, aim, range, one call per frame) and ``runtime`` (building a hardware or
+simulated unit, ``colloc-unit``)."""

@@ -1,0 +1,286 @@
+"""``colloc-unit``: one unit on real hardware (``--config unit.toml``) or on simulated sensors
+in a shared simulated world (``--sim SCENARIO --id K``), publishing signed observations (and its
+robot's wheel odometry) over MAVLink; optionally fusing the swarm's observations itself and
+streaming its own robot's pose (decentralised, no hub). The loop is ``colloc.unit.loop``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+
+from colloc.base.errors import CollocError
+from colloc.base.noise import PAPER_BEARING, PAPER_RANGE
+from colloc.drivers.camera import EndOfStream
+from colloc.unit.loop import UnitController, build_tracker, unit_pf_params
+
+__all__ = ["UnitController", "build_tracker", "unit_pf_params", "build_hardware_unit",
+           "build_sim_unit", "build_local_fusion", "main"]
+
+
+def build_hardware_unit(config_path: str, *, i2c_bus=None):
+    """(UnitController, ObservationPublisher) for ``unit.toml`` on real devices: the camera
+    (V4L2, or a video file / image folder named as ``device``), the XL430 pan servo, the
+    LIDAR-Lite (on ``i2c_bus`` if given: any SMBus-like object, e.g. a FakeLidarBus)."""
+    from colloc.drivers.camera import ImageFolderSource, VideoFileSource, open_device
+    from colloc.drivers.dynamixel import DynamixelPanServo
+    from colloc.drivers.lidar_lite import LidarLite
+    from colloc.mavlink.keys import load_key
+    from colloc.transport.bus import ObservationPublisher
+    from colloc.unit import config as unit_config
+
+    cfg = unit_config.load(config_path)
+    range_table, bearing_table = unit_config.noise_tables(cfg)
+    cam = cfg.camera
+    device = cam.device
+    reopen = None  # a live camera that disappears is re-opened; files and folders are not
+    if isinstance(device, str) and not device.startswith("/dev/"):
+        from pathlib import Path
+
+        p = Path(device) if Path(device).is_absolute() else cfg.path.parent / device
+        camera = ImageFolderSource(p, fps=cam.fps) if p.is_dir() else VideoFileSource(p)
+    else:
+        def reopen():
+            return open_device(device, width=cam.width, height=cam.height, fps=cam.fps,
+                               lock_exposure=cam.lock_exposure, exposure=cam.exposure,
+                               lock_white_balance=cam.lock_white_balance,
+                               white_balance_k=cam.white_balance_k)
+
+        camera = reopen()
+    # the encoder count that looks along the unit's heading (put the 0/4095 seam behind it)
+    zero_counts = round(cfg.servo.zero_offset_rad * 4096 / (2 * math.pi)) % 4096
+    servo = DynamixelPanServo.open(cfg.servo.port, baud=cfg.servo.baud, servo_id=cfg.servo.id,
+                                   zero_offset_counts=zero_counts)
+    if i2c_bus is None:
+        lidar = LidarLite.open(cfg.lidar.i2c_bus, cfg.lidar.address,
+                               bias_every=cfg.lidar.bias_every)
+    else:
+        lidar = LidarLite(i2c_bus, cfg.lidar.address, bias_every=cfg.lidar.bias_every)
+    lidar.apply_preset(cfg.lidar.preset)
+    key = load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None
+    publisher = ObservationPublisher(list(cfg.mavlink.endpoints) or None, key,
+                                     cfg.mavlink.system_id or cfg.unit_id)
+    tracker = build_tracker(list(cfg.peers.values()), cfg.tracker.particles,
+                            cfg.tracker.backend, cfg.tracker.seed, colours=cfg.colours)
+    ctl = cfg.control
+    controller = UnitController(
+        cfg.unit_id, tracker, servo, lidar, camera, cfg.peers, cam.intrinsics, range_table,
+        bearing_table, landmark_radius_m=cfg.landmark_radius_m,
+        centre_tolerance_rad=ctl.centre_tolerance_rad, sweep_step_rad=ctl.sweep_step_rad,
+        settle_frames=ctl.settle_frames, first_look_frames=ctl.first_look_frames,
+        measurements_per_visit=ctl.measurements_per_visit,
+        max_attempts_per_visit=ctl.max_attempts_per_visit, visit_timeout_s=ctl.visit_timeout_s,
+        retry_lost_after_s=ctl.retry_lost_after_s, memory_s=ctl.memory_s,
+        frozen_limit=ctl.frozen_limit, lidar_samples=cfg.lidar.samples,
+        max_bearing_jump_rad=ctl.max_bearing_jump_rad,
+        max_bearing_rate_rad_s=ctl.max_bearing_rate_rad_s,
+        transition_dz_m=cfg.transition_above_camera_m, camera_factory=reopen)
+    odo = cfg.odometry
+    if odo.endpoint:
+        from colloc.transport.odometry_in import MavlinkWheelOdometry
+
+        signed = odo.signed if odo.signed is not None else key is not None
+        controller.odometry_in = MavlinkWheelOdometry(
+            odo.endpoint, odo.system_id, component_id=odo.component_id,
+            key=key if signed else None, max_age_s=odo.max_age_s, clock_us=controller.clock)
+        controller.wheel_odometry = controller.odometry_in.poll
+    return controller, publisher
+
+
+def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, stepped: bool = False,
+                   particles: int = 4096, backend: str = "c", tracker=None,
+                   targets: Sequence[int] | None = None, epoch_us: int | None = None):
+    """A UnitController on the simulator's sensors for ``unit_id`` of a scenario.
+
+    ``targets`` limits the peers measured (default: every other unit). Returns (controller,
+    clock); ``stepped=False`` runs in real time (``colloc-unit --sim``), world time = Unix time
+    since ``epoch_us`` (default: COLLOC_SIM_EPOCH_US, else this process's start).
+    """
+    import numpy as np
+
+    from colloc.base.errors import ConfigError
+    from colloc.sim import scenario as scenario_mod
+    from colloc.sim.render import Renderer
+    from colloc.sim.sensors import SimCamera, SimClock, SimLidar, SimServo
+    from colloc.sim.world import World
+
+    scn = scenario_mod.load(scenario_name)
+    spec = scn.unit(unit_id)
+    if spec.passive:
+        raise ConfigError(f"{scn.path}: unit {unit_id} is passive (a landmark only)")
+    world = World(scn, seed)
+    clock = SimClock(stepped=stepped, epoch_us=epoch_us)
+    faults = tuple(f for f in scn.faults if f.unit == unit_id)
+    rng = np.random.default_rng([seed, unit_id])
+    servo = SimServo(clock, scn.servo, faults=faults, rng=rng)
+    lidar = SimLidar(world, unit_id, servo, clock, PAPER_RANGE[spec.sensor], scn.lidar, rng=rng,
+                     faults=faults)
+    colours = {u.id: (u.top, u.bottom) for u in scn.units}
+    renderer = Renderer(scn.camera, scn.landmark, colours, seed)
+    camera = SimCamera(world, unit_id, servo, clock, renderer, fps=scn.camera.fps, rng=rng,
+                       faults=faults)
+    lm = scn.landmark
+    transition_dz = lm.base_m + lm.height_m / 2 - scn.camera.height_m
+    peers = {u.id: (u.top, u.bottom) for u in scn.units
+             if u.id != unit_id and (targets is None or u.id in targets)}
+    if not peers:
+        raise ConfigError(f"{scn.path}: unit {unit_id} has no peers to measure")
+    if tracker is None:
+        tracker = build_tracker(list(peers.values()), particles, backend, seed)
+    controller = UnitController(unit_id, tracker, servo, lidar, camera, peers, renderer.k,
+                                PAPER_RANGE[spec.sensor], PAPER_BEARING[spec.sensor], clock,
+                                landmark_radius_m=scn.landmark.radius_m,
+                                lidar_samples=scn.lidar.samples,
+                                transition_dz_m=transition_dz)
+    controller.wheel_odometry = lambda: (clock(), *world.twist(unit_id, clock.now_s()))
+    return controller, clock
+
+
+def _summary(controller: UnitController) -> str:
+    faults = {k: v for k, v in controller.counters.items() if v}
+    text = f"unit {controller.unit_id}: {faults}"
+    if controller.odometry_in is not None:
+        odo = {**controller.odometry_in.counters, **controller.odometry_in.link_counters}
+        text += " odometry in: " + str({k: v for k, v in odo.items() if v})
+    return text
+
+
+def build_local_fusion(unit_id: int, pose_out: str, fusion_path, key: bytes | None,
+                       mount_m=(0.0, 0.0, 0.0), mount_yaw_rad: float = 0.0,
+                       autopilot_type: str = "generic", origin_lla=None):
+    """A fusion node inside the unit (decentralised: no hub needed for this robot's pose).
+
+    It listens to the swarm's observations (``[swarm] listen`` of ``fusion_path``, the units'
+    broadcast port by default: this unit's own broadcasts arrive there too), fuses them with the
+    anchors of that swarm.toml, and streams this robot's pose to ``pose_out`` (its autopilot).
+    Returns a ``colloc.hub.node.Hub`` whose ``step(0.0)`` the unit's loop calls every frame.
+    """
+    from colloc.fusion.engine import FusionEngine
+    from colloc.hub import swarm
+    from colloc.hub.node import Hub
+
+    cfg = swarm.load(fusion_path)
+    unit_ids = sorted(set(cfg.unit_ids) | {unit_id})  # fuse what the peers see of each other too
+    own = swarm.UnitOut(unit_id=unit_id, autopilot=pose_out, mount_offset_m=tuple(mount_m),
+                        z_m=float(mount_m[2]), sign_autopilot=key is not None,
+                        mount_yaw_rad=float(mount_yaw_rad), autopilot_type=autopilot_type,
+                        origin_lla=origin_lla)
+    cfg.units = [own]
+    cfg.tlog = None
+    engine = FusionEngine(unit_ids, cfg.anchors, **cfg.fusion)
+    return Hub(cfg, engine=engine, key=key, out=None)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``colloc-unit --config unit.toml`` or ``colloc-unit --sim SCENARIO --id K``."""
+    parser = argparse.ArgumentParser(prog="colloc-unit", description=__doc__.splitlines()[0])
+    mode = parser.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--config", help="unit.toml (real hardware)")
+    mode.add_argument("--sim", metavar="SCENARIO", help="simulate this unit's sensors")
+    parser.add_argument("--id", type=int, help="unit id in the scenario (with --sim)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--epoch-us", type=int, default=None,
+                        help="Unix time (us) of world time 0, shared by every unit process "
+                             "(default: $COLLOC_SIM_EPOCH_US, else now)")
+    parser.add_argument("--duration", type=float, default=0.0,
+                        help="stop after this many seconds (0 = until interrupted)")
+    parser.add_argument("--endpoint", action="append", default=[],
+                        help="MAVLink endpoint for observations (with --sim; repeatable)")
+    parser.add_argument("--key", help="swarm key file (with --sim; unsigned without)")
+    parser.add_argument("--particles", type=int, default=4096)
+    parser.add_argument("--backend", default="c", choices=("c", "numpy", "warp"))
+    parser.add_argument("--status-every", type=float, default=5.0,
+                        help="print counters every this many seconds")
+    parser.add_argument("--pose-out", metavar="URL",
+                        help="with --sim: fuse on this unit and stream its pose there")
+    parser.add_argument("--fusion", metavar="SWARM.toml",
+                        help="with --pose-out: anchors and fusion options")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    fusion_node = None
+    try:
+        if args.config:
+            from colloc.mavlink.keys import load_key
+            from colloc.unit import config as unit_config
+
+            controller, publisher = build_hardware_unit(args.config)
+            cfg = unit_config.load(args.config)
+            if cfg.mavlink.pose_out:
+                m = cfg.mount
+                fusion_node = build_local_fusion(
+                    cfg.unit_id, cfg.mavlink.pose_out, cfg.mavlink.fusion,
+                    load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None,
+                    (m.x_m, m.y_m, m.z_m), m.yaw_rad, cfg.mavlink.autopilot_type,
+                    cfg.mavlink.origin_lla)
+        else:
+            if args.id is None:
+                parser.error("--sim needs --id")
+            from colloc.mavlink.keys import load_key
+            from colloc.sim import scenario as scenario_mod
+            from colloc.transport.bus import ObservationPublisher
+
+            if scenario_mod.load(args.sim).unit(args.id).passive:
+                print(f"unit {args.id}: passive in {args.sim} (a landmark only), nothing to do")
+                return 0
+            controller, _ = build_sim_unit(args.sim, args.id, args.seed,
+                                           particles=args.particles, backend=args.backend,
+                                           epoch_us=args.epoch_us)
+            key = load_key(args.key) if args.key else None
+            publisher = ObservationPublisher(args.endpoint or None, key, args.id)
+            if args.pose_out:
+                if not args.fusion:
+                    parser.error("--pose-out needs --fusion SWARM.toml")
+                fusion_node = build_local_fusion(args.id, args.pose_out, args.fusion, key)
+    except CollocError as exc:
+        print(f"colloc-unit: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    from colloc.view.unit_view import attach_from_env  # no rerun import unless asked for
+
+    attach_from_env(controller, controller.unit_id)  # $COLLOC_VIEW_URL: camera in the live view
+    start = time.monotonic()
+    next_status = start + args.status_every
+    next_health, last = start + 1.0, (start, 0, 0)
+    next_odometry = start
+    try:
+        while not args.duration or time.monotonic() - start < args.duration:
+            try:
+                for obs in controller.step():
+                    publisher.send(obs)
+            except EndOfStream:
+                break
+            if fusion_node is not None:
+                fusion_node.step(0.0)
+            if controller.wheel_odometry is not None and time.monotonic() >= next_odometry:
+                next_odometry += 0.05  # 20 Hz, for fusion nodes with the odometry motion model
+                sample = controller.wheel_odometry()
+                if sample is not None:  # None: the robot base is quiet (counted as stale)
+                    publisher.send_odometry(*sample)
+            now = time.monotonic()
+            if now >= next_health:  # COLLOC_UNIT_STATUS at 1 Hz, with rates since the last
+                health = controller.status()
+                dt = max(1e-6, now - last[0])
+                publisher.send_status(frame_rate_hz=(health["frames"] - last[1]) / dt,
+                                      obs_rate_hz=(health["observations"] - last[2]) / dt,
+                                      **health)
+                next_health, last = now + 1.0, (now, health["frames"], health["observations"])
+            ending = args.duration and time.monotonic() - start >= args.duration
+            if args.status_every and time.monotonic() >= next_status and not ending:
+                next_status += args.status_every
+                print(_summary(controller), flush=True)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        publisher.close()
+        controller.camera.close()
+        if controller.odometry_in is not None:
+            controller.odometry_in.close()
+        if fusion_node is not None:
+            fusion_node.close()
+    print(_summary(controller), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
