@@ -465,7 +465,10 @@ class DynamixelPanServo:
         self.bus.set_torque(self.dxl_id, True)
 
     def close(self) -> None:
-        """Torque off (best effort) and close the port."""
+        """Torque off (best effort) and close the port; a second call does nothing."""
+        if getattr(self, "_closed", False):
+            return
+        self._closed = True
         try:
             self.bus.set_torque(self.dxl_id, False)
         except (DeviceTimeout, PacketError, ServoError):

@@ -32,6 +32,9 @@ class Rangefinder(Protocol):
     def read(self) -> RangeReading:
         """One distance measurement; raises MeasurementError, BusError or DeviceTimeout."""
 
+    def close(self) -> None:
+        """Release the bus (idempotent)."""
+
 
 @runtime_checkable
 class PanServo(Protocol):
@@ -46,6 +49,9 @@ class PanServo(Protocol):
         """(angle_rad, t_us) read from the encoder."""
 
     def is_moving(self) -> bool: ...
+
+    def close(self) -> None:
+        """Torque off where the servo has torque, release the port (idempotent)."""
 
 
 @runtime_checkable

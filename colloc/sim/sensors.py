@@ -105,6 +105,9 @@ class SimServo:
         delta = self._goal - self._a0
         return self._goal if abs(delta) <= travel else self._a0 + math.copysign(travel, delta)
 
+    def close(self) -> None:
+        """Nothing to release: the simulated shaft simply stops being driven."""
+
     def set_goal_angle(self, angle_rad: float) -> None:
         if not math.isfinite(angle_rad):
             raise ValueError(f"goal angle must be finite, got {angle_rad}")

@@ -613,6 +613,22 @@ class UnitController:
             "state": _TRACK_STATE[self.mode], "targets_tracked": tracked,
         }
 
+    def close(self) -> None:
+        """Close every device the unit drives: the camera, the servo (torque off), the lidar,
+        the wheel-odometry input. Each is closed even when an earlier one fails; the first
+        failure is raised afterwards."""
+        first = None
+        for device in (self.camera, self.servo, self.lidar, self.odometry_in):
+            close = getattr(device, "close", None)  # test fakes may have nothing to release
+            if close is None:
+                continue
+            try:
+                close()
+            except Exception as exc:  # a device that fails to close must not keep others open
+                first = first or exc
+        if first is not None:
+            raise first
+
     def _implausible(self, tid: int, bearing_rad: float | None, now_us: int) -> bool:
         """A detection farther from where that target was seen (or measured) moments ago than it
         can have moved is a false one (a background stripe above another landmark). The bound

@@ -7,6 +7,7 @@ streaming its own robot's pose (decentralised, no hub). The loop is ``colloc.uni
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import time
@@ -21,10 +22,11 @@ __all__ = ["UnitController", "build_tracker", "unit_pf_params", "build_hardware_
            "build_sim_unit", "build_local_fusion", "main"]
 
 
-def build_hardware_unit(config_path: str, *, i2c_bus=None):
-    """(UnitController, ObservationPublisher) for ``unit.toml`` on real devices: the camera
-    (V4L2, or a video file / image folder named as ``device``), the XL430 pan servo, the
-    LIDAR-Lite (on ``i2c_bus`` if given: any SMBus-like object, e.g. a FakeLidarBus)."""
+def build_hardware_unit(config, *, i2c_bus=None):
+    """(UnitController, ObservationPublisher) for a ``unit.toml`` (its path, or the
+    ``UnitConfig`` already loaded from it) on real devices: the camera (V4L2, or a video file /
+    image folder named as ``device``), the XL430 pan servo, the LIDAR-Lite (on ``i2c_bus`` if
+    given: any SMBus-like object, e.g. a FakeLidarBus). ``controller.close()`` releases them."""
     from colloc.drivers.camera import ImageFolderSource, VideoFileSource, open_device
     from colloc.drivers.dynamixel import DynamixelPanServo
     from colloc.drivers.lidar_lite import LidarLite
@@ -32,61 +34,68 @@ def build_hardware_unit(config_path: str, *, i2c_bus=None):
     from colloc.transport.bus import ObservationPublisher
     from colloc.unit import config as unit_config
 
-    cfg = unit_config.load(config_path)
+    cfg = config if isinstance(config, unit_config.UnitConfig) else unit_config.load(config)
     range_table, bearing_table = unit_config.noise_tables(cfg)
     cam = cfg.camera
     device = cam.device
-    reopen = None  # a live camera that disappears is re-opened; files and folders are not
-    if isinstance(device, str) and not device.startswith("/dev/"):
-        from pathlib import Path
+    # a device that fails to open (or a later step that fails) closes those opened before it
+    with contextlib.ExitStack() as opened:
+        reopen = None  # a live camera that disappears is re-opened; files and folders are not
+        if isinstance(device, str) and not device.startswith("/dev/"):
+            from pathlib import Path
 
-        p = Path(device) if Path(device).is_absolute() else cfg.path.parent / device
-        camera = ImageFolderSource(p, fps=cam.fps) if p.is_dir() else VideoFileSource(p)
-    else:
-        def reopen():
-            return open_device(device, width=cam.width, height=cam.height, fps=cam.fps,
-                               lock_exposure=cam.lock_exposure, exposure=cam.exposure,
-                               lock_white_balance=cam.lock_white_balance,
-                               white_balance_k=cam.white_balance_k)
+            p = Path(device) if Path(device).is_absolute() else cfg.path.parent / device
+            camera = ImageFolderSource(p, fps=cam.fps) if p.is_dir() else VideoFileSource(p)
+        else:
+            def reopen():
+                return open_device(device, width=cam.width, height=cam.height, fps=cam.fps,
+                                   lock_exposure=cam.lock_exposure, exposure=cam.exposure,
+                                   lock_white_balance=cam.lock_white_balance,
+                                   white_balance_k=cam.white_balance_k)
 
-        camera = reopen()
-    # the encoder count that looks along the unit's heading (put the 0/4095 seam behind it)
-    zero_counts = round(cfg.servo.zero_offset_rad * 4096 / (2 * math.pi)) % 4096
-    servo = DynamixelPanServo.open(cfg.servo.port, baud=cfg.servo.baud, servo_id=cfg.servo.id,
-                                   zero_offset_counts=zero_counts)
-    if i2c_bus is None:
-        lidar = LidarLite.open(cfg.lidar.i2c_bus, cfg.lidar.address,
-                               bias_every=cfg.lidar.bias_every)
-    else:
-        lidar = LidarLite(i2c_bus, cfg.lidar.address, bias_every=cfg.lidar.bias_every)
-    lidar.apply_preset(cfg.lidar.preset)
-    key = load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None
-    publisher = ObservationPublisher(list(cfg.mavlink.endpoints) or None, key,
-                                     cfg.mavlink.system_id or cfg.unit_id)
-    tracker = build_tracker(list(cfg.peers.values()), cfg.tracker.particles,
-                            cfg.tracker.backend, cfg.tracker.seed, colours=cfg.colours)
-    ctl = cfg.control
-    controller = UnitController(
-        cfg.unit_id, tracker, servo, lidar, camera, cfg.peers, cam.intrinsics, range_table,
-        bearing_table, landmark_radius_m=cfg.landmark_radius_m,
-        centre_tolerance_rad=ctl.centre_tolerance_rad, sweep_step_rad=ctl.sweep_step_rad,
-        settle_frames=ctl.settle_frames, first_look_frames=ctl.first_look_frames,
-        measurements_per_visit=ctl.measurements_per_visit,
-        max_attempts_per_visit=ctl.max_attempts_per_visit, visit_timeout_s=ctl.visit_timeout_s,
-        retry_lost_after_s=ctl.retry_lost_after_s, memory_s=ctl.memory_s,
-        frozen_limit=ctl.frozen_limit, lidar_samples=cfg.lidar.samples,
-        max_bearing_jump_rad=ctl.max_bearing_jump_rad,
-        max_bearing_rate_rad_s=ctl.max_bearing_rate_rad_s,
-        transition_dz_m=cfg.transition_above_camera_m, camera_factory=reopen)
-    odo = cfg.odometry
-    if odo.endpoint:
-        from colloc.transport.odometry_in import MavlinkWheelOdometry
+            camera = reopen()
+        opened.callback(camera.close)
+        # the encoder count that looks along the unit's heading (put the 0/4095 seam behind it)
+        zero_counts = round(cfg.servo.zero_offset_rad * 4096 / (2 * math.pi)) % 4096
+        servo = DynamixelPanServo.open(cfg.servo.port, baud=cfg.servo.baud, servo_id=cfg.servo.id,
+                                       zero_offset_counts=zero_counts)
+        opened.callback(servo.close)
+        if i2c_bus is None:
+            lidar = LidarLite.open(cfg.lidar.i2c_bus, cfg.lidar.address,
+                                   bias_every=cfg.lidar.bias_every)
+        else:
+            lidar = LidarLite(i2c_bus, cfg.lidar.address, bias_every=cfg.lidar.bias_every)
+        opened.callback(lidar.close)
+        lidar.apply_preset(cfg.lidar.preset)
+        key = load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None
+        publisher = ObservationPublisher(list(cfg.mavlink.endpoints) or None, key,
+                                         cfg.mavlink.system_id or cfg.unit_id)
+        opened.callback(publisher.close)
+        tracker = build_tracker(list(cfg.peers.values()), cfg.tracker.particles,
+                                cfg.tracker.backend, cfg.tracker.seed, colours=cfg.colours)
+        ctl = cfg.control
+        controller = UnitController(
+            cfg.unit_id, tracker, servo, lidar, camera, cfg.peers, cam.intrinsics, range_table,
+            bearing_table, landmark_radius_m=cfg.landmark_radius_m,
+            centre_tolerance_rad=ctl.centre_tolerance_rad, sweep_step_rad=ctl.sweep_step_rad,
+            settle_frames=ctl.settle_frames, first_look_frames=ctl.first_look_frames,
+            measurements_per_visit=ctl.measurements_per_visit,
+            max_attempts_per_visit=ctl.max_attempts_per_visit, visit_timeout_s=ctl.visit_timeout_s,
+            retry_lost_after_s=ctl.retry_lost_after_s, memory_s=ctl.memory_s,
+            frozen_limit=ctl.frozen_limit, lidar_samples=cfg.lidar.samples,
+            max_bearing_jump_rad=ctl.max_bearing_jump_rad,
+            max_bearing_rate_rad_s=ctl.max_bearing_rate_rad_s,
+            transition_dz_m=cfg.transition_above_camera_m, camera_factory=reopen)
+        odo = cfg.odometry
+        if odo.endpoint:
+            from colloc.transport.odometry_in import MavlinkWheelOdometry
 
-        signed = odo.signed if odo.signed is not None else key is not None
-        controller.odometry_in = MavlinkWheelOdometry(
-            odo.endpoint, odo.system_id, component_id=odo.component_id,
-            key=key if signed else None, max_age_s=odo.max_age_s, clock_us=controller.clock)
-        controller.wheel_odometry = controller.odometry_in.poll
+            signed = odo.signed if odo.signed is not None else key is not None
+            controller.odometry_in = MavlinkWheelOdometry(
+                odo.endpoint, odo.system_id, component_id=odo.component_id,
+                key=key if signed else None, max_age_s=odo.max_age_s, clock_us=controller.clock)
+            controller.wheel_odometry = controller.odometry_in.poll
+        opened.pop_all()  # built: from here controller.close() releases them
     return controller, publisher
 
 
@@ -205,8 +214,8 @@ def main(argv: list[str] | None = None) -> int:
             from colloc.mavlink.keys import load_key
             from colloc.unit import config as unit_config
 
-            controller, publisher = build_hardware_unit(args.config)
-            cfg = unit_config.load(args.config)
+            cfg = unit_config.load(args.config)  # once: the devices and fusion both read it
+            controller, publisher = build_hardware_unit(cfg)
             if cfg.mavlink.pose_out:
                 m = cfg.mount
                 fusion_node = build_local_fusion(
@@ -273,11 +282,11 @@ def main(argv: list[str] | None = None) -> int:
         pass
     finally:
         publisher.close()
-        controller.camera.close()
-        if controller.odometry_in is not None:
-            controller.odometry_in.close()
-        if fusion_node is not None:
-            fusion_node.close()
+        try:
+            controller.close()  # camera, servo (torque off), lidar, odometry input
+        finally:
+            if fusion_node is not None:
+                fusion_node.close()
     print(_summary(controller), flush=True)
     return 0
 

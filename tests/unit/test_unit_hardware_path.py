@@ -167,6 +167,39 @@ system_id = 7
             publisher.close()
 
 
+def test_unit_main_loads_its_config_once_and_closes_every_device(tmp_path, video, monkeypatch,
+                                                                 capsys):
+    from colloc.drivers.lidar_lite import LidarLite
+    from colloc.unit import config as unit_config
+    from colloc.unit import runtime
+
+    clip, k = video
+    buses, loads = [], []
+    real_load = unit_config.load
+
+    def fake_lidar_open(bus_number, address, **kw):  # the fake I2C bus instead of /dev/i2c-N
+        buses.append(FakeLidarBus(lambda t_s: SURFACE_M))
+        return LidarLite(buses[-1], address, **kw)
+
+    def counting_load(path):
+        loads.append(path)
+        return real_load(path)
+
+    monkeypatch.setattr(LidarLite, "open", staticmethod(fake_lidar_open))
+    monkeypatch.setattr(unit_config, "load", counting_load)
+    with XL430Emulator(ids=(1,)) as emulator:
+        config = _unit_toml(tmp_path / "unit.toml", clip, k, emulator.port_path,
+                            'zero_offset_rad = 3.141592653589793\n'
+                            '[mavlink]\nendpoints = ["udpout:127.0.0.1:9"]\n')
+        assert runtime.main(["--config", config, "--duration", "60", "--status-every", "0"]) == 0
+        servo = emulator.servo(1)
+        assert emulator.counters["rx_packets"] > 10  # driven, then
+        assert servo.table[64] == 0  # torque off by controller.close()
+    assert loads == [config]  # one read of unit.toml for devices and fusion both
+    assert len(buses) == 1 and buses[0].closed  # the lidar's bus released
+    assert "unit 1:" in capsys.readouterr().out
+
+
 @pytest.mark.hardware
 def test_real_unit_from_config():
     """COLLOC_UNIT_CONFIG=unit.toml: camera, XL430 and LIDAR-Lite attached, a peer in view."""
@@ -180,6 +213,6 @@ def test_real_unit_from_config():
         obs = [o for _ in range(300) for o in controller.step()]
     finally:
         publisher.close()
-        controller.camera.close()
+        controller.close()
     assert controller.counters["frames"] == 300
     assert obs, f"no peer measured in 300 frames: {controller.counters}"
