@@ -112,6 +112,22 @@ def test_imports_point_down_only():
     assert not bad, "imports against the layering:\n" + "\n".join(bad)
 
 
+def test_every_package_declares_its_surface_in_all():
+    for init in sorted(ROOT.glob("*/__init__.py")):
+        if "generated" in init.parts:
+            continue
+        tree = ast.parse(init.read_text())
+        declared = [n for n in tree.body if isinstance(n, ast.Assign)
+                    and any(getattr(t, "id", "") == "__all__" for t in n.targets)]
+        assert declared, f"{init}: no __all__"
+        names = ast.literal_eval(declared[0].value)
+        bound = {a.asname or a.name for n in tree.body if isinstance(n, ast.ImportFrom)
+                 for a in n.names}
+        for name in names:
+            assert (init.parent / f"{name}.py").is_file() or name in bound, \
+                f"{init}: __all__ names {name!r}, which is neither a module nor imported there"
+
+
 def test_benchmarks_are_imported_by_the_applications_only():
     users = {src for src, dst in import_graph().items()
              if any(package_of(d) == "colloc.bench" for d in dst)}

@@ -5,3 +5,6 @@
 - ``noise``: ``NoiseTable`` (paper eq. 1-2) and the paper's range and bearing tables;
 - ``progress``: the command line's progress bar.
 """
+
+# the package's modules (imported on demand: the package itself imports none of them)
+__all__ = ["errors", "noise", "progress", "types"]

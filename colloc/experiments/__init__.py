@@ -7,3 +7,7 @@
 - ``mrclam``, ``mrclam_sensors``, ``evaluate``: fusion on UTIAS MRCLAM (``colloc eval``);
 - ``plots``: figures.
 """
+
+# the package's modules (imported on demand: the package itself imports none of them)
+__all__ = ["characterize", "dynamic", "evaluate", "intercal", "loop", "mrclam", "mrclam_sensors",
+           "plots", "stationary", "survey", "unit_tables"]

@@ -51,8 +51,9 @@ def _controller(world, rig, targets, clock, seed, particles, samples):
     # detection sits on the image row a landmark at the measured range would
     transition_dz_m = sc.landmark.base_m + sc.landmark.height_m / 2 - sc.camera.height_m
     intrinsics = rig.intrinsics if rig.intrinsics is not None else rig.camera.intrinsics
-    return UnitController(rig.unit_id, tracker, rig.servo, rig.lidar, rig.camera, peers,
-                          intrinsics, rig.range_table, rig.bearing_table, clock,
+    return UnitController(rig.unit_id, tracker, rig.servo, rig.lidar, rig.camera, targets=peers,
+                          intrinsics=intrinsics, range_table=rig.range_table,
+                          bearing_table=rig.bearing_table, clock=clock,
                           landmark_radius_m=sc.landmark.radius_m, lidar_samples=samples,
                           transition_dz_m=transition_dz_m)
 

@@ -360,19 +360,21 @@ class FusionEngine:
             if a is None:
                 c["rejected_anchor_stale"] += 1
                 return False
-            return self._target_update(self._tracks[t], t_us, a, rng, brg, vr, vb, False, o)
+            return self._target_update(self._tracks[t], t_us, a, rng, brg, vr, vb, ci=False,
+                                       obs_id=o)
         if t_known:
             a = self._anchor_at(t, t_us)
             if a is None:
                 c["rejected_anchor_stale"] += 1
                 return False
-            return self._observer_update(self._tracks[o], t_us, a, rng, brg, vr, vb, False, t, o)
+            return self._observer_update(self._tracks[o], t_us, a, rng, brg, vr, vb, ci=False,
+                                         tgt_id=t, obs_id=o)
         return self._mutual_update(t_us, o, t, rng, brg, vr, vb)
 
     def _resets(self, trk: tk.Track, before: int) -> None:
         self.counters["resets"] += trk.reset_counter - before
 
-    def _target_update(self, trk: tk.Track, t_us, obs_pose, rng, brg, vr, vb, ci: bool,
+    def _target_update(self, trk: tk.Track, t_us, obs_pose, rng, brg, vr, vb, *, ci: bool,
                        obs_id: int | None = None) -> bool:
         """The observer's pose (x, y, phi, cov3) is given; update the target's track."""
         c = self.counters
@@ -405,8 +407,8 @@ class FusionEngine:
         nu1 = tk.wrap(brg - (direction - ophi))
         fix = (fx, fy, cxx + cyy)
         # a fix relayed by an estimated unit neither confirms a start nor signals a jump
-        ok = trk.fuse(t_us, rng - r, nu1, h, r00, r01, r11, None if ci else fix,
-                      None if ci else obs_id, ci)
+        ok = trk.fuse(t_us, rng - r, nu1, h, r00, r01, r11, fix=None if ci else fix,
+                      source=None if ci else obs_id, ci=ci)
         self._resets(trk, before)
         if ok:
             c["accepted"] += 1
@@ -414,7 +416,7 @@ class FusionEngine:
             c["gated"] += 1
         return ok
 
-    def _observer_update(self, trk: tk.Track, t_us, tgt_pose, rng, brg, vr, vb, ci: bool,
+    def _observer_update(self, trk: tk.Track, t_us, tgt_pose, rng, brg, vr, vb, *, ci: bool,
                          tgt_id: int | None = None, obs_id: int | None = None) -> bool:
         """The target's position is given (x, y, _, cov3); update the observer's track,
         position and heading (the unit's own bearing to a known unit fixes its heading)."""
@@ -520,16 +522,17 @@ class FusionEngine:
         so, po = to.predicted(t_us)
         obs_pose = (so[0], so[1], so[2], tuple(tuple(po[i][:3]) for i in range(3)))
         if not t_ok:
-            return self._target_update(tt, t_us, obs_pose, rng, brg, vr, vb, True, o_id)
+            return self._target_update(tt, t_us, obs_pose, rng, brg, vr, vb, ci=True,
+                                       obs_id=o_id)
         st, pt = tt.predicted(t_us)
         tgt_pose = (st[0], st[1], st[2], tuple(tuple(pt[i][:3]) for i in range(3)))
         # both tracks take the measurement by covariance intersection: their correlation
         # (they may have been placed by the same anchors) is unknown
         n_acc = c["accepted"]
-        if not self._target_update(tt, t_us, obs_pose, rng, brg, vr, vb, True, o_id):
+        if not self._target_update(tt, t_us, obs_pose, rng, brg, vr, vb, ci=True, obs_id=o_id):
             return False
         c["accepted"] = n_acc  # count the pair once
-        return self._observer_update(to, t_us, tgt_pose, rng, brg, vr, vb, True)
+        return self._observer_update(to, t_us, tgt_pose, rng, brg, vr, vb, ci=True)
 
     # --- outputs ------------------------------------------------------------------------------
     def estimate(self, unit_id: int, t_us: int) -> PoseEstimate | None:

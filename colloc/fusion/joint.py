@@ -20,7 +20,7 @@ relative to that unit. The units are assumed static over the window; choose the 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.linalg
@@ -35,6 +35,40 @@ from colloc.fusion.joint_init import UnplacedUnits, initial_poses
 UNOBSERVED_HEADING_VAR_RAD2 = np.pi**2 / 3.0
 _LOSSES = ("l2", "huber", "cauchy")
 _DENSE_MAX_PARAMS = 1500
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """How ``solve_swarm`` solves (the problem itself is its arguments).
+
+    anchor_mode : "prior" (each anchor a prior with its covariance) or "fixed"
+    loss : "l2", "huber" or "cauchy", on each observation's whitened norm; ``loss_scale`` is
+        its knee in sigmas
+    max_iterations, tol : Levenberg-Marquardt's iteration cap and relative cost tolerance
+    solver : "auto" (dense up to 1500 parameters), "dense" or "sparse"
+    partial : leave out units not connected to the anchors/gauge instead of raising
+    """
+
+    anchor_mode: str = "prior"
+    loss: str = "l2"
+    loss_scale: float = 3.0
+    max_iterations: int = 50
+    tol: float = 1e-10
+    solver: str = "auto"
+    partial: bool = False
+
+    def validate(self) -> None:
+        """EstimationError naming the first option out of range."""
+        if self.anchor_mode not in ("prior", "fixed"):
+            raise EstimationError(f"anchor_mode must be 'prior' or 'fixed', got "
+                                  f"{self.anchor_mode!r}")
+        if self.loss not in _LOSSES:
+            raise EstimationError(f"loss must be one of {_LOSSES}, got {self.loss!r}")
+        if not (np.isfinite(self.loss_scale) and self.loss_scale > 0.0):
+            raise EstimationError(f"loss_scale must be > 0, got {self.loss_scale}")
+        if self.solver not in ("auto", "dense", "sparse"):
+            raise EstimationError(
+                f"solver must be 'auto', 'dense' or 'sparse', got {self.solver!r}")
 
 
 @dataclass(frozen=True)
@@ -428,15 +462,10 @@ def solve_swarm(
     anchors: Mapping[int, PoseEstimate] | None = None,
     initial: Mapping[int, Pose2] | None = None,
     *,
-    anchor_mode: str = "prior",
-    loss: str = "l2",
-    loss_scale: float = 3.0,
+    options: SolveOptions | None = None,
     unit_ids: Sequence[int] | None = None,
-    max_iterations: int = 50,
-    tol: float = 1e-10,
-    solver: str = "auto",
-    partial: bool = False,
     anchor_at=None,
+    **option_overrides,
 ) -> JointSolution:
     """Every unit's pose from all mutual observations in a window (weighted least squares).
 
@@ -451,16 +480,14 @@ def solve_swarm(
     initial : mapping unit id -> Pose2, optional
         Starting guesses; units without one are initialised from the anchors outward
         (eq. 6 positions, eq. 10 headings), so none is needed.
-    loss : {"l2", "huber", "cauchy"}
-        Robust loss on each observation's whitened norm; ``loss_scale`` is its knee in sigmas.
-        Huber/Cauchy down-weight gross outliers (barcode mis-reads).
+    options : SolveOptions, optional
+        Anchor mode, robust loss (Huber/Cauchy down-weight gross outliers such as barcode
+        mis-reads), iteration limits, solver, ``partial`` (units not connected to the
+        anchors/gauge are listed in ``undetermined`` instead of raising: useful on short
+        windows of real data). ``**option_overrides`` replace single fields of it
+        (``loss="huber"``); an unknown name is a TypeError.
     unit_ids : sequence of int, optional
         The ids allowed; an observation or anchor naming another raises EstimationError.
-    solver : {"auto", "dense", "sparse"}
-        Normal-equation solver; "auto" picks dense up to 1500 parameters.
-    partial : bool
-        Leave out units not connected to the anchors/gauge (listed in ``undetermined``)
-        instead of raising; useful on short windows of real data.
     anchor_at : callable (unit_id, t_us (K,) int64) -> (K, 3) array, optional
         Moving anchors (``anchor_mode="fixed"`` only): each observation from or to an anchor
         uses the anchor's pose at its capture time instead of the static ``anchors`` pose
@@ -477,12 +504,10 @@ def solve_swarm(
         Bad input (non-finite, negative range, non-positive variance, unknown id) or a
         geometry that does not determine every pose.
     """
-    if loss not in _LOSSES:
-        raise EstimationError(f"loss must be one of {_LOSSES}, got {loss!r}")
-    if not (np.isfinite(loss_scale) and loss_scale > 0.0):
-        raise EstimationError(f"loss_scale must be > 0, got {loss_scale}")
-    if solver not in ("auto", "dense", "sparse"):
-        raise EstimationError(f"solver must be 'auto', 'dense' or 'sparse', got {solver!r}")
+    opts = replace(options or SolveOptions(), **option_overrides)
+    opts.validate()
+    anchor_mode, loss, loss_scale = opts.anchor_mode, opts.loss, opts.loss_scale
+    solver = opts.solver
     initial = dict(initial or {})
     obs_i, obs_j, r, b, vr, vb, t_us = _obs_arrays(observations)
     if anchor_at is not None and anchor_mode != "fixed":
@@ -505,7 +530,7 @@ def solve_swarm(
             )
             break
         except UnplacedUnits as exc:
-            if not partial or undetermined:
+            if not opts.partial or undetermined:
                 raise
             # placing never depends on an unplaced unit, so one pass removes them all
             undetermined = sorted(exc.units)
@@ -543,7 +568,7 @@ def solve_swarm(
     it, converged = 0, False
     for stage_loss, scale in stages:
         poses, h, cost, w, used, converged = _levenberg_marquardt(
-            prob, poses, stage_loss, scale, sparse, max_iterations, tol)
+            prob, poses, stage_loss, scale, sparse, opts.max_iterations, opts.tol)
         it += used
     blocks = _marginals(prob, h, sparse)
     _conditioned(prob, blocks)

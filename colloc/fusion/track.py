@@ -397,7 +397,7 @@ class Track:
         return self.t_update_us is None or t_us - self.t_update_us > self.loss_us
 
     # --- updates ------------------------------------------------------------------------------
-    def fuse(self, t_us: int, nu0: float, nu1: float, h, r00: float, r01: float, r11: float,
+    def fuse(self, t_us: int, nu0: float, nu1: float, h, r00: float, r01: float, r11: float, *,
              fix: tuple[float, float, float] | None = None, source: int | None = None,
              ci: bool = False) -> bool:
         """Advance to ``t_us`` and apply one range/bearing update (see ``update_rb``).

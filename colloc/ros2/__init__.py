@@ -5,3 +5,6 @@ wheel odometry in from a nav_msgs/Odometry topic. See docs/ros2.md.
 Only :mod:`colloc.ros2.node` imports rclpy; :mod:`colloc.ros2.layout` (frames, covariance layout,
 the ``[ros2]`` table) does not, and nothing outside this package imports either.
 """
+
+# the package's modules (imported on demand: the package itself imports none of them)
+__all__ = ["layout", "node"]

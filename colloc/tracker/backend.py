@@ -1,4 +1,5 @@
-"""What every tracker backend (NumPy, C, Warp) shares: state access and the step's input checks.
+"""What every tracker backend (NumPy, C, Warp) shares: the interface the facade calls
+(``TrackerBackend``), state access and the step's input checks.
 
 A backend keeps its particles in ``self._state`` (T, 5, N) float32 and its per-target lost flags
 in ``self._lost`` (T,) uint8 — host arrays for NumPy and C, host mirrors for Warp.
@@ -6,9 +7,46 @@ in ``self._lost`` (T,) uint8 — host arrays for NumPy and C, host mirrors for W
 
 from __future__ import annotations
 
+from typing import Protocol, runtime_checkable
+
 import numpy as np
 
-from colloc.tracker.params import LUT_SIZE
+from colloc.tracker.params import LUT_SIZE, PFParams
+
+
+@runtime_checkable
+class TrackerBackend(Protocol):
+    """A tracker backend as ``Tracker`` uses it: ``native.NativeBackend`` ("c"),
+    ``reference.NumpyBackend`` ("numpy"), ``warp.WarpBackend`` ("warp").
+
+    Built as ``cls(targets, particles, seed=0, params=None, device=None)``; ``init`` sizes it
+    for a frame, ``step`` runs one frame for every target and returns a (T, 9) float64 array
+    of detections in ``params.DET_FIELDS`` order. Every backend draws the same random numbers
+    (``rng``), so their outputs can be compared draw for draw.
+    """
+
+    name: str  # the key in facade.BACKENDS
+    targets: int
+    particles: int
+    params: PFParams
+    width: int  # 0 until init()
+    height: int
+
+    def init(self, width: int, height: int) -> None: ...
+
+    def step(self, frame_bgr, lut, top_mask, bottom_mask, frame_index: int) -> np.ndarray: ...
+
+    @property
+    def state(self) -> np.ndarray:
+        """(T, 5, N) float32 copy; rows x, y, vx, vy, s."""
+
+    def set_state(self, arr) -> None: ...
+
+    @property
+    def lost(self) -> np.ndarray:
+        """(T,) uint8 copy: 1 where the target was not detected on the last frame."""
+
+    def set_lost(self, arr) -> None: ...
 
 
 class StateAccess:

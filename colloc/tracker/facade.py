@@ -10,6 +10,7 @@ import numpy as np
 
 from colloc.base.errors import ConfigError
 from colloc.tracker import colours as colours_mod
+from colloc.tracker.backend import TrackerBackend
 from colloc.tracker.params import DET_FIELDS, PFParams
 
 BACKENDS = {
@@ -60,7 +61,7 @@ def parse_pair(pair) -> tuple[str, str]:
     return parts[0], parts[1]
 
 
-def load_backend(name: str):
+def load_backend(name: str) -> type[TrackerBackend]:
     """The backend class for ``name`` ("c", "numpy" or "warp"), with a clear error if absent."""
     if name not in BACKENDS:
         raise ConfigError(f"unknown tracker backend {name!r}; choose from {sorted(BACKENDS)}")
@@ -128,8 +129,8 @@ class Tracker:
         for arr in (self.lut, self.top_mask, self.bottom_mask):
             arr.flags.writeable = False  # fixed per configuration; lets backends cache them
         self.backend_name = backend
-        self.backend = load_backend(backend)(len(self.pairs), self.particles, seed=seed,
-                                             params=self.params, device=device)
+        self.backend: TrackerBackend = load_backend(backend)(
+            len(self.pairs), self.particles, seed=seed, params=self.params, device=device)
         self.seed = seed
         self.frame_index = 0
         self.size: tuple[int, int] | None = None  # (width, height) the filter was set up for

@@ -6,3 +6,6 @@
 - ``odometry_in``: wheel odometry read from the autopilot link;
 - ``sim_out``: pose streams of a simulated swarm.
 """
+
+# the package's modules (imported on demand: the package itself imports none of them)
+__all__ = ["bus", "odometry_in", "pose_out", "sim_out", "timesync"]

@@ -1,3 +1,6 @@
 """One sensor unit (runtime layer): ``config`` (unit.toml), ``loop`` (``UnitController``:
 search, track, aim, range, one call per frame) and ``runtime`` (building a hardware or
 simulated unit, ``colloc-unit``)."""
+
+# the package's modules (imported on demand: the package itself imports none of them)
+__all__ = ["config", "loop", "runtime"]

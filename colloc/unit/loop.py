@@ -124,10 +124,10 @@ class UnitController:
     """
 
     def __init__(self, unit_id: int, tracker, servo: PanServo, lidar: Rangefinder,
-                 camera: FrameSource, targets: Mapping[int, tuple[str, str]], intrinsics,
+                 camera: FrameSource, *, targets: Mapping[int, tuple[str, str]], intrinsics,
                  range_table: NoiseTable = PAPER_RANGE[1],
                  bearing_table: NoiseTable = PAPER_BEARING[1],
-                 clock: Callable[[], int] = unix_us, *, landmark_radius_m: float = 0.053,
+                 clock: Callable[[], int] = unix_us, landmark_radius_m: float = 0.053,
                  centre_tolerance_rad: float = 0.004, sweep_step_rad: float = 0.5,
                  settle_frames: int = 6, first_look_frames: int = 15,
                  measurements_per_visit: int = 3,

@@ -75,8 +75,9 @@ def build_hardware_unit(config, *, i2c_bus=None):
                                 cfg.tracker.backend, cfg.tracker.seed, colours=cfg.colours)
         ctl = cfg.control
         controller = UnitController(
-            cfg.unit_id, tracker, servo, lidar, camera, cfg.peers, cam.intrinsics, range_table,
-            bearing_table, landmark_radius_m=cfg.landmark_radius_m,
+            cfg.unit_id, tracker, servo, lidar, camera, targets=cfg.peers,
+            intrinsics=cam.intrinsics, range_table=range_table, bearing_table=bearing_table,
+            landmark_radius_m=cfg.landmark_radius_m,
             centre_tolerance_rad=ctl.centre_tolerance_rad, sweep_step_rad=ctl.sweep_step_rad,
             settle_frames=ctl.settle_frames, first_look_frames=ctl.first_look_frames,
             measurements_per_visit=ctl.measurements_per_visit,
@@ -139,8 +140,9 @@ def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, stepped: 
         raise ConfigError(f"{scn.path}: unit {unit_id} has no peers to measure")
     if tracker is None:
         tracker = build_tracker(list(peers.values()), particles, backend, seed)
-    controller = UnitController(unit_id, tracker, servo, lidar, camera, peers, renderer.k,
-                                PAPER_RANGE[spec.sensor], PAPER_BEARING[spec.sensor], clock,
+    controller = UnitController(unit_id, tracker, servo, lidar, camera, targets=peers,
+                                intrinsics=renderer.k, range_table=PAPER_RANGE[spec.sensor],
+                                bearing_table=PAPER_BEARING[spec.sensor], clock=clock,
                                 landmark_radius_m=scn.landmark.radius_m,
                                 lidar_samples=scn.lidar.samples,
                                 transition_dz_m=transition_dz)

@@ -7,7 +7,7 @@ from scipy.stats import chi2
 from colloc.base.errors import EstimationError
 from colloc.base.types import Observation, Pose2, PoseEstimate
 from colloc.fusion import montecarlo as mc
-from colloc.fusion.joint import UNOBSERVED_HEADING_VAR_RAD2, crlb, solve_swarm
+from colloc.fusion.joint import UNOBSERVED_HEADING_VAR_RAD2, SolveOptions, crlb, solve_swarm
 
 VR, VB = 0.03**2, 0.01**2
 
@@ -83,6 +83,22 @@ def test_dense_and_sparse_solvers_agree():
     for u in poses:
         np.testing.assert_allclose(a.poses[u], b.poses[u], atol=1e-9)
         np.testing.assert_allclose(a.covs[u], b.covs[u], rtol=1e-6, atol=1e-14)
+
+
+def test_solve_options_object_and_keyword_overrides_give_the_same_solve():
+    rng, poses = _swarm(5, 6)
+    obs = mc.observe(rng, poses, mc.all_pairs(poses), VR, VB)
+    opts = SolveOptions(loss="huber", solver="dense", max_iterations=30)
+    a = solve_swarm(obs, options=opts)
+    b = solve_swarm(obs, loss="huber", solver="dense", max_iterations=30)
+    c = solve_swarm(obs, options=SolveOptions(loss="huber"), solver="dense", max_iterations=30)
+    for u in poses:
+        np.testing.assert_array_equal(a.poses[u], b.poses[u])
+        np.testing.assert_array_equal(a.poses[u], c.poses[u])
+    with pytest.raises(TypeError):
+        solve_swarm(obs, lost="huber")  # a misspelt option is not silently ignored
+    with pytest.raises(EstimationError, match="loss_scale"):
+        solve_swarm(obs, options=SolveOptions(loss_scale=0.0))
 
 
 def test_covariance_equals_crlb_at_the_truth():

@@ -133,7 +133,7 @@ def _fuse_xy(trk, t_us, x, y, var_r=1e-3, var_b=1e-4):
     h = ((h_tgt[0][0], h_tgt[0][1], 0.0), (h_tgt[1][0], h_tgt[1][1], 0.0))
     var_fix = var_r + rng * rng * var_b
     return trk.fuse(t_us, rng - r, tk.wrap(brg - direction), h, var_r, 0.0, var_b,
-                    (x, y, var_fix))
+                    fix=(x, y, var_fix))
 
 
 def test_outliers_are_gated_and_counted():

@@ -194,3 +194,18 @@ def test_detection_from_row_maps_every_field():
     assert Detection.from_row(("g", "r"), [0.0] * 9).detected is False
     with pytest.raises(ValueError, match="9 fields"):
         Detection.from_row(("g", "r"), values[:8])
+
+
+@pytest.mark.parametrize("name", ["c", "numpy", "warp"])
+def test_every_backend_implements_the_backend_protocol(name):
+    from colloc.tracker.backend import TrackerBackend
+    from colloc.tracker.facade import load_backend
+
+    try:
+        cls = load_backend(name)
+    except ImportError as exc:
+        pytest.skip(str(exc))
+    backend = cls(2, 64, seed=1, device=None)
+    assert isinstance(backend, TrackerBackend)
+    assert backend.name == name and (backend.targets, backend.particles) == (2, 64)
+

@@ -171,7 +171,8 @@ class _NoTracker:
 
 def _controller(targets, **kw):
     return UnitController(1, _NoTracker(len(targets)), _Still(), None, _BlankCamera(),
-                          targets, (100.0, 100.0, 4.0, 4.0), clock=lambda: 0, **kw)
+                          targets=targets, intrinsics=(100.0, 100.0, 4.0, 4.0),
+                          clock=lambda: 0, **kw)
 
 
 def test_scheduler_prefers_never_measured_then_uncertain_then_stale():
@@ -269,8 +270,8 @@ def test_bad_construction():
     with pytest.raises(ValueError, match="target"):
         _controller({})
     with pytest.raises(ValueError, match="intrinsics"):
-        UnitController(1, _NoTracker(1), _Still(), None, _BlankCamera(), {2: ("a", "b")},
-                       (0.0, 1.0, 1.0, 1.0))
+        UnitController(1, _NoTracker(1), _Still(), None, _BlankCamera(), targets={2: ("a", "b")},
+                       intrinsics=(0.0, 1.0, 1.0, 1.0))
 
 
 class _Scripted:
@@ -300,8 +301,9 @@ class _FixedLidar:
 def _scripted_controller(range_m=3.0, dz=None):
     targets = {2: ("a", "b"), 3: ("c", "d")}
     tracker = _Scripted([2, 3])
-    ctl = UnitController(1, tracker, _Still(), _FixedLidar(range_m), _BlankCamera(), targets,
-                         (500.0, 500.0, 320.0, 240.0), clock=lambda: 0, landmark_radius_m=0.0,
+    ctl = UnitController(1, tracker, _Still(), _FixedLidar(range_m), _BlankCamera(),
+                         targets=targets, intrinsics=(500.0, 500.0, 320.0, 240.0),
+                         clock=lambda: 0, landmark_radius_m=0.0,
                          transition_dz_m=dz, measurements_per_visit=100)
     ctl.current = 2
     return ctl, tracker
@@ -400,8 +402,9 @@ def test_bearing_comes_from_the_landmarks_silhouette_not_the_particle_mean():
     image = np.zeros((120, 200, 3), np.uint8)
     cv2.rectangle(image, (100, 30), (139, 59), (200, 40, 0), -1)  # blue top half, x 100..139
     cv2.rectangle(image, (100, 60), (139, 89), (0, 220, 220), -1)  # yellow bottom half
-    ctl = UnitController(1, tracker, _Still(), None, _BlankCamera(), {2: ("blue", "yellow")},
-                         (100.0, 100.0, 100.0, 60.0), clock=lambda: 0)
+    ctl = UnitController(1, tracker, _Still(), None, _BlankCamera(),
+                         targets={2: ("blue", "yellow")},
+                         intrinsics=(100.0, 100.0, 100.0, 60.0), clock=lambda: 0)
     off_axis = Detection(True, 108.3, 60.0, 1.0, 12.0, 0.2)  # particles settled left of centre
     axis, width = ctl._silhouette(image, 2, off_axis)
     assert axis == pytest.approx(120.0) and width == 40.0  # pixels [100, 140)
