@@ -6,6 +6,7 @@ dependency) and each arrow must point to a lower layer or stay inside its own pa
 to the same layer's other package is sideways and fails like an upward one.
 """
 
+# redesign-fix-imports: skip (the issue's back-edges below name the modules' old paths on purpose)
 from __future__ import annotations
 
 import ast

@@ -9,7 +9,7 @@
 - ``tlog``: timestamped frame logs as MAVProxy writes them.
 
 The links built on them (observation bus, pose out, timesync) are ``colloc.transport``; the
-hub's record and replay are ``colloc.hub``.
+hub's record and replay are ``colloc.hub.node`` and ``colloc.hub.replay``.
 """
 
 # the package's modules (imported on demand: the package itself imports none of them)
