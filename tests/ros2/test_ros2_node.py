@@ -95,7 +95,7 @@ def test_ros2_node_publishes_poses_frames_covariance_rate(tmp_path, monkeypatch)
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
     for name in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
         monkeypatch.setenv(name, env[name])
-    hub = subprocess.Popen([sys.executable, "-m", "colloc.ros2.node", "--config",
+    hub = subprocess.Popen([sys.executable, "-m", "colloc.apps.hub", "--ros2", "--config",
                             str(tmp_path / "swarm.toml"), "--quiet", "--duration", "90"],
                            cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                            stderr=subprocess.STDOUT, text=True)
