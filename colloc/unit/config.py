@@ -15,6 +15,7 @@ from pathlib import Path
 
 from colloc.base.errors import ConfigError
 from colloc.tracker.colours import NAMED, as_range
+from colloc.unit.params import DEFAULT_CONTROL, ControlParams
 
 _MISSING = object()
 
@@ -105,20 +106,23 @@ class NoiseConfig:
     paper_sensor: int = 1
 
 
-@dataclass(frozen=True)
-class ControlConfig:
-    centre_tolerance_rad: float = 0.004
-    sweep_step_rad: float = 0.5
-    settle_frames: int = 6
-    first_look_frames: int = 15
-    measurements_per_visit: int = 3
-    max_attempts_per_visit: int = 30
-    visit_timeout_s: float = 15.0
-    retry_lost_after_s: float = 5.0
-    memory_s: float = 3.0
-    frozen_limit: int = 5
-    max_bearing_jump_rad: float = 0.3
-    max_bearing_rate_rad_s: float = 0.2
+ControlConfig = ControlParams  # [control]: the UnitController's own parameter object
+
+# [control] key -> (type, check, message when it fails); the defaults are ControlParams' fields
+_CONTROL_RULES = {
+    "centre_tolerance_rad": (float, lambda v: v > 0, "must be > 0"),
+    "sweep_step_rad": (float, lambda v: 0 < v <= 3.1416, "must be in (0, pi]"),
+    "settle_frames": (int, lambda v: v >= 0, "must be >= 0"),
+    "first_look_frames": (int, lambda v: v >= 0, "must be >= 0"),
+    "measurements_per_visit": (int, lambda v: v > 0, "must be >= 1"),
+    "max_attempts_per_visit": (int, lambda v: v > 0, "must be >= 1"),
+    "visit_timeout_s": (float, lambda v: v > 0, "must be > 0"),
+    "retry_lost_after_s": (float, lambda v: v >= 0, "must be >= 0"),
+    "memory_s": (float, lambda v: v >= 0, "must be >= 0"),
+    "frozen_limit": (int, lambda v: v > 0, "must be >= 1"),
+    "max_bearing_jump_rad": (float, lambda v: v > 0, "must be > 0"),
+    "max_bearing_rate_rad_s": (float, lambda v: v >= 0, "must be >= 0"),
+}
 
 
 @dataclass(frozen=True)
@@ -380,28 +384,8 @@ def from_dict(data: dict, path: str | Path = "<unit config>") -> UnitConfig:
     nse.finish()
 
     ctl = root.sub("control")
-    control = ControlConfig(
-        centre_tolerance_rad=ctl.get("centre_tolerance_rad", float, 0.004, _positive,
-                                     "must be > 0"),
-        sweep_step_rad=ctl.get("sweep_step_rad", float, 0.5, lambda v: 0 < v <= 3.1416,
-                               "must be in (0, pi]"),
-        settle_frames=ctl.get("settle_frames", int, 6, lambda v: v >= 0, "must be >= 0"),
-        first_look_frames=ctl.get("first_look_frames", int, 15, lambda v: v >= 0,
-                                  "must be >= 0"),
-        measurements_per_visit=ctl.get("measurements_per_visit", int, 3, _positive,
-                                       "must be >= 1"),
-        max_attempts_per_visit=ctl.get("max_attempts_per_visit", int, 30, _positive,
-                                       "must be >= 1"),
-        visit_timeout_s=ctl.get("visit_timeout_s", float, 15.0, _positive, "must be > 0"),
-        retry_lost_after_s=ctl.get("retry_lost_after_s", float, 5.0, lambda v: v >= 0,
-                                   "must be >= 0"),
-        memory_s=ctl.get("memory_s", float, 3.0, lambda v: v >= 0, "must be >= 0"),
-        frozen_limit=ctl.get("frozen_limit", int, 5, _positive, "must be >= 1"),
-        max_bearing_jump_rad=ctl.get("max_bearing_jump_rad", float, 0.3, _positive,
-                                     "must be > 0"),
-        max_bearing_rate_rad_s=ctl.get("max_bearing_rate_rad_s", float, 0.2,
-                                       lambda v: v >= 0, "must be >= 0"),
-    )
+    control = ControlConfig(**{key: ctl.get(key, kind, getattr(DEFAULT_CONTROL, key), ok, why)
+                               for key, (kind, ok, why) in _CONTROL_RULES.items()})
     ctl.finish()
     colours = _colours(root.sub("colours"))
     known = set(NAMED) | set(colours)

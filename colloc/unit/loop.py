@@ -32,6 +32,7 @@ from colloc.base.noise import PAPER_BEARING, PAPER_RANGE, NoiseTable
 from colloc.base.types import Observation, unix_us, wrap_angle
 from colloc.drivers.camera import EndOfStream, FrameMonitor
 from colloc.drivers.interfaces import FrameSource, PanServo, Rangefinder
+from colloc.unit.params import DEFAULT_CONTROL as _CTL
 
 SERVO_LIMIT_RAD = math.pi  # position mode: one revolution, no wrap through the back
 SWEEP_LIMIT_RAD = math.pi - 0.01  # sweep ends, inside the limit (-pi wraps to +pi)
@@ -128,14 +129,20 @@ class UnitController:
                  range_table: NoiseTable = PAPER_RANGE[1],
                  bearing_table: NoiseTable = PAPER_BEARING[1],
                  clock: Callable[[], int] = unix_us, landmark_radius_m: float = 0.053,
-                 centre_tolerance_rad: float = 0.004, sweep_step_rad: float = 0.5,
-                 settle_frames: int = 6, first_look_frames: int = 15,
-                 measurements_per_visit: int = 3,
-                 max_attempts_per_visit: int = 30, visit_timeout_s: float = 15.0,
-                 retry_lost_after_s: float = 5.0, memory_s: float = 3.0, frozen_limit: int = 5,
+                 centre_tolerance_rad: float = _CTL.centre_tolerance_rad,
+                 sweep_step_rad: float = _CTL.sweep_step_rad,
+                 settle_frames: int = _CTL.settle_frames,
+                 first_look_frames: int = _CTL.first_look_frames,
+                 measurements_per_visit: int = _CTL.measurements_per_visit,
+                 max_attempts_per_visit: int = _CTL.max_attempts_per_visit,
+                 visit_timeout_s: float = _CTL.visit_timeout_s,
+                 retry_lost_after_s: float = _CTL.retry_lost_after_s,
+                 memory_s: float = _CTL.memory_s, frozen_limit: int = _CTL.frozen_limit,
                  lidar_samples: int = 1, uncertainty: Callable[[int], float | None] | None = None,
-                 uncertainty_weight: float = 10.0, max_bearing_jump_rad: float = 0.3,
-                 max_bearing_rate_rad_s: float = 0.2, opportunity_s: float = 2.0,
+                 uncertainty_weight: float = 10.0,
+                 max_bearing_jump_rad: float = _CTL.max_bearing_jump_rad,
+                 max_bearing_rate_rad_s: float = _CTL.max_bearing_rate_rad_s,
+                 opportunity_s: float = 2.0,
                  transition_dz_m: float | None = None,
                  camera_factory: Callable[[], FrameSource] | None = None,
                  reopen_interval_s: float = 1.0, dither_rad: float = 2 * math.pi / 4096,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import math
 import sys
 import time
@@ -73,20 +74,12 @@ def build_hardware_unit(config, *, i2c_bus=None):
         opened.callback(publisher.close)
         tracker = build_tracker(list(cfg.peers.values()), cfg.tracker.particles,
                                 cfg.tracker.backend, cfg.tracker.seed, colours=cfg.colours)
-        ctl = cfg.control
         controller = UnitController(
             cfg.unit_id, tracker, servo, lidar, camera, targets=cfg.peers,
             intrinsics=cam.intrinsics, range_table=range_table, bearing_table=bearing_table,
-            landmark_radius_m=cfg.landmark_radius_m,
-            centre_tolerance_rad=ctl.centre_tolerance_rad, sweep_step_rad=ctl.sweep_step_rad,
-            settle_frames=ctl.settle_frames, first_look_frames=ctl.first_look_frames,
-            measurements_per_visit=ctl.measurements_per_visit,
-            max_attempts_per_visit=ctl.max_attempts_per_visit, visit_timeout_s=ctl.visit_timeout_s,
-            retry_lost_after_s=ctl.retry_lost_after_s, memory_s=ctl.memory_s,
-            frozen_limit=ctl.frozen_limit, lidar_samples=cfg.lidar.samples,
-            max_bearing_jump_rad=ctl.max_bearing_jump_rad,
-            max_bearing_rate_rad_s=ctl.max_bearing_rate_rad_s,
-            transition_dz_m=cfg.transition_above_camera_m, camera_factory=reopen)
+            landmark_radius_m=cfg.landmark_radius_m, lidar_samples=cfg.lidar.samples,
+            transition_dz_m=cfg.transition_above_camera_m, camera_factory=reopen,
+            **dataclasses.asdict(cfg.control))  # [control]: ControlParams, field for keyword
         odo = cfg.odometry
         if odo.endpoint:
             from colloc.transport.odometry_in import MavlinkWheelOdometry

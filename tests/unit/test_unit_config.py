@@ -148,3 +148,19 @@ def test_colours_table_from_colloc_colours_calibrate(tmp_path):
                     .replace('top = "teal"', 'top = "pink"'))
     with pytest.raises(ConfigError, match=r"\[peers.2\] top: unknown colour 'pink'"):
         unit_config.load(path)
+
+
+def test_control_defaults_are_written_once():
+    """unit.toml [control] and UnitController's keywords share ControlParams' defaults."""
+    import dataclasses
+    import inspect
+
+    from colloc.unit import config as unit_config
+    from colloc.unit.loop import UnitController
+    from colloc.unit.params import ControlParams
+
+    assert unit_config.ControlConfig is ControlParams
+    kw = inspect.signature(UnitController).parameters
+    for f in dataclasses.fields(ControlParams):
+        assert kw[f.name].default == f.default, f.name
+        assert kw[f.name].kind is inspect.Parameter.KEYWORD_ONLY
