@@ -490,6 +490,10 @@ def validate(args) -> Path:
     if kind != "swarm":
         raise ConfigError(f"--scenario {args.scenario}: the demo runs swarm scenarios, not "
                           f"{kind!r}")
+    if getattr(args, "ros2", False):
+        from colloc.ros2.node import import_rclpy
+
+        import_rclpy()  # the extra is there, or a ConfigError that says how to get it
     if getattr(args, "view", None) is not None or getattr(args, "record", None):
         from colloc.view.live import import_rerun
 
@@ -554,11 +558,16 @@ def main(argv: list[str]) -> int:
                              "PORT (default 9090; data on PORT+1), the URL printed")
     parser.add_argument("--record", metavar="FILE.rrd",
                         help="save the live view as a Rerun recording (`rerun FILE.rrd`)")
+    parser.add_argument("--ros2", action="store_true",
+                        help="the hub also publishes to ROS 2 (pip install 'colloc[ros2]'; "
+                             "docs/ros2.md): every robot's Odometry, markers, diagnostics")
     args = parser.parse_args(argv)
     out_dir = validate(args)
     # with --json stdout carries the JSON document only
     log = sys.stderr if args.json else sys.stdout
     hub_args, extra_env, server = _view_setup(args, log)
+    if args.ros2:
+        hub_args = (*hub_args, "--ros2")
     print(f"colloc demo: {Path(args.scenario).name}, each unit a colloc-unit --sim process, "
           f"signed MAVLink on loopback, {args.duration:.0f} s; output in {out_dir}", file=log,
           flush=True)
