@@ -1,5 +1,8 @@
 """Frames to re-find a landmark that leaves the frame and comes back anywhere (issue 13, item 4).
 
+``python -m colloc.tracker.refind [--unit] [--no-search]`` prints the median, p95 and max over
+576 reappearances (3 colour pairs x 4 photographs x 4 radii x 2 seeds x 6 jumps).
+
 A rendered video per (photograph, landmark radius): the two-colour cylinder of
 ``colloc.tracker.testvideo`` over a cluttered scikit-image photograph; it sits still long enough
 to be locked on, leaves the frame for a few frames, then reappears at a random position. The
@@ -155,15 +158,16 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--jumps", type=int, default=6)
     ap.add_argument("--no-search", action="store_true", help="turn the global search off")
-    ap.add_argument("--pair", default="green/red", help="the landmark's top/bottom colours")
+    ap.add_argument("--pairs", default="green/red,blue/yellow,magenta/green",
+                    help="the landmark's top/bottom colours, comma-separated (one run each)")
     args = ap.parse_args(argv)
 
-    def make():
+    def make(pair):
         params = None
         if args.unit:
             from colloc.unit_loop import unit_pf_params
             params = unit_pf_params()
-        if args.no_search and "search_fraction" in PFParams.__dataclass_fields__:
+        if args.no_search:
             from dataclasses import replace
 
             params = replace(params or PFParams.for_particles(args.particles),
@@ -171,9 +175,15 @@ def main(argv=None) -> int:
         return Tracker([pair], particles=args.particles, backend=args.backend, seed=7,
                        params=params)
 
-    pair = tuple(args.pair.split("/"))
-    jumps = run(make, seeds=range(args.seeds), jumps=args.jumps, pair=pair)
+    jumps, by_pair = [], {}
+    for name in args.pairs.split(","):
+        pair = tuple(name.split("/"))
+        got = run(lambda pair=pair: make(pair), seeds=range(args.seeds), jumps=args.jumps,
+                  pair=pair)
+        by_pair[name] = summary(got)
+        jumps += got
     out = summary(jumps)
+    out["by_pair"] = by_pair
     out["by_radius"] = {str(r): summary([j for j in jumps if j.radius_px == r]) for r in RADII_PX}
     out["by_photo"] = {p: summary([j for j in jumps if j.photo == p]) for p in PHOTOS}
     print(json.dumps(out, indent=1))
