@@ -13,6 +13,7 @@ import argparse
 import os
 import statistics
 import time
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -110,9 +111,9 @@ def interleaved_ratio(step_num, step_den, min_time_s: float, round_s: float = 0.
 
 
 def backend_stepper(kind: str, particles: int, frame, lut, targets: int = 1, warm: int = 20,
-                    device=None):
+                    device=None, params: PFParams | None = None):
     """A zero-argument step() on a backend locked onto ``frame`` by ``warm`` frames."""
-    params = PFParams.for_particles(particles)
+    params = PFParams.for_particles(particles) if params is None else params
     if kind == "c":
         from colloc.tracker.native import NativeBackend as cls
     elif kind == "numpy":
@@ -165,6 +166,12 @@ def measure(min_time_s: float = 0.6, warp: bool = True) -> dict:
         r[f"c_{n}"] = median_step_s(backend_stepper("c", n, frame, lut), min_time_s)
     sample_65536()
     r["c_65536_absent"] = median_step_s(backend_stepper("c", 65536, absent, lut), min_time_s)
+    # the global search of a lost target: the same lost step with it off, in alternating rounds
+    no_search = replace(PFParams.for_particles(4096), search_fraction=0.0)
+    r["c_4096_absent"] = median_step_s(backend_stepper("c", 4096, absent, lut), min_time_s)
+    r["search_per_no_search_4096"] = interleaved_ratio(
+        backend_stepper("c", 4096, absent, lut),
+        backend_stepper("c", 4096, absent, lut, params=no_search), 2 * min_time_s)
     had = _simd(-1)
     _simd(0)
     try:
@@ -233,6 +240,8 @@ def format_table(r: dict) -> str:
         ("C vs NumPy throughput, N=4096 (*)", f"{ratio:.1f}x", ">= 60x", ratio >= 60),
         ("C ns/particle/frame, N=65536 (+)", f"{ns[65536]:.2f}", "<= 12", ns[65536] <= 12),
         ("  same, landmark absent (lost)", f"{r['c_65536_absent'] / 65536 * 1e9:.2f}", "", None),
+        ("C lost ns/particle, N=4096", f"{r['c_4096_absent'] / 4096 * 1e9:.2f}", "", None),
+        ("  search on / off, lost, N=4096 (*)", f"{r['search_per_no_search_4096']:.2f}", "", None),
         ("  same, portable C (no SIMD)", f"{r['c_portable_65536'] / 65536 * 1e9:.2f}", "", None),
         ("  same, class map off (direct tests)", f"{r['c_direct_65536'] / 65536 * 1e9:.2f}", "",
          None),

@@ -8,7 +8,8 @@ def test_bench_table_runs_and_has_every_row(capsys):
     assert all(r[k] > 0 for k in ("c_4096", "c_65536", "numpy_4096", "opencv_640x480"))
     text = benchtable.format_table(r)
     for row in ("C vs NumPy throughput, N=4096", "C ns/particle/frame, N=65536",
-                "C N=4096 / OpenCV full frame 640x480", "1920x1080"):
+                "C N=4096 / OpenCV full frame 640x480", "1920x1080",
+                "search on / off, lost, N=4096"):
         assert row in text
 
 

@@ -257,3 +257,32 @@ def test_facade_warp_equals_c_on_rendered_video():
                                    [dc.u, dc.v, dc.spread_px, dc.scale_px], rtol=1e-6, atol=1e-5)
         found += dw.detected
     assert found > 10  # the landmark is tracked through most of the clip
+
+
+@needs_cpu
+@pytest.mark.parametrize("use_c", [True, False])  # the host search by C and by NumPy
+def test_warp_search_states_equal_numpy_when_the_landmark_jumps(use_c):
+    # The global search of lost targets (host-side for Warp, seeds placed by the predict
+    # kernel): states equal to the NumPy reference, bit for bit, while a landmark jumps across a
+    # cluttered photograph and a second pair is never in view.
+    pytest.importorskip("skimage")
+    from colloc.tracker import Tracker, search
+    from colloc.tracker.refind import JumpVideo
+
+    if use_c and _native_backend() is None:
+        pytest.skip("C backend not built")
+    video = JumpVideo("chelsea", 4.0, 5, jumps=2, hold=6)
+    pairs = [("green", "red"), ("blue", "yellow")]
+    warp_t = Tracker(pairs, particles=512, backend="warp", device="cpu", seed=6)
+    warp_t.backend._search = search.HostSearch(2, 512, warp_t.params, use_c=use_c)
+    ref_t = Tracker(pairs, particles=512, backend="numpy", seed=6)
+    seeded = found = 0
+    for i in range(len(video)):
+        frame = video.frame(i)
+        dw, dr = warp_t.step(frame), ref_t.step(frame)
+        seeded += int(warp_t.backend._search.counts.sum() > 0)
+        a, b = warp_t.backend.state, ref_t.backend.state
+        np.testing.assert_array_equal(a.view(np.uint32), b.view(np.uint32))
+        assert [d.detected for d in dw] == [d.detected for d in dr]
+        found += dw[0].detected
+    assert seeded > 0 and found > len(video) // 2
