@@ -669,11 +669,9 @@ def unit_pf_params():
     landmark's transition; the unit measures the silhouette itself, ``_silhouette``).
     While lost, a quarter of the particles are also re-drawn each frame around the colour
     transitions a 4 px grid finds over the whole frame (the tracker's global search,
-    ``PFParams.search_fraction``): a landmark reappearing anywhere is found in 1 frame
-    (median, p95 and max of 576 jumps over cluttered photographs, ``python -m
-    colloc.tracker.refind --unit``), against a median of 2 and a p95 over 40 without it. On
-    paper-stationary (unit mode) that took 73 to 88 of 90 stations measured in one state of the
-    code, 90 to 90 in a later one (the first detection of a station: p95 7 -> 2 frames)."""
+    ``PFParams.search_fraction``): a landmark that comes into view anywhere is tested on the
+    frame it appears, not when a uniform re-seed happens to land on its few-pixel transition
+    (``python -m colloc.tracker.refind --unit``; figures in docs/lab-notebook.md)."""
     from colloc.tracker.params import PFParams
 
     return PFParams(sigma_pos_lost_px=3.0, scale_max_px=16.0, weight_hi=65536,
