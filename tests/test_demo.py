@@ -25,8 +25,8 @@ def test_demo_runs_end_to_end(tmp_path):
         assert r["rate_hz"] == pytest.approx(30.0, rel=0.05)  # the pose stream never stops
         assert r["heartbeats"] > 10
     moving = [r for r in robots.values() if not r["anchor"]]
-    assert all(r["tracked"] > 0 for r in moving), "a robot never got a fix"
-    assert all(r["position_error_m"]["median"] < 0.05 for r in moving)
+    assert all(r["tracked"] > 0 for r in moving), ("a robot never got a fix", robots)
+    assert all(r["position_error_m"]["median"] < 0.05 for r in moving), (robots, run.stdout)
     # with each robot's wheel odometry (COLLOC_ODOMETRY) the heading is known and consistent
     assert all(r["heading_claimed_share"] > 0.5 for r in moving)
     assert all(r["heading_error_rad"]["median"] < 0.05 for r in moving)
