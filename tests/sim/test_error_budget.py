@@ -77,3 +77,17 @@ def test_reported_noise_is_the_noise_made(stationary_oracle):
     assert 0.8 <= s["observation_nees_bearing"] <= 1.25
     assert 1.6 <= s["individual_nees_mean"] <= 2.6
     assert 1.6 <= s["collaborative_nees_mean"] <= 2.6
+
+
+def test_the_shipped_bearing_table_is_what_the_unit_pipeline_measures():
+    # colloc/sim/tables/unit-bearing.json came from colloc characterize bearing --sim
+    # --pipeline unit; a fresh, smaller characterisation with another seed agrees with it
+    from colloc.sim.rig import unit_bearing_table
+    from colloc.sim.unit_tables import bearing_errors
+
+    shipped = unit_bearing_table()
+    assert shipped.sensor == "sim:unit-pipeline"
+    for d in (3.0, 7.0):
+        e = bearing_errors(d, 40, seed=11)
+        assert e.size >= 36  # the unit measures (nearly) every placement
+        assert float(np.std(e, ddof=1)) == pytest.approx(float(shipped.sigma_at(d)), rel=0.3)
