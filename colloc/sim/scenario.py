@@ -24,7 +24,7 @@ from pathlib import Path
 from colloc.errors import ConfigError
 
 SCENARIO_DIR = Path(__file__).with_name("scenarios")
-TRAJECTORY_KINDS = ("static", "zigzag", "waypoints", "scripted", "stations")
+TRAJECTORY_KINDS = ("static", "zigzag", "waypoints", "scripted", "stations", "external")
 FAULT_KINDS = ("lidar_bus_error", "lidar_no_signal", "servo_timeout", "camera_freeze",
                "unit_absent")
 EVALUATION_KINDS = ("stationary", "track", "intercal", "swarm")
@@ -226,6 +226,9 @@ def _check_trajectory(r: _Reader) -> dict:
         return None if len(v) == 3 else "must be [x_m, y_m, phi_rad]"
 
     if kind == "static":
+        r.get("pose", tuple, check=pose3)
+        r.unknown({"kind", "pose"})
+    elif kind == "external":  # fed live by World.set_pose; ``pose`` until the first sample
         r.get("pose", tuple, check=pose3)
         r.unknown({"kind", "pose"})
     elif kind == "zigzag":

@@ -4,12 +4,17 @@ No integration state: ``World(scenario, seed).pose(unit_id, t_s)`` is the same i
 that builds the world from the same scenario and seed, whatever it asked before, so several
 ``colloc-unit --sim`` processes can each simulate their own sensors of one shared world.
 Random waypoints are drawn from a generator keyed on (seed, unit id, waypoint index); their
-prefix times are memoised, which is a cache of a pure function, not state.
+prefix times are memoised, which is a cache of a pure function, not state. The exception is
+``kind = "external"``: its pose is fed in live (``World.set_pose``), e.g. from an autopilot
+simulator's truth by ``colloc demo --autopilot``; such a world lives in one process.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
+import threading
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -76,12 +81,63 @@ class _Polyline:
         return Pose2(float(xy[0]), float(xy[1]), float(phi))
 
 
+class _External:
+    """A pose fed from outside (``World.set_pose``: e.g. an autopilot simulator's truth), the
+    one kind that is not a pure function of (seed, time). Between samples it interpolates;
+    after the last one it carries on at the last velocity for up to ``EXTRAPOLATE_S`` (the
+    feed comes at 10-50 Hz, a camera frame between two samples should not see the robot stand
+    still), then holds. Before the first sample it is the scenario's ``pose``. Thread-safe: the
+    feeder and the units' threads share it."""
+
+    EXTRAPOLATE_S = 0.2
+    KEEP = 2000  # samples: ~100 s at 20 Hz, far more than any unit looks back
+
+    def __init__(self, initial: Pose2):
+        self.initial = initial
+        self._t: deque[float] = deque(maxlen=self.KEEP)
+        self._p: deque[Pose2] = deque(maxlen=self.KEEP)
+        self._lock = threading.Lock()
+
+    def set(self, t_s: float, pose: Pose2) -> None:
+        with self._lock:
+            if self._t and t_s <= self._t[-1]:
+                if t_s < self._t[-1]:
+                    raise ConfigError(f"external pose at t={t_s:.6f} s is older than the last "
+                                      f"one ({self._t[-1]:.6f} s): samples must come in order")
+                self._p[-1] = pose  # same instant: the newer value wins
+                return
+            self._t.append(float(t_s))
+            self._p.append(pose)
+
+    def pose(self, t_s: float) -> Pose2:
+        with self._lock:
+            if not self._t:
+                return self.initial
+            ts, ps = self._t, self._p
+            if t_s <= ts[0]:
+                return ps[0]
+            if t_s >= ts[-1]:
+                if len(ts) < 2:
+                    return ps[-1]
+                a, b, ta, tb = ps[-2], ps[-1], ts[-2], ts[-1]
+                f = min(t_s - tb, self.EXTRAPOLATE_S) / (tb - ta)
+                return Pose2(b.x_m + f * (b.x_m - a.x_m), b.y_m + f * (b.y_m - a.y_m),
+                             wrap_angle(b.phi_rad + f * wrap_angle(b.phi_rad - a.phi_rad)))
+            i = bisect.bisect_right(ts, t_s) - 1  # deque supports indexing: O(n) but n small
+            a, b, ta, tb = ps[i], ps[i + 1], ts[i], ts[i + 1]
+            f = (t_s - ta) / (tb - ta)
+            return Pose2(a.x_m + f * (b.x_m - a.x_m), a.y_m + f * (b.y_m - a.y_m),
+                         _lerp_angle(a.phi_rad, b.phi_rad, f))
+
+
 class _Trajectory:
     def __init__(self, spec: UnitSpec, scenario: Scenario, seed: int):
         self.spec, t = spec, spec.trajectory
         self.kind = t["kind"]
         if self.kind == "static":
             self.fixed = Pose2(*(float(v) for v in t["pose"]))
+        elif self.kind == "external":
+            self.external = _External(Pose2(*(float(v) for v in t["pose"])))
         elif self.kind == "zigzag":
             (x0, y0), (x1, y1), legs = t["start"], t["end"], int(t["legs"])
             # advance along the longer side of the box, swing across the shorter one
@@ -130,6 +186,8 @@ class _Trajectory:
         t_s = max(0.0, float(t_s))
         if self.kind == "static":
             return self.fixed
+        if self.kind == "external":
+            return self.external.pose(t_s)
         if self.kind == "zigzag":
             return self.poly.pose(math.fmod(t_s, self.period))
         if self.kind == "waypoints":
@@ -183,6 +241,14 @@ class World:
             return self._traj[unit_id].pose(t_s)
         except KeyError:
             raise ConfigError(f"{self.scenario.path}: no unit {unit_id} in the world") from None
+
+    def set_pose(self, unit_id: int, t_s: float, pose: Pose2) -> None:
+        """Feed the true pose of an ``external`` unit at sim time ``t_s`` (in time order)."""
+        traj = self._traj.get(unit_id)
+        if traj is None or traj.kind != "external":
+            raise ConfigError(f"{self.scenario.path}: unit {unit_id} has no external trajectory "
+                              "(only kind = \"external\" takes poses from outside)")
+        traj.external.set(t_s, pose)
 
     def poses(self, t_s: float) -> dict[int, Pose2]:
         return {uid: self.pose(uid, t_s) for uid in self.unit_ids}
