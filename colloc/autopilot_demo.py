@@ -2,17 +2,24 @@
 
 One robot is an ArduPilot Rover SITL vehicle (skid-steer) with no GPS and no compass: its EKF3
 takes position and heading only from colloc (``autopilot_type = "ardupilot"``, SERIAL1 over TCP).
-colloc's side is its fusion chain with simulated measurements: three anchor units and the
-robot's own unit measure range and bearing from the simulator's truth (SIMSTATE) with the
-paper's noise tables (colloc.fusion.noise), in a round-robin of the six pairs at the SIMSTATE
-rate; a FusionEngine fuses them; the PoseStreamer sends the engine's estimate. The robot is put
-in GUIDED and sent the corners of a square one after another (SET_POSITION_TARGET_LOCAL_NED);
-a corner counts as reached when the *autopilot's* estimate is within ``reach_m`` of it.
 
-The table: colloc's estimate vs truth, the autopilot's estimate vs truth, the cross-track error
-of the true path from each side of the square (all of it, and away from the corners, where a
-turn necessarily leaves the line), and the laps. This demo measures with the units' simulated
-measurement model, not the full camera/tracker units of ``colloc demo``.
+colloc's side, by default, is the real unit pipeline in real time: three anchor units and the
+robot's own unit are ``UnitController``s on the simulator's hardware (colloc.sim.rig: rendered
+camera -> C particle-filter tracker -> servo -> lidar, each unit's noise tables its own
+characterisation), one thread each, observing a simulated World whose robot is an
+``external`` trajectory fed live from SITL's truth (SIMSTATE), so rendering, beam hits and truth
+all see the SITL rover. The anchors measure the robot (its position), the robot's unit measures
+the anchors (its heading). ``--fast-model`` swaps the units for ``TruthUnits``: range and bearing
+drawn from SIMSTATE with the paper's noise tables, round-robin at the SIMSTATE rate (a fast
+model, not a headline figure). Either way a FusionEngine fuses the observations and the
+PoseStreamer sends the engine's estimate. The robot is put in GUIDED and sent the corners of a
+square one after another (SET_POSITION_TARGET_LOCAL_NED); a corner counts as reached when the
+*autopilot's* estimate is within ``reach_m`` of it.
+
+The table: which measurement model ran (and the frame rate each unit kept), colloc's estimate
+vs truth, the autopilot's estimate vs truth, the cross-track error of the true path from each
+side of the square (all of it, and away from the corners, where a turn necessarily leaves the
+line), and the laps.
 """
 
 from __future__ import annotations
@@ -20,7 +27,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import queue
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -29,12 +38,15 @@ import numpy as np
 from colloc.errors import CollocError, ConfigError
 from colloc.fusion.engine import FusionEngine
 from colloc.fusion.noise import PAPER_BEARING, PAPER_RANGE
-from colloc.types import Observation, wrap_angle
+from colloc.types import Observation, Pose2, wrap_angle
 
 ROBOT = 2
 # colloc world: x east, y north; origin = the EKF origin (SITL's home)
-ANCHORS = {1: (-4.0, -4.0, math.pi / 4), 3: (9.0, -4.0, 3 * math.pi / 4),
-           4: (2.5, 10.0, -math.pi / 2)}
+# Within ~9 m of every point of the default 5 m square: at 12.7 m (the corners' distance with
+# the anchors 4 m further out) the unit pipeline's lidar could not confirm the robot's landmark
+# and one anchor never measured (the fast model does not know such limits).
+ANCHORS = {1: (-1.5, -1.5, math.pi / 4), 3: (6.5, -1.5, 3 * math.pi / 4),
+           4: (2.5, 7.0, -math.pi / 2)}
 SITL_PARAMS = {
     "VISO_DELAY_MS": 0,  # colloc stamps at send time, already predicted forward
     "SERIAL1_BAUD": 921,
@@ -48,6 +60,16 @@ SITL_PARAMS = {
 }
 GUIDED = 15  # Rover custom mode
 POSITION_ONLY = 0b110111111000  # SET_POSITION_TARGET type_mask: use x, y, z
+MODELS = ("unit", "fast")
+# the landmark colours of colloc/sim/scenarios/swarm.toml's first four units
+COLOURS = {1: ("green", "red", 1), 2: ("blue", "yellow", 2), 3: ("magenta", "green", 1),
+           4: ("red", "blue", 2)}
+# the unit pipeline's rate: the scenarios' 30 fps (docs/autopilot.md: what this machine keeps)
+UNIT_FPS = 30.0
+UNIT_PARTICLES = 1024
+# inputs from four unit threads arrive a few ms out of capture order: the engine's reorder
+# buffer sorts them (the hub holds 0.2 s; the pose is predicted forward to the send time anyway)
+REORDER_LAG_S = 0.1
 
 
 class TruthUnits:
@@ -75,6 +97,101 @@ class TruthUnits:
         return Observation(o, t, t_us, dist + sr * self.rng.standard_normal(), brg, sr**2, sb**2)
 
 
+def demo_scenario(anchors=ANCHORS, robot_id: int = ROBOT, fps: float = UNIT_FPS):
+    """The simulated world of the closed loop: the anchors static where the engine knows them,
+    the robot an ``external`` trajectory (fed from SIMSTATE), walls 1 m beyond the anchors."""
+    from colloc.sim.scenario import parse
+
+    units = []
+    for uid in sorted([*anchors, robot_id]):
+        top, bottom, sensor = COLOURS[uid]
+        traj = ({"kind": "external", "pose": [0.0, 0.0, math.pi / 2]} if uid == robot_id
+                else {"kind": "static", "pose": list(anchors[uid])})
+        units.append({"id": uid, "top": top, "bottom": bottom, "sensor": sensor,
+                      "anchor": uid != robot_id, "trajectory": traj})
+    xs = [p[0] for p in anchors.values()]
+    ys = [p[1] for p in anchors.values()]
+    data = {"name": "autopilot-closed-loop", "duration_s": 3600.0,
+            "area": {"x_m": [min(xs) - 1.0, max(xs) + 1.0], "y_m": [min(ys) - 1.0, max(ys) + 1.0]},
+            "camera": {"fps": float(fps)}, "unit": units, "evaluation": {"kind": "swarm"}}
+    return parse(data, Path("<colloc demo --autopilot>"))
+
+
+class PipelineUnits:
+    """The real unit pipeline in real time: one UnitController per unit (the simulator's
+    rendered camera, the C tracker, servo and lidar; colloc.sim.loop.make_units, mode "unit")
+    on a SimClock that runs on Unix time, each stepping in its own thread as a unit's own
+    process would. ``feed`` puts SITL's truth into the World; ``drain`` hands over what the
+    units measured since the last call, in capture order."""
+
+    def __init__(self, anchors=ANCHORS, robot_id: int = ROBOT, seed: int = 14,
+                 fps: float = UNIT_FPS, particles: int = UNIT_PARTICLES):
+        from colloc.sim.loop import make_units
+        from colloc.sim.sensors import SimClock
+        from colloc.sim.world import World
+
+        self.robot_id, self.fps_nominal, self.particles = robot_id, fps, particles
+        self.scenario = demo_scenario(anchors, robot_id, fps)
+        self.world = World(self.scenario, seed)
+        # not stepped: real time, stamps in Unix microseconds like the hardware's
+        self.clock = SimClock(stepped=False, epoch_us=time.time_ns() // 1000)
+        targets = {a: [robot_id] for a in anchors}
+        targets[robot_id] = sorted(anchors)
+        self.units, self.rigs = make_units(self.world, self.clock, seed, "unit",
+                                           targets=targets, particles=particles)
+        self._out: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.errors: list[str] = []
+        self._t0 = self._t1 = None
+
+    def feed(self, north_m: float, east_m: float, yaw_rad: float) -> None:
+        """The robot's true pose now (NED, yaw from north) into the World (x east, y north)."""
+        self.world.set_pose(self.robot_id, self.clock.now_s(),
+                            Pose2(east_m, north_m, wrap_angle(math.pi / 2 - yaw_rad)))
+
+    def start(self) -> None:
+        self._t0 = time.monotonic()
+        for uid in sorted(self.units):
+            th = threading.Thread(target=self._loop, args=(uid,), name=f"unit{uid}", daemon=True)
+            th.start()
+            self._threads.append(th)
+
+    def _loop(self, uid: int) -> None:
+        unit = self.units[uid]
+        try:
+            while not self._stop.is_set():
+                for obs in unit.step():
+                    self._out.put(obs)
+        except Exception as exc:  # a dead unit is reported, the loop goes on without it
+            self.errors.append(f"unit {uid}: {type(exc).__name__}: {exc}")
+
+    def drain(self) -> list[Observation]:
+        out = []
+        while True:
+            try:
+                out.append(self._out.get_nowait())
+            except queue.Empty:
+                return sorted(out, key=lambda o: o.t_capture_us)
+
+    def stop(self) -> None:
+        self._stop.set()
+        for th in self._threads:
+            th.join(timeout=5.0)
+        if self._t1 is None and self._t0 is not None:
+            self._t1 = time.monotonic()
+
+    def report(self) -> dict:
+        """Frames per second each unit kept and its observations per second, over the run."""
+        span = max(1e-9, (self._t1 or time.monotonic()) - (self._t0 or time.monotonic()))
+        per = {uid: {"fps": u.counters["frames"] / span,
+                     "obs_per_s": u.counters["observations"] / span,
+                     "visits_failed": u.counters["visits_failed"]}
+               for uid, u in sorted(self.units.items())}
+        return {"model": "unit", "fps_nominal": self.fps_nominal, "particles": self.particles,
+                "span_s": span, "units": per, "errors": list(self.errors)}
+
+
 def cross_track(p, a, b) -> float:
     """Distance of point p from the segment a-b (all (north, east))."""
     ax, ay = a
@@ -85,17 +202,26 @@ def cross_track(p, a, b) -> float:
 
 
 def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 150.0,
-        reach_m: float = 0.4, seed: int = 14, log=print, model: str = "rover-skid") -> dict:
+        reach_m: float = 0.4, seed: int = 14, log=print, model: str = "rover-skid",
+        measure: str = "unit", fps: float = UNIT_FPS, particles: int = UNIT_PARTICLES) -> dict:
+    """One closed loop. ``measure``: "unit" (the real unit pipeline, PipelineUnits) or "fast"
+    (TruthUnits, the measurement model); ``model`` is SITL's vehicle model."""
     from colloc.mavlink.pose_out import PoseStreamer
     from colloc.mavlink.swarm import anchor_estimate
     from colloc.sitl import HOME_LLA, Sitl
 
-    units = TruthUnits(seed=seed)
+    if measure not in MODELS:
+        raise ConfigError(f"measure must be one of {MODELS}, got {measure!r}")
+    fast = TruthUnits(seed=seed) if measure == "fast" else None
     engine = FusionEngine([ROBOT, *ANCHORS], {uid: anchor_estimate(uid, x, y, phi, 0.01, 0.005)
-                                              for uid, (x, y, phi) in ANCHORS.items()})
+                                              for uid, (x, y, phi) in ANCHORS.items()},
+                          reorder_lag_s=0.0 if fast else REORDER_LAG_S)
     corners = [(0.0, 0.0), (side_m, 0.0), (side_m, side_m), (0.0, side_m)]  # (north, east)
     rec = {"truth": [], "ekf": [], "colloc": [], "leg": []}
+    units = None
     with Sitl(workdir, params=SITL_PARAMS, model=model) as s:
+        if fast is None:
+            units = PipelineUnits(seed=seed, fps=fps, particles=particles)
         streamer = PoseStreamer(f"tcp:127.0.0.1:{s.companion_port}", ROBOT,
                                 autopilot_type="ardupilot", origin_lla=HOME_LLA,
                                 source=lambda t_us: engine.estimate(ROBOT, t_us))
@@ -111,7 +237,10 @@ def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 15
                     if kind == "SIMSTATE":
                         n, e, yaw = s.truth_ned()
                         t_us = time.time_ns() // 1000
-                        engine.add_observation(units.measure(t_us, n, e, yaw))
+                        if fast is not None:
+                            engine.add_observation(fast.measure(t_us, n, e, yaw))
+                        else:
+                            units.feed(n, e, yaw)
                         rec["truth"].append((now, n, e))
                         est = engine.estimate(ROBOT, t_us)
                         if est is not None and est.valid:
@@ -120,12 +249,20 @@ def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 15
                             rec["leg"].append((leg["k"], n, e))
                     elif kind == "LOCAL_POSITION_NED" and (tr := s.truth_ned()) is not None:
                         rec["ekf"].append((now, m.x, m.y, tr[0], tr[1]))
+                if units is not None:
+                    for obs in units.drain():
+                        engine.add_observation(obs)
+                    if units.errors:
+                        raise CollocError(f"the unit pipeline failed: {units.errors}")
                 streamer.run_pending()
                 if until is not None and until():
                     return True
             return False
 
+        reached = []
         try:
+            if units is not None:
+                units.start()
             if not pump(60.0, lambda: any("using external nav" in t for _, t in s.statustext)):
                 raise ConfigError("EKF3 never used colloc's pose (see sitl.log in "
                                   f"{workdir})")
@@ -135,7 +272,6 @@ def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 15
             pump(1.0)
             s.arm()
             t_start = time.monotonic()
-            reached = []
             deadline = t_start + timeout_s
             for lap in range(laps):
                 for k in range(1, len(corners) + 1):
@@ -155,10 +291,16 @@ def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 15
             leg["k"] = None
             pump(2.0)
         finally:
+            if units is not None:
+                units.stop()
             streamer.close()
         log_tail = s.log_tail(400)
     n_legs = laps * len(corners)
-    return summarise(rec, corners, reached, n_legs, log_tail)
+    r = summarise(rec, corners, reached, n_legs, log_tail)
+    r["measurement"] = (units.report() if units is not None else
+                        {"model": "fast", "obs_per_s": "one per SIMSTATE (20 Hz)"})
+    r["engine_counters"] = {k: v for k, v in engine.counters.items() if v}
+    return r
 
 
 def summarise(rec, corners, reached, n_legs, log_tail="") -> dict:
@@ -184,8 +326,21 @@ def summarise(rec, corners, reached, n_legs, log_tail="") -> dict:
             "sitl_log_tail": log_tail if len(reached) < n_legs else ""}
 
 
+def describe_measurement(m: dict | None) -> str:
+    """One line: which measurement model the figures come from."""
+    if not m or m.get("model") == "fast":
+        return ("measurement: FAST MODEL (--fast-model): range/bearing from SITL truth + the "
+                "paper's noise tables, not the unit pipeline")
+    fps = ", ".join(f"{uid}: {u['fps']:.1f}" for uid, u in m["units"].items())
+    obs = sum(u["obs_per_s"] for u in m["units"].values())
+    return (f"measurement: unit pipeline (rendered camera -> C tracker, {m['particles']} "
+            f"particles -> servo -> lidar), {m['fps_nominal']:.0f} fps nominal; fps kept "
+            f"per unit {fps}; {obs:.1f} observations/s")
+
+
 def table(r: dict) -> str:
-    lines = [f"{'':32s} {'median':>8s} {'p95':>8s} {'max':>8s}"]
+    lines = [describe_measurement(r.get("measurement")),
+             f"{'':32s} {'median':>8s} {'p95':>8s} {'max':>8s}"]
     for key, name in (("colloc_vs_truth", "colloc estimate vs truth"),
                       ("autopilot_vs_truth", "autopilot (EKF3) vs truth"),
                       ("cross_track_all", "cross-track, whole square"),
@@ -206,10 +361,18 @@ def main(argv: list[str]) -> int:
     p.add_argument("--side", type=float, default=5.0, help="side of the square, m")
     p.add_argument("--laps", type=int, default=1)
     p.add_argument("--seed", type=int, default=14)
+    p.add_argument("--fast-model", action="store_true",
+                   help="measure with TruthUnits (SITL truth + the paper's noise tables) instead "
+                   "of the real unit pipeline: fast, not a headline figure")
+    p.add_argument("--fps", type=float, default=UNIT_FPS, help="the units' camera rate")
+    p.add_argument("--particles", type=int, default=UNIT_PARTICLES,
+                   help="tracker particles per target, per unit")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
     if not 1.0 <= args.side <= 20.0 or args.laps < 1:
         raise ConfigError("--side must be 1..20 m and --laps >= 1")
+    if not 1.0 <= args.fps <= 60.0 or args.particles < 16:
+        raise ConfigError("--fps must be 1..60 and --particles >= 16")
     from colloc.sitl import binary
 
     if binary() is None:
@@ -220,7 +383,9 @@ def main(argv: list[str]) -> int:
     out.mkdir(parents=True, exist_ok=True)
     try:
         r = run(out, side_m=args.side, laps=args.laps, seed=args.seed,
-                log=(lambda *_: None) if args.json else print)
+                log=(lambda *_: None) if args.json else print,
+                measure="fast" if args.fast_model else "unit", fps=args.fps,
+                particles=args.particles)
     except CollocError as exc:
         print(f"colloc demo: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
