@@ -1,19 +1,122 @@
-"""colloc demo --autopilot ardupilot: its measurement model and scoring (fast), and the whole
-closed loop on ArduPilot Rover SITL (about 60 s: only with COLLOC_SITL_LONG=1, to keep the
-suite's SITL time under 90 s)."""
+"""colloc demo --autopilot ardupilot: the World's external trajectory, the real unit pipeline
+in real time on a fed pose (no SITL, ~6 s), the fast measurement model and the scoring, and the
+whole closed loop on ArduPilot Rover SITL, with the unit pipeline and with the fast model (about
+50 s each: only with COLLOC_SITL_LONG=1, to keep the suite's SITL time under 90 s)."""
 
 from __future__ import annotations
 
 import math
 import os
+import threading
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import sitl as sitl_mod
 
 from colloc import autopilot_demo as demo
+from colloc.errors import ConfigError
 from colloc.fusion.engine import FusionEngine
 from colloc.mavlink.swarm import anchor_estimate
+from colloc.sim import scenario as scenario_mod
+from colloc.sim.world import World
+from colloc.types import Pose2
+
+SITL_LONG = pytest.mark.skipif(os.environ.get("COLLOC_SITL_LONG") != "1",
+                               reason="the closed loop takes ~50 s of SITL: set "
+                               "COLLOC_SITL_LONG=1")
+NO_SITL = pytest.mark.skipif(sitl_mod.binary() is None, reason="ArduPilot Rover SITL not found "
+                             "(COLLOC_ARDUPILOT_SITL)")
+
+
+def _world() -> World:
+    return World(demo.demo_scenario(), seed=1)
+
+
+def test_external_pose_interpolates_extrapolates_then_holds():
+    w = _world()
+    assert w.pose(demo.ROBOT, 5.0) == Pose2(0.0, 0.0, math.pi / 2)  # before any sample
+    w.set_pose(demo.ROBOT, 1.0, Pose2(1.0, 2.0, 3.0))
+    w.set_pose(demo.ROBOT, 1.1, Pose2(1.1, 2.0, -3.0))  # heading across +-pi
+    p = w.pose(demo.ROBOT, 1.05)
+    assert (p.x_m, p.y_m) == pytest.approx((1.05, 2.0))
+    assert abs(math.remainder(p.phi_rad - math.pi, 2 * math.pi)) < 0.15  # the short way round
+    assert w.pose(demo.ROBOT, 1.15).x_m == pytest.approx(1.15)  # on at the last velocity
+    assert w.pose(demo.ROBOT, 9.0).x_m == pytest.approx(1.1 + 0.1 * 0.2 / 0.1)  # then held
+    assert w.pose(demo.ROBOT, 0.5).x_m == pytest.approx(1.0)  # before the first: the first
+    # truth and beam hits see the fed pose: anchor 1 -> robot
+    rng_m, _ = w.truth(1, demo.ROBOT, 1.1)
+    ax, ay, _ = demo.ANCHORS[1]
+    assert rng_m == pytest.approx(math.hypot(1.1 - ax, 2.0 - ay))
+
+
+def test_external_pose_errors_are_clear():
+    w = _world()
+    w.set_pose(demo.ROBOT, 2.0, Pose2(0.0, 0.0, 0.0))
+    with pytest.raises(ConfigError, match="older than the last"):
+        w.set_pose(demo.ROBOT, 1.0, Pose2(0.0, 0.0, 0.0))
+    with pytest.raises(ConfigError, match="no external trajectory"):
+        w.set_pose(1, 3.0, Pose2(0.0, 0.0, 0.0))  # an anchor is static
+    bad = {"name": "x", "area": {"x_m": [0.0, 1.0], "y_m": [0.0, 1.0]},
+           "unit": [{"id": 1, "top": "red", "bottom": "blue",
+                     "trajectory": {"kind": "external", "pose": [0.0, 0.0]}}]}
+    with pytest.raises(ConfigError, match="pose"):
+        scenario_mod.parse(bad, Path("bad.toml"))
+
+
+def test_external_pose_is_safe_to_feed_while_units_read():
+    w = _world()
+    stop, seen = threading.Event(), []
+
+    def reader():
+        while not stop.is_set():
+            seen.append(w.pose(demo.ROBOT, 1e9).x_m)
+
+    th = threading.Thread(target=reader)
+    th.start()
+    for k in range(3000):  # more than the kept history: old samples fall off
+        w.set_pose(demo.ROBOT, k * 0.01, Pose2(k * 0.001, 0.0, 0.0))
+    stop.set()
+    th.join()
+    assert seen and all(0.0 <= x <= 3.1 for x in seen)  # 3.0 + 0.2 s carried on
+    assert w.pose(demo.ROBOT, 29.99).x_m == pytest.approx(2.999)
+
+
+def test_pipeline_units_measure_a_fed_robot_in_real_time():
+    """The anchors' and the robot's own UnitControllers on the simulator's hardware, real time,
+    observing a robot fed as SIMSTATE would: the engine places it (no SITL needed)."""
+    units = demo.PipelineUnits(seed=5, fps=15.0, particles=256)
+    engine = FusionEngine([demo.ROBOT, *demo.ANCHORS],
+                          {u: anchor_estimate(u, x, y, p, 0.01, 0.005)
+                           for u, (x, y, p) in demo.ANCHORS.items()},
+                          reorder_lag_s=demo.REORDER_LAG_S)
+    north, east, yaw = 2.0, 3.0, 0.4
+    errors, t0 = [], time.monotonic()
+    units.start()
+    try:
+        # until 2 s of valid estimates (~6 s here), or 40 s on a loaded machine
+        while time.monotonic() - t0 < 40.0 and len(errors) < 40:
+            units.feed(north, east, yaw)
+            for obs in units.drain():
+                engine.add_observation(obs)
+            est = engine.estimate(demo.ROBOT, time.time_ns() // 1000)
+            if est is not None and est.valid:
+                errors.append((math.hypot(est.pose.x_m - east, est.pose.y_m - north),
+                               abs(math.remainder(est.pose.phi_rad - (math.pi / 2 - yaw),
+                                                  2 * math.pi))))
+            time.sleep(0.05)
+    finally:
+        units.stop()
+    r = units.report()
+    assert not r["errors"]
+    assert all(u["fps"] > 0 for u in r["units"].values())
+    # observations of the robot from the anchors and of the anchors from the robot
+    assert {o for o, c in units.units.items() if c.counters["observations"]} >= {demo.ROBOT}
+    assert errors, f"no valid estimate in 40 s: {r} {engine.counters}"
+    pos, phi = errors[-1]
+    assert pos < 0.1 and phi < 0.05
+    assert "unit pipeline" in demo.describe_measurement(r)
 
 
 def test_cross_track_is_the_distance_to_the_segment():
@@ -51,13 +154,18 @@ def test_summary_scores_the_square():
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(sitl_mod.binary() is None, reason="ArduPilot Rover SITL not found "
-                    "(COLLOC_ARDUPILOT_SITL)")
-@pytest.mark.skipif(os.environ.get("COLLOC_SITL_LONG") != "1",
-                    reason="the closed loop takes ~60 s of SITL: set COLLOC_SITL_LONG=1")
-def test_rover_drives_the_square_on_colloc_alone(tmp_path):
-    r = demo.run(tmp_path, side_m=5.0, log=print)
+@NO_SITL
+@SITL_LONG
+@pytest.mark.parametrize("measure", ["unit", "fast"])
+def test_rover_drives_the_square_on_colloc_alone(tmp_path, measure):
+    """The headline: the unit pipeline (runs here: colloc p95 0.04 m, EKF3 p95 0.05 m,
+    cross-track p95 0.16 m, ~30 fps per unit); the fast model for comparison."""
+    r = demo.run(tmp_path, side_m=5.0, log=print, measure=measure)
     print(demo.table(r))
     assert r["lap_s"] is not None, r["sitl_log_tail"]
+    assert r["measurement"]["model"] == measure
+    assert r["colloc_vs_truth"]["p95_m"] <= 0.15
     assert r["autopilot_vs_truth"]["p95_m"] <= 0.15
-    assert r["cross_track_all"]["p95_m"] <= 0.3  # the issue's target (runs here: 0.16-0.18)
+    assert r["cross_track_all"]["p95_m"] <= 0.3  # the issue's target
+    if measure == "unit":
+        assert not r["measurement"]["errors"]
