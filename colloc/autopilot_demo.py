@@ -70,6 +70,7 @@ UNIT_PARTICLES = 1024
 # inputs from four unit threads arrive a few ms out of capture order: the engine's reorder
 # buffer sorts them (the hub holds 0.2 s; the pose is predicted forward to the send time anyway)
 REORDER_LAG_S = 0.1
+HEADING_KNOWN_VAR = 0.5**2  # rad^2: a heading this certain is a measured one, not a placeholder
 
 
 class TruthUnits:
@@ -125,7 +126,8 @@ class PipelineUnits:
     units measured since the last call, in capture order."""
 
     def __init__(self, anchors=ANCHORS, robot_id: int = ROBOT, seed: int = 14,
-                 fps: float = UNIT_FPS, particles: int = UNIT_PARTICLES):
+                 fps: float = UNIT_FPS, particles: int = UNIT_PARTICLES,
+                 robot_targets=None):
         from colloc.sim.loop import make_units
         from colloc.sim.sensors import SimClock
         from colloc.sim.world import World
@@ -136,7 +138,7 @@ class PipelineUnits:
         # not stepped: real time, stamps in Unix microseconds like the hardware's
         self.clock = SimClock(stepped=False, epoch_us=time.time_ns() // 1000)
         targets = {a: [robot_id] for a in anchors}
-        targets[robot_id] = sorted(anchors)
+        targets[robot_id] = sorted(anchors) if robot_targets is None else list(robot_targets)
         self.units, self.rigs = make_units(self.world, self.clock, seed, "unit",
                                            targets=targets, particles=particles)
         self._out: queue.SimpleQueue = queue.SimpleQueue()
@@ -203,25 +205,37 @@ def cross_track(p, a, b) -> float:
 
 def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 150.0,
         reach_m: float = 0.4, seed: int = 14, log=print, model: str = "rover-skid",
-        measure: str = "unit", fps: float = UNIT_FPS, particles: int = UNIT_PARTICLES) -> dict:
+        measure: str = "unit", fps: float = UNIT_FPS, particles: int = UNIT_PARTICLES,
+        odometry: bool = False) -> dict:
     """One closed loop. ``measure``: "unit" (the real unit pipeline, PipelineUnits) or "fast"
-    (TruthUnits, the measurement model); ``model`` is SITL's vehicle model."""
+    (TruthUnits, the measurement model); ``model`` is SITL's vehicle model. ``odometry``: the
+    robot's wheel odometry (the World's true twist with colloc.sim.dynamic's error model) drives
+    the engine's prediction (motion "odometry"), as in ``colloc sim swarm``; unit pipeline only."""
     from colloc.mavlink.pose_out import PoseStreamer
     from colloc.mavlink.swarm import anchor_estimate
     from colloc.sitl import HOME_LLA, Sitl
 
     if measure not in MODELS:
         raise ConfigError(f"measure must be one of {MODELS}, got {measure!r}")
+    if odometry and measure == "fast":
+        raise ConfigError("--odometry needs the unit pipeline's World (not --fast-model)")
     fast = TruthUnits(seed=seed) if measure == "fast" else None
     engine = FusionEngine([ROBOT, *ANCHORS], {uid: anchor_estimate(uid, x, y, phi, 0.01, 0.005)
                                               for uid, (x, y, phi) in ANCHORS.items()},
-                          reorder_lag_s=0.0 if fast else REORDER_LAG_S)
+                          reorder_lag_s=0.0 if fast else REORDER_LAG_S,
+                          motion="odometry" if odometry else "cv")
     corners = [(0.0, 0.0), (side_m, 0.0), (side_m, side_m), (0.0, side_m)]  # (north, east)
     rec = {"truth": [], "ekf": [], "colloc": [], "leg": []}
+    events: dict[str, float] = {}  # monotonic time of the run's milestones
     units = None
     with Sitl(workdir, params=SITL_PARAMS, model=model) as s:
         if fast is None:
             units = PipelineUnits(seed=seed, fps=fps, particles=particles)
+        odo = None
+        if odometry:
+            from colloc.sim.dynamic import Odometry
+
+            odo = Odometry(units.world, seed)
         streamer = PoseStreamer(f"tcp:127.0.0.1:{s.companion_port}", ROBOT,
                                 autopilot_type="ardupilot", origin_lla=HOME_LLA,
                                 source=lambda t_us: engine.estimate(ROBOT, t_us))
@@ -241,10 +255,23 @@ def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 15
                             engine.add_observation(fast.measure(t_us, n, e, yaw))
                         else:
                             units.feed(n, e, yaw)
+                            if odo is not None:
+                                t_s = units.clock.now_s()
+                                engine.add_odometry(ROBOT, units.clock.now_us(),
+                                                    *odo.read(ROBOT, t_s))
                         rec["truth"].append((now, n, e))
                         est = engine.estimate(ROBOT, t_us)
                         if est is not None and est.valid:
                             rec["colloc"].append((now, est.pose.y_m, est.pose.x_m, n, e))
+                            events.setdefault("first_valid_pose", now)
+                            if est.cov[2, 2] < HEADING_KNOWN_VAR:
+                                events.setdefault("heading_known", now)
+                            # until the robot's unit has measured an anchor the heading is a
+                            # placeholder (sigma ~ pi): scored from then on, with its sigma
+                            if "heading_known" in events:
+                                rec.setdefault("colloc_yaw", []).append((abs(wrap_angle(
+                                    est.pose.phi_rad - (math.pi / 2 - yaw))),
+                                    math.sqrt(est.cov[2, 2])))
                         if leg["k"] is not None:
                             rec["leg"].append((leg["k"], n, e))
                     elif kind == "LOCAL_POSITION_NED" and (tr := s.truth_ned()) is not None:
@@ -261,17 +288,19 @@ def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 15
 
         reached = []
         try:
+            events["start"] = time.monotonic()
             if units is not None:
                 units.start()
             if not pump(60.0, lambda: any("using external nav" in t for _, t in s.statustext)):
                 raise ConfigError("EKF3 never used colloc's pose (see sitl.log in "
                                   f"{workdir})")
+            events["external_nav"] = time.monotonic()
             log("EKF3 is using colloc's pose (external nav); GUIDED, arming")
             pump(2.0)
             s.gcs.mav.set_mode_send(1, 1, GUIDED)
             pump(1.0)
             s.arm()
-            t_start = time.monotonic()
+            t_start = events["armed"] = time.monotonic()
             deadline = t_start + timeout_s
             for lap in range(laps):
                 for k in range(1, len(corners) + 1):
@@ -299,7 +328,11 @@ def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 15
     r = summarise(rec, corners, reached, n_legs, log_tail)
     r["measurement"] = (units.report() if units is not None else
                         {"model": "fast", "obs_per_s": "one per SIMSTATE (20 Hz)"})
+    r["measurement"]["odometry"] = bool(odometry)
     r["engine_counters"] = {k: v for k, v in engine.counters.items() if v}
+    # seconds from the units' start: when the pose, its heading, EKF3's use of it, arming came
+    r["timeline_s"] = {k: round(v - events["start"], 2) for k, v in events.items()
+                       if k != "start" and "start" in events}
     return r
 
 
@@ -319,7 +352,18 @@ def summarise(rec, corners, reached, n_legs, log_tail="") -> dict:
         # a turn at a corner leaves the line by construction: "away" = 1 m from both ends
         if min(math.hypot(n - a[0], e - a[1]), math.hypot(n - b[0], e - b[1])) > 1.0:
             xt_mid.append(d)
+    yaw = np.degrees(np.asarray(rec.get("colloc_yaw", []), float).reshape(-1, 2))
+    heading = {"n": int(len(yaw))}
+    if len(yaw):
+        err, sig = yaw[:, 0], yaw[:, 1]
+        heading.update(median_deg=float(np.median(err)), p95_deg=float(np.percentile(err, 95)),
+                       max_deg=float(np.max(err)), sigma_median_deg=float(np.median(sig)),
+                       sigma_p95_deg=float(np.percentile(sig, 95)),
+                       # the share sent with a sigma above 0.5 rad: EKF3 leans on its gyro then
+                       uncertain_fraction=float(np.mean(sig > math.degrees(
+                           math.sqrt(HEADING_KNOWN_VAR)))))
     return {"corners_reached": len(reached), "corners": n_legs,
+            "colloc_heading_vs_truth": heading,
             "lap_s": reached[-1] if len(reached) == n_legs else None,
             "colloc_vs_truth": stats(col), "autopilot_vs_truth": stats(ekf),
             "cross_track_all": stats(xt_all), "cross_track_away_from_corners": stats(xt_mid),
@@ -335,7 +379,8 @@ def describe_measurement(m: dict | None) -> str:
     obs = sum(u["obs_per_s"] for u in m["units"].values())
     return (f"measurement: unit pipeline (rendered camera -> C tracker, {m['particles']} "
             f"particles -> servo -> lidar), {m['fps_nominal']:.0f} fps nominal; fps kept "
-            f"per unit {fps}; {obs:.1f} observations/s")
+            f"per unit {fps}; {obs:.1f} observations/s"
+            + ("; + wheel odometry (20 Hz)" if m.get("odometry") else ""))
 
 
 def table(r: dict) -> str:
@@ -348,6 +393,13 @@ def table(r: dict) -> str:
         v = r[key]
         if v.get("n"):
             lines.append(f"{name:32s} {v['median_m']:8.3f} {v['p95_m']:8.3f} {v['max_m']:8.3f}")
+    h = r.get("colloc_heading_vs_truth", {})
+    if h.get("n"):
+        lines.append(f"{'colloc heading vs truth, deg':32s} {h['median_deg']:8.2f} "
+                     f"{h['p95_deg']:8.2f} {h['max_deg']:8.2f}")
+        lines.append(f"{'colloc heading sigma, deg':32s} {h['sigma_median_deg']:8.2f} "
+                     f"{h['sigma_p95_deg']:8.2f}  ({100 * h['uncertain_fraction']:.0f} % of "
+                     "the time above 0.5 rad)")
     lap = "not closed" if r["lap_s"] is None else f"closed in {r['lap_s']:.1f} s"
     lines.append(f"corners reached {r['corners_reached']}/{r['corners']}: square {lap}")
     return "\n".join(lines)
@@ -364,6 +416,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--fast-model", action="store_true",
                    help="measure with TruthUnits (SITL truth + the paper's noise tables) instead "
                    "of the real unit pipeline: fast, not a headline figure")
+    p.add_argument("--odometry", action="store_true",
+                   help="the robot's simulated wheel odometry drives the engine's prediction")
     p.add_argument("--fps", type=float, default=UNIT_FPS, help="the units' camera rate")
     p.add_argument("--particles", type=int, default=UNIT_PARTICLES,
                    help="tracker particles per target, per unit")
@@ -385,7 +439,7 @@ def main(argv: list[str]) -> int:
         r = run(out, side_m=args.side, laps=args.laps, seed=args.seed,
                 log=(lambda *_: None) if args.json else print,
                 measure="fast" if args.fast_model else "unit", fps=args.fps,
-                particles=args.particles)
+                particles=args.particles, odometry=args.odometry)
     except CollocError as exc:
         print(f"colloc demo: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1

@@ -145,22 +145,26 @@ def test_summary_scores_the_square():
     leg = [(0, n, 0.1) for n in np.linspace(0, 4, 41)]
     leg += [(1, 4.0, e) for e in np.linspace(0, 4, 41)]
     rec = {"truth": [], "ekf": [(0, 1.0, 1.0, 1.0, 1.05)], "colloc": [(0, 0, 0, 0.02, 0)],
-           "leg": leg}
+           "leg": leg, "colloc_yaw": [(0.01, 0.1), (0.03, 0.6)]}  # (error, sigma), rad
     r = demo.summarise(rec, corners, [5.0, 10.0], 4)
     assert r["corners_reached"] == 2 and r["lap_s"] is None
     assert r["autopilot_vs_truth"]["median_m"] == pytest.approx(0.05)
     assert r["cross_track_all"]["max_m"] == pytest.approx(0.1)
     assert "not closed" in demo.table(r)
+    h = r["colloc_heading_vs_truth"]
+    assert h["median_deg"] == pytest.approx(math.degrees(0.02))
+    assert h["uncertain_fraction"] == pytest.approx(0.5)  # one of two sent above 0.5 rad
 
 
 @pytest.mark.slow
 @NO_SITL
 @SITL_LONG
-@pytest.mark.parametrize("measure", ["unit", "fast"])
-def test_rover_drives_the_square_on_colloc_alone(tmp_path, measure):
+@pytest.mark.parametrize("measure,odometry", [("unit", False), ("unit", True), ("fast", False)])
+def test_rover_drives_the_square_on_colloc_alone(tmp_path, measure, odometry):
     """The headline: the unit pipeline (runs here: colloc p95 0.04 m, EKF3 p95 0.05 m,
-    cross-track p95 0.16 m, ~30 fps per unit); the fast model for comparison."""
-    r = demo.run(tmp_path, side_m=5.0, log=print, measure=measure)
+    cross-track p95 0.16 m, ~30 fps per unit), with wheel odometry (heading p95 ~5 deg instead
+    of ~90 deg after the pivots); the fast model for comparison."""
+    r = demo.run(tmp_path, side_m=5.0, log=print, measure=measure, odometry=odometry)
     print(demo.table(r))
     assert r["lap_s"] is not None, r["sitl_log_tail"]
     assert r["measurement"]["model"] == measure
@@ -169,3 +173,12 @@ def test_rover_drives_the_square_on_colloc_alone(tmp_path, measure):
     assert r["cross_track_all"]["p95_m"] <= 0.3  # the issue's target
     if measure == "unit":
         assert not r["measurement"]["errors"]
+    if odometry or measure == "fast":  # without odometry the pivots outrun the heading
+        assert r["colloc_heading_vs_truth"]["p95_deg"] <= 15.0
+
+
+def test_odometry_needs_the_unit_pipeline(tmp_path):
+    with pytest.raises(ConfigError, match="odometry"):
+        demo.run(tmp_path, measure="fast", odometry=True)
+    with pytest.raises(ConfigError, match="measure"):
+        demo.run(tmp_path, measure="oracle")
