@@ -297,8 +297,17 @@ def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 15
             events["external_nav"] = time.monotonic()
             log("EKF3 is using colloc's pose (external nav); GUIDED, arming")
             pump(2.0)
-            s.gcs.mav.set_mode_send(1, 1, GUIDED)
-            pump(1.0)
+            # one run in ~10 stayed put after arming: make sure GUIDED took before driving
+            guided = False
+            for _ in range(10):
+                s.gcs.mav.set_mode_send(1, 1, GUIDED)
+                guided = pump(1.0, lambda: (hb := s.last.get("HEARTBEAT")) is not None
+                              and hb.get_srcComponent() == 1 and hb.custom_mode == GUIDED)
+                if guided:
+                    break
+            if not guided:
+                raise ConfigError(f"Rover never entered GUIDED; statustext: "
+                                  f"{[t for _, t in s.statustext][-10:]}")
             s.arm()
             t_start = events["armed"] = time.monotonic()
             deadline = t_start + timeout_s
@@ -323,7 +332,8 @@ def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 15
             if units is not None:
                 units.stop()
             streamer.close()
-        log_tail = s.log_tail(400)
+        log_tail = s.log_tail(400) + "\nstatustext: " + repr(
+            [t for _, t in s.statustext][-15:])
     n_legs = laps * len(corners)
     r = summarise(rec, corners, reached, n_legs, log_tail)
     r["measurement"] = (units.report() if units is not None else
