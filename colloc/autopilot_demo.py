@@ -11,13 +11,15 @@ characterisation), one thread each, observing a simulated World whose robot is a
 all see the SITL rover. The anchors measure the robot (its position), the robot's unit measures
 the anchors (its heading). ``--fast-model`` swaps the units for ``TruthUnits``: range and bearing
 drawn from SIMSTATE with the paper's noise tables, round-robin at the SIMSTATE rate (a fast
-model, not a headline figure). Either way a FusionEngine fuses the observations and the
-PoseStreamer sends the engine's estimate. The robot is put in GUIDED and sent the corners of a
-square one after another (SET_POSITION_TARGET_LOCAL_NED); a corner counts as reached when the
-*autopilot's* estimate is within ``reach_m`` of it.
+model, not a headline figure). ``--odometry`` adds the robot's simulated wheel odometry to the
+engine (without it the heading lags each pivot: docs/autopilot.md). Either way a FusionEngine
+fuses the observations and the PoseStreamer sends the engine's estimate. The robot is put in
+GUIDED and sent the corners of a square one after another (SET_POSITION_TARGET_LOCAL_NED); a
+corner counts as reached when the *autopilot's* estimate is within ``reach_m`` of it.
 
 The table: which measurement model ran (and the frame rate each unit kept), colloc's estimate
-vs truth, the autopilot's estimate vs truth, the cross-track error of the true path from each
+vs truth (position, and heading with the sigma it was sent with), the autopilot's estimate vs
+truth, the cross-track error of the true path from each
 side of the square (all of it, and away from the corners, where a turn necessarily leaves the
 line), and the laps.
 """
