@@ -11,7 +11,7 @@ characterisation (``colloc/sim/tables/``, made by ``colloc characterize bearing 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -108,7 +108,8 @@ def build_rigs(world: World, clock: SimClock, seed: int, cameras: bool = True,
         k = renderer.k if renderer is not None else None
         if override is not None:
             rt, bt = override
-            lidar = SimLidar(world, u.id, servo, clock, rt, replace_lidar_exact(sc.lidar),
+            # a lidar that follows the given table: no register steps either
+            lidar = SimLidar(world, u.id, servo, clock, rt, replace(sc.lidar, resolution_m=0.0),
                              lidar_rng, faults)
             believed, offset = (None if k is None else (k.fx_px, k.fy_px, k.cx_px, k.cy_px)), 0.0
         else:
@@ -134,9 +135,3 @@ def build_rigs(world: World, clock: SimClock, seed: int, cameras: bool = True,
         rigs[u.id] = SimRig(u.id, servo, lidar, camera, rt, bt, believed, offset)
     return rigs
 
-
-def replace_lidar_exact(spec):
-    """The lidar spec without the register's steps (a lidar that follows a given table)."""
-    from dataclasses import replace
-
-    return replace(spec, resolution_m=0.0)
