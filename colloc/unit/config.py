@@ -170,6 +170,10 @@ class _Table:
         if not ok:
             names = " or ".join(k.__name__ for k in kinds)
             raise self.error(key, f"expected {names}, got {type(value).__name__} {value!r}")
+        if isinstance(value, float) and not math.isfinite(value):
+            # TOML has nan and inf; no unit.toml number means either (a NaN mount offset
+            # would reach the autopilot as a NaN pose)
+            raise self.error(key, f"must be a finite number, got {value!r}")
         if check is not None and not check(value):
             raise self.error(key, f"{why}, got {value!r}")
         return value

@@ -73,6 +73,9 @@ def test_minimal_config_takes_the_documented_defaults(tmp_path):
      "[odometry] endpoint"),
     (("[peers]", "[odometry]\nsigned = true\n[peers]"), "[odometry] signed"),
     (("[peers]", "[unit_typo]\n[peers]"), "unit_typo"),
+    (("[peers]", "[mount]\nx_m = nan\n[peers]"), "[mount] x_m"),
+    (("[peers]", "[mount]\nyaw_rad = inf\n[peers]"), "[mount] yaw_rad"),
+    (("fx = 500", "fx = nan"), "[camera.intrinsics] fx"),
 ])
 def test_errors_name_the_key_and_the_file(tmp_path, edit, key):
     old, new = edit
