@@ -37,15 +37,15 @@ from __future__ import annotations
 import math
 import os
 import socket
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from colloc.base.config import Source, Style, Table, parse_endpoint, read_fields, read_file
 from colloc.base.errors import ConfigError
 from colloc.base.types import Pose2, PoseEstimate
-from colloc.transport.bus import DEFAULT_BIND, parse_endpoint
+from colloc.transport.bus import DEFAULT_BIND
 from colloc.transport.pose_out import AUTOPILOT_TYPES, MESSAGES
 
 # UDP delivers observations from several units slightly out of capture order: a short reorder
@@ -89,84 +89,16 @@ def anchor_estimate(uid: int, x_m: float, y_m: float, phi_rad: float, sigma_xy_m
     return PoseEstimate(uid, 0, Pose2(x_m, y_m, phi_rad), cov)
 
 
-def _num(table: dict, key: str, default, where: str) -> float:
-    value = table.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ConfigError(f"{where}: {key} must be a finite number, got {value!r}")
-    return float(value)
+def _where(t: str) -> str:
+    return t if "[" in t else f"[{t}]"
 
 
-def _str(table: dict, key: str, where: str) -> str | None:
-    value = table.get(key)
-    if value is not None and not (isinstance(value, str) and value):
-        raise ConfigError(f"{where}: {key} must be a non-empty string, got {value!r}")
-    return value
-
-
-def _offset(table: dict, where: str) -> tuple[float, float, float]:
-    value = table.get("mount_offset_m", [0.0, 0.0, 0.0])
-    if not (isinstance(value, list) and len(value) == 3 and all(
-            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-            for v in value)):
-        raise ConfigError(f"{where}: mount_offset_m must be [forward, left, up], three finite "
-                          f"numbers in metres, got {value!r}")
-    return tuple(float(v) for v in value)
-
-
-def _autopilot(table: dict, where: str) -> str | None:
-    url = _str(table, "autopilot", where)
-    if url is None:
-        return None
-    if url.startswith(("udpout:", "udp:")):
-        try:
-            parse_endpoint("udpout:" + url.split(":", 1)[1])
-        except ConfigError as exc:
-            raise ConfigError(f"{where}: autopilot: {exc}") from None
-    elif not url.startswith(("serial:", "/dev/")):
-        raise ConfigError(f"{where}: autopilot {url!r}: use udpout:HOST:PORT or "
-                          f"serial:/dev/PATH:BAUD")
-    return url
-
-
-def _listen(swarm: dict, where: str) -> str:
-    url = _str(swarm, "listen", where) or DEFAULT_BIND
-    try:
-        ep = parse_endpoint(url)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: listen: {exc}") from None
-    if ep.kind not in ("udpin", "mcast"):
-        raise ConfigError(f"{where}: listen {url!r}: use udpin:HOST:PORT or mcast:GROUP:PORT")
-    if ep.kind == "udpin":
-        # an address this host does not have fails at bind: say so here, naming the key
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-            try:
-                probe.bind((ep.host, 0))
-            except (OSError, OverflowError) as exc:
-                raise ConfigError(f"{where}: listen {url!r}: not an address of this host "
-                                  f"({getattr(exc, 'strerror', None) or exc})") from None
-    return url
-
-
-def _path(swarm: dict, key: str, where: str, base: Path | None, *, writable: bool) -> str | None:
-    value = _str(swarm, key, where)
-    if value is None:
-        return None
-    path = Path(value) if base is None else base / value
-    if writable:
-        if path.is_dir():
-            raise ConfigError(f"{where}: {key} {str(path)!r} is a directory, not a file")
-        if not path.parent.is_dir():
-            raise ConfigError(f"{where}: {key} {str(path)!r}: folder {str(path.parent)!r} "
-                              f"does not exist")
-    return str(path)
-
-
-def _unit_id(table: dict, where: str) -> int:
-    uid = table.get("id")
-    if isinstance(uid, bool) or not isinstance(uid, int) or not 0 < uid < 256:
-        raise ConfigError(f"{where}: id must be an integer 1..255 (the MAVLink system id)")
-    return uid
-
+# swarm.toml's wording: "unit[0]: rate_hz must be ...", "[swarm]: unknown key 'x' (known: ...)"
+STYLE = Style(
+    where=lambda t, k, m: f"{_where(t)}: {k} {m}" if t else f"{k} {m}",
+    unknown=lambda t, k, known: (f"{_where(t)}: " if t else "")
+    + f"unknown key {k!r} (known: {known})",
+)
 
 _KEYS = {
     "": {"swarm", "fusion", "unit", "anchor", "ros2"},  # [ros2]: colloc.ros2.layout
@@ -177,30 +109,76 @@ _KEYS = {
 }
 
 
-def _autopilot_type(table: dict, where: str) -> str:
-    value = table.get("autopilot_type", "generic")
-    if value not in AUTOPILOT_TYPES:
-        raise ConfigError(f"{where}: autopilot_type must be one of {list(AUTOPILOT_TYPES)}, "
-                          f"got {value!r}")
-    return value
+def _three_numbers(v) -> bool:
+    return len(v) == 3 and all(isinstance(x, int | float) and not isinstance(x, bool)
+                               and math.isfinite(x) for x in v)
 
 
-def _origin(table: dict, where: str) -> tuple[float, float, float] | None:
-    value = table.get("origin_lla")
+def _origin_ok(v) -> bool:
+    return _three_numbers(v) and -90 <= v[0] <= 90 and -180 <= v[1] <= 180 \
+        and (v[0], v[1]) != (0, 0)
+
+
+# [[unit]] key -> (check, message when it fails); types and defaults are UnitOut's fields
+_UNIT_RULES = {
+    "rate_hz": (lambda v: 0 < v <= MAX_RATE_HZ, f"must be > 0 and at most {MAX_RATE_HZ:g}"),
+    "messages": (lambda v: bool(v) and not set(v) - set(MESSAGES),
+                 f"must be a non-empty subset of {MESSAGES}"),
+    "mount_offset_m": (_three_numbers,
+                       "must be [forward, left, up], three finite numbers in metres"),
+    "autopilot_type": (lambda v: v in AUTOPILOT_TYPES,
+                       f"must be one of {list(AUTOPILOT_TYPES)}"),
+    "origin_lla": (_origin_ok, "must be [lat_deg, lon_deg, alt_m] (not 0, 0)"),
+}
+
+
+def _unit_id(table: Table) -> int:
+    return table.get("id", int, check=lambda v: 0 < v < 256,
+                     why="must be an integer 1..255 (the MAVLink system id)")
+
+
+def _unit_out(t: Table) -> UnitOut:
+    t.only(_KEYS["unit"])
+    uid = _unit_id(t)
+    fields = read_fields(t, UnitOut, _UNIT_RULES, skip=("unit_id", "autopilot"), finish=False)
+    autopilot = t.endpoint("autopilot", ("udpout", "serial"), udp_means="udpout")
+    t.finish()
+    fields["mount_offset_m"] = tuple(float(v) for v in fields["mount_offset_m"])
+    if fields["origin_lla"] is not None:
+        fields["origin_lla"] = tuple(float(v) for v in fields["origin_lla"])
+    return UnitOut(unit_id=uid, autopilot=autopilot, **fields)
+
+
+def _listen(swarm: Table) -> str:
+    url = swarm.endpoint("listen", ("udpin", "mcast"), DEFAULT_BIND, udp_means="udpin")
+    ep = parse_endpoint(url, ("udpin", "mcast"), udp_means="udpin")
+    if ep.kind == "udpin":
+        # an address this host does not have fails at bind: say so here, naming the key
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.bind((ep.host, 0))
+            except (OSError, OverflowError) as exc:
+                raise swarm.error("listen", f"{url!r}: not an address of this host "
+                                            f"({getattr(exc, 'strerror', None) or exc})") from None
+    return url
+
+
+def _path(swarm: Table, key: str, base: Path | None, *, writable: bool) -> str | None:
+    value = swarm.get(key, str, None, bool, "must be a non-empty string")
     if value is None:
         return None
-    ok = (isinstance(value, list) and len(value) == 3
-          and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-                  for v in value))
-    if not ok or not (-90 <= value[0] <= 90 and -180 <= value[1] <= 180) \
-            or (value[0], value[1]) == (0, 0):
-        raise ConfigError(f"{where}: origin_lla must be [lat_deg, lon_deg, alt_m] "
-                          f"(not 0, 0), got {value!r}")
-    return (float(value[0]), float(value[1]), float(value[2]))
+    path = Path(value) if base is None else base / value
+    if writable:
+        if path.is_dir():
+            raise swarm.error(key, f"{str(path)!r} is a directory, not a file")
+        if not path.parent.is_dir():
+            raise swarm.error(key, f"{str(path)!r}: folder {str(path.parent)!r} does not exist")
+    return str(path)
 
 
-def _pose_cov(value, where: str) -> np.ndarray:
+def _pose_cov(table: Table) -> np.ndarray:
     """An anchor's ``cov``: 3x3 over (x_m, y_m, phi_rad), symmetric positive semi-definite."""
+    value = table.get("cov", list)
     try:
         c = np.array(value, dtype=float)
     except (TypeError, ValueError):
@@ -208,89 +186,62 @@ def _pose_cov(value, where: str) -> np.ndarray:
     if c is None or c.shape != (3, 3) or not np.all(np.isfinite(c)) \
             or np.any(np.abs(c - c.T) > 1e-9 * (1.0 + np.abs(c))) \
             or np.linalg.eigvalsh(0.5 * (c + c.T))[0] < -1e-12 * (1.0 + np.abs(c).max()):
-        raise ConfigError(f"{where}: cov must be a symmetric positive semi-definite 3x3 "
-                          f"(x_m, y_m, phi_rad) of finite numbers, got {value!r}")
+        raise table.error("cov", f"must be a symmetric positive semi-definite 3x3 "
+                                 f"(x_m, y_m, phi_rad) of finite numbers, got {value!r}")
     return 0.5 * (c + c.T)
 
 
-def _known_keys(table, kind: str, where: str) -> dict:
-    """A typo must not fall back to a default silently (e.g. [[anchors]] = no anchors)."""
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}: must be a table")
-    extra = sorted(set(table) - _KEYS[kind])
-    if extra:
-        raise ConfigError(f"{where}: unknown key {extra[0]!r} (known: {sorted(_KEYS[kind])})")
-    return table
+def _anchor(t: Table) -> PoseEstimate:
+    t.only(_KEYS["anchor"])
+    uid = _unit_id(t)
+    est = anchor_estimate(uid, t.get("x_m", float), t.get("y_m", float), t.get("phi_rad", float),
+                          t.get("sigma_xy_m", float, 0.01), t.get("sigma_phi_rad", float, 0.005))
+    if "cov" in t.data:  # the full 3x3 (colloc calibrate-pose): position-heading cross terms
+        est = PoseEstimate(uid, 0, est.pose, _pose_cov(t))
+    t.finish()
+    return est
 
 
-def from_dict(data: dict, source: str = "swarm config", base: Path | None = None) -> SwarmConfig:
-    _known_keys(data, "", source)
-    swarm = _known_keys(data.get("swarm", {}), "swarm", f"{source}: [swarm]")
-    units = []
-    for i, t in enumerate(data.get("unit", [])):
-        where = f"{source}: unit[{i}]"
-        _known_keys(t, "unit", where)
-        sign = t.get("sign_autopilot", False)
-        if not isinstance(sign, bool):
-            raise ConfigError(f"{where}: sign_autopilot must be true or false, got {sign!r}")
-        messages = tuple(t.get("messages", ["odometry"]))
-        if not messages or set(messages) - set(MESSAGES):
-            raise ConfigError(f"{where}: messages must be a non-empty subset of {MESSAGES}")
-        offset = _offset(t, where)
-        rate = _num(t, "rate_hz", 30.0, where)
-        if not 0 < rate <= MAX_RATE_HZ:
-            raise ConfigError(f"{where}: rate_hz must be > 0 and at most {MAX_RATE_HZ:g}, "
-                              f"got {rate!r}")
-        units.append(UnitOut(
-            unit_id=_unit_id(t, where), autopilot=_autopilot(t, where), rate_hz=rate,
-            messages=messages, mount_offset_m=offset,
-            z_m=_num(t, "z_m", 0.0, where), sign_autopilot=sign,
-            mount_yaw_rad=_num(t, "mount_yaw_rad", 0.0, where),
-            autopilot_type=_autopilot_type(t, where), origin_lla=_origin(t, where),
-        ))
-    anchors = {}
-    for i, t in enumerate(data.get("anchor", [])):
-        where = f"{source}: anchor[{i}]"
-        _known_keys(t, "anchor", where)
-        uid = _unit_id(t, where)
-        if uid in anchors:
-            raise ConfigError(f"{where}: anchor id {uid} appears twice")
-        anchors[uid] = anchor_estimate(
-            uid, _num(t, "x_m", None, where), _num(t, "y_m", None, where),
-            _num(t, "phi_rad", None, where), _num(t, "sigma_xy_m", 0.01, where),
-            _num(t, "sigma_phi_rad", 0.005, where),
-        )
-        if "cov" in t:  # the full 3x3 (colloc calibrate-pose): position-heading cross terms
-            anchors[uid] = PoseEstimate(uid, 0, anchors[uid].pose, _pose_cov(t["cov"], where))
+def from_dict(data: dict, source: str = "swarm config", base: Path | None = None, *,
+              text: str | None = None) -> SwarmConfig:
+    """Validate a parsed swarm.toml (``source`` names it in errors; ``base``: the folder that
+    relative paths start from; ``text``: the file's text, so errors name the line)."""
+    root = Table(Source(Path(source), text, STYLE, name=source), data)
+    root.only(_KEYS[""])
+    swarm = root.sub("swarm")
+    swarm.only(_KEYS["swarm"])
+    units = [_unit_out(t) for t in root.array("unit")]
+    anchors: dict[int, PoseEstimate] = {}
+    for t in root.array("anchor"):
+        est = _anchor(t)
+        if est.unit_id in anchors:
+            raise t.error("id", f"{est.unit_id} appears twice (one [[anchor]] per unit)")
+        anchors[est.unit_id] = est
     ids = [u.unit_id for u in units]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"{source}: a unit id appears twice")
     if (units or anchors) and not anchors:
         raise ConfigError(f"{source}: no [[anchor]]: fusion needs at least one unit of known "
                           f"pose to place the others")
-    where = f"{source}: [swarm]"
-    key_file = _path(swarm, "key_file", where, base, writable=False)
-    tlog = _path(swarm, "tlog", where, base, writable=True)
-    listen = _listen(swarm, where)
-    status_period_s = _num(swarm, "status_period_s", 1.0, where)
-    if status_period_s < 0:
-        raise ConfigError(f"{where}: status_period_s must be >= 0 (0: no status lines)")
-    extra = data.get("fusion", {})
-    if not isinstance(extra, dict):
-        raise ConfigError(f"{source}: [fusion] must be a table")
+    key_file = _path(swarm, "key_file", base, writable=False)
+    tlog = _path(swarm, "tlog", base, writable=True)
+    listen = _listen(swarm)
+    status_period_s = swarm.get("status_period_s", float, SwarmConfig.status_period_s,
+                                lambda v: v >= 0, "must be >= 0 (0: no status lines)")
+    extra = root.get("fusion", dict, {})
     fusion = {**HUB_FUSION_DEFAULTS, **extra}
     from colloc.fusion.engine import DEFAULTS as ENGINE_DEFAULTS
     from colloc.fusion.engine import FusionEngine
 
     unknown = sorted(set(fusion) - set(ENGINE_DEFAULTS))
     if unknown:
-        raise ConfigError(f"{source}: [fusion] unknown key {unknown[0]!r} "
-                          f"(see colloc.fusion.engine.DEFAULTS)")
+        raise root.source.error(("fusion",), unknown[0], f"[fusion] unknown key {unknown[0]!r} "
+                                                         f"(see colloc.fusion.engine.DEFAULTS)")
     try:  # the engine's own checks (types, ranges), reported against this file
         FusionEngine([1, 2], {}, **fusion)
     except ConfigError as exc:
-        raise ConfigError(f"{source}: [fusion] {str(exc).removeprefix('FusionEngine: ')}") \
-            from None
+        raise root.source.error(("fusion",), None, "[fusion] "
+                                + str(exc).removeprefix("FusionEngine: ")) from None
     return SwarmConfig(
         units=units, anchors=anchors, fusion=fusion,
         key_file=key_file, listen=listen, tlog=tlog, status_period_s=status_period_s,
@@ -299,11 +250,8 @@ def from_dict(data: dict, source: str = "swarm config", base: Path | None = None
 
 def load(path: str | os.PathLike) -> SwarmConfig:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{path}: {exc}") from None
-    return from_dict(data, str(path), base=path.parent)
+    data, text = read_file(path)
+    return from_dict(data, str(path), base=path.parent, text=text)
 
 
 def to_record(cfg: SwarmConfig) -> dict:

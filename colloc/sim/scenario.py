@@ -1,7 +1,8 @@
 """Scenario files: a small TOML description of a simulated world, its sensors and its evaluation.
 
 ``load("paper-stationary")`` reads ``colloc/sim/scenarios/paper-stationary.toml``; ``load(path)``
-reads any file. Every error is a ConfigError naming the key and the file. Layout::
+reads any file. Every error is a ConfigError naming the file, the line and the key
+(colloc.base.config's reader). Layout::
 
     name = "swarm"
     duration_s = 120.0
@@ -17,10 +18,11 @@ reads any file. Every error is a ConfigError naming the key and the file. Layout
 
 from __future__ import annotations
 
-import tomllib
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from colloc.base.config import Source, Style, Table, read_fields, read_file
 from colloc.base.errors import ConfigError
 
 SCENARIO_DIR = Path(__file__).with_name("scenarios")
@@ -148,43 +150,12 @@ def _resolve(name_or_path) -> Path:
     return cand
 
 
-class _Reader:
-    """Typed access into a TOML table that names the key and the file on every error."""
-
-    def __init__(self, path: Path, table: dict, prefix: str = ""):
-        self.path, self.table, self.prefix = path, table, prefix
-
-    def err(self, key: str, msg: str) -> ConfigError:
-        return ConfigError(f"{self.path}: key '{self.prefix}{key}': {msg}")
-
-    def get(self, key, kind, default=..., check=None):
-        if key not in self.table:
-            if default is ...:
-                raise self.err(key, "missing")
-            return default
-        value = self.table[key]
-        if kind is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if kind is tuple:
-            if not isinstance(value, list):
-                raise self.err(key, f"expected an array, got {type(value).__name__}")
-            value = tuple(value)
-        elif not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
-            raise self.err(key, f"expected {kind.__name__}, got {value!r}")
-        if check is not None:
-            problem = check(value)
-            if problem:
-                raise self.err(key, problem)
-        return value
-
-    def sub(self, key, prefix=None) -> _Reader:
-        table = self.get(key, dict, {})
-        return _Reader(self.path, table, prefix if prefix is not None else f"{self.prefix}{key}.")
-
-    def unknown(self, allowed):
-        extra = sorted(set(self.table) - set(allowed))
-        if extra:
-            raise self.err(extra[0], f"unknown key (allowed: {sorted(allowed)})")
+# scenario files name a key by its dotted path: key 'unit[0].trajectory.kind': ...
+STYLE = Style(
+    where=lambda t, k, m: f"key '{t + '.' if t else ''}{k}': {m}",
+    unknown=lambda t, k, known: f"key '{t + '.' if t else ''}{k}': unknown key "
+                                f"(allowed: {known})",
+)
 
 
 def _positive(v):
@@ -206,51 +177,47 @@ _MAY_BE_ZERO = {"noise_sigma", "lighting_amplitude", "base_m", "height_m", "blur
                 "boresight_sigma_rad", "settle_sigma_counts"}
 
 
-def _dataclass_from(reader: _Reader, cls, kinds: dict):
-    kwargs = {}
-    for key, kind in kinds.items():
-        default = getattr(cls, key)
-        checker = ((_nonneg if key in _MAY_BE_ZERO else _positive) if kind in (int, float)
-                   else None)
-        kwargs[key] = reader.get(key, kind, default, checker)
-    reader.unknown(kinds)
-    return cls(**kwargs)
+def _spec(reader: Table, cls):
+    """A sensor spec dataclass: every number > 0 (or >= 0 where zero means "none")."""
+    rules = {f.name: (_nonneg if f.name in _MAY_BE_ZERO else _positive, "")
+             for f in dataclasses.fields(cls) if f.type in ("int", "float")}
+    return cls(**read_fields(reader, cls, rules))
 
 
-def _check_trajectory(r: _Reader) -> dict:
+def _check_trajectory(r: Table) -> dict:
     kind = r.get("kind", str, check=lambda k: None if k in TRAJECTORY_KINDS
                  else f"must be one of {TRAJECTORY_KINDS}")
-    t = dict(r.table)
+    t = dict(r.data)
 
     def pose3(v):
         return None if len(v) == 3 else "must be [x_m, y_m, phi_rad]"
 
     if kind == "static":
         r.get("pose", tuple, check=pose3)
-        r.unknown({"kind", "pose"})
+        r.only({"kind", "pose"})
     elif kind == "external":  # fed live by World.set_pose; ``pose`` until the first sample
         r.get("pose", tuple, check=pose3)
-        r.unknown({"kind", "pose"})
+        r.only({"kind", "pose"})
     elif kind == "zigzag":
         r.get("start", tuple, check=lambda v: None if len(v) == 2 else "must be [x_m, y_m]")
         r.get("end", tuple, check=lambda v: None if len(v) == 2 else "must be [x_m, y_m]")
         r.get("legs", int, 4, _positive)
         r.get("speed_mps", float, 0.1, _positive)
-        r.unknown({"kind", "start", "end", "legs", "speed_mps"})
+        r.only({"kind", "start", "end", "legs", "speed_mps"})
     elif kind == "waypoints":
         r.get("speed_mps", float, 0.2, _positive)
         r.get("turn_rate_rad_s", float, 1.0, _positive)
         r.get("pause_s", float, 0.0)
         r.get("margin_m", float, 0.5)
         r.get("start", tuple, None, pose3)
-        r.unknown({"kind", "speed_mps", "turn_rate_rad_s", "pause_s", "margin_m", "start"})
+        r.only({"kind", "speed_mps", "turn_rate_rad_s", "pause_s", "margin_m", "start"})
     elif kind == "scripted":
         keys = r.get("keyframes", tuple, check=lambda v: None if len(v) >= 1 and all(
             isinstance(k, list) and len(k) == 4 for k in v) else
             "must be a non-empty array of [t_s, x_m, y_m, phi_rad]")
         if any(b[0] <= a[0] for a, b in zip(keys, keys[1:], strict=False)):
-            raise r.err("keyframes", "times must be strictly increasing")
-        r.unknown({"kind", "keyframes"})
+            raise r.error("keyframes", "times must be strictly increasing")
+        r.only({"kind", "keyframes"})
     elif kind == "stations":
         pts = r.get("positions", tuple, check=lambda v: None if len(v) >= 1 and all(
             isinstance(p, list) and len(p) in (2, 3) for p in v) else
@@ -261,18 +228,18 @@ def _check_trajectory(r: _Reader) -> dict:
             isinstance(x, (int, float)) and x > 0 for x in v) else
             "must hold one positive dwell per position")
         t["positions"] = pts
-        r.unknown({"kind", "positions", "dwell_s", "dwells_s"})
+        r.only({"kind", "positions", "dwell_s", "dwells_s"})
     return t
 
 
-def _stations_grid(r: _Reader) -> dict:
+def _stations_grid(r: Table) -> dict:
     """Expand ``grid = {x_m = [lo, hi, n], y_m = [lo, hi, n]}`` into explicit positions."""
-    table = dict(r.table)
+    table = dict(r.data)
     if "grid" in table:
         g = r.sub("grid")
         xs, ys = (g.get(k, tuple, check=lambda v: None if len(v) == 3 and v[2] >= 1
                         else "must be [low, high, count]") for k in ("x_m", "y_m"))
-        g.unknown({"x_m", "y_m"})
+        g.only({"x_m", "y_m"})
         import numpy as np
 
         table["positions"] = [[float(x), float(y)] for y in np.linspace(*ys[:2], int(ys[2]))
@@ -281,72 +248,60 @@ def _stations_grid(r: _Reader) -> dict:
     return table
 
 
-def _parse_unit(path, raw, index) -> UnitSpec:
-    r = _Reader(path, raw, f"unit[{index}].")
+def _parse_unit(r: Table) -> UnitSpec:
     uid = r.get("id", int, check=lambda v: None if v >= 0 else "must be >= 0")
     top, bottom = r.get("top", str), r.get("bottom", str)
     if top == bottom:
-        raise r.err("bottom", "must differ from top (the pair identifies the unit)")
+        raise r.error("bottom", "must differ from top (the pair identifies the unit)")
     traj_r = r.sub("trajectory")
-    traj_r = _Reader(path, _stations_grid(traj_r), traj_r.prefix)
+    traj_r = Table(traj_r.source, _stations_grid(traj_r), traj_r.path)
     traj = _check_trajectory(traj_r)
-    r.unknown({"id", "top", "bottom", "trajectory", "sensor", "anchor", "passive"})
+    r.only({"id", "top", "bottom", "trajectory", "sensor", "anchor", "passive"})
     return UnitSpec(id=uid, top=top, bottom=bottom, trajectory=traj,
                     sensor=r.get("sensor", int, 1, lambda v: None if v in (1, 2)
                                  else "must be 1 or 2 (PAPER tables)"),
                     anchor=r.get("anchor", bool, False), passive=r.get("passive", bool, False))
 
 
-def _parse_fault(path, raw, index, unit_ids) -> FaultSpec:
-    r = _Reader(path, raw, f"fault[{index}].")
+def _parse_fault(r: Table, unit_ids) -> FaultSpec:
     kind = r.get("kind", str, check=lambda k: None if k in FAULT_KINDS
                  else f"must be one of {FAULT_KINDS}")
     unit = r.get("unit", int, check=lambda u: None if u in unit_ids else "no such unit id")
     rate = r.get("rate", float, 0.0, lambda v: None if 0 <= v <= 1 else "must be in [0, 1]")
     t_s = r.get("t_s", tuple, (0.0, 0.0), lambda v: None if len(v) == 2 and v[0] <= v[1]
                 else "must be [start_s, end_s]")
-    r.unknown({"kind", "unit", "rate", "t_s"})
+    r.only({"kind", "unit", "rate", "t_s"})
     return FaultSpec(kind=kind, unit=unit, rate=rate, t_s=(float(t_s[0]), float(t_s[1])))
 
 
-def parse(data: dict, path: Path) -> Scenario:
-    """Build a Scenario from a parsed TOML dict (``path`` names it in errors)."""
-    r = _Reader(path, data)
-    r.unknown({"name", "description", "duration_s", "area", "camera", "landmark", "lidar",
-               "servo", "unit", "fault", "evaluation"})
+def parse(data: dict, path: Path, text: str | None = None) -> Scenario:
+    """Build a Scenario from a parsed TOML dict (``path`` names it in errors, ``text``, the
+    file's text, lets them name the line)."""
+    r = Table(Source(Path(path), text, STYLE), data)
+    r.only({"name", "description", "duration_s", "area", "camera", "landmark", "lidar",
+            "servo", "unit", "fault", "evaluation"})
     area = r.sub("area")
+    area.only({"x_m", "y_m"})
     ax, ay = area.get("x_m", tuple, check=_span), area.get("y_m", tuple, check=_span)
-    area.unknown({"x_m", "y_m"})
-    camera = _dataclass_from(r.sub("camera"), CameraSpec, {
-        "width_px": int, "height_px": int, "hfov_deg": float, "fps": float, "height_m": float,
-        "background": tuple, "noise_sigma": float, "lighting_amplitude": float,
-        "lighting_period_s": float, "blur_sigma_px": float, "fx_error_rel": float,
-        "cx_error_px": float})
-    landmark = _dataclass_from(r.sub("landmark"), LandmarkSpec, {
-        "radius_m": float, "height_m": float, "base_m": float, "body_radius_m": float,
-        "placement_sigma_m": float})
-    lidar = _dataclass_from(r.sub("lidar"), LidarSpec, {
-        "divergence_rad": float, "full_return_width_m": float, "max_range_m": float,
-        "height_m": float, "samples": int, "resolution_m": float, "bias_max_m": float,
-        "boresight_sigma_rad": float})
-    servo = _dataclass_from(r.sub("servo"), ServoSpec, {
-        "max_speed_rad_s": float, "counts_per_rev": int, "settle_sigma_counts": float})
-    raw_units = r.get("unit", list, check=lambda v: None if v else "need at least one [[unit]]")
-    units = tuple(_parse_unit(path, u, i) for i, u in enumerate(raw_units))
+    camera = _spec(r.sub("camera"), CameraSpec)
+    landmark = _spec(r.sub("landmark"), LandmarkSpec)
+    lidar = _spec(r.sub("lidar"), LidarSpec)
+    servo = _spec(r.sub("servo"), ServoSpec)
+    r.get("unit", list, check=lambda v: None if v else "need at least one [[unit]]")
+    units = tuple(_parse_unit(u) for u in r.array("unit"))
     ids = [u.id for u in units]
     if len(set(ids)) != len(ids):
-        raise r.err("unit", f"unit ids must be unique, got {ids}")
+        raise r.error("unit", f"unit ids must be unique, got {ids}")
     pairs = [(u.top, u.bottom) for u in units]
     if len(set(pairs)) != len(pairs):
-        raise r.err("unit", "colour pairs (top, bottom) must be unique")
-    faults = tuple(_parse_fault(path, f, i, set(ids))
-                   for i, f in enumerate(r.get("fault", list, [])))
+        raise r.error("unit", "colour pairs (top, bottom) must be unique")
+    faults = tuple(_parse_fault(f, set(ids)) for f in r.array("fault"))
     ev = r.sub("evaluation")
     ev_kind = ev.get("kind", str, "swarm", lambda k: None if k in EVALUATION_KINDS
                      else f"must be one of {EVALUATION_KINDS}")
-    evaluation = dict(ev.table, kind=ev_kind)
+    evaluation = dict(ev.data, kind=ev_kind)  # the evaluation's own options: read by it
     return Scenario(
-        name=r.get("name", str, path.stem), path=path,
+        name=r.get("name", str, Path(path).stem), path=Path(path),
         duration_s=r.get("duration_s", float, 60.0, _positive),
         area_x_m=(float(ax[0]), float(ax[1])), area_y_m=(float(ay[0]), float(ay[1])),
         camera=camera, landmark=landmark, lidar=lidar, servo=servo, units=units,
@@ -356,10 +311,5 @@ def parse(data: dict, path: Path) -> Scenario:
 def load(name_or_path) -> Scenario:
     """Load a scenario by name (``colloc/sim/scenarios/NAME.toml``) or path."""
     path = _resolve(name_or_path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read scenario: {exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-    return parse(data, path)
+    data, text = read_file(path, "scenario")
+    return parse(data, path, text)

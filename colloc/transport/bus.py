@@ -25,8 +25,9 @@ import sys
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
 
+from colloc.base.config import Endpoint
+from colloc.base.config import parse_endpoint as _parse_endpoint
 from colloc.base.errors import ConfigError, PacketError
 from colloc.base.types import Observation
 from colloc.mavlink import codec, dialect
@@ -48,26 +49,13 @@ COUNTER_NAMES = ("accepted", "other", "unsigned", "bad_signature", "replayed",
 DROP_NAMES = COUNTER_NAMES[2:]
 
 
-@dataclass(frozen=True)
-class Endpoint:
-    kind: str  # "udpout" | "udpbcast" | "mcast" | "udpin"
-    host: str
-    port: int
+BUS_KINDS = ("udpout", "udpbcast", "mcast", "udpin")
 
 
-def parse_endpoint(url: str) -> Endpoint:
-    """Parse ``kind:HOST:PORT``; raises ConfigError."""
-    parts = url.split(":")
-    if len(parts) != 3 or parts[0] not in ("udpout", "udpbcast", "mcast", "udpin", "udp"):
-        raise ConfigError(f"endpoint {url!r}: expected udpout|udpbcast|mcast|udpin:HOST:PORT")
-    kind = "udpin" if parts[0] == "udp" else parts[0]
-    try:
-        port = int(parts[2])
-    except ValueError:
-        raise ConfigError(f"endpoint {url!r}: port is not a number") from None
-    if not 0 <= port <= 65535:
-        raise ConfigError(f"endpoint {url!r}: port out of range")
-    return Endpoint(kind, parts[1] or "0.0.0.0", port)
+def parse_endpoint(url: str, *, udp_means: str | None = "udpin") -> Endpoint:
+    """Parse a bus endpoint (colloc.base.config's grammar, the UDP kinds); raises ConfigError.
+    The old ``udp:`` meant a listener here: accepted as ``udpin:`` with a FutureWarning."""
+    return _parse_endpoint(url, BUS_KINDS, udp_means=udp_means)
 
 
 def pack(mav, msg) -> bytes:
@@ -111,7 +99,7 @@ class ObservationPublisher:
         self._targets = []
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         for url in endpoints or [DEFAULT_ENDPOINT]:
-            ep = parse_endpoint(url)
+            ep = parse_endpoint(url, udp_means=None)  # the old udp: meant listen: not here
             if ep.kind == "udpin":
                 raise ConfigError(f"{url!r} is a listening endpoint; publishers send")
             if ep.kind == "udpbcast":

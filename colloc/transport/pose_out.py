@@ -53,6 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from colloc.base.config import parse_endpoint
 from colloc.base.errors import ConfigError
 from colloc.base.types import Pose2, PoseEstimate, wrap_angle
 from colloc.mavlink import dialect
@@ -174,6 +175,17 @@ def _extrapolate(est: PoseEstimate, t_us: int) -> PoseEstimate:
     )
 
 
+LINK_KINDS = ("udpout", "tcp", "serial")
+DEFAULT_SERIAL_BAUD = 921600  # a Pixhawk TELEM port's usual rate
+
+
+def parse_link(url: str):
+    """An autopilot link URL (colloc.base.config's grammar: udpout, tcp, serial; a bare
+    /dev/PATH is serial). The old ``udp:`` meant send here: accepted as ``udpout:`` with a
+    FutureWarning. Raises ConfigError naming the URL."""
+    return parse_endpoint(url, LINK_KINDS, udp_means="udpout", role="autopilot link")
+
+
 class _Link:
     """Where frames go and where the autopilot's answers come from: a UDP endpoint (replies come
     back to our socket), a TCP server (``tcp:HOST:PORT``, e.g. ArduPilot SITL's serial ports;
@@ -186,35 +198,24 @@ class _Link:
         self._sock = self._serial = self._tcp = None
         self._tcp_addr: tuple[str, int] | None = None
         self._next_connect = 0.0
-        if url.startswith(("udpout:", "udp:")):
+        ep = parse_link(url)
+        if ep.kind == "udpout":
             import socket
 
-            from colloc.transport.bus import parse_endpoint
-
-            ep = parse_endpoint("udpout:" + url.split(":", 1)[1])
             self._target = (ep.host, ep.port)
             self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self._sock.setblocking(False)
-        elif url.startswith("tcp:"):
-            host, _, port = url[4:].rpartition(":")
-            if not host or not port.isdigit() or not 0 < int(port) < 65536:
-                raise ConfigError(f"autopilot link {url!r}: use tcp:HOST:PORT")
-            self._tcp_addr = (host, int(port))
+        elif ep.kind == "tcp":
+            self._tcp_addr = (ep.host, ep.port)
             self._connect()
-        elif url.startswith(("serial:", "/dev/")):
+        else:
             import serial
 
-            spec = url.split(":", 1)[1] if url.startswith("serial:") else url
-            path, _, baud = spec.partition(":")
             try:
-                self._serial = serial.Serial(path, int(baud or 921600), timeout=0, write_timeout=0)
+                self._serial = serial.Serial(ep.host, ep.port or DEFAULT_SERIAL_BAUD, timeout=0,
+                                             write_timeout=0)
             except (serial.SerialException, ValueError) as exc:
                 raise ConfigError(f"autopilot link {url!r}: {exc}") from None
-        else:
-            raise ConfigError(
-                f"autopilot link {url!r}: use udpout:HOST:PORT, tcp:HOST:PORT or "
-                "serial:/dev/PATH:BAUD"
-            )
 
     def _connect(self) -> bool:
         import socket

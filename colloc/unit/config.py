@@ -1,23 +1,30 @@
 """``unit.toml``: one sensor unit's configuration, loaded with tomllib and validated.
 
-Every error is a ``ConfigError`` naming the file and the key (``unit.toml: [camera.intrinsics]
-fx: must be > 0, got -1.0``). Unknown keys are errors too, so a typo never silently falls back
-to a default. Relative paths are relative to the file's folder. docs/unit.example.toml
-documents every key, its unit and its default.
+Every error is a ``ConfigError`` naming the file, the line and the key (``unit.toml:12:
+[camera.intrinsics] fx: must be > 0, got -1.0``; the reader is colloc.base.config's). Unknown
+keys are errors too, so a typo never silently falls back to a default. Relative paths are
+relative to the file's folder. docs/unit.example.toml documents every key, its unit and its
+default.
 """
 
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from colloc.base.config import (
+    REQUIRED,
+    UNIT_STYLE,
+    Source,
+    Table,
+    parse_endpoint,
+    read_fields,
+    read_file,
+)
 from colloc.base.errors import ConfigError
 from colloc.tracker.colours import NAMED, as_range
-from colloc.unit.params import DEFAULT_CONTROL, ControlParams
-
-_MISSING = object()
+from colloc.unit.params import ControlParams
 
 
 @dataclass(frozen=True)
@@ -108,20 +115,20 @@ class NoiseConfig:
 
 ControlConfig = ControlParams  # [control]: the UnitController's own parameter object
 
-# [control] key -> (type, check, message when it fails); the defaults are ControlParams' fields
+# [control] key -> (check, message when it fails); types and defaults are ControlParams' fields
 _CONTROL_RULES = {
-    "centre_tolerance_rad": (float, lambda v: v > 0, "must be > 0"),
-    "sweep_step_rad": (float, lambda v: 0 < v <= 3.1416, "must be in (0, pi]"),
-    "settle_frames": (int, lambda v: v >= 0, "must be >= 0"),
-    "first_look_frames": (int, lambda v: v >= 0, "must be >= 0"),
-    "measurements_per_visit": (int, lambda v: v > 0, "must be >= 1"),
-    "max_attempts_per_visit": (int, lambda v: v > 0, "must be >= 1"),
-    "visit_timeout_s": (float, lambda v: v > 0, "must be > 0"),
-    "retry_lost_after_s": (float, lambda v: v >= 0, "must be >= 0"),
-    "memory_s": (float, lambda v: v >= 0, "must be >= 0"),
-    "frozen_limit": (int, lambda v: v > 0, "must be >= 1"),
-    "max_bearing_jump_rad": (float, lambda v: v > 0, "must be > 0"),
-    "max_bearing_rate_rad_s": (float, lambda v: v >= 0, "must be >= 0"),
+    "centre_tolerance_rad": (lambda v: v > 0, "must be > 0"),
+    "sweep_step_rad": (lambda v: 0 < v <= 3.1416, "must be in (0, pi]"),
+    "settle_frames": (lambda v: v >= 0, "must be >= 0"),
+    "first_look_frames": (lambda v: v >= 0, "must be >= 0"),
+    "measurements_per_visit": (lambda v: v > 0, "must be >= 1"),
+    "max_attempts_per_visit": (lambda v: v > 0, "must be >= 1"),
+    "visit_timeout_s": (lambda v: v > 0, "must be > 0"),
+    "retry_lost_after_s": (lambda v: v >= 0, "must be >= 0"),
+    "memory_s": (lambda v: v >= 0, "must be >= 0"),
+    "frozen_limit": (lambda v: v > 0, "must be >= 1"),
+    "max_bearing_jump_rad": (lambda v: v > 0, "must be > 0"),
+    "max_bearing_rate_rad_s": (lambda v: v >= 0, "must be >= 0"),
 }
 
 
@@ -145,61 +152,11 @@ class UnitConfig:
     colours: dict = field(default_factory=dict)  # name -> colloc.tracker.colours.HsvRange
 
 
-class _Table:
-    """A TOML table being read: typed getters whose errors name the file and the key."""
-
-    def __init__(self, path: Path, data: dict, name: str):
-        self.path, self.data, self.name = path, data, name
-        self.used: set[str] = set()
-
-    def error(self, key: str, message: str) -> ConfigError:
-        where = f"[{self.name}] {key}" if self.name else key
-        return ConfigError(f"{self.path}: {where}: {message}")
-
-    def get(self, key: str, kinds, default=_MISSING, check=None, why: str = ""):
-        self.used.add(key)
-        if key not in self.data:
-            if default is _MISSING:
-                raise self.error(key, "required key is missing")
-            return default
-        value = self.data[key]
-        kinds = kinds if isinstance(kinds, tuple) else (kinds,)
-        ok = isinstance(value, kinds) and not (isinstance(value, bool) and bool not in kinds)
-        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
-            value, ok = float(value), True
-        if not ok:
-            names = " or ".join(k.__name__ for k in kinds)
-            raise self.error(key, f"expected {names}, got {type(value).__name__} {value!r}")
-        if isinstance(value, float) and not math.isfinite(value):
-            # TOML has nan and inf; no unit.toml number means either (a NaN mount offset
-            # would reach the autopilot as a NaN pose)
-            raise self.error(key, f"must be a finite number, got {value!r}")
-        if check is not None and not check(value):
-            raise self.error(key, f"{why}, got {value!r}")
-        return value
-
-    def path_value(self, key: str) -> Path | None:
-        value = self.get(key, str, None)
-        if value is None:
-            return None
-        p = Path(value).expanduser()
-        return p if p.is_absolute() else self.path.parent / p
-
-    def sub(self, key: str) -> _Table:
-        value = self.get(key, dict, {})
-        return _Table(self.path, value, f"{self.name}.{key}" if self.name else key)
-
-    def finish(self) -> None:
-        extra = sorted(set(self.data) - self.used)
-        if extra:
-            raise self.error(extra[0], "unknown key (typo?)")
-
-
 def _positive(v) -> bool:
     return v > 0
 
 
-def _origin_lla(table: _Table) -> tuple[float, float, float] | None:
+def _origin_lla(table: Table) -> tuple[float, float, float] | None:
     """[mavlink] origin_lla = [lat_deg, lon_deg, alt_m]: the EKF origin sent to an ArduPilot."""
     value = table.get("origin_lla", list, None)
     if value is None:
@@ -213,7 +170,7 @@ def _origin_lla(table: _Table) -> tuple[float, float, float] | None:
     return (float(value[0]), float(value[1]), float(value[2]))
 
 
-def _pair(table: _Table) -> tuple[str, str]:
+def _pair(table: Table) -> tuple[str, str]:
     top = table.get("top", str, check=bool, why="must be a colour name")
     bottom = table.get("bottom", str, check=bool, why="must be a colour name")
     if top == bottom:
@@ -221,7 +178,7 @@ def _pair(table: _Table) -> tuple[str, str]:
     return top, bottom
 
 
-def _colours(table: _Table) -> dict:
+def _colours(table: Table) -> dict:
     """[colours] name = { h_lo, h_hi, s_lo, s_hi, v_lo, v_hi } (OpenCV HSV; what
     `colloc colours calibrate` prints), or name = [h_lo, h_hi(, s_lo, s_hi(, v_lo, v_hi))]."""
     out = {}
@@ -238,30 +195,50 @@ def _unit_id(v) -> bool:
     return 1 <= v <= 254
 
 
+_XL430_BAUDS = (9600, 57600, 115200, 1000000, 2000000, 3000000, 4000000, 4500000)
+# key -> (check, message when it fails); types and defaults are the dataclasses' fields
+_CAMERA_RULES = {
+    "width": (_positive, "must be > 0"), "height": (_positive, "must be > 0"),
+    "fps": (_positive, "must be > 0"), "white_balance_k": (_positive, "must be > 0"),
+}
+_SERVO_RULES = {
+    "port": (bool, "must not be empty"),
+    "baud": (lambda v: v in _XL430_BAUDS,
+             "must be an XL430 baud rate (9600, 57600, 115200, 1M..4.5M)"),
+    "id": (lambda v: 0 <= v <= 252, "must be 0..252"),
+}
+_TRACKER_RULES = {
+    "particles": (lambda v: 16 <= v <= 1 << 20, "must be 16..1048576"),
+    "backend": (lambda v: v in ("c", "numpy", "warp"), "must be 'c', 'numpy' or 'warp'"),
+    "seed": (lambda v: v >= 0, "must be >= 0"),
+}
+_ODOMETRY_RULES = {
+    "system_id": (lambda v: 1 <= v <= 255, "must be 1..255"),
+    "component_id": (lambda v: 0 <= v <= 255, "must be 0..255"),
+    "max_age_s": (_positive, "must be > 0"),
+}
+_NOISE_RULES = {"paper_sensor": (lambda v: v in (1, 2), "must be 1 or 2")}
+
+
+def _lidar_rules() -> dict:
+    from colloc.drivers.lidar_lite import PRESETS
+
+    return {
+        "i2c_bus": (lambda v: v >= 0, "must be >= 0"),
+        "address": (lambda v: 0x08 <= v <= 0x77, "must be a 7-bit address 0x08..0x77"),
+        "bias_every": (_positive, "must be >= 1"),
+        "preset": (lambda v: v in PRESETS, f"must be one of {sorted(PRESETS)}"),
+        "samples": (lambda v: 1 <= v <= 1000, "must be 1..1000"),
+    }
+
+
 def load(path: str | Path) -> UnitConfig:
-    """Read and validate ``unit.toml``; raises ConfigError naming the key and the file."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-    return from_dict(data, path)
+    """Read and validate ``unit.toml``; raises ConfigError naming the file, line and key."""
+    data, text = read_file(path)
+    return from_dict(data, path, text=text)
 
 
-def from_dict(data: dict, path: str | Path = "<unit config>") -> UnitConfig:
-    path = Path(path)
-    root = _Table(path, data, "")
-
-    unit = root.sub("unit")
-    unit_id = unit.get("id", int, check=_unit_id, why="must be 1..254")
-    pair = _pair(unit)
-    radius = unit.get("landmark_radius_m", float, 0.053, _positive, "must be > 0")
-    transition_dz = unit.get("transition_above_camera_m", float, None,
-                             lambda v: abs(v) < 5.0, "must be within +-5 m")
-    unit.finish()
-
+def _peers(root: Table, unit_id: int, pair: tuple[str, str]) -> dict[int, tuple[str, str]]:
     peers_table = root.sub("peers")
     peers: dict[int, tuple[str, str]] = {}
     for key in list(peers_table.data):
@@ -279,125 +256,92 @@ def from_dict(data: dict, path: str | Path = "<unit config>") -> UnitConfig:
         raise root.error("peers", "at least one peer (id = {top, bottom}) is required")
     if len(set(peers.values())) != len(peers):
         raise root.error("peers", "two peers share a colour pair; they could not be told apart")
+    return peers
 
+
+def _camera(root: Table) -> CameraConfig:
     cam = root.sub("camera")
-    device = cam.get("device", (int, str), 0)
-    width = cam.get("width", int, 640, _positive, "must be > 0")
-    height = cam.get("height", int, 480, _positive, "must be > 0")
+    fields = read_fields(cam, CameraConfig, _CAMERA_RULES, skip=("intrinsics",), finish=False)
+    width, height = fields["width"], fields["height"]
     intr = cam.sub("intrinsics")
-    intrinsics = Intrinsics(
-        fx=intr.get("fx", float, check=_positive, why="must be > 0"),
-        fy=intr.get("fy", float, check=_positive, why="must be > 0"),
-        cx=intr.get("cx", float, width / 2.0, lambda v: 0 <= v <= width, f"must be 0..{width}"),
-        cy=intr.get("cy", float, height / 2.0, lambda v: 0 <= v <= height,
-                    f"must be 0..{height}"),
-    )
-    intr.finish()
-    camera = CameraConfig(
-        device=device, width=width, height=height,
-        fps=cam.get("fps", float, 30.0, _positive, "must be > 0"),
-        lock_exposure=cam.get("lock_exposure", bool, True),
-        exposure=cam.get("exposure", float, None),
-        lock_white_balance=cam.get("lock_white_balance", bool, True),
-        white_balance_k=cam.get("white_balance_k", float, None, _positive, "must be > 0"),
-        intrinsics=intrinsics,
-    )
+    intrinsics = Intrinsics(**read_fields(intr, Intrinsics, {
+        "fx": (_positive, "must be > 0"), "fy": (_positive, "must be > 0"),
+        "cx": (lambda v: 0 <= v <= width, f"must be 0..{width}"),
+        "cy": (lambda v: 0 <= v <= height, f"must be 0..{height}"),
+    }, defaults={"cx": width / 2.0, "cy": height / 2.0}))
     cam.finish()
+    return CameraConfig(**fields, intrinsics=intrinsics)
 
-    srv = root.sub("servo")
-    servo = ServoConfig(
-        port=srv.get("port", str, "/dev/ttyUSB0", bool, "must not be empty"),
-        baud=srv.get("baud", int, 57600, lambda v: v in (9600, 57600, 115200, 1000000, 2000000,
-                                                          3000000, 4000000, 4500000),
-                     "must be an XL430 baud rate (9600, 57600, 115200, 1M..4.5M)"),
-        id=srv.get("id", int, 1, lambda v: 0 <= v <= 252, "must be 0..252"),
-        zero_offset_rad=srv.get("zero_offset_rad", float, 0.0),
-    )
-    srv.finish()
 
-    lid = root.sub("lidar")
-    from colloc.drivers.lidar_lite import PRESETS
-
-    lidar = LidarConfig(
-        i2c_bus=lid.get("i2c_bus", int, 1, lambda v: v >= 0, "must be >= 0"),
-        address=lid.get("address", int, 0x62, lambda v: 0x08 <= v <= 0x77,
-                        "must be a 7-bit address 0x08..0x77"),
-        bias_every=lid.get("bias_every", int, 100, _positive, "must be >= 1"),
-        preset=lid.get("preset", str, "default", lambda v: v in PRESETS,
-                       f"must be one of {sorted(PRESETS)}"),
-        samples=lid.get("samples", int, 1, lambda v: 1 <= v <= 1000, "must be 1..1000"),
-    )
-    lid.finish()
-
-    trk = root.sub("tracker")
-    tracker = TrackerConfig(
-        particles=trk.get("particles", int, 4096, lambda v: 16 <= v <= 1 << 20,
-                          "must be 16..1048576"),
-        backend=trk.get("backend", str, "c", lambda v: v in ("c", "numpy", "warp"),
-                        "must be 'c', 'numpy' or 'warp'"),
-        seed=trk.get("seed", int, 0, lambda v: v >= 0, "must be >= 0"),
-    )
-    trk.finish()
-
-    mnt = root.sub("mount")
-    mount = MountConfig(**{k: mnt.get(k, float, 0.0) for k in ("x_m", "y_m", "z_m", "yaw_rad")})
-    mnt.finish()
-
+def _mavlink(root: Table) -> MavlinkConfig:
     mav = root.sub("mavlink")
-    endpoints = mav.get("endpoints", list, [])
+    endpoints = mav.get("endpoints", tuple, ())
     for i, url in enumerate(endpoints):
-        if not isinstance(url, str) or ":" not in url:
-            raise mav.error(f"endpoints[{i}]", f"expected 'udpout:HOST:PORT'-like, got {url!r}")
-    mavlink = MavlinkConfig(
-        endpoints=tuple(endpoints),
-        key_file=mav.path_value("key_file"),
-        system_id=mav.get("system_id", int, None, lambda v: 1 <= v <= 255, "must be 1..255"),
-        pose_out=mav.get("pose_out", str, None, lambda v: ":" in v, "must be an endpoint URL"),
-        fusion=mav.path_value("fusion"),
-        autopilot_type=mav.get("autopilot_type", str, "generic",
-                               lambda v: v in ("generic", "ardupilot", "px4"),
-                               "must be 'ardupilot', 'px4' or 'generic'"),
-        origin_lla=_origin_lla(mav),
-    )
+        try:
+            # the old udp: meant listen in the bus, which a publisher cannot: refused
+            parse_endpoint(url, ("udpout", "udpbcast", "mcast"), role="endpoint")
+        except ConfigError as exc:
+            raise mav.error(f"endpoints[{i}]", str(exc)) from None
+    fields = read_fields(mav, MavlinkConfig, {
+        "system_id": (lambda v: 1 <= v <= 255, "must be 1..255"),
+        "autopilot_type": (lambda v: v in ("generic", "ardupilot", "px4"),
+                           "must be 'ardupilot', 'px4' or 'generic'"),
+    }, skip=("endpoints", "origin_lla", "pose_out"), finish=False)
+    pose_out = mav.endpoint("pose_out", ("udpout", "tcp", "serial"), udp_means="udpout")
+    mavlink = MavlinkConfig(**fields, endpoints=endpoints, pose_out=pose_out,
+                            origin_lla=_origin_lla(mav))
     if mavlink.pose_out and mavlink.fusion is None:
         raise mav.error("pose_out", "needs fusion = \"swarm.toml\" (the anchors to fuse with)")
     mav.finish()
+    return mavlink
 
+
+def _odometry(root: Table, mavlink: MavlinkConfig) -> OdometryConfig:
     odo = root.sub("odometry")
-    odo_endpoint = odo.get("endpoint", str, None, lambda v: v.startswith("udpin:"),
-                           "must be 'udpin:HOST:PORT'")
-    odometry = OdometryConfig(
-        endpoint=odo_endpoint,
-        system_id=odo.get("system_id", int, 1 if odo_endpoint is None else _MISSING,
-                          lambda v: 1 <= v <= 255, "must be 1..255"),
-        component_id=odo.get("component_id", int, None, lambda v: 0 <= v <= 255,
-                             "must be 0..255"),
-        max_age_s=odo.get("max_age_s", float, 0.5, _positive, "must be > 0"),
-        signed=odo.get("signed", bool, None),
-    )
+    required = {} if "endpoint" not in odo.data else {"system_id": REQUIRED}
+    endpoint = odo.endpoint("endpoint", ("udpin",), udp_means="udpin")
+    odometry = OdometryConfig(endpoint=endpoint, **read_fields(
+        odo, OdometryConfig, _ODOMETRY_RULES, skip=("endpoint",), defaults=required,
+        finish=False))
     if odometry.signed and mavlink.key_file is None:
         raise odo.error("signed", "needs [mavlink] key_file (the key to check with)")
     odo.finish()
+    return odometry
 
-    nse = root.sub("noise")
-    noise = NoiseConfig(
-        range_table=nse.path_value("range_table"),
-        bearing_table=nse.path_value("bearing_table"),
-        paper_sensor=nse.get("paper_sensor", int, 1, lambda v: v in (1, 2), "must be 1 or 2"),
-    )
-    nse.finish()
 
-    ctl = root.sub("control")
-    control = ControlConfig(**{key: ctl.get(key, kind, getattr(DEFAULT_CONTROL, key), ok, why)
-                               for key, (kind, ok, why) in _CONTROL_RULES.items()})
-    ctl.finish()
-    colours = _colours(root.sub("colours"))
+def from_dict(data: dict, path: str | Path = "<unit config>", *, text: str | None = None
+              ) -> UnitConfig:
+    """Validate a parsed unit.toml; ``text`` (the file's text) lets errors name the line."""
+    path = Path(path)
+    root = Table(Source(path, text, UNIT_STYLE), data)
+
+    unit = root.sub("unit")
+    unit_id = unit.get("id", int, check=_unit_id, why="must be 1..254")
+    pair = _pair(unit)
+    radius = unit.get("landmark_radius_m", float, UnitConfig.landmark_radius_m, _positive,
+                      "must be > 0")
+    transition_dz = unit.get("transition_above_camera_m", float, None,
+                             lambda v: abs(v) < 5.0, "must be within +-5 m")
+    unit.finish()
+    peers = _peers(root, unit_id, pair)
+    camera = _camera(root)
+    servo = ServoConfig(**read_fields(root.sub("servo"), ServoConfig, _SERVO_RULES))
+    lidar = LidarConfig(**read_fields(root.sub("lidar"), LidarConfig, _lidar_rules()))
+    tracker = TrackerConfig(**read_fields(root.sub("tracker"), TrackerConfig, _TRACKER_RULES))
+    mount = MountConfig(**read_fields(root.sub("mount"), MountConfig))
+    mavlink = _mavlink(root)
+    odometry = _odometry(root, mavlink)
+    noise = NoiseConfig(**read_fields(root.sub("noise"), NoiseConfig, _NOISE_RULES))
+    control = ControlConfig(**read_fields(root.sub("control"), ControlConfig, _CONTROL_RULES))
+    colours_table = root.sub("colours")
+    colours = _colours(colours_table)
     known = set(NAMED) | set(colours)
-    for where, names in [("unit", pair)] + [(f"peers.{k}", v) for k, v in peers.items()]:
+    for where, names in [(("unit",), pair)] + [(("peers", str(k)), v) for k, v in peers.items()]:
         for side, name in zip(("top", "bottom"), names, strict=True):
             if name not in known:
-                raise ConfigError(f"{path}: [{where}] {side}: unknown colour {name!r}; define it "
-                                  f"in [colours] or use one of {sorted(NAMED)}")
+                raise Table(root.source, {}, where).error(
+                    side, f"unknown colour {name!r}; define it in [colours] or use one of "
+                          f"{sorted(NAMED)}")
     root.finish()
 
     return UnitConfig(path=path, unit_id=unit_id, pair=pair, peers=peers,

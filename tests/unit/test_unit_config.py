@@ -145,7 +145,7 @@ def test_colours_table_from_colloc_colours_calibrate(tmp_path):
     tracker = build_tracker(list(cfg.peers.values()), 256, "numpy", 0, colours=cfg.colours)
     assert [c.name for c in tracker.colours] == ["teal", "wine"]
     path.write_text(path.read_text().replace("teal = [86, 99]", "teal = [86, 999]"))
-    with pytest.raises(ConfigError, match=r"unit.toml: \[colours\] teal"):
+    with pytest.raises(ConfigError, match=r"unit.toml:12: \[colours\] teal"):
         unit_config.load(path)
     path.write_text(path.read_text().replace("teal = [86, 999]", "teal = [86, 99]")
                     .replace('top = "teal"', 'top = "pink"'))
