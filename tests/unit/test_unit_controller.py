@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -113,7 +114,7 @@ t_s = [0.0, 10.0]
 def test_a_vanished_target_is_marked_lost_then_recovered(scene):
     controller, clock = build_sim_unit(str(scene(ABSENT)), 1, stepped=True,
                                        tracker=StandinTracker(PAIRS))
-    controller.retry_lost_us = 1_000_000
+    controller.scheduler.retry_lost_us = 1_000_000
     early = _run(controller, clock, 300)  # 10 s: unit 3 is gone
     assert {o.target_id for o in early} == {2}  # the other target is still measured
     assert controller.counters["targets_lost"] >= 1
@@ -182,16 +183,16 @@ def test_scheduler_prefers_never_measured_then_uncertain_then_stale():
     for tid in (2, 3, 4):
         ctl.targets[tid].last_measured_us = 0
     ctl.targets[3].last_measured_us = None
-    assert ctl._choose(10_000_000) == 3  # never measured
+    assert ctl.scheduler.choose(10_000_000) == 3  # never measured
     ctl.targets[3].last_measured_us = 0
-    assert ctl._choose(10_000_000) == 4  # equally stale, most uncertain
+    assert ctl.scheduler.choose(10_000_000) == 4  # equally stale, most uncertain
     uncertain[4] = 0.0
     ctl.targets[2].last_measured_us = -5_000_000
-    assert ctl._choose(10_000_000) == 2  # least recently measured
-    ctl._last_visited = 2
-    assert ctl._choose(10_000_000) != 2  # cycle: not the same twice in a row
+    assert ctl.scheduler.choose(10_000_000) == 2  # least recently measured
+    ctl.scheduler.last_visited = 2
+    assert ctl.scheduler.choose(10_000_000) != 2  # cycle: not the same twice in a row
     ctl.targets[3].retry_after_us = ctl.targets[4].retry_after_us = 20_000_000
-    assert ctl._choose(10_000_000) == 2  # only one is ready
+    assert ctl.scheduler.choose(10_000_000) == 2  # only one is ready
 
 
 def test_no_target_in_view_sweeps_the_whole_range_then_gives_up():
@@ -248,20 +249,20 @@ def test_a_vanished_camera_is_reopened_at_most_once_per_interval():
 
 def test_encoder_angle_is_interpolated_to_the_capture_time():
     ctl = _controller({2: ("a", "b")})
-    ctl._angle_history.extend([(0, 0.0), (100, 1.0)])
+    ctl.encoder.history.extend([(0, 0.0), (100, 1.0)])
     ctl.servo.fail = True
-    ctl._angle_history.append((200, 3.0))
-    assert ctl._angle_at(50) == (pytest.approx(0.5), False)  # not fresh: aim only
-    assert ctl._interpolate(150) == pytest.approx(2.0)
-    assert ctl._interpolate(500) == pytest.approx(3.0)
+    ctl.encoder.history.append((200, 3.0))
+    assert ctl.encoder.angle_at(50) == (pytest.approx(0.5), False)  # not fresh: aim only
+    assert ctl.encoder.interpolate(150) == pytest.approx(2.0)
+    assert ctl.encoder.interpolate(500) == pytest.approx(3.0)
     # across the +-pi seam the interpolation goes the short way
-    ctl._angle_history.clear()
-    ctl._angle_history.extend([(0, 3.1), (100, -3.1)])
-    assert abs(ctl._interpolate(50)) == pytest.approx(math.pi, abs=1e-6)
+    ctl.encoder.history.clear()
+    ctl.encoder.history.extend([(0, 3.1), (100, -3.1)])
+    assert abs(ctl.encoder.interpolate(50)) == pytest.approx(math.pi, abs=1e-6)
     ctl.servo.fail = False
     ctl.servo.goal = 0.7
-    ctl._angle_history.clear()
-    assert ctl._angle_at(0) == (pytest.approx(0.7), True)
+    ctl.encoder.history.clear()
+    assert ctl.encoder.angle_at(0) == (pytest.approx(0.7), True)
 
 
 def test_bad_construction():
@@ -382,7 +383,7 @@ class _SeqLidar:
 
 def test_background_echoes_are_dropped_from_the_average():
     ctl, _ = _scripted_controller()
-    ctl.lidar_samples = 5
+    ctl.ranging.params = dataclasses.replace(ctl.ranging.params, lidar_samples=5)
     ctl.lidar = _SeqLidar([3.00, 3.01, 5.50, 3.005, 5.60])  # two readings off the wall behind
     obs = ctl._measure(ctl.targets[2], 0.0, 0)
     assert obs.range_m == pytest.approx(3.005)
@@ -406,14 +407,14 @@ def test_bearing_comes_from_the_landmarks_silhouette_not_the_particle_mean():
                          targets={2: ("blue", "yellow")},
                          intrinsics=(100.0, 100.0, 100.0, 60.0), clock=lambda: 0)
     off_axis = Detection(True, 108.3, 60.0, 1.0, 12.0, 0.2)  # particles settled left of centre
-    axis, width = ctl._silhouette(image, 2, off_axis)
+    axis, width = ctl.screen.silhouette(tracker, image, 2, off_axis)
     assert axis == pytest.approx(120.0) and width == 40.0  # pixels [100, 140)
     nowhere = Detection(True, 20.0, 60.0, 1.0, 12.0, 0.2)  # no colour run there: keep u
-    axis, unconfirmed = ctl._silhouette(image, 2, nowhere)
+    axis, unconfirmed = ctl.screen.silhouette(tracker, image, 2, nowhere)
     assert axis == pytest.approx(20.0) and math.isnan(unconfirmed)
     # 40 px wide at fx = 100 px: a 53 mm landmark 0.27 m away, not 3 m
-    assert ctl._consistency(0.27, 60.0, width, []) is None
-    assert ctl._consistency(3.0, 60.0, width, []) == "size_mismatch"
+    assert ctl.ranging.consistency(0.27, 60.0, width, []) is None
+    assert ctl.ranging.consistency(3.0, 60.0, width, []) == "size_mismatch"
 
 
 def test_searching_switches_to_a_due_target_in_view():
@@ -427,3 +428,22 @@ def test_searching_switches_to_a_due_target_in_view():
     ctl._reset_visit(0)
     ctl.step()
     assert ctl.current == 2 and ctl.counters["switches"] == 1
+
+
+def test_track_state_is_the_dialects_enum():
+    """The unit's TrackState and the dialect's COLLOC_TRACK_STATE are one set of values."""
+    import xml.etree.ElementTree as ET
+    from pathlib import Path
+
+    import colloc.mavlink
+    from colloc.base.types import TrackState
+
+    xml = Path(colloc.mavlink.__file__).with_name("colloc.xml")
+    enum = ET.parse(xml).find(".//enum[@name='COLLOC_TRACK_STATE']")
+    dialect = {e.get("name").removeprefix("COLLOC_TRACK_STATE_"): int(e.get("value"))
+               for e in enum.findall("entry")}
+    assert dialect == {s.name: s.value for s in TrackState}
+    ctl = _controller({2: ("a", "b")})
+    assert ctl.status()["state"] == TrackState.IDLE
+    ctl.step()  # the blank camera shows nothing: searching
+    assert ctl.mode is TrackState.SEARCH and ctl.status()["state"] == 1
