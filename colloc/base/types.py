@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from enum import IntEnum
 
 import numpy as np
 
@@ -22,6 +23,18 @@ def wrap_angle(angle_rad):
     if np.ndim(wrapped) == 0:
         return float(wrapped)
     return wrapped
+
+
+class TrackState(IntEnum):
+    """What a unit's controller is doing: the values of the MAVLink dialect's
+    COLLOC_TRACK_STATE (colloc/mavlink/colloc.xml; a test holds the two equal), here so the
+    unit loop and the protocol layer share one definition."""
+
+    IDLE = 0  # not started
+    SEARCH = 1  # sweeping the servo, the target not in view
+    TRACK = 2  # the target in view: aiming and ranging
+    LOST = 3  # the target not found on a full sweep
+    FAULT = 4  # a device fault stops measurement
 
 
 @dataclass(frozen=True, slots=True)
