@@ -39,8 +39,11 @@ Modes, each scored against Vicon ground truth of the observed robot:
   ``first-half`` (held out only) they are characterised on their own first-half Vicon, a
   calibration session before the scored half.
 Filtered and anchored print their covariance consistency (NEES against Vicon), per robot too.
-With ``--landmarks`` the filtered and anchored modes also fuse the robots' sightings of the
-fixed landmarks (static anchors): no longer robot-to-robot only, reported separately.
+With ``--landmarks`` two more modes, ``filtered_landmarks`` and ``anchored_landmarks``, are the
+same filters also fusing the robots' own sightings of the 15 fixed landmarks (static anchors at
+their surveyed positions, the cameras modelled as in the other modes): no longer robot-to-robot
+only, so reported beside the robot-to-robot rows, never in their place. The landmarks of the
+scored half are used as sightings there, as a deployed robot would; their Vicon never is.
 
 Coverage (filtered, anchored): on a fixed output grid (``--grid-hz``, from the first to the last
 ground-truth sample of each estimated robot, gaps > 0.5 s of truth excluded), the share of grid
@@ -381,8 +384,9 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
     first half, a calibration session before the scored half; ``"anchors"`` (the in-sample
     default, the only choice there) from the anchors' sensors alone, the estimated robots'
     cameras given the fleet model and the odometry rates of the anchors' Creates.
-    ``landmarks``: also fuse the robots' measurements of the fixed landmarks (static anchors)
-    in the filtered and anchored modes (individual/collaborative never use them).
+    ``landmarks``: also run the filtered and anchored modes fusing the robots' measurements of
+    the fixed landmarks (static anchors) too, as the extra modes ``filtered_landmarks`` and
+    ``anchored_landmarks`` (the four robot-to-robot modes never use them).
     ``correlated``: give the engine the error correlation characterised from the landmarks
     (``characterise_correlation``); False treats successive measurements as independent.
     ``calibrate_time``: correct the measurement stamps by ``characterise_latency`` first.
@@ -439,13 +443,17 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
         "collaborative": _stats(col_s[0], _point_coverage(ds, col_s[2], col_s[3], observed, hz,
                                                           window_s, t_from)),
     }
-    filtered, counters_f = {}, {}
-    for rid in observed:
-        others = set(ds.robots) - {rid}
-        tr, cnt = run_engine(ds, obs, others, [rid], motion, hz, lm_obs, config)
-        filtered.update(tr)
-        for k, v in cnt.items():
-            counters_f[k] = counters_f.get(k, 0) + v
+    def filter_each(lm):
+        tracks, counters = {}, {}
+        for rid in observed:
+            others = set(ds.robots) - {rid}
+            tr, cnt = run_engine(ds, obs, others, [rid], motion, hz, lm, config)
+            tracks.update(tr)
+            for k, v in cnt.items():
+                counters[k] = counters.get(k, 0) + v
+        return tracks, counters
+
+    filtered, counters_f = filter_each(())
     filtered_s = _from(filtered, t_from)
     summary["filtered"] = _score_tracks(ds, filtered_s, False)
     estimated = [r for r in ds.robots if r not in anchor_set]
@@ -458,12 +466,22 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
     else:
         ds_a, rmodel_a, config_a, obs_a, lm_a, scales_a = ds, rmodel, config, obs, lm_obs, \
             scales
-    anchored, counters_a = run_engine(ds_a, obs_a, anchor_set, estimated, motion, hz, lm_a,
+    anchored, counters_a = run_engine(ds_a, obs_a, anchor_set, estimated, motion, hz, (),
                                       config_a)
     anchored_s = _from(anchored, t_from)
     summary["anchored"] = _score_tracks(ds, anchored_s, True)
-    cons = {"filtered": consistency(ds, filtered_s), "anchored": consistency(ds, anchored_s)}
-    for mode, tracks in (("filtered", filtered_s), ("anchored", anchored_s)):
+    scored = {"filtered": filtered_s, "anchored": anchored_s}
+    counters = {"filtered": counters_f, "anchored": counters_a}
+    if landmarks:
+        tr_fl, counters["filtered_landmarks"] = filter_each(lm_obs)
+        tr_al, counters["anchored_landmarks"] = run_engine(ds_a, obs_a, anchor_set, estimated,
+                                                           motion, hz, lm_a, config_a)
+        scored["filtered_landmarks"] = _from(tr_fl, t_from)
+        scored["anchored_landmarks"] = _from(tr_al, t_from)
+        summary["filtered_landmarks"] = _score_tracks(ds, scored["filtered_landmarks"], False)
+        summary["anchored_landmarks"] = _score_tracks(ds, scored["anchored_landmarks"], True)
+    cons = {mode: consistency(ds, tracks) for mode, tracks in scored.items()}
+    for mode, tracks in scored.items():
         summary[mode]["nees_mean"] = cons[mode]["nees_mean"]
         summary[mode]["per_robot"] = {
             str(rid): {**_score_tracks(ds, {rid: tr}, False),
@@ -479,7 +497,7 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
                "anchored_calibration": anchored_calibration, "anchored_range_model": rmodel_a,
                "anchored_config": config_a, "odometry_scales": scales,
                "anchored_odometry_scales": scales_a,
-               "counters": {"filtered": counters_f, "anchored": counters_a}}
+               "counters": counters}
     return summary, details
 
 
@@ -569,8 +587,9 @@ def main(argv: list[str] | None = None) -> int:
                              "half (held-out default) or from the anchors' sensors alone "
                              "(fleet camera model; the in-sample default)")
     parser.add_argument("--landmarks", action="store_true",
-                        help="also fuse robot-to-fixed-landmark measurements (static anchors) in "
-                             "the filtered and anchored modes")
+                        help="also report filtered_landmarks and anchored_landmarks: the "
+                             "filters also fusing the robots' sightings of the fixed landmarks "
+                             "(static anchors), beside the robot-to-robot rows")
     args = parser.parse_args(argv)
     if not (args.grid_hz > 0 and math.isfinite(args.grid_hz) and args.window > 0):
         raise ConfigError("--grid-hz and --window must be > 0")
@@ -643,10 +662,13 @@ def print_report(summary: dict, details: dict, title: str) -> None:
         print("engine options characterised (error correlation from landmarks, odometry "
               "error rates against Vicon): "
               + ", ".join(f"{k}={v}" for k, v in details["config"].items()))
-    print(f"{'mode':<14}{'count':>7}{'median_m':>10}{'p95_m':>9}{'max_m':>9}{'coverage':>10}")
-    for mode in ("individual", "collaborative", "filtered", "anchored"):
+    print(f"{'mode':<19}{'count':>7}{'median_m':>10}{'p95_m':>9}{'max_m':>9}{'coverage':>10}")
+    for mode in ("individual", "collaborative", "filtered", "anchored", "filtered_landmarks",
+                 "anchored_landmarks"):
+        if mode not in summary:
+            continue
         s = summary[mode]
-        print(f"{mode:<14}{s['count']:>7}{_f(s['median_m']):>10}{_f(s['p95_m']):>9}"
+        print(f"{mode:<19}{s['count']:>7}{_f(s['median_m']):>10}{_f(s['p95_m']):>9}"
               f"{_f(s['max_m']):>9}{_f(s['coverage']):>10}"
               + (f"   heading median {_f(s['heading_median_rad'])} rad"
                  if "heading_median_rad" in s else ""))
@@ -654,7 +676,7 @@ def print_report(summary: dict, details: dict, title: str) -> None:
         if c["nees_mean"] is not None:
             print(f"{mode} consistency vs Vicon: mean NEES {c['nees_mean']:.2f} (2 when honest), "
                   f"{100 * c['within_95']:.1f} % inside the 95 % bound")
-    for mode in ("filtered", "anchored"):
+    for mode in details["consistency"]:
         print(f"{mode} per robot: " + "; ".join(
             f"{rid}: median {_f(r['median_m'])} p95 {_f(r['p95_m'])} cov {_f(r['coverage'])} "
             f"NEES {_f(r['nees_mean'])}" for rid, r in summary[mode]["per_robot"].items()))

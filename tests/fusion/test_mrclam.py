@@ -112,6 +112,7 @@ KEYS = {"count", "median_m", "p95_m", "max_m", "coverage"}
 
 def test_json_shape_and_plots(report):
     summary, plots = report
+    # robot-to-robot only: the landmark modes appear with --landmarks alone
     assert set(summary) == {"individual", "collaborative", "filtered", "anchored", "setup"}
     assert summary["setup"] == {"holdout": True, "scored_from_s": pytest.approx(450, abs=5),
                                 "anchors": [1, 2], "anchored_calibration": "anchors"}
@@ -397,3 +398,32 @@ def test_filtered_covariance_is_about_honest_on_real_data(in_sample):
 def test_in_sample_refuses_first_half_calibration():
     with pytest.raises(ConfigError, match="anchors"):
         evaluate.evaluate(DATA, holdout=False, anchored_calibration="first-half")
+
+
+def test_landmark_sightings_place_a_robot_nobody_sees():
+    """``--landmarks``' fusion (run_engine with landmark_obs): a robot that no other robot sees
+    and that sees no robot is placed, within a few cm, from its own sightings of fixed landmarks
+    (static anchors at their surveyed positions) alone; without them it stays unplaced."""
+    rng = np.random.default_rng(7)
+    pose = (1.0, 1.5, 0.3)
+    lms = {6: (3.0, 1.0), 7: (2.5, 3.5), 8: (0.0, 3.0)}
+    t = np.arange(0, 10_000_001, 100_000, dtype=np.int64)
+    traj = mrclam.Trajectory(t, np.tile(pose[:2], (len(t), 1)), np.full(len(t), pose[2]))
+    far = mrclam.Trajectory(t, np.tile([9.0, 9.0], (len(t), 1)), np.zeros(len(t)))
+    none = mrclam.Measurements(*(np.zeros(0, dtype=np.int64),) * 2, np.zeros(0), np.zeros(0))
+    ds = mrclam.Dataset(Path("."), 0.0, (1, 2), {1: traj, 2: far}, {1: none, 2: none}, {}, lms)
+    sr, sb = 0.02, 0.01
+    lm_obs = []
+    for k, tk in enumerate(t[::2].tolist()):
+        lid = 6 + k % 3
+        dx, dy = lms[lid][0] - pose[0], lms[lid][1] - pose[1]
+        lm_obs.append(evaluate.Observation(
+            1, lid, tk, float(np.hypot(dx, dy) + rng.normal(0, sr)),
+            float(wrap_angle(np.arctan2(dy, dx) - pose[2] + rng.normal(0, sb))), sr**2, sb**2))
+    with_lm, _ = evaluate.run_engine(ds, [], {2}, [1], "cv", 2.0, lm_obs)
+    grid, xy, _, valid, _ = with_lm[1]
+    assert valid[grid >= 5_000_000].all()
+    err = np.hypot(*(xy[valid] - pose[:2]).T)
+    assert np.median(err) < 0.04 and err.max() < 0.1  # 2 cm / 10 mrad at 2-3 m, a CV filter
+    without, _ = evaluate.run_engine(ds, [], {2}, [1], "cv", 2.0, ())
+    assert not without[1][3].any()
