@@ -93,6 +93,8 @@ def build_hardware_unit(config, *, i2c_bus=None):
     return controller, publisher
 
 
+# nine parameters: the scenario, the unit and the seed say what to build; the keywords are
+# the tracker's (particles, backend or a ready one), the clock's and the peers to measure
 def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, stepped: bool = False,
                    particles: int = 4096, backend: str = "c", tracker=None,
                    targets: Sequence[int] | None = None, epoch_us: int | None = None):
@@ -178,8 +180,7 @@ def build_local_fusion(unit_id: int, pose_out: str, fusion_path, key: bytes | No
     return Hub(cfg, engine=engine, key=key, out=None)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``colloc-unit --config unit.toml`` or ``colloc-unit --sim SCENARIO --id K``."""
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="colloc-unit", description=__doc__.splitlines()[0])
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--config", help="unit.toml (real hardware)")
@@ -202,77 +203,103 @@ def main(argv: list[str] | None = None) -> int:
                         help="with --sim: fuse on this unit and stream its pose there")
     parser.add_argument("--fusion", metavar="SWARM.toml",
                         help="with --pose-out: anchors and fusion options")
-    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    return parser
+
+
+def _build_from_config(path):
+    """(controller, publisher, fusion node or None) for ``--config unit.toml``."""
+    from colloc.mavlink.keys import load_key
+    from colloc.unit import config as unit_config
+
+    cfg = unit_config.load(path)  # once: the devices and fusion both read it
+    controller, publisher = build_hardware_unit(cfg)
     fusion_node = None
+    if cfg.mavlink.pose_out:
+        m = cfg.mount
+        fusion_node = build_local_fusion(
+            cfg.unit_id, cfg.mavlink.pose_out, cfg.mavlink.fusion,
+            load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None,
+            (m.x_m, m.y_m, m.z_m), m.yaw_rad, cfg.mavlink.autopilot_type,
+            cfg.mavlink.origin_lla)
+    return controller, publisher, fusion_node
+
+
+def _build_sim(args, parser):
+    """(controller, publisher, fusion node or None) for ``--sim``, or None: a passive unit."""
+    if args.id is None:
+        parser.error("--sim needs --id")
+    from colloc.mavlink.keys import load_key
+    from colloc.sim import scenario as scenario_mod
+    from colloc.transport.bus import ObservationPublisher
+
+    if scenario_mod.load(args.sim).unit(args.id).passive:
+        print(f"unit {args.id}: passive in {args.sim} (a landmark only), nothing to do")
+        return None
+    controller, _ = build_sim_unit(args.sim, args.id, args.seed,
+                                   particles=args.particles, backend=args.backend,
+                                   epoch_us=args.epoch_us)
+    key = load_key(args.key) if args.key else None
+    publisher = ObservationPublisher(args.endpoint or None, key, args.id)
+    fusion_node = None
+    if args.pose_out:
+        if not args.fusion:
+            parser.error("--pose-out needs --fusion SWARM.toml")
+        fusion_node = build_local_fusion(args.id, args.pose_out, args.fusion, key)
+    return controller, publisher, fusion_node
+
+
+def _serve(controller: UnitController, publisher, fusion_node, duration_s: float,
+           status_every_s: float) -> None:
+    """Step the unit until ``duration_s`` (0: until interrupted or the camera's stream ends),
+    publishing its observations, odometry (20 Hz) and health (1 Hz)."""
+    start = time.monotonic()
+    next_status = start + status_every_s
+    next_health, last = start + 1.0, (start, 0, 0)
+    next_odometry = start
+    while not duration_s or time.monotonic() - start < duration_s:
+        try:
+            for obs in controller.step():
+                publisher.send(obs)
+        except EndOfStream:
+            break
+        if fusion_node is not None:
+            fusion_node.step(0.0)
+        if controller.wheel_odometry is not None and time.monotonic() >= next_odometry:
+            next_odometry += 0.05  # 20 Hz, for fusion nodes with the odometry motion model
+            sample = controller.wheel_odometry()
+            if sample is not None:  # None: the robot base is quiet (counted as stale)
+                publisher.send_odometry(*sample)
+        now = time.monotonic()
+        if now >= next_health:  # COLLOC_UNIT_STATUS at 1 Hz, with rates since the last
+            health = controller.status()
+            dt = max(1e-6, now - last[0])
+            publisher.send_status(frame_rate_hz=(health["frames"] - last[1]) / dt,
+                                  obs_rate_hz=(health["observations"] - last[2]) / dt,
+                                  **health)
+            next_health, last = now + 1.0, (now, health["frames"], health["observations"])
+        ending = duration_s and time.monotonic() - start >= duration_s
+        if status_every_s and time.monotonic() >= next_status and not ending:
+            next_status += status_every_s
+            print(_summary(controller), flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``colloc-unit --config unit.toml`` or ``colloc-unit --sim SCENARIO --id K``."""
+    parser = _parser()
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        if args.config:
-            from colloc.mavlink.keys import load_key
-            from colloc.unit import config as unit_config
-
-            cfg = unit_config.load(args.config)  # once: the devices and fusion both read it
-            controller, publisher = build_hardware_unit(cfg)
-            if cfg.mavlink.pose_out:
-                m = cfg.mount
-                fusion_node = build_local_fusion(
-                    cfg.unit_id, cfg.mavlink.pose_out, cfg.mavlink.fusion,
-                    load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None,
-                    (m.x_m, m.y_m, m.z_m), m.yaw_rad, cfg.mavlink.autopilot_type,
-                    cfg.mavlink.origin_lla)
-        else:
-            if args.id is None:
-                parser.error("--sim needs --id")
-            from colloc.mavlink.keys import load_key
-            from colloc.sim import scenario as scenario_mod
-            from colloc.transport.bus import ObservationPublisher
-
-            if scenario_mod.load(args.sim).unit(args.id).passive:
-                print(f"unit {args.id}: passive in {args.sim} (a landmark only), nothing to do")
-                return 0
-            controller, _ = build_sim_unit(args.sim, args.id, args.seed,
-                                           particles=args.particles, backend=args.backend,
-                                           epoch_us=args.epoch_us)
-            key = load_key(args.key) if args.key else None
-            publisher = ObservationPublisher(args.endpoint or None, key, args.id)
-            if args.pose_out:
-                if not args.fusion:
-                    parser.error("--pose-out needs --fusion SWARM.toml")
-                fusion_node = build_local_fusion(args.id, args.pose_out, args.fusion, key)
+        built = _build_from_config(args.config) if args.config else _build_sim(args, parser)
     except CollocError as exc:
         print(f"colloc-unit: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
+    if built is None:
+        return 0
+    controller, publisher, fusion_node = built
     from colloc.view.unit_view import attach_from_env  # no rerun import unless asked for
 
     attach_from_env(controller, controller.unit_id)  # $COLLOC_VIEW_URL: camera in the live view
-    start = time.monotonic()
-    next_status = start + args.status_every
-    next_health, last = start + 1.0, (start, 0, 0)
-    next_odometry = start
     try:
-        while not args.duration or time.monotonic() - start < args.duration:
-            try:
-                for obs in controller.step():
-                    publisher.send(obs)
-            except EndOfStream:
-                break
-            if fusion_node is not None:
-                fusion_node.step(0.0)
-            if controller.wheel_odometry is not None and time.monotonic() >= next_odometry:
-                next_odometry += 0.05  # 20 Hz, for fusion nodes with the odometry motion model
-                sample = controller.wheel_odometry()
-                if sample is not None:  # None: the robot base is quiet (counted as stale)
-                    publisher.send_odometry(*sample)
-            now = time.monotonic()
-            if now >= next_health:  # COLLOC_UNIT_STATUS at 1 Hz, with rates since the last
-                health = controller.status()
-                dt = max(1e-6, now - last[0])
-                publisher.send_status(frame_rate_hz=(health["frames"] - last[1]) / dt,
-                                      obs_rate_hz=(health["observations"] - last[2]) / dt,
-                                      **health)
-                next_health, last = now + 1.0, (now, health["frames"], health["observations"])
-            ending = args.duration and time.monotonic() - start >= args.duration
-            if args.status_every and time.monotonic() >= next_status and not ending:
-                next_status += args.status_every
-                print(_summary(controller), flush=True)
+        _serve(controller, publisher, fusion_node, args.duration, args.status_every)
     except KeyboardInterrupt:
         pass
     finally:
