@@ -28,8 +28,8 @@ from colloc.base.noise import PAPER_BEARING, PAPER_RANGE, NoiseTable
 from colloc.base.types import Observation, TrackState, unix_us, wrap_angle
 from colloc.drivers.camera import EndOfStream, FrameMonitor
 from colloc.drivers.interfaces import FrameSource, PanServo, Rangefinder
-from colloc.unit.acquire import SWEEP_LIMIT_RAD, Screen, Search
-from colloc.unit.aim import SERVO_LIMIT_RAD, Aim, ServoPort
+from colloc.unit.acquire import Screen, Search
+from colloc.unit.aim import Aim, ServoPort
 from colloc.unit.encoder import Encoder, pinhole
 from colloc.unit.params import DEFAULT_CONTROL as _CTL
 from colloc.unit.params import (
@@ -44,8 +44,8 @@ from colloc.unit.params import (
 from colloc.unit.ranging import Ranged, RangeValidator
 from colloc.unit.targets import TargetScheduler, TargetState
 
-__all__ = ["REJECTIONS_TO_IGNORE", "SERVO_LIMIT_RAD", "SWEEP_LIMIT_RAD", "TargetState",
-           "TrackState", "UnitController", "build_tracker", "unit_pf_params"]
+__all__ = ["REJECTIONS_TO_IGNORE", "TargetState", "TrackState", "UnitController",
+           "build_tracker", "unit_pf_params"]
 
 REJECTIONS_TO_IGNORE = ScreenParams.rejections_to_ignore
 _SCH, _SCR, _RNG, _ENC, _CAM = (SchedulerParams, ScreenParams, RangeParams, EncoderParams,

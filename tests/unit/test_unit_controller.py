@@ -447,3 +447,26 @@ def test_track_state_is_the_dialects_enum():
     assert ctl.status()["state"] == TrackState.IDLE
     ctl.step()  # the blank camera shows nothing: searching
     assert ctl.mode is TrackState.SEARCH and ctl.status()["state"] == 1
+
+
+def test_each_part_gets_its_parameters_with_the_defaults_written_once():
+    """The facade's keywords default to the parts' dataclass fields, and reach those parts."""
+    import inspect
+
+    from colloc.unit import params
+
+    kw = inspect.signature(UnitController).parameters
+    parts = (params.SchedulerParams, params.ScreenParams, params.SearchParams,
+             params.AimParams, params.RangeParams, params.EncoderParams, params.CameraParams)
+    for cls in parts:
+        for f in dataclasses.fields(cls):
+            if f.name in kw:
+                assert kw[f.name].default == f.default, (cls.__name__, f.name)
+    ctl = _controller({2: ("a", "b")}, sweep_step_rad=0.25, lidar_samples=4, memory_s=1.5,
+                      centre_tolerance_rad=0.002, dither_rad=0.0, reacquire_after_s=2.0)
+    assert ctl.search.params.sweep_step_rad == 0.25
+    assert ctl.ranging.params.lidar_samples == 4
+    assert ctl.scheduler.memory_us == 1_500_000
+    assert ctl.aim.tolerance(None) == 0.002
+    assert ctl.encoder.params.dither_rad == 0.0
+    assert ctl.screen.reacquire_us == 2_000_000
