@@ -215,11 +215,13 @@ def _gt_pose(ds, rid: int, t_us: int) -> PoseEstimate | None:
 
 
 def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[int], motion: str,
-               hz: float, landmark_obs: list[Observation] = (), config: dict | None = None):
+               hz: float, landmark_obs: list[Observation] = (), config: dict | None = None,
+               grids: dict | None = None):
     """Replay observations (and odometry) through one FusionEngine in time order; query every
     estimated robot on its grid. Anchor poses come from truth at each observation's time.
     ``landmark_obs`` (robot -> fixed landmark) are fused with the landmarks as static anchors.
     ``config``: further FusionEngine options (e.g. the characterised error correlation).
+    ``grids``: {rid: increasing query times (M,)} instead of each robot's ``hz`` grid.
 
     Returns {rid: (grid_t (M,), est_xy (M, 2), est_phi (M,), valid (M,) bool, est_cov_xy
     (M, 2, 2))} and counters."""
@@ -241,11 +243,11 @@ def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[in
             events += [(t, 0, 1, (rid, v, w)) for t, v, w in
                        zip(od.t_us.tolist(), od.v_mps.tolist(), od.omega_radps.tolist(),
                            strict=True)]
-    grids = {}
+    grids = dict(grids or {})
     for rid in estimated:
-        grid, _ = _grid(ds, rid, hz)
-        grids[rid] = grid
-        events += [(t, 1, 2, (rid, i)) for i, t in enumerate(grid.tolist())]
+        if rid not in grids:
+            grids[rid], _ = _grid(ds, rid, hz)
+        events += [(t, 1, 2, (rid, i)) for i, t in enumerate(grids[rid].tolist())]
     events.sort(key=lambda e: (e[0], e[1], e[2]))
     out = {rid: (grids[rid], np.full((len(grids[rid]), 2), np.nan),
                  np.full(len(grids[rid]), np.nan), np.zeros(len(grids[rid]), bool),
@@ -273,6 +275,54 @@ def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[in
                 out[rid][3][i] = True
                 out[rid][4][i] = np.asarray(est.cov)[:2, :2]
     return out, dict(eng.counters)
+
+
+def reverse_dataset(ds: mrclam.Dataset) -> tuple[mrclam.Dataset, int]:
+    """The recording played backwards, for the backward pass of ``smoothed``: t' = T - t with
+    T the last stamp of any input. Poses keep their heading (the robot reverses along its
+    path); a zero-order-hold odometry sample (v, w) held over [t_i, t_i+1) becomes (-v, -w)
+    held from T - t_i+1 (the last sample, of unknown length, is dropped). Returns (ds', T)."""
+    t_end = max([int(g.t_us[-1]) for g in ds.groundtruth.values()]
+                + [int(m.t_us[-1]) for m in ds.measurements.values() if len(m.t_us)]
+                + [int(o.t_us[-1]) for o in ds.odometry.values() if len(o.t_us)])
+    gts = {r: mrclam.Trajectory(t_end - g.t_us[::-1], g.xy_m[::-1].copy(), g.phi_rad[::-1].copy())
+           for r, g in ds.groundtruth.items()}
+    meas = {r: mrclam.Measurements(t_end - m.t_us[::-1], m.target[::-1].copy(),
+                                   m.range_m[::-1].copy(), m.bearing_rad[::-1].copy())
+            for r, m in ds.measurements.items()}
+    odo = {r: mrclam.Odometry(t_end - o.t_us[1:][::-1], -o.v_mps[:-1][::-1],
+                              -o.omega_radps[:-1][::-1])
+           for r, o in ds.odometry.items()}
+    return dataclasses.replace(ds, groundtruth=gts, measurements=meas, odometry=odo), t_end
+
+
+def two_filter_smooth(fwd: dict, bwd: dict, t_end: int) -> dict:
+    """Combine a forward pass with a backward pass (``reverse_dataset``; its grid times are
+    t_end - t) by information fusion of the positions: at grid time t the forward estimate
+    holds the measurements up to t, the backward one those after t, so none counts twice.
+    Valid where either pass is; where only one is, that one; where the two disagree beyond
+    their covariances (a pass restarted on a mis-read), the forward one. Heading: forward's."""
+    out = {}
+    for rid, (grid, xy, phi, valid, cov) in fwd.items():
+        bg, bxy, _, bvalid, bcov = bwd[rid]
+        if not np.array_equal(t_end - bg[::-1], grid):
+            raise ValueError("two_filter_smooth: the backward pass must query the forward grid")
+        j = np.arange(len(grid))[::-1]  # forward index i <-> backward index len - 1 - i
+        xy2, cov2, valid2 = xy.copy(), cov.copy(), valid.copy()
+        for i in np.flatnonzero(bvalid[j]):
+            k = j[i]
+            if valid[i]:
+                d = xy[i] - bxy[k]
+                if d @ np.linalg.solve(cov[i] + bcov[k], d) > 13.82:
+                    continue  # the passes disagree (chi2 2 dof, 99.9 %): one is wrong, keep
+                    # the causal one
+                pf, pb = np.linalg.inv(cov[i]), np.linalg.inv(bcov[k])
+                c = np.linalg.inv(pf + pb)
+                xy2[i], cov2[i] = c @ (pf @ xy[i] + pb @ bxy[k]), c
+            else:
+                xy2[i], cov2[i], valid2[i] = bxy[k], bcov[k], True
+        out[rid] = (grid, xy2, phi, valid2, cov2)
+    return out
 
 
 def _from(tracks: dict, t_from: int) -> dict:
@@ -371,7 +421,8 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
              anchors=(1, 2), robots=None, landmarks: bool = False, correlated: bool = True,
              calibrate_time: bool = False, range_calibration: bool = True,
              holdout: bool = True, odometry_lag: bool = True, odometry_noise: bool = True,
-             anchored_calibration: str | None = None, odometry_scale: bool = False):
+             anchored_calibration: str | None = None, odometry_scale: bool = False,
+             smoothed: bool = False):
     """All four modes on one MRCLAM folder. Returns (summary dict, details for plots).
 
     ``holdout`` (default): characterise everything (latency, range model, noise, correlation,
@@ -397,6 +448,9 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
     ``odometry_scale``: correct each robot's odometry speed and yaw rate by the scale factors
     of ``characterise_odometry_scale`` (motion "odometry" only; off by default: on Dataset 6
     it lowers the yaw-rate error rate but not the held-out filtered error, see the README).
+    ``smoothed``: also report ``filtered_smoothed``, the filtered mode as an offline two-filter
+    smoother (``reverse_dataset``, ``two_filter_smooth``): each grid time also gets the
+    measurements after it. Not causal, so never in the filtered row's place.
     ``odometry_noise``: give the engine the odometry error rates of
     ``characterise_odometry_noise`` (motion "odometry" only; False: the engine's defaults)."""
     if anchored_calibration is None:
@@ -472,6 +526,18 @@ def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float =
     summary["anchored"] = _score_tracks(ds, anchored_s, True)
     scored = {"filtered": filtered_s, "anchored": anchored_s}
     counters = {"filtered": counters_f, "anchored": counters_a}
+    if smoothed:
+        ds_r, t_rev = reverse_dataset(ds)
+        obs_r = robot_observations(ds_r, per_observer, range_model=rmodel)
+        bwd, counters["filtered_backward"] = {}, {}
+        for rid in observed:
+            tr, cnt = run_engine(ds_r, obs_r, set(ds.robots) - {rid}, [rid], motion, hz, (),
+                                 config, grids={rid: t_rev - filtered[rid][0][::-1]})
+            bwd.update(tr)
+            for k, v in cnt.items():
+                counters["filtered_backward"][k] = counters["filtered_backward"].get(k, 0) + v
+        scored["filtered_smoothed"] = _from(two_filter_smooth(filtered, bwd, t_rev), t_from)
+        summary["filtered_smoothed"] = _score_tracks(ds, scored["filtered_smoothed"], False)
     if landmarks:
         tr_fl, counters["filtered_landmarks"] = filter_each(lm_obs)
         tr_al, counters["anchored_landmarks"] = run_engine(ds_a, obs_a, anchor_set, estimated,
@@ -590,6 +656,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="also report filtered_landmarks and anchored_landmarks: the "
                              "filters also fusing the robots' sightings of the fixed landmarks "
                              "(static anchors), beside the robot-to-robot rows")
+    parser.add_argument("--smoothed", action="store_true",
+                        help="also report filtered_smoothed: the filtered mode as an offline "
+                             "two-filter smoother (not causal; beside the filtered row)")
     args = parser.parse_args(argv)
     if not (args.grid_hz > 0 and math.isfinite(args.grid_hz) and args.window > 0):
         raise ConfigError("--grid-hz and --window must be > 0")
@@ -605,7 +674,7 @@ def main(argv: list[str] | None = None) -> int:
                                 anchored_calibration=args.anchored_calibration,
                                 odometry_lag=not args.raw_odometry_time,
                                 odometry_noise=not args.default_odometry_noise,
-                                odometry_scale=args.odometry_scale)
+                                odometry_scale=args.odometry_scale, smoothed=args.smoothed)
     if args.plots:
         for p in _plots(details, args.plots):
             print(f"wrote {p}", file=sys.stderr)
@@ -663,8 +732,8 @@ def print_report(summary: dict, details: dict, title: str) -> None:
               "error rates against Vicon): "
               + ", ".join(f"{k}={v}" for k, v in details["config"].items()))
     print(f"{'mode':<19}{'count':>7}{'median_m':>10}{'p95_m':>9}{'max_m':>9}{'coverage':>10}")
-    for mode in ("individual", "collaborative", "filtered", "anchored", "filtered_landmarks",
-                 "anchored_landmarks"):
+    for mode in ("individual", "collaborative", "filtered", "anchored", "filtered_smoothed",
+                 "filtered_landmarks", "anchored_landmarks"):
         if mode not in summary:
             continue
         s = summary[mode]

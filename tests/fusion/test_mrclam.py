@@ -427,3 +427,46 @@ def test_landmark_sightings_place_a_robot_nobody_sees():
     assert np.median(err) < 0.04 and err.max() < 0.1  # 2 cm / 10 mrad at 2-3 m, a CV filter
     without, _ = evaluate.run_engine(ds, [], {2}, [1], "cv", 2.0, ())
     assert not without[1][3].any()
+
+
+def test_reverse_dataset_plays_the_recording_backwards():
+    """The smoother's backward pass: stamps t' = T - t in increasing order, the same poses, and
+    each zero-order-hold odometry sample negated and held over the mirrored interval."""
+    t = np.array([0, 1_000_000, 3_000_000], dtype=np.int64)
+    traj = mrclam.Trajectory(t, np.array([[0.0, 0.0], [0.5, 0.0], [1.5, 0.0]]),
+                             np.array([0.0, 0.1, 0.2]))
+    meas = mrclam.Measurements(np.array([500_000, 2_000_000]), np.array([2, 6]),
+                               np.array([1.0, 2.0]), np.array([0.1, -0.2]))
+    odo = mrclam.Odometry(t, np.array([0.5, 0.5, 0.0]), np.array([0.1, 0.05, 0.0]))
+    ds = mrclam.Dataset(Path("."), 0.0, (1,), {1: traj}, {1: meas}, {1: odo}, {6: (1.0, 1.0)})
+    rev, t_end = evaluate.reverse_dataset(ds)
+    assert t_end == 3_000_000
+    g = rev.groundtruth[1]
+    assert g.t_us.tolist() == [0, 2_000_000, 3_000_000]
+    xy, phi, _ = g.at([2_000_000])  # original t = 1 s
+    np.testing.assert_allclose(xy[0], [0.5, 0.0])
+    assert phi[0] == pytest.approx(0.1)  # heading kept: the robot reverses along its path
+    m = rev.measurements[1]
+    assert m.t_us.tolist() == [1_000_000, 2_500_000] and m.target.tolist() == [6, 2]
+    o = rev.odometry[1]  # [1 s, 3 s) at 0.5 m/s -> [0, 2 s) at -0.5 m/s, and so on
+    assert o.t_us.tolist() == [0, 2_000_000]
+    assert o.v_mps.tolist() == [-0.5, -0.5] and o.omega_radps.tolist() == [-0.05, -0.1]
+
+
+def test_two_filter_smooth_fuses_agreeing_passes_only():
+    grid = np.array([0, 100_000, 200_000], dtype=np.int64)
+    eye = np.tile(np.eye(2) * 0.01, (3, 1, 1))
+    fwd = {1: (grid, np.array([[0.0, 0.0], [1.0, 0.0], [np.nan, np.nan]]), np.zeros(3),
+               np.array([True, True, False]), eye.copy())}
+    # backward pass queried at T - grid (reversed): its entry k is forward time grid[2 - k]
+    t_end = 1_000_000
+    bxy = np.array([[5.0, 5.0], [3.0, 0.0], [0.1, 0.0]])  # for t = 200 ms, 100 ms, 0
+    bwd = {1: (t_end - grid[::-1], bxy, np.zeros(3), np.ones(3, bool), eye.copy())}
+    _, xy, _, valid, cov = evaluate.two_filter_smooth(fwd, bwd, t_end)[1]
+    np.testing.assert_allclose(xy[0], [0.05, 0.0])  # equal weights: the mean
+    np.testing.assert_allclose(cov[0], np.eye(2) * 0.005)
+    np.testing.assert_allclose(xy[1], [1.0, 0.0])  # 2 m apart at 0.1 m sigma: forward kept
+    assert valid.all() and xy[2].tolist() == [5.0, 5.0]  # only the backward pass: taken
+    with pytest.raises(ValueError):
+        evaluate.two_filter_smooth(fwd, {1: (grid, bxy, np.zeros(3), np.ones(3, bool), eye)},
+                                   t_end)
