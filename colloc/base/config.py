@@ -30,8 +30,8 @@ from pathlib import Path
 
 from colloc.base.errors import ConfigError
 
-__all__ = ["REQUIRED", "Endpoint", "Source", "Style", "Table", "UNIT_STYLE", "find_line",
-           "parse_endpoint", "read_file", "read_fields"]
+__all__ = ["REQUIRED", "SWARM_STYLE", "UNIT_STYLE", "Endpoint", "Source", "Style", "Table",
+           "find_line", "parse_endpoint", "read_file", "read_fields"]
 
 REQUIRED = object()  # get(): no default, the key must be there
 
@@ -130,6 +130,19 @@ UNIT_STYLE = Style(
 )
 
 
+def _swarm_where(t: str) -> str:
+    return t if "[" in t else f"[{t}]"
+
+
+# swarm.toml's wording (its [ros2] table too): "unit[0]: rate_hz must be ...",
+# "[swarm]: unknown key 'x' (known: [...])"
+SWARM_STYLE = Style(
+    where=lambda t, k, m: f"{_swarm_where(t)}: {k} {m}" if t else f"{k} {m}",
+    unknown=lambda t, k, known: (f"{_swarm_where(t)}: " if t else "")
+    + f"unknown key {k!r} (known: {known})",
+)
+
+
 # ---------------------------------------------------------------------------------------------
 # reading
 
@@ -146,8 +159,8 @@ class Source:
 
     def error(self, table: tuple, key: str | None, message: str) -> ConfigError:
         line = find_line(self.text, table, key)
-        at = f"{self.name or self.path}" + (f":{line}" if line else "")
-        return ConfigError(f"{at}: {message}")
+        at = f"{self.path if self.name is None else self.name}" + (f":{line}" if line else "")
+        return ConfigError(f"{at}: {message}" if at else message)
 
 
 def read_file(path: str | Path, what: str = "") -> tuple[dict, str]:

@@ -42,7 +42,14 @@ from pathlib import Path
 
 import numpy as np
 
-from colloc.base.config import Source, Style, Table, parse_endpoint, read_fields, read_file
+from colloc.base.config import (
+    SWARM_STYLE,
+    Source,
+    Table,
+    parse_endpoint,
+    read_fields,
+    read_file,
+)
 from colloc.base.errors import ConfigError
 from colloc.base.types import Pose2, PoseEstimate
 from colloc.transport.bus import DEFAULT_BIND
@@ -88,17 +95,6 @@ def anchor_estimate(uid: int, x_m: float, y_m: float, phi_rad: float, sigma_xy_m
     cov = np.diag([sigma_xy_m**2, sigma_xy_m**2, sigma_phi_rad**2])
     return PoseEstimate(uid, 0, Pose2(x_m, y_m, phi_rad), cov)
 
-
-def _where(t: str) -> str:
-    return t if "[" in t else f"[{t}]"
-
-
-# swarm.toml's wording: "unit[0]: rate_hz must be ...", "[swarm]: unknown key 'x' (known: ...)"
-STYLE = Style(
-    where=lambda t, k, m: f"{_where(t)}: {k} {m}" if t else f"{k} {m}",
-    unknown=lambda t, k, known: (f"{_where(t)}: " if t else "")
-    + f"unknown key {k!r} (known: {known})",
-)
 
 _KEYS = {
     "": {"swarm", "fusion", "unit", "anchor", "ros2"},  # [ros2]: colloc.ros2.layout
@@ -206,7 +202,7 @@ def from_dict(data: dict, source: str = "swarm config", base: Path | None = None
               text: str | None = None) -> SwarmConfig:
     """Validate a parsed swarm.toml (``source`` names it in errors; ``base``: the folder that
     relative paths start from; ``text``: the file's text, so errors name the line)."""
-    root = Table(Source(Path(source), text, STYLE, name=source), data)
+    root = Table(Source(Path(source), text, SWARM_STYLE, name=source), data)
     root.only(_KEYS[""])
     swarm = root.sub("swarm")
     swarm.only(_KEYS["swarm"])

@@ -4,12 +4,12 @@ topic names, the 6x6 covariance layout and the observation array's columns (docs
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from colloc.base.config import SWARM_STYLE, Source, Table, read_fields, read_file
 from colloc.base.errors import ConfigError
 
 # variance given to what a planar estimate does not estimate (z, roll, pitch): large, the ROS
@@ -47,33 +47,20 @@ class Ros2Config:
         return self.odometry_in.format(robot=self.robot(uid), id=uid)
 
 
-_KEYS = set(Ros2Config.__dataclass_fields__)
-
-
 def load(path: str | Path) -> Ros2Config:
     """The ``[ros2]`` table of a swarm.toml (absent: the defaults)."""
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{path}: {exc}") from None
-    return from_dict(data.get("ros2", {}), f"{path}: [ros2]")
+    data, text = read_file(path)
+    return from_dict(data.get("ros2", {}), str(path), text=text)
 
 
-def from_dict(table: dict, where: str = "[ros2]") -> Ros2Config:
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}: must be a table")
-    extra = sorted(set(table) - _KEYS)
-    if extra:
-        raise ConfigError(f"{where}: unknown key {extra[0]!r} (known: {sorted(_KEYS)})")
-    cfg = Ros2Config(**table)
-    for key in ("node_name", "map_frame", "base_frame", "robot_name", "odometry_in"):
-        if not isinstance(getattr(cfg, key), str):
-            raise ConfigError(f"{where}: {key} must be a string")
-    if not isinstance(cfg.tf, bool):
-        raise ConfigError(f"{where}: tf must be true or false")
-    if isinstance(cfg.rate_hz, bool) or not isinstance(cfg.rate_hz, int | float) or not (
-            0 < cfg.rate_hz <= 200):
-        raise ConfigError(f"{where}: rate_hz must be > 0 and at most 200, got {cfg.rate_hz!r}")
+def from_dict(table: dict, source: str = "", *, text: str | None = None) -> Ros2Config:
+    """Validate a ``[ros2]`` table (colloc.base.config's reader, swarm.toml's wording);
+    ``source`` names the file in errors, ``text`` lets them name the line."""
+    root = Table(Source(Path(source or "swarm.toml"), text, SWARM_STYLE, name=source),
+                 {"ros2": table})
+    cfg = Ros2Config(**read_fields(root.sub("ros2"), Ros2Config, {
+        "rate_hz": (lambda v: 0 < v <= 200, "must be > 0 and at most 200")}))
+    where = f"{source}: [ros2]" if source else "[ros2]"
     try:
         cfg.frame(1), cfg.odometry_topic(1)
     except (KeyError, IndexError, ValueError) as exc:
