@@ -18,6 +18,9 @@ from colloc.sim.sensors import EPOCH_ENV
 from colloc.sim.world import World
 
 SCENARIO = Path(__file__).resolve().parents[2] / "colloc" / "apps" / "demo_swarm.toml"
+# Three real-time units on a 2-core machine: on a quiet one the 20 poses come within ~15 s; the
+# bound only says when to give up, so it has room for a busy host
+LIMIT_S = 90
 
 
 def _port() -> int:
@@ -50,13 +53,13 @@ def test_unit_streams_its_own_fused_pose_without_a_hub(tmp_path):
             cmd = [sys.executable, "-m", "colloc.unit.runtime", "--sim", str(SCENARIO),
                    "--id", str(uid),
                    "--endpoint", f"udpout:127.0.0.1:{bus}", "--key", str(key_path),
-                   "--duration", "40", "--status-every", "0"]
+                   "--duration", str(LIMIT_S), "--status-every", "0"]
             if uid == 3:
                 cmd += ["--pose-out", f"udpout:127.0.0.1:{autopilot}", "--fusion",
                         str(swarm_path)]
             procs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
                                           stderr=subprocess.PIPE))
-        errors, deadline = [], time.monotonic() + 40.0
+        errors, deadline = [], time.monotonic() + LIMIT_S
         while time.monotonic() < deadline and len(errors) < 20:
             msg = ap.recv_match(type="ODOMETRY", blocking=True, timeout=1.0)
             assert all(p.poll() is None for p in procs), procs[0].stderr.read().decode()
