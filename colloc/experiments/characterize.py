@@ -147,10 +147,7 @@ def collect_sim(kind, distances, samples, seed=0, table: NoiseTable | None = Non
             vals, _ = _tracker_bearings(d, samples, seed, stream, particles)
             out[d] = (vals, _SIM_BEARING_RAD)
         else:
-            rig.servo.set_goal_angle(_SIM_BEARING_RAD)
-            clock.advance(1.0)
-            enc, _ = rig.servo.present_angle()
-            it = iter(unit.bearing_samples(2, enc, samples))
+            it = iter(unit.bearing_samples(2, samples))
             vals, _ = _collect(f"bearing {d:g} m", samples, lambda it=it: next(it), stream)
             out[d] = (np.array(vals), _SIM_BEARING_RAD)
     return out

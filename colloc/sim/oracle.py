@@ -91,27 +91,26 @@ class OracleUnit:
                 self.rig.servo.set_goal_angle(brg + (rate if moving else 0.0))
             if err > 1.05 * step or (not moving and self.rig.servo.is_moving()):
                 return []
-            enc, _ = self.rig.servo.present_angle()
+            # the unit stamps its bearing with the encoder: a lost reply costs the measurement
+            self.rig.servo.present_angle()
         except DeviceTimeout:
             self.counters["servo_timeouts"] += 1
             return []
-        obs = self.measure(self.target, enc)
+        obs = self.measure(self.target)
         self._next()
         return [] if obs is None else [obs]
 
-    def bearing_samples(self, target_id: int, encoder_rad: float, n: int) -> np.ndarray:
+    def bearing_samples(self, target_id: int, n: int) -> np.ndarray:
         """``n`` single-frame bearings (rad) as the unit pipeline measures them: the target's
         true bearing, this unit's constant offset (its believed principal point) and the noise
         its characterisation found, N(0, sigma_theta(range)) from the unit's bearing table
-        (encoder steps, settling and the silhouette's pixels together). ``encoder_rad`` is
-        where the shaft reads; the offsets it leaves are part of that noise."""
-        del encoder_rad
+        (encoder steps, settling and the silhouette's pixels together)."""
         t = self.clock.now_s()
         rng_m, brg = self.world.truth(self.unit_id, target_id, t)
         sb = float(self.rig.bearing_table.sigma_at(rng_m))
         return brg + self.rig.bearing_offset_rad + sb * self.rng.standard_normal(n)
 
-    def measure(self, target_id: int, encoder_rad: float) -> Observation | None:
+    def measure(self, target_id: int) -> Observation | None:
         """Sample lidar and bearing now, as the unit does: ``samples`` lidar readings averaged
         with the table's bias removed (eq. 1-2), one frame's bearing."""
         ranges = []
@@ -133,7 +132,7 @@ class OracleUnit:
         mean_m, var_m2 = self.rig.range_table.mean_and_variance(ranges)
         mean_m -= float(self.rig.range_table.bias_at(mean_m))
         range_m = max(0.0, mean_m) + self.radius
-        bearing = float(self.bearing_samples(target_id, encoder_rad, 1)[0])
+        bearing = float(self.bearing_samples(target_id, 1)[0])
         sb = float(self.rig.bearing_table.sigma_at(range_m))
         self.counters["observations"] += 1
         return Observation(
