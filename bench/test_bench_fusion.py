@@ -18,7 +18,8 @@ def _problem(n, seed=7):
     rng = np.random.default_rng(seed)
     p = mc.random_poses(rng, n, side_m=3.0 * np.sqrt(n), min_sep_m=1.0)
     poses = {k + 1: p[k] for k in range(n)}
-    obs = mc.observe(rng, poses, mc.all_pairs(poses), var_range, var_bearing)
+    obs = mc.observe(rng, poses, mc.all_pairs(poses), var_range_m2=var_range,
+                     var_bearing_rad2=var_bearing)
     anchors = {1: PoseEstimate(1, 0, Pose2(*map(float, poses[1])), np.diag([1e-4, 1e-4, 1e-5]))}
     return poses, obs, anchors
 

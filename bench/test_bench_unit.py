@@ -12,7 +12,8 @@ import tempfile
 
 import pytest
 
-from colloc.bench.unit import _PAIRS, ring_scenario, run
+from colloc.bench.unit import _PAIRS, UnitBenchOptions, ring_scenario, run
+from colloc.sim.sensors import SimClock
 from colloc.unit.runtime import build_sim_unit, build_tracker
 
 FRAME_S = 1 / 30
@@ -21,8 +22,8 @@ FRAME_S = 1 / 30
 @pytest.fixture(scope="module")
 def unit():
     path = ring_scenario(f"{tempfile.mkdtemp(prefix='colloc-bench-unit-')}/ring.toml", 8)
-    tracker = build_tracker(_PAIRS[:8], 4096, "c", 0)
-    controller, clock = build_sim_unit(path, 1, stepped=True, tracker=tracker)
+    tracker = build_tracker(_PAIRS[:8], 4096, backend="c", seed=0)
+    controller, clock = build_sim_unit(path, 1, clock=SimClock(), tracker=tracker)
     return controller, clock
 
 
@@ -44,9 +45,8 @@ def test_bench_unit_step_8x4096(benchmark, unit):
 @pytest.mark.parametrize("lidar_acquisition_ms", [0.0, 4.0])
 def test_bench_unit_latency(benchmark, lidar_acquisition_ms):
     """0: the simulated lidar (instant); 4: the LidarLite driver on the fake I2C bus."""
-    result = benchmark.pedantic(run, kwargs={"frames": 900,
-                                             "lidar_acquisition_ms": lidar_acquisition_ms},
-                                rounds=1, iterations=1)
+    options = UnitBenchOptions(frames=900, lidar_acquisition_ms=lidar_acquisition_ms)
+    result = benchmark.pedantic(run, args=(options,), rounds=1, iterations=1)
     benchmark.extra_info.update({k: v for k, v in result.items() if k != "counters"})
     assert result["loop_fps"] >= 30.0
     assert result["observations"] > 0

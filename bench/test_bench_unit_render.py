@@ -18,7 +18,7 @@ from colloc.sim.world import World
 def scene():
     sc = _ring(8)
     world = World(sc, 0)
-    r = Renderer(sc.camera, sc.landmark, {u.id: (u.top, u.bottom) for u in sc.units}, 0)
+    r = Renderer(sc.camera, sc.landmark, {u.id: (u.top, u.bottom) for u in sc.units}, seed=0)
     return world, r
 
 
@@ -26,7 +26,7 @@ def test_bench_render_640x480_8_landmarks(benchmark, scene):
     world, r = scene
     rng = np.random.default_rng(0)
     t = iter(np.arange(0, 1e6, 1 / 30))
-    img = benchmark(lambda: r.render(world, 1, 0.0, next(t), rng))
+    img = benchmark(lambda: r.render(world, 1, 0.0, t_s=next(t), rng=rng))
     assert img.shape == (480, 640, 3)
     assert benchmark.stats.stats.median < 0.010, "rendering below 100 frames/s"
 

@@ -27,6 +27,7 @@ def test_bench_warp_step(benchmark, frame_lut, device, particles):
     backend.init(frame.shape[1], frame.shape[0])
     top_m, bottom_m = np.array([top], np.uint16), np.array([bottom], np.uint16)
     counter = iter(range(1 << 30))
-    det = benchmark(lambda: backend.step(frame, lut, top_m, bottom_m, next(counter)))
+    det = benchmark(lambda: backend.step(frame, lut, top_mask=top_m, bottom_mask=bottom_m,
+                                         frame_index=next(counter)))
     benchmark.extra_info["particle_updates_per_s"] = particles / benchmark.stats.stats.median
     assert det.shape == (1, 9) and np.isfinite(det).all()

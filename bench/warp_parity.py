@@ -43,8 +43,8 @@ def main(argv=None) -> int:
     ok = True
     print(f"warp {wb.device} vs {args.against}: T={args.targets} N={args.particles}")
     for f in range(args.frames):
-        dw = wb.step(frame, lut, top, bottom, f)
-        do = ob.step(frame, lut, top, bottom, f)
+        dw = wb.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=f)
+        do = ob.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=f)
         sw, so = wb.state, ob.state
         diff = np.abs(sw - so)
         exact = float((sw == so).mean())

@@ -66,12 +66,12 @@ def _backend(kind: str, targets: int, particles: int, device: str | None, graph:
 def _median_step(backend, frame, lut, top, bottom, min_time_s: float, max_reps: int):
     times, f = [], 0
     for _ in range(3):  # warm-up: module load, first-touch, caches
-        backend.step(frame, lut, top, bottom, f)
+        backend.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=f)
         f += 1
     start = time.perf_counter()
     while len(times) < 5 or (time.perf_counter() - start < min_time_s and len(times) < max_reps):
         t0 = time.perf_counter()
-        backend.step(frame, lut, top, bottom, f)
+        backend.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=f)
         times.append(time.perf_counter() - t0)
         f += 1
     return statistics.median(times)

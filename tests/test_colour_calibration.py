@@ -30,7 +30,7 @@ def _scene(rng):
 
 def test_fitted_ranges_accept_their_bands_and_little_else():
     frame, _ = _scene(np.random.default_rng(1))
-    result = calibrate(frame, (304, 184, 32, 32), (304, 224, 32, 32), ("teal", "wine"))
+    result = calibrate(frame, (304, 184, 32, 32), (304, 224, 32, 32), names=("teal", "wine"))
     teal, wine = result["ranges"]
     assert wine.h_lo > wine.h_hi, "the wine red's hue range must wrap through 0"
     assert min(result["inside"]) > 0.95
@@ -39,7 +39,7 @@ def test_fitted_ranges_accept_their_bands_and_little_else():
 
 def test_calibrated_pair_is_tracked_at_the_transition():
     frame, (u_true, v_true) = _scene(np.random.default_rng(2))
-    result = calibrate(frame, (304, 184, 32, 32), (304, 224, 32, 32), ("teal", "wine"))
+    result = calibrate(frame, (304, 184, 32, 32), (304, 224, 32, 32), names=("teal", "wine"))
     table = tomllib.loads(to_toml(result["ranges"]))["colours"]
     tracker = Tracker(pairs=[("teal", "wine")], particles=2048, backend="c", seed=3,
                       colours=table)

@@ -31,7 +31,8 @@ def test_recovers_the_pose_within_its_covariance(tmp_path):
     grid = np.array([(x, y) for x in (2.0, 4.0, 6.0) for y in (-1.0, 0.5, 2.0)])
     path = tmp_path / "points.csv"
     _write_points(path, grid, rng)
-    pose, cov = solve(read_points(str(path)), PAPER_RANGE[1], PAPER_BEARING[1], RADIUS_M)
+    pose, cov = solve(read_points(str(path)), PAPER_RANGE[1], PAPER_BEARING[1],
+                      landmark_radius_m=RADIUS_M)
     err = pose - TRUE_POSE
     nees = float(err @ np.linalg.solve(cov, err))
     assert nees < 16.3  # chi-square(3) at 99.9%
@@ -63,7 +64,8 @@ def test_bad_files_and_geometry(tmp_path):
     one_spot = tmp_path / "one.csv"
     _write_points(one_spot, np.array([(3.0, 0.0)]), np.random.default_rng(2))
     with pytest.raises(EstimationError):
-        solve(read_points(str(one_spot)), PAPER_RANGE[1], PAPER_BEARING[1], RADIUS_M)
+        solve(read_points(str(one_spot)), PAPER_RANGE[1], PAPER_BEARING[1],
+              landmark_radius_m=RADIUS_M)
 
 
 def test_anchor_block_carries_the_full_covariance_into_the_swarm_config(tmp_path):
@@ -75,7 +77,8 @@ def test_anchor_block_carries_the_full_covariance_into_the_swarm_config(tmp_path
     grid = np.array([(3.0, -1.0), (3.0, 1.0), (6.0, 0.0), (8.0, 2.0)])
     path = tmp_path / "points.csv"
     _write_points(path, grid, np.random.default_rng(1))
-    pose, cov = solve(read_points(str(path)), PAPER_RANGE[1], PAPER_BEARING[1], RADIUS_M)
+    pose, cov = solve(read_points(str(path)), PAPER_RANGE[1], PAPER_BEARING[1],
+                      landmark_radius_m=RADIUS_M)
     anchor = tomllib.loads(anchor_toml(3, pose, cov))["anchor"][0]
     np.testing.assert_allclose(anchor["cov"], cov, rtol=1e-6)
     assert abs(cov[1, 2]) / np.sqrt(cov[1, 1] * cov[2, 2]) > 0.3  # correlated: worth keeping

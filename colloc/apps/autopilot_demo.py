@@ -33,6 +33,7 @@ import queue
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -85,7 +86,7 @@ class TruthUnits:
         self.rng = np.random.default_rng(seed)
         self._k = 0
 
-    def measure(self, t_us: int, north_m: float, east_m: float, yaw_rad: float) -> Observation:
+    def measure(self, t_us: int, *, north_m: float, east_m: float, yaw_rad: float) -> Observation:
         robot = (east_m, north_m, wrap_angle(math.pi / 2 - yaw_rad))
         o, t = self.pairs[self._k % len(self.pairs)]
         self._k += 1
@@ -141,7 +142,7 @@ class PipelineUnits:
         self.clock = SimClock(stepped=False, epoch_us=time.time_ns() // 1000)
         targets = {a: [robot_id] for a in anchors}
         targets[robot_id] = sorted(anchors) if robot_targets is None else list(robot_targets)
-        self.units, self.rigs = make_units(self.world, self.clock, seed, "unit",
+        self.units, self.rigs = make_units(self.world, self.clock, seed, mode="unit",
                                            targets=targets, particles=particles)
         self._out: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -205,151 +206,240 @@ def cross_track(p, a, b) -> float:
     return math.hypot(p[0] - ax - u * dx, p[1] - ay - u * dy)
 
 
-def run(workdir: Path, side_m: float = 5.0, laps: int = 1, timeout_s: float = 150.0,
-        reach_m: float = 0.4, seed: int = 14, log=print, model: str = "rover-skid",
-        measure: str = "unit", fps: float = UNIT_FPS, particles: int = UNIT_PARTICLES,
-        odometry: bool = False) -> dict:
-    """One closed loop. ``measure``: "unit" (the real unit pipeline, PipelineUnits) or "fast"
-    (TruthUnits, the measurement model); ``model`` is SITL's vehicle model. ``odometry``: the
-    robot's wheel odometry (the World's true twist with colloc.experiments.dynamic's error model)
-    drives the engine's prediction (motion "odometry"), as in ``colloc sim swarm``; unit
-    pipeline only."""
-    from colloc.apps.sitl import HOME_LLA, Sitl
-    from colloc.hub.swarm import anchor_estimate
-    from colloc.transport.pose_out import PoseStreamer
+@dataclass(frozen=True)
+class ClosedLoopOptions:
+    """One closed loop's settings (``run``; ``colloc demo --autopilot`` builds them from its
+    flags).
 
-    if measure not in MODELS:
-        raise ConfigError(f"measure must be one of {MODELS}, got {measure!r}")
-    if odometry and measure == "fast":
-        raise ConfigError("--odometry needs the unit pipeline's World (not --fast-model)")
-    fast = TruthUnits(seed=seed) if measure == "fast" else None
-    engine = FusionEngine([ROBOT, *ANCHORS], {uid: anchor_estimate(uid, x, y, phi, 0.01, 0.005)
-                                              for uid, (x, y, phi) in ANCHORS.items()},
-                          reorder_lag_s=0.0 if fast else REORDER_LAG_S,
-                          motion="odometry" if odometry else "cv")
-    corners = [(0.0, 0.0), (side_m, 0.0), (side_m, side_m), (0.0, side_m)]  # (north, east)
-    rec = {"truth": [], "ekf": [], "colloc": [], "leg": []}
-    events: dict[str, float] = {}  # monotonic time of the run's milestones
-    units = None
-    with Sitl(workdir, params=SITL_PARAMS, model=model) as s:
-        if fast is None:
-            units = PipelineUnits(seed=seed, fps=fps, particles=particles)
-        odo = None
-        if odometry:
+    side_m : side of the square the robot drives, m (from home, north then east)
+    laps : times round the square
+    timeout_s : one deadline for the whole drive (every corner of every lap), from arming
+    reach_m : a corner counts as reached when the *autopilot's* estimate is this close to it
+    seed : the measurements' (and the unit pipeline's World and trackers')
+    model : SITL's vehicle model
+    measure : "unit" (the real unit pipeline, PipelineUnits) or "fast" (TruthUnits, the
+        measurement model)
+    fps, particles : the unit pipeline's camera rate and tracker particles per target
+    odometry : the robot's wheel odometry (the World's true twist with
+        colloc.experiments.dynamic's error model) drives the engine's prediction (motion
+        "odometry"), as in ``colloc sim swarm``; unit pipeline only
+    """
+
+    side_m: float = 5.0
+    laps: int = 1
+    timeout_s: float = 150.0
+    reach_m: float = 0.4
+    seed: int = 14
+    model: str = "rover-skid"
+    measure: str = "unit"
+    fps: float = UNIT_FPS
+    particles: int = UNIT_PARTICLES
+    odometry: bool = False
+
+    def __post_init__(self):
+        if self.measure not in MODELS:
+            raise ConfigError(f"measure must be one of {MODELS}, got {self.measure!r}")
+        if self.odometry and self.measure == "fast":
+            raise ConfigError("--odometry needs the unit pipeline's World (not --fast-model)")
+
+    @property
+    def corners(self) -> list[tuple[float, float]]:
+        """The square's corners (north, east), in driving order from home."""
+        side = self.side_m
+        return [(0.0, 0.0), (side, 0.0), (side, side), (0.0, side)]
+
+
+def _engine(opts: ClosedLoopOptions) -> FusionEngine:
+    """The engine that estimates the robot: the anchors known (1 cm, 5 mrad); the fast model's
+    observations come in capture order, the unit threads' need the reorder buffer."""
+    from colloc.hub.swarm import anchor_estimate
+
+    return FusionEngine([ROBOT, *ANCHORS],
+                        {uid: anchor_estimate(uid, x, y, phi_rad=phi, sigma_xy_m=0.01,
+                                              sigma_phi_rad=0.005)
+                                            for uid, (x, y, phi) in ANCHORS.items()},
+                        reorder_lag_s=0.0 if opts.measure == "fast" else REORDER_LAG_S,
+                        motion="odometry" if opts.odometry else "cv")
+
+
+class _ClosedLoop:
+    """The loop while it runs on a started SITL: its messages in (truth, the autopilot's
+    estimate), colloc's measurements into the engine, the engine's pose out to the autopilot,
+    and the record the table is scored from."""
+
+    def __init__(self, sitl, engine: FusionEngine, opts: ClosedLoopOptions):
+        from colloc.apps.sitl import HOME_LLA
+        from colloc.transport.pose_out import PoseOutConfig, PoseStreamer
+
+        self.s, self.engine = sitl, engine
+        self.fast = TruthUnits(seed=opts.seed) if opts.measure == "fast" else None
+        self.units = (PipelineUnits(seed=opts.seed, fps=opts.fps, particles=opts.particles)
+                      if self.fast is None else None)
+        self.odo = None
+        if opts.odometry:
             from colloc.experiments.dynamic import Odometry
 
-            odo = Odometry(units.world, seed)
-        streamer = PoseStreamer(f"tcp:127.0.0.1:{s.companion_port}", ROBOT,
-                                autopilot_type="ardupilot", origin_lla=HOME_LLA,
-                                source=lambda t_us: engine.estimate(ROBOT, t_us))
-        leg = {"k": None}
+            self.odo = Odometry(self.units.world, opts.seed)
+        self.streamer = PoseStreamer(
+            f"tcp:127.0.0.1:{sitl.companion_port}", ROBOT,
+            PoseOutConfig(autopilot_type="ardupilot", origin_lla=HOME_LLA),
+            source=lambda t_us: engine.estimate(ROBOT, t_us))
+        self.rec = {"truth": [], "ekf": [], "colloc": [], "leg": []}
+        self.events: dict[str, float] = {}  # monotonic time of the run's milestones
+        self.leg: int | None = None  # the leg being driven, recorded with the truth
 
-        def pump(seconds: float, until=None) -> bool:
-            end = time.monotonic() + seconds
-            while time.monotonic() < end:
-                m = s.pump(0.005)
-                now = time.monotonic()
-                if m is not None:
-                    kind = m.get_type()
-                    if kind == "SIMSTATE":
-                        n, e, yaw = s.truth_ned()
-                        t_us = time.time_ns() // 1000
-                        if fast is not None:
-                            engine.add_observation(fast.measure(t_us, n, e, yaw))
-                        else:
-                            units.feed(n, e, yaw)
-                            if odo is not None:
-                                t_s = units.clock.now_s()
-                                engine.add_odometry(ROBOT, units.clock.now_us(),
-                                                    *odo.read(ROBOT, t_s))
-                        rec["truth"].append((now, n, e))
-                        est = engine.estimate(ROBOT, t_us)
-                        if est is not None and est.valid:
-                            rec["colloc"].append((now, est.pose.y_m, est.pose.x_m, n, e))
-                            events.setdefault("first_valid_pose", now)
-                            if est.cov[2, 2] < HEADING_KNOWN_VAR:
-                                events.setdefault("heading_known", now)
-                            # until the robot's unit has measured an anchor the heading is a
-                            # placeholder (sigma ~ pi): scored from then on, with its sigma
-                            if "heading_known" in events:
-                                rec.setdefault("colloc_yaw", []).append((abs(wrap_angle(
-                                    est.pose.phi_rad - (math.pi / 2 - yaw))),
-                                    math.sqrt(est.cov[2, 2])))
-                        if leg["k"] is not None:
-                            rec["leg"].append((leg["k"], n, e))
-                    elif kind == "LOCAL_POSITION_NED" and (tr := s.truth_ned()) is not None:
-                        rec["ekf"].append((now, m.x, m.y, tr[0], tr[1]))
-                if units is not None:
-                    for obs in units.drain():
-                        engine.add_observation(obs)
-                    if units.errors:
-                        raise CollocError(f"the unit pipeline failed: {units.errors}")
-                streamer.run_pending()
-                if until is not None and until():
-                    return True
-            return False
+    def pump(self, seconds: float, until=None) -> bool:
+        """SITL's messages, the units' observations and the pose stream for ``seconds``;
+        True as soon as ``until()`` is."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = self.s.pump(0.005)
+            now = time.monotonic()
+            if m is not None:
+                kind = m.get_type()
+                if kind == "SIMSTATE":
+                    self._on_truth(now)
+                elif kind == "LOCAL_POSITION_NED" and (tr := self.s.truth_ned()) is not None:
+                    self.rec["ekf"].append((now, m.x, m.y, tr[0], tr[1]))
+            if self.units is not None:
+                for obs in self.units.drain():
+                    self.engine.add_observation(obs)
+                if self.units.errors:
+                    raise CollocError(f"the unit pipeline failed: {self.units.errors}")
+            self.streamer.run_pending()
+            if until is not None and until():
+                return True
+        return False
 
+    def _on_truth(self, now: float) -> None:
+        """SITL's truth (SIMSTATE): measured by the fast model or fed to the units' World (with
+        the wheel odometry), recorded, and colloc's estimate scored against it."""
+        n, e, yaw = self.s.truth_ned()
+        t_us = time.time_ns() // 1000
+        if self.fast is not None:
+            self.engine.add_observation(self.fast.measure(t_us, north_m=n, east_m=e, yaw_rad=yaw))
+        else:
+            self.units.feed(n, e, yaw)
+            if self.odo is not None:
+                t_s = self.units.clock.now_s()
+                self.engine.add_odometry(ROBOT, self.units.clock.now_us(),
+                                         *self.odo.read(ROBOT, t_s))
+        self.rec["truth"].append((now, n, e))
+        est = self.engine.estimate(ROBOT, t_us)
+        if est is not None and est.valid:
+            self._record_estimate(now, est, n=n, e=e, yaw=yaw)
+        if self.leg is not None:
+            self.rec["leg"].append((self.leg, n, e))
+
+    def _record_estimate(self, now: float, est, *, n: float, e: float, yaw: float) -> None:
+        self.rec["colloc"].append((now, est.pose.y_m, est.pose.x_m, n, e))
+        self.events.setdefault("first_valid_pose", now)
+        if est.cov[2, 2] < HEADING_KNOWN_VAR:
+            self.events.setdefault("heading_known", now)
+        # until the robot's unit has measured an anchor the heading is a placeholder
+        # (sigma ~ pi): scored from then on, with its sigma
+        if "heading_known" in self.events:
+            self.rec.setdefault("colloc_yaw", []).append((abs(wrap_angle(
+                est.pose.phi_rad - (math.pi / 2 - yaw))), math.sqrt(est.cov[2, 2])))
+
+    def start(self, workdir: Path, log) -> None:
+        """The units started; returns once EKF3 uses colloc's pose and the rover is in
+        GUIDED."""
+        s = self.s
+        self.events["start"] = time.monotonic()
+        if self.units is not None:
+            self.units.start()
+        if not self.pump(60.0, lambda: any("using external nav" in t for _, t in s.statustext)):
+            raise ConfigError("EKF3 never used colloc's pose (see sitl.log in "
+                              f"{workdir})")
+        self.events["external_nav"] = time.monotonic()
+        log("EKF3 is using colloc's pose (external nav); GUIDED, arming")
+        self.pump(2.0)
+        # one run in ~10 stayed put after arming: make sure GUIDED took before driving
+        for _ in range(10):
+            s.gcs.mav.set_mode_send(1, 1, GUIDED)
+            if self.pump(1.0, lambda: (hb := s.last.get("HEARTBEAT")) is not None
+                         and hb.get_srcComponent() == 1 and hb.custom_mode == GUIDED):
+                return
+        raise ConfigError(f"Rover never entered GUIDED; statustext: "
+                          f"{[t for _, t in s.statustext][-10:]}")
+
+    def drive(self, opts: ClosedLoopOptions, log) -> list[float]:
+        """Arm and drive the square: seconds from arming at each corner reached (a lap stops
+        at its first corner missed by the deadline)."""
+        self.s.arm()
+        t_start = self.events["armed"] = time.monotonic()
+        deadline = t_start + opts.timeout_s
+        corners = opts.corners
         reached = []
-        try:
-            events["start"] = time.monotonic()
-            if units is not None:
-                units.start()
-            if not pump(60.0, lambda: any("using external nav" in t for _, t in s.statustext)):
-                raise ConfigError("EKF3 never used colloc's pose (see sitl.log in "
-                                  f"{workdir})")
-            events["external_nav"] = time.monotonic()
-            log("EKF3 is using colloc's pose (external nav); GUIDED, arming")
-            pump(2.0)
-            # one run in ~10 stayed put after arming: make sure GUIDED took before driving
-            guided = False
-            for _ in range(10):
-                s.gcs.mav.set_mode_send(1, 1, GUIDED)
-                guided = pump(1.0, lambda: (hb := s.last.get("HEARTBEAT")) is not None
-                              and hb.get_srcComponent() == 1 and hb.custom_mode == GUIDED)
-                if guided:
+        for lap in range(opts.laps):
+            for k in range(1, len(corners) + 1):
+                target = corners[k % len(corners)]
+                self.leg = (lap * len(corners)) + k - 1
+                if not self._reach(target, deadline, opts.reach_m):
                     break
-            if not guided:
-                raise ConfigError(f"Rover never entered GUIDED; statustext: "
-                                  f"{[t for _, t in s.statustext][-10:]}")
-            s.arm()
-            t_start = events["armed"] = time.monotonic()
-            deadline = t_start + timeout_s
-            for lap in range(laps):
-                for k in range(1, len(corners) + 1):
-                    target = corners[k % len(corners)]
-                    leg["k"] = (lap * len(corners)) + k - 1
-                    ok = False
-                    while time.monotonic() < deadline and not ok:
-                        s.gcs.mav.set_position_target_local_ned_send(
-                            0, 1, 1, 1, POSITION_ONLY, target[0], target[1], 0.0,
-                            0, 0, 0, 0, 0, 0, 0, 0)
-                        ok = pump(1.0, lambda t=target: (p := s.ekf_ned()) is not None and
-                                  math.hypot(p[0] - t[0], p[1] - t[1]) < reach_m)
-                    if not ok:
-                        break
-                    reached.append(time.monotonic() - t_start)
-                    log(f"corner {target} reached at {reached[-1]:.1f} s (autopilot's estimate)")
-            leg["k"] = None
-            pump(2.0)
+                reached.append(time.monotonic() - t_start)
+                log(f"corner {target} reached at {reached[-1]:.1f} s (autopilot's estimate)")
+        self.leg = None
+        self.pump(2.0)
+        return reached
+
+    def _reach(self, target, deadline: float, reach_m: float) -> bool:
+        """Send ``target`` (north, east) once a second until the autopilot's estimate is
+        within ``reach_m`` of it (True) or the deadline passes (False)."""
+        s = self.s
+        ok = False
+        while time.monotonic() < deadline and not ok:
+            s.gcs.mav.set_position_target_local_ned_send(
+                0, 1, 1, 1, POSITION_ONLY, target[0], target[1], 0.0, 0, 0, 0, 0, 0, 0, 0, 0)
+            ok = self.pump(1.0, lambda: (p := s.ekf_ned()) is not None and
+                           math.hypot(p[0] - target[0], p[1] - target[1]) < reach_m)
+        return ok
+
+    def close(self) -> None:
+        if self.units is not None:
+            self.units.stop()
+        self.streamer.close()
+
+    def report(self, opts: ClosedLoopOptions, reached: list[float], log_tail: str) -> dict:
+        """``summarise``'s table plus the measurement model, the engine's counters and the
+        timeline."""
+        corners = opts.corners
+        r = summarise(self.rec, corners, reached, n_legs=opts.laps * len(corners),
+                      log_tail=log_tail)
+        r["measurement"] = (self.units.report() if self.units is not None else
+                            {"model": "fast", "obs_per_s": "one per SIMSTATE (20 Hz)"})
+        r["measurement"]["odometry"] = bool(opts.odometry)
+        r["engine_counters"] = {k: v for k, v in self.engine.counters.items() if v}
+        # seconds from the units' start: when the pose, its heading, EKF3's use of it, arming
+        # came
+        r["timeline_s"] = {k: round(v - self.events["start"], 2)
+                           for k, v in self.events.items()
+                           if k != "start" and "start" in self.events}
+        return r
+
+
+def run(workdir: Path, options: ClosedLoopOptions | None = None, *, log=print) -> dict:
+    """One closed loop on ArduPilot Rover SITL (files in ``workdir``), with ``options`` (the
+    defaults when None); ``log`` gets the progress lines. Returns the report ``table`` prints.
+    """
+    from colloc.apps.sitl import Sitl
+
+    opts = ClosedLoopOptions() if options is None else options
+    engine = _engine(opts)
+    with Sitl(workdir, params=SITL_PARAMS, model=opts.model) as s:
+        loop = _ClosedLoop(s, engine, opts)
+        try:
+            loop.start(workdir, log)
+            reached = loop.drive(opts, log)
         finally:
-            if units is not None:
-                units.stop()
-            streamer.close()
+            loop.close()
         log_tail = s.log_tail(400) + "\nstatustext: " + repr(
             [t for _, t in s.statustext][-15:])
-    n_legs = laps * len(corners)
-    r = summarise(rec, corners, reached, n_legs, log_tail)
-    r["measurement"] = (units.report() if units is not None else
-                        {"model": "fast", "obs_per_s": "one per SIMSTATE (20 Hz)"})
-    r["measurement"]["odometry"] = bool(odometry)
-    r["engine_counters"] = {k: v for k, v in engine.counters.items() if v}
-    # seconds from the units' start: when the pose, its heading, EKF3's use of it, arming came
-    r["timeline_s"] = {k: round(v - events["start"], 2) for k, v in events.items()
-                       if k != "start" and "start" in events}
-    return r
+    return loop.report(opts, reached, log_tail)
 
 
-def summarise(rec, corners, reached, n_legs, log_tail="") -> dict:
+def summarise(rec, corners, reached, *, n_legs, log_tail="") -> dict:
     def stats(v):
         v = np.asarray(v, float)
         return ({"median_m": float(np.median(v)), "p95_m": float(np.percentile(v, 95)),
@@ -449,10 +539,11 @@ def main(argv: list[str]) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     try:
-        r = run(out, side_m=args.side, laps=args.laps, seed=args.seed,
-                log=(lambda *_: None) if args.json else print,
-                measure="fast" if args.fast_model else "unit", fps=args.fps,
-                particles=args.particles, odometry=args.odometry)
+        options = ClosedLoopOptions(side_m=args.side, laps=args.laps, seed=args.seed,
+                                    measure="fast" if args.fast_model else "unit",
+                                    fps=args.fps, particles=args.particles,
+                                    odometry=args.odometry)
+        r = run(out, options, log=(lambda *_: None) if args.json else print)
     except CollocError as exc:
         print(f"colloc demo: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1

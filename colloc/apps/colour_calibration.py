@@ -68,7 +68,7 @@ def fit_range(name: str, hsv_pixels: np.ndarray) -> HsvRange:
     return HsvRange(name, h_lo, h_hi, s_lo, 255, v_lo, 255)
 
 
-def calibrate(frame_bgr: np.ndarray, top_roi, bottom_roi, names=("top", "bottom")) -> dict:
+def calibrate(frame_bgr: np.ndarray, top_roi, bottom_roi, *, names=("top", "bottom")) -> dict:
     """Fit both bands' ranges; returns {"ranges": [top, bottom], "inside": [...], "outside": [...]}
     with the share of ROI pixels each range accepts and the share of the rest of the frame."""
     if frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3 or frame_bgr.dtype != np.uint8:
@@ -127,7 +127,7 @@ def main(argv: list[str]) -> int:
     names = tuple(n.strip() for n in args.names.split(","))
     if len(names) != 2 or not all(names):
         raise ConfigError("--names takes two names: TOP,BOTTOM")
-    result = calibrate(frame, args.top_roi, args.bottom_roi, names)
+    result = calibrate(frame, args.top_roi, args.bottom_roi, names=names)
     shares = zip(result["ranges"], result["inside"], result["outside"], strict=True)
     for r, inside, outside in shares:
         print(f"# {r.name}: accepts {inside:.1%} of its band, "

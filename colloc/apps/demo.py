@@ -183,7 +183,7 @@ def _hub_bus_counters(hub_log: Path) -> str:
     return lines[-1] if lines else "bus: (no status line)"
 
 
-def _swarm_toml(scn, key_path: Path, hub_port: int, ap_port: int, tlog: Path) -> str:
+def _swarm_toml(scn, key_path: Path, *, hub_port: int, ap_port: int, tlog: Path) -> str:
     from colloc.sim.world import World
 
     world = World(scn, 0)
@@ -220,7 +220,7 @@ def _observation_latency_ms(tlog: Path) -> np.ndarray:
     return np.array(out)
 
 
-def analyse(stats: SinkStats, scn, epoch_us: int, seed: int, tlog: Path) -> dict:
+def analyse(stats: SinkStats, scn, *, epoch_us: int, seed: int, tlog: Path) -> dict:
     """Per robot: errors of every tracked pose received against the truth at its timestamp."""
     from colloc.sim.world import World
 
@@ -324,7 +324,7 @@ def print_table(report: dict, out=sys.stdout) -> None:
           f" sent to the hub {sent.get('hub', 0)}, hub {report.get('hub_bus', '-')}", file=out)
 
 
-def write_plots(report: dict, scn, seed: int, epoch_us: int, out_dir: Path) -> list[Path]:
+def write_plots(report: dict, scn, *, seed: int, epoch_us: int, out_dir: Path) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -397,7 +397,7 @@ def _stop(proc: subprocess.Popen, wait_s: float = 5.0) -> None:
             proc.wait()
 
 
-def _mark_dead(scn, unit_procs, dead_units: dict, out_dir: Path, log) -> None:
+def _mark_dead(scn, unit_procs, *, dead_units: dict, out_dir: Path, log) -> None:
     """The hub goes on without a unit, and so does the report (the unit marked dead)."""
     for u, p in zip(scn.units, unit_procs, strict=True):
         if p.poll() not in (None, 0) and u.id not in dead_units:
@@ -406,7 +406,7 @@ def _mark_dead(scn, unit_procs, dead_units: dict, out_dir: Path, log) -> None:
                   f"{out_dir / f'unit{u.id}.log'})", file=log, flush=True)
 
 
-def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_path: Path,
+def run(duration_s: float, out_dir: Path, *, seed: int, particles: int, scenario_path: Path,
         log=sys.stdout, hub_args: tuple[str, ...] = (), extra_env: dict | None = None) -> dict:
     from colloc.mavlink.keys import generate_key
     from colloc.sim import scenario as scenario_mod
@@ -421,7 +421,8 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
     for old in out_dir.glob("hub*.tlog*"):  # a fresh demo: the hub would start hub-1.tlog
         old.unlink()
     swarm_path = out_dir / "swarm.toml"
-    swarm_path.write_text(_swarm_toml(scn, key_path, hub_port, ap_port, tlog))
+    swarm_path.write_text(_swarm_toml(scn, key_path, hub_port=hub_port, ap_port=ap_port,
+                                      tlog=tlog))
     sink = AutopilotSink(ap_port, key)
     sink.start()
     forger = Forger(hub_port, ap_port)
@@ -459,8 +460,9 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
                 if hub.poll() not in (None, 0):
                     raise CollocError(f"the hub exited with {hub.returncode}: see "
                                       f"{out_dir / 'hub.log'}")
-                _mark_dead(scn, procs[1:], dead_units, out_dir, log)
-            _mark_dead(scn, procs[1:], dead_units, out_dir, log)  # also one that died last
+                _mark_dead(scn, procs[1:], dead_units=dead_units, out_dir=out_dir, log=log)
+            # also one that died last
+            _mark_dead(scn, procs[1:], dead_units=dead_units, out_dir=out_dir, log=log)
         finally:
             forged_sent = forger.stop()
             for p in procs[1:]:
@@ -468,11 +470,12 @@ def run(duration_s: float, out_dir: Path, seed: int, particles: int, scenario_pa
             time.sleep(1.0)  # the hub drains what is in flight
             _stop(hub)
     stats = sink.stop()
-    report = analyse(stats, scn, epoch_us, seed, tlog)
+    report = analyse(stats, scn, epoch_us=epoch_us, seed=seed, tlog=tlog)
     report["forged_sent"] = forged_sent
     report["dead_units"] = {str(uid): code for uid, code in dead_units.items()}
     report["hub_bus"] = _hub_bus_counters(out_dir / "hub.log")
-    report["plots"] = [str(p) for p in write_plots(report, scn, seed, epoch_us, out_dir)]
+    report["plots"] = [str(p) for p in write_plots(report, scn, seed=seed, epoch_us=epoch_us,
+                                                   out_dir=out_dir)]
     return report
 
 
@@ -487,7 +490,7 @@ def validate(args) -> Path:
     if args.particles < 1:
         raise ConfigError(f"--particles must be >= 1, got {args.particles}")
     scn = scenario_mod.load(args.scenario)
-    kind = scn.evaluation.get("kind")
+    kind = scn.evaluation.kind
     if kind != "swarm":
         raise ConfigError(f"--scenario {args.scenario}: the demo runs swarm scenarios, not "
                           f"{kind!r}")
@@ -495,6 +498,8 @@ def validate(args) -> Path:
         from colloc.ros2.node import import_rclpy
 
         import_rclpy()  # the extra is there, or a ConfigError that says how to get it
+    if getattr(args, "keep_view", False) and getattr(args, "view", None) is None:
+        raise ConfigError("--keep-view keeps the live view up: it needs --view")
     if getattr(args, "view", None) is not None or getattr(args, "record", None):
         from colloc.view.live import import_rerun
 
@@ -540,7 +545,7 @@ def _view_setup(args, log):
 
 def main(argv: list[str]) -> int:
     if any(a == "--autopilot" or a.startswith("--autopilot=") for a in argv):
-        from colloc.apps import autopilot_demo  # a robot as an ArduPilot SITL vehicle (issue 14)
+        from colloc.apps import autopilot_demo  # a robot as an ArduPilot SITL vehicle
 
         return autopilot_demo.main(argv)
     parser = argparse.ArgumentParser(prog="colloc demo", description=__doc__.splitlines()[0])
@@ -559,6 +564,9 @@ def main(argv: list[str]) -> int:
                              "PORT (default 9090; data on PORT+1), the URL printed")
     parser.add_argument("--record", metavar="FILE.rrd",
                         help="save the live view as a Rerun recording (`rerun FILE.rrd`)")
+    parser.add_argument("--keep-view", action="store_true",
+                        help="with --view: keep serving the map after the run until Ctrl-C or "
+                             "SIGTERM (the default from a terminal; this also without one)")
     parser.add_argument("--ros2", action="store_true",
                         help="the hub also publishes to ROS 2 (pip install 'colloc[ros2]'; "
                              "docs/ros2.md): every robot's Odometry, markers, diagnostics")
@@ -572,8 +580,9 @@ def main(argv: list[str]) -> int:
     print(f"colloc demo: {Path(args.scenario).name}, each unit a colloc-unit --sim process, "
           f"signed MAVLink on loopback, {args.duration:.0f} s; output in {out_dir}", file=log,
           flush=True)
-    report = run(args.duration, out_dir, args.seed, args.particles, Path(args.scenario), log=log,
-                 hub_args=hub_args, extra_env=extra_env)
+    report = run(args.duration, out_dir, seed=args.seed, particles=args.particles,
+                 scenario_path=Path(args.scenario), log=log, hub_args=hub_args,
+                 extra_env=extra_env)
     robots = {uid: {k: v for k, v in r.items() if not k.startswith("_")}
               for uid, r in report["robots"].items()}
     (out_dir / "report.json").write_text(json.dumps({**report, "robots": robots}, indent=1))
@@ -582,11 +591,24 @@ def main(argv: list[str]) -> int:
     else:
         print_table(report)
         print(f"plots: {', '.join(report['plots'])}; report: {out_dir / 'report.json'}")
-    if server is not None and sys.stdin.isatty():  # a person is watching: keep the map up
-        print(f"live view still at {server[2]} -- Ctrl-C to quit", file=log, flush=True)
-        try:
-            while True:
-                time.sleep(3600)
-        except KeyboardInterrupt:
-            pass
+    if server is not None and (args.keep_view or sys.stdin.isatty()):  # someone is watching
+        _keep_serving(server[2], log)
     return 0
+
+
+def _interrupt(_signum, _frame):
+    raise KeyboardInterrupt
+
+
+def _keep_serving(url: str, log) -> None:
+    """Keep the live view's servers up (the data logged stays for late viewers) until Ctrl-C or
+    SIGTERM."""
+    print(f"live view still at {url} -- Ctrl-C to quit", file=log, flush=True)
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -14,7 +14,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--view", nargs="?", const="9090", metavar="PORT|URL",
                         help="live view in the browser (pip install 'colloc[view]'): serve it on "
                              "PORT (default 9090; data on PORT+1) and print the URL, or send it "
-                             "to a running Rerun server at URL (rerun+http://HOST:PORT/proxy)")
+                             "to a running Rerun server at URL (as it prints it: "
+                             "rerun+http://HOST:PORT/...)")
     parser.add_argument("--record", metavar="FILE.rrd",
                         help="save the live view as a Rerun recording (open it later with "
                              "`rerun FILE.rrd`)")

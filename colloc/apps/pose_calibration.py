@@ -22,7 +22,7 @@ import numpy as np
 
 from colloc.base.errors import ConfigError
 from colloc.base.noise import PAPER_BEARING, PAPER_RANGE, NoiseTable
-from colloc.fusion.calibrate import calibrate_pose
+from colloc.fusion.calibrate import CalibrationOptions, calibrate_pose
 
 _COLUMNS = ("x_m", "y_m", "range_m", "bearing_rad")
 
@@ -51,14 +51,15 @@ def read_points(path: str) -> np.ndarray:
     return np.array(rows)
 
 
-def solve(points: np.ndarray, range_table: NoiseTable, bearing_table: NoiseTable,
+def solve(points: np.ndarray, range_table: NoiseTable, bearing_table: NoiseTable, *,
           landmark_radius_m: float):
     """(pose (3,), cov (3, 3)) from rows of x_m, y_m, range_m, bearing_rad."""
     range_m = points[:, 2]
     var_range = range_table.sigma_at(range_m) ** 2
     var_bearing = bearing_table.sigma_at(range_m) ** 2
-    return calibrate_pose(points[:, :2], range_m, points[:, 3], var_range, var_bearing,
-                          landmark_radius_m=landmark_radius_m)
+    return calibrate_pose(points[:, :2], range_m, points[:, 3], var_range_m2=var_range,
+                          var_bearing_rad2=var_bearing,
+                          options=CalibrationOptions(landmark_radius_m=landmark_radius_m))
 
 
 def anchor_toml(unit_id: int, pose, cov) -> str:
@@ -87,7 +88,7 @@ def main(argv: list[str]) -> int:
     bearing_table = (NoiseTable.load(args.bearing_table) if args.bearing_table
                      else PAPER_BEARING[1])
     pose, cov = solve(read_points(args.points), range_table, bearing_table,
-                      args.landmark_radius_m)
+                      landmark_radius_m=args.landmark_radius_m)
     sig = np.sqrt(np.diag(cov))
     print(f"# pose x={pose[0]:.4f} m y={pose[1]:.4f} m phi={pose[2]:.5f} rad "
           f"(1-sigma {sig[0]:.4f} m, {sig[1]:.4f} m, {sig[2]:.5f} rad)")

@@ -51,7 +51,7 @@ def _positive(name, value):
 
 def run(args) -> dict:
     sc = scenario_mod.load(args.scenario)
-    kind = sc.evaluation["kind"]
+    kind = sc.evaluation.kind
     for name in ("units", "duration", "trials", "samples", "particles"):
         _positive(name, getattr(args, name))
     if args.units is not None and kind != "swarm":
@@ -78,16 +78,19 @@ def run(args) -> dict:
             from colloc.experiments import dynamic
 
             if args.mavlink_out:
+                from colloc.transport.pose_out import PoseOutConfig
                 from colloc.transport.sim_out import open_sim_out
 
                 ids = [u.id for u in dynamic.select_units(sc, args.units).units if not u.anchor]
-                out = open_sim_out(args.mavlink_out, ids, realtime=not args.fast,
-                                   autopilot_type=args.autopilot_type)
+                out = open_sim_out(args.mavlink_out, ids,
+                                   PoseOutConfig(autopilot_type=args.autopilot_type),
+                                   realtime=not args.fast)
             if kind == "track":
                 result = dynamic.run_track(sc, duration_s=args.duration, pose_out=out, **common)
             else:
-                result = dynamic.run_swarm(sc, units_n=args.units, duration_s=args.duration,
-                                           pose_out=out, **common)
+                options = dynamic.SwarmOptions(units_n=args.units, duration_s=args.duration,
+                                               **common)
+                result = dynamic.run_swarm(sc, options, pose_out=out)
     finally:
         if out is not None:
             out.close()

@@ -60,7 +60,7 @@ def parse_colours(specs: list[str]) -> dict:
     return out
 
 
-def make_demo(path: str, frames: int, seed: int, pair: tuple[str, str], colours) -> int:
+def make_demo(path: str, frames: int, *, seed: int, pair: tuple[str, str], colours) -> int:
     from colloc.bench.testvideo import TestVideo, write_avi, write_truth
 
     video = TestVideo(frames, top=pair[0], bottom=pair[1], seed=seed, colours=colours)
@@ -118,7 +118,7 @@ def load_truth(path: str) -> dict[int, tuple[float, float, bool]]:
                           f"visible, ...): {type(exc).__name__} {exc}") from exc
 
 
-def _summary(pairs, per_pair, elapsed_s: float, frames: int, truth) -> str:
+def _summary(pairs, per_pair, *, elapsed_s: float, frames: int, truth) -> str:
     lines = [f"{frames} frames in {elapsed_s:.2f} s ({frames / max(elapsed_s, 1e-9):.1f} fps)"]
     for pair, rows in zip(pairs, per_pair, strict=True):
         det = [r for r in rows if r["detected"]]
@@ -144,7 +144,7 @@ def _check_folder(path: str, option: str) -> None:
         raise ConfigError(f"{option} {path}: folder {folder} does not exist")
 
 
-def _tracker(factory, pairs, args, colours):
+def _tracker(factory, pairs, args, *, colours):
     """The Tracker, with a wrong backend/device pairing reported as a ConfigError."""
     if args.backend == "warp" and args.device is not None:
         from colloc.tracker.warp import available_devices
@@ -172,12 +172,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
     if args.demo:
         _check_folder(args.demo, "--demo")
-        return make_demo(args.demo, args.frames, args.seed, pairs[0], colours)
+        return make_demo(args.demo, args.frames, seed=args.seed, pair=pairs[0], colours=colours)
     if args.source is None:
         _parser().error("give a SOURCE (video file or camera index) or --demo OUT.avi")
     if args.save_frame:
         _check_folder(args.save_frame, "--save-frame")
-    tracker = _tracker(Tracker, pairs, args, colours)
+    tracker = _tracker(Tracker, pairs, args, colours=colours)
     truth = load_truth(args.truth) if args.truth else None
     cap = open_source(args.source)
     per_pair: list[list[dict]] = [[] for _ in pairs]
@@ -206,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.save_frame and not cv2.imwrite(args.save_frame, last):
         raise CameraError(f"cannot write {args.save_frame!r}")
     if not args.jsonl:
-        print(_summary(pairs, per_pair, time.perf_counter() - t0, frames, truth))
+        print(_summary(pairs, per_pair, elapsed_s=time.perf_counter() - t0, frames=frames,
+                       truth=truth))
     return 130 if stopped else 0
 
 

@@ -2,7 +2,9 @@
 
 Long loops call :func:`update` with how far they are; that is a no-op unless the ``colloc``
 dispatcher opened a bar (only when stderr is a terminal and the command was not given
-``--json``), so library code and tests pay one attribute check and print nothing.
+``--json``), so library code and tests pay one attribute check and print nothing. A loop over
+steps that each report their own progress (the stations of a stationary experiment) wraps
+step k of n in :func:`part`, so the bar runs once from 0 to 100 % instead of once per step.
 """
 
 from __future__ import annotations
@@ -24,12 +26,13 @@ class Bar:
         self._last_draw = -1e9
         self._drawn = False
 
-    def update(self, done: float, total: float) -> None:
+    def update(self, share: float) -> None:
+        """Draw the bar at ``share`` (0-1) of the whole command."""
         now = self._clock()
-        if now - self._last_draw < _MIN_PERIOD_S or total <= 0:
+        if now - self._last_draw < _MIN_PERIOD_S:
             return
         self._last_draw = now
-        share = min(max(done / total, 0.0), 1.0)
+        share = min(max(share, 0.0), 1.0)
         filled = int(round(share * _WIDTH))
         self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (_WIDTH - filled)}] "
                           f"{share:4.0%} {now - self._t0:5.0f} s")
@@ -43,12 +46,32 @@ class Bar:
 
 
 _current: Bar | None = None
+_span = (0.0, 1.0)  # the share of the whole command that the running part covers
 
 
 def update(done: float, total: float) -> None:
-    """Report progress of the running command (no-op without an open bar)."""
-    if _current is not None:
-        _current.update(done, total)
+    """Report progress of the running command, or of the running :func:`part` of it (no-op
+    without an open bar)."""
+    if _current is not None and total > 0:
+        lo, hi = _span
+        _current.update(lo + (hi - lo) * min(max(done / total, 0.0), 1.0))
+
+
+@contextlib.contextmanager
+def part(index: int, count: int):
+    """Inside, :func:`update` reports on step ``index`` of ``count`` equal steps of the
+    enclosing span (parts nest)."""
+    global _span
+    if not 0 <= index < count:
+        raise ValueError(f"progress.part: step {index} of {count}")
+    previous = _span
+    lo, hi = previous
+    width = (hi - lo) / count
+    _span = (lo + index * width, lo + (index + 1) * width)
+    try:
+        yield
+    finally:
+        _span = previous
 
 
 def wanted(argv: list[str], stream=None) -> bool:

@@ -34,7 +34,7 @@ from colloc.base.noise import PAPER_BEARING, PAPER_RANGE
 from colloc.base.types import Pose2, PoseEstimate, wrap_angle
 from colloc.fusion import montecarlo as mc
 from colloc.fusion.combine import covariance_intersection, information_fusion
-from colloc.fusion.gaussian import polar_to_position
+from colloc.fusion.gaussian import ObserverPose, polar_to_position
 from colloc.fusion.intercal import fuse_orientations, orientation_from_mutual
 from colloc.fusion.joint import crlb, solve_swarm
 
@@ -54,7 +54,7 @@ def var_bearing(d):
     return float(PAPER_BEARING[2].sigma_at(d)) ** 2
 
 
-def paper_estimates(obs, anchors: dict, unknown, fuse: str = "info") -> dict:
+def paper_estimates(obs, anchors: dict, unknown, *, fuse: str = "info") -> dict:
     """Eq. 6-10 per unknown unit: {id: (xy (2,), cov (2, 2), phi or None)}.
 
     ``fuse="info"`` combines the per-observation positions by eq. 8-9, ``"ci"`` by covariance
@@ -76,8 +76,9 @@ def paper_estimates(obs, anchors: dict, unknown, fuse: str = "info") -> dict:
         cs = np.array([x.cov for x in a])
         xy, cov = polar_to_position(
             np.array([o.range_m for o in lst]), np.array([o.bearing_rad for o in lst]),
-            np.array([o.var_range_m2 for o in lst]), np.array([o.var_bearing_rad2 for o in lst]),
-            s[:, :2], s[:, 2], observer_cov_pose=cs)  # full 3x3: cross terms included
+            var_range_m2=np.array([o.var_range_m2 for o in lst]),
+            var_bearing_rad2=np.array([o.var_bearing_rad2 for o in lst]),
+            observer=ObserverPose(s[:, :2], s[:, 2], cov_pose=cs))  # full 3x3: cross terms included
         if fuse == "ci":
             mean, p = covariance_intersection(xy, cov)
         else:
@@ -86,9 +87,10 @@ def paper_estimates(obs, anchors: dict, unknown, fuse: str = "info") -> dict:
         for o, sk, ck in zip(lst, s, cs, strict=True):
             r = back.get((o.observer_id, u, o.t_capture_us))
             if r is not None:
-                phi, var = orientation_from_mutual(sk[2], ck[2, 2], o.bearing_rad,
-                                                   o.var_bearing_rad2, r.bearing_rad,
-                                                   r.var_bearing_rad2)
+                phi, var = orientation_from_mutual(sk[2], ck[2, 2], theta_ic_rad=o.bearing_rad,
+                                                   var_theta_ic_rad2=o.var_bearing_rad2,
+                                                   theta_ci_rad=r.bearing_rad,
+                                                   var_theta_ci_rad2=r.var_bearing_rad2)
                 phis.append(phi)
                 pvars.append(var)
         phi = fuse_orientations(phis, pvars)[0] if phis else None
@@ -96,7 +98,7 @@ def paper_estimates(obs, anchors: dict, unknown, fuse: str = "info") -> dict:
     return out
 
 
-def _engine_estimates(obs, anchors, ids, t_end_us):
+def _engine_estimates(obs, anchors, ids, *, t_end_us):
     eng = FusionEngine(ids, anchors)
     for o in sorted(obs, key=lambda o: o.t_capture_us):
         eng.add_observation(o)
@@ -110,7 +112,7 @@ def _engine_estimates(obs, anchors, ids, t_end_us):
     return out
 
 
-def monte_carlo(n_units: int, n_anchors: int, frames: int, trials: int, seed: int,
+def monte_carlo(n_units: int, n_anchors: int, *, frames: int, trials: int, seed: int,
                 anchor_cov=None) -> list:
     """Rows (method, rmse_m, nees, crlb_ratio, heading_rmse_rad, coverage) for one scenario.
 
@@ -130,7 +132,7 @@ def monte_carlo(n_units: int, n_anchors: int, frames: int, trials: int, seed: in
     every = [pr for _ in range(frames) for pr in pairs]
     dist = [np.hypot(*(poses[j][:2] - poses[i][:2])) for i, j in every]
     bound = crlb(poses, every, (np.array([var_range(d) for d in dist]),
-                                np.array([var_bearing(d) for d in dist])), anchors)
+                                np.array([var_bearing(d) for d in dist])), anchors=anchors)
     bound_ms = np.mean([np.trace(bound[u][:2, :2]) for u in unknown])
     methods = ["paper", "joint"] + (["filtered"] if FusionEngine is not None else [])
     if anchor_cov is not None:
@@ -138,9 +140,10 @@ def monte_carlo(n_units: int, n_anchors: int, frames: int, trials: int, seed: in
     acc = {m: {"sq": 0.0, "nees": 0.0, "n": 0, "hsq": 0.0, "hn": 0} for m in methods}
     for _ in range(trials):
         obs = [o for f in range(frames)
-               for o in mc.observe(rng, poses, pairs, var_range, var_bearing, f * FRAME_US)]
+               for o in mc.observe(rng, poses, pairs, var_range_m2=var_range,
+                                   var_bearing_rad2=var_bearing, t_capture_us=f * FRAME_US)]
         if anchor_cov is not None:
-            anchors = {u: mc.noisy_anchor(rng, u, poses[u], a_cov) for u in anchor_ids}
+            anchors = {u: mc.noisy_anchor(rng, u, poses[u], cov=a_cov) for u in anchor_ids}
         sol = solve_swarm(obs, anchors)
         got = {
             "paper": paper_estimates(obs, anchors, unknown),
@@ -150,7 +153,8 @@ def monte_carlo(n_units: int, n_anchors: int, frames: int, trials: int, seed: in
         if anchor_cov is not None:
             got["paper-CI"] = paper_estimates(obs, anchors, unknown, fuse="ci")
         if FusionEngine is not None:
-            got["filtered"] = _engine_estimates(obs, anchors, ids, (frames - 1) * FRAME_US)
+            got["filtered"] = _engine_estimates(obs, anchors, ids,
+                                                t_end_us=(frames - 1) * FRAME_US)
         for m in methods:
             for u, (xy, cov, phi) in got[m].items():
                 e = xy - poses[u][:2]
@@ -177,7 +181,8 @@ def timing(n_units: int, reps: int, seed: int) -> tuple:
     rng = np.random.default_rng(seed)
     p = mc.random_poses(rng, n_units, side_m=3.0 * np.sqrt(n_units), min_sep_m=1.0)
     poses = {k + 1: p[k] for k in range(n_units)}
-    obs = mc.observe(rng, poses, mc.all_pairs(poses), var_range, var_bearing)
+    obs = mc.observe(rng, poses, mc.all_pairs(poses), var_range_m2=var_range,
+                     var_bearing_rad2=var_bearing)
     anchors = {1: PoseEstimate(1, 0, Pose2(*map(float, poses[1])), np.diag([1e-4, 1e-4, 1e-5]))}
     ts, sol = [], None
     for _ in range(reps):
@@ -229,8 +234,9 @@ def main(argv: list[str] | None = None) -> int:
         uncertain = np.diag([0.02**2, 0.02**2, 0.01**2])
         for n, a, a_cov in ((4, 2, None), (6, 2, None), (10, 3, None), (6, 2, uncertain)):
             label = f"{a}" if a_cov is None else f"{a} (σ 2 cm, 0.01 rad)"
-            for m, rmse, nees, ratio, hr, cov in monte_carlo(n, a, args.frames, args.trials,
-                                                              args.seed + n, a_cov):
+            for m, rmse, nees, ratio, hr, cov in monte_carlo(
+                    n, a, frames=args.frames, trials=args.trials, seed=args.seed + n,
+                    anchor_cov=a_cov):
                 print(f"| {n} | {label} | {m} | {rmse:.4f} | {nees:.2f} | {ratio:.3f} |"
                       f" {hr:.5f} | {cov:.2f} |", flush=True)
         print()

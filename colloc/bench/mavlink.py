@@ -22,7 +22,7 @@ import numpy as np
 
 from colloc.base.types import Observation, Pose2, PoseEstimate
 from colloc.transport.bus import ObservationPublisher
-from colloc.transport.pose_out import PoseStreamer
+from colloc.transport.pose_out import PoseOutConfig, PoseStreamer
 
 BENCH_KEY = bytes(range(32))
 
@@ -39,8 +39,9 @@ def bench_rate(rate_hz: float = 30.0, duration_s: float = 60.0) -> dict:
     rx.bind(("127.0.0.1", 0))
     rx.settimeout(0.5)
     cov = np.eye(3) * 0.01
-    s = PoseStreamer(f"udpout:127.0.0.1:{rx.getsockname()[1]}", 2, rate_hz=rate_hz,
-                     key=BENCH_KEY, source=lambda t: PoseEstimate(2, t, Pose2(1, 2, 0.3), cov))
+    s = PoseStreamer(f"udpout:127.0.0.1:{rx.getsockname()[1]}", 2,
+                     PoseOutConfig(rate_hz=rate_hz), key=BENCH_KEY,
+                     source=lambda t: PoseEstimate(2, t, Pose2(1, 2, 0.3), cov))
     s.keep_lateness = True
     arrivals = []
     s.start()
@@ -131,7 +132,8 @@ def _bench_hub(port: int):
     sink.bind(("127.0.0.1", 0))
     cfg = swarm.SwarmConfig(
         units=[swarm.UnitOut(2, autopilot=f"udpout:127.0.0.1:{sink.getsockname()[1]}")],
-        anchors={1: swarm.anchor_estimate(1, 0, 0, 0, 0.01, 0.005)},
+        anchors={1: swarm.anchor_estimate(1, 0, 0, phi_rad=0, sigma_xy_m=0.01,
+                                          sigma_phi_rad=0.005)},
         listen=f"udpin:127.0.0.1:{port}", status_period_s=0.0)
     hub = Hub(cfg, key=BENCH_KEY, out=None)
     hub.streamers[2].keep_lateness = True

@@ -1,4 +1,4 @@
-"""Frames to re-find a landmark that leaves the frame and comes back anywhere (issue 13, item 4).
+"""Frames to re-find a landmark that leaves the frame and comes back anywhere (aim: <= 10).
 
 ``python -m colloc.bench.refind [--unit] [--no-search]`` prints the median, p95 and max over
 576 reappearances (3 colour pairs x 4 photographs x 4 radii x 2 seeds x 6 jumps).
@@ -33,7 +33,7 @@ class Jump:
     frames: int  # frames from reappearing to the first close detection (``limit`` if never)
 
 
-def _draw(img: np.ndarray, u: int, v: int, r: float, top_bgr, bottom_bgr) -> None:
+def _draw(img: np.ndarray, u: int, v: int, *, r: float, top_bgr, bottom_bgr) -> None:
     """A shaded cylinder, top colour above row ``v``, bottom colour from ``v`` (testvideo's)."""
     h, w = img.shape[:2]
     hw, band = max(1, int(round(r))), int(round(2.2 * r))
@@ -50,16 +50,16 @@ def _draw(img: np.ndarray, u: int, v: int, r: float, top_bgr, bottom_bgr) -> Non
 class JumpVideo:
     """Frames of one photograph with the landmark jumping: ``hold`` frames at a position (the
     first to lock on), ``away`` frames absent, then the next position; ``jumps`` reappearances.
+    ``pair`` is the landmark's (top, bottom) colours.
     """
 
-    def __init__(self, photo: str, radius_px: float, seed: int = 0, jumps: int = 6,
-                 size=(640, 480), top: str = "green", bottom: str = "red", hold: int = 40,
-                 away: int = 4):
+    def __init__(self, photo: str, radius_px: float, seed: int = 0, *, jumps: int = 6,
+                 hold: int = 40, away: int = 4, size=(640, 480), pair=("green", "red")):
         self.size, self.radius_px = size, float(radius_px)
         self.hold, self.away, self.jumps = hold, away, jumps
         self.photo = photo
         self._bg = load_photo(photo, size).astype(np.float32)
-        self._top, self._bottom = paint_bgr(top), paint_bgr(bottom)
+        self._top, self._bottom = paint_bgr(pair[0]), paint_bgr(pair[1])
         rng = np.random.default_rng([seed, int(radius_px * 16), PHOTOS.index(photo)])
         w, h = size
         margin_x, margin_y = int(radius_px) + 2, int(2.2 * radius_px) + 2
@@ -85,7 +85,7 @@ class JumpVideo:
         img = self._bg.copy()
         t = self.truth(i)
         if t is not None:
-            _draw(img, t[0], t[1], self.radius_px, self._top, self._bottom)
+            _draw(img, t[0], t[1], r=self.radius_px, top_bgr=self._top, bottom_bgr=self._bottom)
         w, h = self.size
         img += np.random.default_rng((self._noise_seed, i)).integers(-3, 4, size=(h, w, 1))
         return cv2.GaussianBlur(np.clip(img, 0, 255).astype(np.uint8), (3, 3), 0.6)
@@ -123,21 +123,21 @@ def summary(jumps: list[Jump]) -> dict:
             "within_10": float(np.mean(f <= 10))}
 
 
-def run(make_tracker, seeds=(0,), radii=RADII_PX, photos=PHOTOS, jumps: int = 6,
+def run(make_tracker, *, seeds=(0,), radii=RADII_PX, photos=PHOTOS, jumps: int = 6,
         hold: int = 40, pair=("green", "red")) -> list[Jump]:
     """Every (seed, photo, radius) video through a fresh tracker from ``make_tracker()``."""
-    return run_many([make_tracker], seeds, radii, photos, jumps, hold, pair)[0]
+    return run_many([make_tracker], seeds=seeds, radii=radii, photos=photos, jumps=jumps,
+                    hold=hold, pair=pair)[0]
 
 
-def run_many(makers, seeds=(0,), radii=RADII_PX, photos=PHOTOS, jumps: int = 6,
+def run_many(makers, *, seeds=(0,), radii=RADII_PX, photos=PHOTOS, jumps: int = 6,
              hold: int = 40, pair=("green", "red")) -> list[list[Jump]]:
     """``run`` for several tracker factories on the same videos."""
     out: list[list[Jump]] = [[] for _ in makers]
     for seed in seeds:
         for photo in photos:
             for r in radii:
-                video = JumpVideo(photo, r, seed, jumps=jumps, hold=hold, top=pair[0],
-                                  bottom=pair[1])
+                video = JumpVideo(photo, r, seed, jumps=jumps, hold=hold, pair=pair)
                 for acc, got in zip(out, measure_many(video, [m() for m in makers]),
                                     strict=True):
                     acc += got

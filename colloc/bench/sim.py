@@ -40,19 +40,19 @@ def _rate(fn, seconds: float) -> tuple[float, int]:
 
 
 def sim_rows(seconds: float = 2.0, seed: int = 0) -> list[tuple[str, float, str]]:
-    from colloc.experiments.dynamic import run_swarm
+    from colloc.experiments.dynamic import SwarmOptions, run_swarm
     from colloc.sim.render import Renderer
     from colloc.sim.scenario import load
     from colloc.sim.world import World
 
     sc = _ring()
     world = World(sc, seed)
-    r = Renderer(sc.camera, sc.landmark, {u.id: (u.top, u.bottom) for u in sc.units}, seed)
+    r = Renderer(sc.camera, sc.landmark, {u.id: (u.top, u.bottom) for u in sc.units}, seed=seed)
     rng = np.random.default_rng(seed)
-    fps, _ = _rate(lambda i: r.render(world, 1, 0.0, i / 30.0, rng), seconds)
+    fps, _ = _rate(lambda i: r.render(world, 1, 0.0, t_s=i / 30.0, rng=rng), seconds)
     poses, _ = _rate(lambda i: world.pose(2 + i % 8, i * 0.01), seconds / 2)
     t0 = time.perf_counter()
-    res = run_swarm(load("swarm"), seed=seed, units_n=8, duration_s=30.0)
+    res = run_swarm(load("swarm"), SwarmOptions(seed=seed, units_n=8, duration_s=30.0))
     wall = time.perf_counter() - t0
     return [("render 640x480, 8 landmarks", fps, "frames/s"),
             ("world pose query (waypoints)", poses, "poses/s"),
@@ -65,12 +65,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=2.0, help="per timed row")
     p.add_argument("--sim-only", action="store_true", help="skip the unit-loop table")
     args, rest = p.parse_known_args(argv or [])
+    from colloc.bench import unit as unitbench
+
+    unit_args = None if args.sim_only else unitbench.parse(rest)  # a bad flag fails at once
     print(f"{'simulator':<40} {'rate':>12}  unit")
     for name, value, unit in sim_rows(args.seconds):
         print(f"{name:<40} {value:>12.1f}  {unit}")
     if args.sim_only:
         return 0
     print()
-    from colloc.bench import unit as unitbench
-
-    return int(unitbench.main(rest) or 0)
+    return unitbench.report(*unit_args)

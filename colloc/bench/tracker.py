@@ -77,7 +77,7 @@ class OpenCvDetector:
         return m["m10"] / m["m00"], m["m01"] / m["m00"] + g
 
 
-def median_step_s(step, min_time_s: float, min_reps: int = 5, max_reps: int = 2000,
+def median_step_s(step, min_time_s: float, *, min_reps: int = 5, max_reps: int = 2000,
                   rounds: int = 5) -> float:
     """Wall time of ``step()``: the lowest of ``rounds`` medians (after 3 warm-up calls).
 
@@ -98,7 +98,7 @@ def median_step_s(step, min_time_s: float, min_reps: int = 5, max_reps: int = 20
     return best
 
 
-def interleaved_ratio(step_num, step_den, min_time_s: float, round_s: float = 0.04) -> float:
+def interleaved_ratio(step_num, step_den, min_time_s: float, *, round_s: float = 0.04) -> float:
     """time(step_num) / time(step_den), measured in short alternating rounds (a median of each
     per round, after warm-up calls) and the median of the per-round ratios taken: a slow phase
     of a shared machine (they last seconds) then slows both sides of a ratio alike."""
@@ -110,7 +110,7 @@ def interleaved_ratio(step_num, step_den, min_time_s: float, round_s: float = 0.
     return statistics.median(ratios)
 
 
-def backend_stepper(kind: str, particles: int, frame, lut, targets: int = 1, warm: int = 20,
+def backend_stepper(kind: str, particles: int, frame, lut, *, targets: int = 1, warm: int = 20,
                     device=None, params: PFParams | None = None):
     """A zero-argument step() on a backend locked onto ``frame`` by ``warm`` frames."""
     params = PFParams.for_particles(particles) if params is None else params
@@ -129,7 +129,7 @@ def backend_stepper(kind: str, particles: int, frame, lut, targets: int = 1, war
     counter = [0]
 
     def step():
-        backend.step(frame, lut, top, bottom, counter[0])
+        backend.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=counter[0])
         counter[0] += 1
 
     for _ in range(warm):

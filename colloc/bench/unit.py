@@ -20,8 +20,11 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import dataclass
 
 import numpy as np
+
+from colloc.base.errors import ConfigError
 
 
 class _TimedCamera:
@@ -53,7 +56,7 @@ def ring_scenario(path, targets: int = 8, radius_m: float = 2.5, moving: bool = 
     """Write a bench scenario: unit 1 at the centre, ``targets`` peers around it 2.5-4 m away
     (static, or on random waypoints), and return its path."""
     if not 1 <= targets <= len(_PAIRS):
-        raise ValueError(f"targets must be 1..{len(_PAIRS)}")
+        raise ConfigError(f"targets must be 1..{len(_PAIRS)}")
     lines = ['name = "unit-bench"', "duration_s = 600.0", "[area]", "x_m = [-6.0, 6.0]",
              "y_m = [-6.0, 6.0]", "[lidar]", "samples = 1",
              '[[unit]]', "id = 1", 'top = "green"', 'bottom = "red"',
@@ -86,41 +89,78 @@ def lidar_over_fake_bus(sim_lidar, acquisition_s: float):
     return LidarLite(FakeLidarBus(range_fn, acquisition_s=acquisition_s), bias_every=100)
 
 
-def run(frames: int = 900, targets: int = 8, particles: int = 4096, backend: str = "c",
-        scenario: str | None = None, unit_id: int = 1, seed: int = 0, warmup: int = 10,
-        lidar_acquisition_ms: float = 0.0) -> dict:
-    """Run the loop for ``frames`` frames and return the figures (see module docstring).
-    ``scenario`` None: a ring of ``targets`` peers around unit 1 (``ring_scenario``).
-    ``lidar_acquisition_ms`` > 0: measure through the LidarLite driver on the fake bus."""
+@dataclass(frozen=True)
+class UnitBenchOptions:
+    """What ``run`` measures and for how long.
+
+    frames : timed frames, after ``warmup`` untimed ones
+    targets : peers the unit measures (the first ``targets`` of the scenario's other units)
+    particles, backend, seed : the tracker's (one batched tracker for every target)
+    scenario : a scenario name or file; None: a ring of ``targets`` peers around unit 1
+        (``ring_scenario``)
+    unit_id : the unit that runs the loop
+    lidar_acquisition_ms : > 0: measure through the LidarLite driver on the fake bus with this
+        acquisition time (0: the simulated lidar, instant)
+    """
+
+    frames: int = 900
+    targets: int = 8
+    particles: int = 4096
+    backend: str = "c"
+    scenario: str | None = None
+    unit_id: int = 1
+    seed: int = 0
+    warmup: int = 10
+    lidar_acquisition_ms: float = 0.0
+
+    def __post_init__(self):
+        if self.frames < 1 or self.warmup < 0:
+            raise ConfigError(f"frames must be >= 1 and warmup >= 0, got {self.frames} and "
+                             f"{self.warmup}")
+
+
+def _unit_under_test(opts: UnitBenchOptions):
+    """(controller with a timed camera, its stepped clock, the scenario) for ``opts``."""
     import tempfile
 
     from colloc.sim import scenario as scenario_mod
+    from colloc.sim.sensors import SimClock
     from colloc.unit.runtime import build_sim_unit, build_tracker
 
+    scenario = opts.scenario
     if scenario is None:
         tmp = tempfile.mkdtemp(prefix="colloc-unitbench-")
-        scenario = ring_scenario(f"{tmp}/ring.toml", targets)
+        scenario = ring_scenario(f"{tmp}/ring.toml", opts.targets)
     scn = scenario_mod.load(scenario)
-    peer_ids = [u.id for u in scn.units if u.id != unit_id][:targets]
-    if len(peer_ids) < targets:
-        raise ValueError(f"scenario {scenario!r} has only {len(peer_ids)} peers for unit "
-                         f"{unit_id}")
+    peer_ids = [u.id for u in scn.units if u.id != opts.unit_id][:opts.targets]
+    if len(peer_ids) < opts.targets:
+        raise ConfigError(f"scenario {scenario!r} has only {len(peer_ids)} peers for unit "
+                         f"{opts.unit_id}")
     pairs = [(scn.unit(i).top, scn.unit(i).bottom) for i in peer_ids]
-    tracker = build_tracker(pairs, particles, backend, seed)
-    controller, clock = build_sim_unit(scenario, unit_id, seed, stepped=True, tracker=tracker,
-                                       targets=peer_ids)
-    if lidar_acquisition_ms > 0:
-        controller.lidar = lidar_over_fake_bus(controller.lidar, lidar_acquisition_ms / 1e3)
-    camera = _TimedCamera(controller.camera)
-    controller.camera = camera
+    tracker = build_tracker(pairs, opts.particles, backend=opts.backend, seed=opts.seed)
+    controller, clock = build_sim_unit(scenario, opts.unit_id, opts.seed, clock=SimClock(),
+                                       tracker=tracker, targets=peer_ids)
+    if opts.lidar_acquisition_ms > 0:
+        controller.lidar = lidar_over_fake_bus(controller.lidar,
+                                               opts.lidar_acquisition_ms / 1e3)
+    controller.camera = _TimedCamera(controller.camera)
+    return controller, clock, scn
+
+
+def run(options: UnitBenchOptions | None = None) -> dict:
+    """Run the loop for ``options.frames`` frames and return the figures (see module
+    docstring)."""
+    opts = UnitBenchOptions() if options is None else options
+    controller, clock, scn = _unit_under_test(opts)
+    camera = controller.camera
     dt_s = 1.0 / scn.camera.fps
-    for _ in range(warmup):
+    for _ in range(opts.warmup):
         controller.step()
         clock.advance(dt_s)
     camera.read_s = 0.0
     latencies_ms = []
     t_start = time.perf_counter()
-    for _ in range(frames):
+    for _ in range(opts.frames):
         for obs in controller.step():
             done = time.perf_counter()
             latencies_ms.append((done - camera.delivered[obs.t_capture_us]) * 1e3)
@@ -129,9 +169,10 @@ def run(frames: int = 900, targets: int = 8, particles: int = 4096, backend: str
     wall_s = time.perf_counter() - t_start
     unit_s = wall_s - camera.read_s
     lat = np.array(latencies_ms) if latencies_ms else np.array([np.nan])
+    frames = opts.frames
     return {
-        "frames": frames, "targets": targets, "particles": particles, "backend": backend,
-        "lidar_acquisition_ms": lidar_acquisition_ms,
+        "frames": frames, "targets": opts.targets, "particles": opts.particles,
+        "backend": opts.backend, "lidar_acquisition_ms": opts.lidar_acquisition_ms,
         "image": f"{scn.camera.width_px}x{scn.camera.height_px}",
         "loop_fps": frames / wall_s, "unit_fps": frames / unit_s,
         "render_ms_per_frame": camera.read_s / frames * 1e3,
@@ -142,7 +183,8 @@ def run(frames: int = 900, targets: int = 8, particles: int = 4096, backend: str
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse(argv: list[str] | None = None) -> tuple[UnitBenchOptions, argparse.Namespace]:
+    """The options of ``colloc bench unit``, checked (ConfigError) before anything runs."""
     parser = argparse.ArgumentParser(prog="colloc bench unit", description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=900)
     parser.add_argument("--targets", type=int, default=8)
@@ -155,8 +197,18 @@ def main(argv: list[str] | None = None) -> int:
                              "this acquisition time (0 = the simulated lidar, instant)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
-    result = run(args.frames, args.targets, args.particles, args.backend, args.scenario,
-                 lidar_acquisition_ms=args.lidar_acquisition_ms)
+    return UnitBenchOptions(frames=args.frames, targets=args.targets, particles=args.particles,
+                            backend=args.backend, scenario=args.scenario,
+                            lidar_acquisition_ms=args.lidar_acquisition_ms), args
+
+
+def main(argv: list[str] | None = None) -> int:
+    return report(*parse(argv))
+
+
+def report(opts: UnitBenchOptions, args: argparse.Namespace) -> int:
+    """Run the unit loop and print its table (or, with --json, one JSON object)."""
+    result = run(opts)
     if args.json:
         print(json.dumps(result))
         return 0

@@ -13,6 +13,7 @@ from __future__ import annotations
 import zlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -157,40 +158,59 @@ class DeviceSource(_Source):
         super().close()
 
 
-def open_device(device: int | str, *, width: int | None = None, height: int | None = None,
-                fps: float | None = None, lock_exposure: bool = True,
-                exposure: float | None = None, lock_white_balance: bool = True,
-                white_balance_k: float | None = None, fourcc: str | None = "MJPG",
-                clock_us: Callable[[], int] = unix_us, max_failures: int = 5
-                ) -> DeviceSource:
-    """Open a V4L2 camera by index or path and lock what the camera lets us lock.
+@dataclass(frozen=True)
+class CaptureSettings:
+    """What ``open_device`` asks of a V4L2 camera; None leaves the driver's own value.
 
     Auto exposure and auto white balance drift the colours the tracker thresholds, so both are
-    switched off where the driver allows (``settings`` says which requests it accepted).
-    """
+    locked by default; ``exposure`` (driver units) and ``white_balance_k`` apply only when
+    locked."""
+
+    width: int | None = None
+    height: int | None = None
+    fps: float | None = None
+    lock_exposure: bool = True
+    exposure: float | None = None
+    lock_white_balance: bool = True
+    white_balance_k: float | None = None
+    fourcc: str | None = "MJPG"
+
+    def requests(self) -> list[tuple[str, int, float]]:
+        """(name in ``DeviceSource.settings``, OpenCV property, value), in the order set."""
+        wanted: list[tuple[str, int, float]] = []
+        if self.fourcc:
+            wanted.append(("fourcc", cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.fourcc)))
+        if self.width:
+            wanted.append(("width", cv2.CAP_PROP_FRAME_WIDTH, self.width))
+        if self.height:
+            wanted.append(("height", cv2.CAP_PROP_FRAME_HEIGHT, self.height))
+        if self.fps:
+            wanted.append(("fps", cv2.CAP_PROP_FPS, self.fps))
+        wanted.append(("auto_exposure", cv2.CAP_PROP_AUTO_EXPOSURE,
+                       _V4L2_EXPOSURE_MANUAL if self.lock_exposure else _V4L2_EXPOSURE_AUTO))
+        if self.lock_exposure and self.exposure is not None:
+            wanted.append(("exposure", cv2.CAP_PROP_EXPOSURE, self.exposure))
+        wanted.append(("auto_wb", cv2.CAP_PROP_AUTO_WB, 0 if self.lock_white_balance else 1))
+        if self.lock_white_balance and self.white_balance_k is not None:
+            wanted.append(("wb_temperature", cv2.CAP_PROP_WB_TEMPERATURE, self.white_balance_k))
+        return wanted
+
+
+DEFAULT_CAPTURE = CaptureSettings()
+
+
+def open_device(device: int | str, settings: CaptureSettings = DEFAULT_CAPTURE, *,
+                clock_us: Callable[[], int] = unix_us, max_failures: int = 5) -> DeviceSource:
+    """Open a V4L2 camera by index or path and ask it for ``settings``: locked exposure and
+    white balance where the driver allows (``settings`` of the source says which requests it
+    accepted)."""
     capture = cv2.VideoCapture(device, cv2.CAP_V4L2)
     if not capture.isOpened():
         capture.release()
         raise CameraError(f"cannot open camera {device!r}")
-    source = DeviceSource(capture, name=f"camera {device!r}", fps=fps, max_failures=max_failures,
-                          clock_us=clock_us)
-    wanted: list[tuple[str, int, float]] = []
-    if fourcc:
-        wanted.append(("fourcc", cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc)))
-    if width:
-        wanted.append(("width", cv2.CAP_PROP_FRAME_WIDTH, width))
-    if height:
-        wanted.append(("height", cv2.CAP_PROP_FRAME_HEIGHT, height))
-    if fps:
-        wanted.append(("fps", cv2.CAP_PROP_FPS, fps))
-    wanted.append(("auto_exposure", cv2.CAP_PROP_AUTO_EXPOSURE,
-                   _V4L2_EXPOSURE_MANUAL if lock_exposure else _V4L2_EXPOSURE_AUTO))
-    if lock_exposure and exposure is not None:
-        wanted.append(("exposure", cv2.CAP_PROP_EXPOSURE, exposure))
-    wanted.append(("auto_wb", cv2.CAP_PROP_AUTO_WB, 0 if lock_white_balance else 1))
-    if lock_white_balance and white_balance_k is not None:
-        wanted.append(("wb_temperature", cv2.CAP_PROP_WB_TEMPERATURE, white_balance_k))
-    for key, prop, value in wanted:
+    source = DeviceSource(capture, name=f"camera {device!r}", fps=settings.fps,
+                          max_failures=max_failures, clock_us=clock_us)
+    for key, prop, value in settings.requests():
         source.settings[key] = bool(capture.set(prop, value))
     return source
 

@@ -356,6 +356,18 @@ class Dynamixel:
         self.sync_write_field("goal_position", {i: int(c) for i, c in counts.items()})
 
 
+@dataclass(frozen=True)
+class PanServoSetup:
+    """What ``DynamixelPanServo.start`` checks and sets before it enables torque."""
+
+    expect_model: int | None = ct.MODEL_NUMBER_XL430_W250  # None: any model answers
+    profile_velocity_rad_s: float | None = None  # None: the servo's own Profile Velocity
+    mode: OperatingMode | None = None  # None: the servo's own mode (3 or 4 is required)
+
+
+DEFAULT_SETUP = PanServoSetup()
+
+
 class DynamixelPanServo:
     """:class:`colloc.drivers.interfaces.PanServo` on one XL430.
 
@@ -379,11 +391,10 @@ class DynamixelPanServo:
 
     @classmethod
     def open(cls, path: str, baud: int = DEFAULT_BAUD, dxl_id: int = 1, *,
-             expect_model: int | None = ct.MODEL_NUMBER_XL430_W250,
-             profile_velocity_rad_s: float | None = None, mode: OperatingMode | None = None,
-             bus_kwargs: Mapping | None = None, servo_id: int | None = None,
-             **kwargs) -> DynamixelPanServo:
-        """Open the port, check the model, optionally set mode and speed, and enable torque.
+             setup: PanServoSetup = DEFAULT_SETUP, bus_kwargs: Mapping | None = None,
+             servo_id: int | None = None, **kwargs) -> DynamixelPanServo:
+        """Open the port and ``start`` the servo with ``setup`` (model check, optional mode and
+        speed, torque on); ``bus_kwargs`` go to ``Dynamixel``, ``kwargs`` to this class.
 
         ``servo_id`` is an alias of ``dxl_id`` (the unit config calls the servo's ID ``id``).
         """
@@ -392,17 +403,16 @@ class DynamixelPanServo:
         bus = Dynamixel.open(path, baud, **dict(bus_kwargs or {}))
         try:
             servo = cls(bus, dxl_id, **kwargs)
-            servo.start(expect_model=expect_model, profile_velocity_rad_s=profile_velocity_rad_s,
-                        mode=mode)
+            servo.start(setup)
         except BaseException:
             bus.close()
             raise
         return servo
 
-    def start(self, *, expect_model: int | None = ct.MODEL_NUMBER_XL430_W250,
-              profile_velocity_rad_s: float | None = None,
-              mode: OperatingMode | None = None) -> None:
+    def start(self, setup: PanServoSetup = DEFAULT_SETUP) -> None:
+        """Check the model, set the mode and speed ``setup`` asks for, and enable torque."""
         info = self.bus.ping(self.dxl_id)
+        expect_model, mode = setup.expect_model, setup.mode
         if expect_model is not None and info.model_number != expect_model:
             raise ConfigError(f"servo {self.dxl_id} is model {info.model_number}, "
                               f"expected {expect_model}")
@@ -412,8 +422,8 @@ class DynamixelPanServo:
         if self._mode not in (OperatingMode.POSITION, OperatingMode.EXTENDED_POSITION):
             raise ConfigError(f"servo {self.dxl_id} is in {self._mode.name} mode; a pan servo "
                               "needs POSITION (3) or EXTENDED_POSITION (4)")
-        if profile_velocity_rad_s is not None:
-            self.bus.set_profile_velocity_rad_s(self.dxl_id, profile_velocity_rad_s)
+        if setup.profile_velocity_rad_s is not None:
+            self.bus.set_profile_velocity_rad_s(self.dxl_id, setup.profile_velocity_rad_s)
         self.bus.set_torque(self.dxl_id, True)
 
     @property

@@ -15,6 +15,7 @@ import errno
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 
 from smbus2.smbus2 import I2C_M_RD
 
@@ -36,6 +37,30 @@ _DEFAULTS = {_REG_SIG_COUNT_VAL: 0x80, 0x04: 0x08, 0x1C: 0x00, _REG_STATUS: int(
 _MAX_RANGE_CM = 4000  # 40 m
 
 
+@dataclass(frozen=True)
+class BusFaults:
+    """What a ``FakeLidarBus`` does wrong (nothing by default).
+
+    fail_every : every ``fail_every``-th transaction (one ``i2c_rdwr`` call) raises OSError
+        (0 = never).
+    fail_at : 1-based transaction numbers that raise OSError.
+    status_faults : measurement number (1-based) -> STATUS byte the measurement ends with
+        (instead of the normal HEALTH-only byte), a mapping or a callable, e.g.
+        ``{3: HEALTH | INVALID_SIGNAL, 5: 0}`` (5: unhealthy).
+    stuck_busy : the busy bit never clears (a hung device).
+    absent : nothing answers at any address (every transaction NACKs).
+    """
+
+    fail_every: int = 0
+    fail_at: Iterable[int] = ()
+    status_faults: Mapping[int, int] | Callable[[int], int | None] | None = None
+    stuck_busy: bool = False
+    absent: bool = False
+
+
+NO_FAULTS = BusFaults()
+
+
 class FakeLidarBus:
     """A fake SMBus with one LIDAR-Lite v3 at ``address``.
 
@@ -47,33 +72,22 @@ class FakeLidarBus:
     acquisition_s : float
         How long BUSY stays set after a trigger at the default max acquisition count (0x80);
         scaled by the count actually configured.
-    fail_every : int
-        Every ``fail_every``-th transaction (one ``i2c_rdwr`` call) raises OSError (0 = never).
-    fail_at : iterable of int
-        1-based transaction numbers that raise OSError.
-    status_faults : mapping or callable
-        Measurement number (1-based) -> STATUS byte the measurement ends with (instead of the
-        normal HEALTH-only byte), e.g. ``{3: HEALTH | INVALID_SIGNAL, 5: 0}`` (5: unhealthy).
-    stuck_busy : bool
-        The busy bit never clears (a hung device).
-    absent : bool
-        Nothing answers at any address (every transaction NACKs).
+    faults : BusFaults
+        The faults it injects; they become the bus's attributes of the same names, which a
+        test may change while it runs.
     """
 
     def __init__(self, range_fn: Callable[[float], float | None] = lambda t_s: 5.0, *,
                  address: int = DEFAULT_ADDRESS, acquisition_s: float = 0.0005,
-                 fail_every: int = 0, fail_at: Iterable[int] = (),
-                 status_faults: Mapping[int, int] | Callable[[int], int | None] | None = None,
-                 stuck_busy: bool = False, absent: bool = False,
-                 clock_s: Callable[[], float] = time.monotonic):
+                 faults: BusFaults = NO_FAULTS, clock_s: Callable[[], float] = time.monotonic):
         self.range_fn = range_fn
         self.address = address
         self.acquisition_s = acquisition_s
-        self.fail_every = fail_every
-        self.fail_at = set(fail_at)
-        self.status_faults = status_faults
-        self.stuck_busy = stuck_busy
-        self.absent = absent
+        self.fail_every = faults.fail_every
+        self.fail_at = set(faults.fail_at)
+        self.status_faults = faults.status_faults
+        self.stuck_busy = faults.stuck_busy
+        self.absent = faults.absent
         self.clock_s = clock_s
         self.registers = bytearray(256)
         self.transactions = 0

@@ -14,9 +14,8 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from enum import IntFlag
-
-from smbus2 import i2c_msg
 
 from colloc.base.errors import BusError, DeviceTimeout, MeasurementError
 from colloc.base.types import unix_us
@@ -86,6 +85,28 @@ def decode_status(value: int) -> list[str]:
     return names
 
 
+@dataclass(frozen=True)
+class LidarTiming:
+    """How the driver waits on and retries the bus.
+
+    retries : extra attempts for one transaction after an ``OSError`` before ``BusError``.
+    busy_timeout_s : deadline for the busy bit to clear after a trigger (``DeviceTimeout``
+        past it).
+    poll_interval_s : sleep between two polls of the busy bit (0: poll back to back).
+    """
+
+    retries: int = 3
+    busy_timeout_s: float = 0.05
+    poll_interval_s: float = 0.0002
+
+    def __post_init__(self):
+        if self.retries < 0 or self.busy_timeout_s <= 0:
+            raise ValueError("retries must be >= 0 and busy_timeout_s > 0")
+
+
+DEFAULT_TIMING = LidarTiming()
+
+
 class LidarLite:
     """LIDAR-Lite v3 rangefinder implementing ``colloc.drivers.interfaces.Rangefinder``.
 
@@ -98,32 +119,29 @@ class LidarLite:
     bias_every : int
         Take a receiver-bias-corrected measurement (0x04) once every ``bias_every`` readings
         (Garmin suggests 100), 0x03 otherwise. The first reading is always bias-corrected.
-    retries : int
-        Extra attempts for one transaction after an ``OSError`` before ``BusError``.
-    busy_timeout_s : float
-        Deadline for the busy bit to clear after a trigger (``DeviceTimeout`` past it).
+    timing : LidarTiming
+        Retries after a failed transaction, the busy deadline and the polling interval.
     reject : Status
         Status flags that make a reading a ``MeasurementError``; an unhealthy device always does.
+    min_range_m : float
+        A shorter reading is a ``MeasurementError`` (no target).
     clock_us : callable
         Time source for ``t_capture_us`` (microseconds), the unit's clock.
     """
 
     def __init__(self, bus, address: int = DEFAULT_ADDRESS, *, bias_every: int = 100,
-                 retries: int = 3, busy_timeout_s: float = 0.05, poll_interval_s: float = 0.0002,
-                 reject: Status = DEFAULT_REJECT, min_range_m: float = 0.05,
-                 clock_us: Callable[[], int] = unix_us):
+                 timing: LidarTiming = DEFAULT_TIMING, reject: Status = DEFAULT_REJECT,
+                 min_range_m: float = 0.05, clock_us: Callable[[], int] = unix_us):
         if not 0 <= address <= 0x7F:
             raise ValueError(f"I2C address must be 7-bit, got {address:#x}")
         if bias_every < 1:
             raise ValueError(f"bias_every must be >= 1, got {bias_every}")
-        if retries < 0 or busy_timeout_s <= 0:
-            raise ValueError("retries must be >= 0 and busy_timeout_s > 0")
         self.bus = bus
         self.address = address
         self.bias_every = bias_every
-        self.retries = retries
-        self.busy_timeout_s = busy_timeout_s
-        self.poll_interval_s = poll_interval_s
+        self.retries = timing.retries
+        self.busy_timeout_s = timing.busy_timeout_s
+        self.poll_interval_s = timing.poll_interval_s
         self.reject = Status(reject)
         self.min_range_m = min_range_m
         self.clock_us = clock_us
@@ -168,11 +186,15 @@ class LidarLite:
         raise AssertionError("unreachable")
 
     def write_register(self, register: int, value: int) -> None:
+        from smbus2 import i2c_msg  # here: reading a unit.toml's [lidar] needs no I2C library
+
         msg = i2c_msg.write(self.address, [register & 0xFF, value & 0xFF])
         self._transact(f"write {register:#04x}", lambda: self.bus.i2c_rdwr(msg))
 
     def read_registers(self, register: int, length: int = 1) -> bytes:
         """Write the register address, stop, then read ``length`` bytes (separate transactions)."""
+        from smbus2 import i2c_msg
+
         def pair():
             self.bus.i2c_rdwr(i2c_msg.write(self.address, [register & 0xFF]))
             msg = i2c_msg.read(self.address, length)

@@ -60,7 +60,7 @@ def _parse_distances(text: str) -> list[float]:
     return d
 
 
-def _collect(label, n, read: Callable[[], float], stream) -> tuple[list[float], int]:
+def _collect(label, n, read: Callable[[], float], *, stream) -> tuple[list[float], int]:
     """``n`` good readings from ``read`` (failed readings are counted and retried, bounded)."""
     bar, values, failures = Progress(label, n, stream), [], 0
     while len(values) < n:
@@ -74,7 +74,7 @@ def _collect(label, n, read: Callable[[], float], stream) -> tuple[list[float], 
     return values, failures
 
 
-def _sim_world(kind: str, d: float, seed: int, range_table, bearing_table):
+def _sim_world(kind: str, d: float, seed: int, *, range_table, bearing_table):
     """A one-unit world: a wall (range: the flat panel) or a landmark (bearing) at ``d``."""
     from colloc.sim.oracle import OracleUnit
     from colloc.sim.rig import build_rigs
@@ -97,21 +97,22 @@ def _sim_world(kind: str, d: float, seed: int, range_table, bearing_table):
     world, clock = World(sc, seed), SimClock()
     rig = build_rigs(world, clock, seed, cameras=False,
                      tables={1: (range_table, bearing_table)})[1]
-    return world, clock, rig, OracleUnit(world, rig, [2] if kind == "bearing" else [], clock,
+    return world, clock, rig, OracleUnit(world, rig, [2] if kind == "bearing" else [], clock=clock,
                                          rng=np.random.default_rng([seed, int(d * 1000)]))
 
 
-def _tracker_bearings(d, samples, seed, stream, particles):
+def _tracker_bearings(d, samples, *, seed, stream, particles):
     """Bearings of the rendered landmark through the unit's C tracker (encoder + pixel offset)."""
     from colloc.sim.rig import make_renderer
-    from colloc.sim.sensors import SimCamera
+    from colloc.sim.sensors import SimCamera, SimMount
     from colloc.unit.loop import build_tracker
 
-    world, clock, rig, _ = _sim_world("bearing", d, seed, PAPER_RANGE[1], PAPER_BEARING[1])
+    world, clock, rig, _ = _sim_world("bearing", d, seed, range_table=PAPER_RANGE[1],
+                                      bearing_table=PAPER_BEARING[1])
     k = make_renderer(world.scenario, seed).k
-    cam = SimCamera(world, 1, rig.servo, clock, make_renderer(world.scenario, seed),
+    cam = SimCamera(SimMount(world, 1, rig.servo, clock), make_renderer(world.scenario, seed),
                     rng=np.random.default_rng(seed))
-    tracker = build_tracker([("blue", "yellow")], particles, "c", seed)
+    tracker = build_tracker([("blue", "yellow")], particles, backend="c", seed=seed)
     enc, _ = rig.servo.present_angle()
     for _ in range(30):  # let the particles find it
         tracker.step(cam.read().image_bgr)
@@ -124,11 +125,11 @@ def _tracker_bearings(d, samples, seed, stream, particles):
             raise MeasurementError("landmark not detected")
         return enc + math.atan((k.cx_px - det.u) / k.fx_px)
 
-    vals, misses = _collect(f"bearing {d:g} m (tracker)", samples, read, stream)
+    vals, misses = _collect(f"bearing {d:g} m (tracker)", samples, read, stream=stream)
     return np.array(vals), misses
 
 
-def collect_sim(kind, distances, samples, seed=0, table: NoiseTable | None = None,
+def collect_sim(kind, distances, samples, *, seed=0, table: NoiseTable | None = None,
                 stream=None, pipeline: str = "oracle",
                 particles: int = 4096) -> dict[float, tuple[np.ndarray, float]]:
     """{distance: (readings, true value)} from the simulator following ``table``; for bearing
@@ -138,17 +139,19 @@ def collect_sim(kind, distances, samples, seed=0, table: NoiseTable | None = Non
     bt = table if (table is not None and kind == "bearing") else PAPER_BEARING[1]
     out = {}
     for d in distances:
-        world, clock, rig, unit = _sim_world(kind, d, seed, rt, bt)
+        world, clock, rig, unit = _sim_world(kind, d, seed, range_table=rt, bearing_table=bt)
         if kind == "range":
             vals, _ = _collect(f"range {d:g} m", samples,
-                               lambda lidar=rig.lidar: lidar.read().range_m, stream)
+                               lambda lidar=rig.lidar: lidar.read().range_m, stream=stream)
             out[d] = (np.array(vals), d)
         elif pipeline == "tracker":
-            vals, _ = _tracker_bearings(d, samples, seed, stream, particles)
+            vals, _ = _tracker_bearings(d, samples, seed=seed, stream=stream,
+                                        particles=particles)
             out[d] = (vals, _SIM_BEARING_RAD)
         else:
             it = iter(unit.bearing_samples(2, samples))
-            vals, _ = _collect(f"bearing {d:g} m", samples, lambda it=it: next(it), stream)
+            vals, _ = _collect(f"bearing {d:g} m", samples, lambda it=it: next(it),
+                               stream=stream)
             out[d] = (np.array(vals), _SIM_BEARING_RAD)
     return out
 
@@ -179,7 +182,7 @@ def collect_replay(path, kind) -> dict[float, tuple[np.ndarray, float]]:
     return {d: (np.array(groups[d]), truth[d]) for d in sorted(groups)}
 
 
-def collect_hardware(kind, distances, samples, args, input_fn=input,
+def collect_hardware(kind, distances, samples, *, args, input_fn=input,
                      stream=None) -> dict[float, tuple[np.ndarray, float]]:
     """Prompt the operator for each distance and read the real sensor."""
     if kind == "range":
@@ -210,7 +213,7 @@ def collect_hardware(kind, distances, samples, args, input_fn=input,
     try:
         for d in distances:
             input_fn(f"place {what} at {d:g} m and press Enter ")
-            vals, _ = _collect(f"{kind} {d:g} m", samples, read, stream)
+            vals, _ = _collect(f"{kind} {d:g} m", samples, read, stream=stream)
             out[d] = (np.array(vals), d if kind == "range" else 0.0)
     finally:
         (sensor if kind == "range" else cam).close()
@@ -311,9 +314,10 @@ def main(argv: list[str]) -> int:
         if args.kind == "bearing" and args.pipeline == "unit":
             from colloc.experiments.unit_tables import collect_unit_bearings
 
-            data = collect_unit_bearings(distances, samples, args.seed, args.particles)
+            data = collect_unit_bearings(distances, samples, seed=args.seed,
+                                         particles=args.particles)
         else:
-            data = collect_sim(args.kind, distances, samples, args.seed, reference,
+            data = collect_sim(args.kind, distances, samples, seed=args.seed, table=reference,
                                pipeline=args.pipeline, particles=args.particles)
         sensor = args.sensor or {"oracle": f"sim:{reference.sensor}",
                                  "tracker": "sim:rendered+tracker",
@@ -321,7 +325,7 @@ def main(argv: list[str]) -> int:
     else:
         if args.camera.isdigit():
             args.camera = int(args.camera)
-        data = collect_hardware(args.kind, distances, samples, args)
+        data = collect_hardware(args.kind, distances, samples, args=args)
         sensor = args.sensor or args.kind
     table = table_from_samples(args.kind, data, sensor)
     table.save(args.out)

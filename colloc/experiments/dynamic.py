@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -76,32 +77,126 @@ class Odometry:
                 s * w + (self.k * abs(w) + self.w0) * self.rng.standard_normal())
 
 
-def run_swarm(sc: Scenario, seed: int = 0, units_n: int | None = None,
-              duration_s: float | None = None, mode: str = "oracle", eval_hz: float = 1.0,
-              pose_out=None, particles: int = 1024, odometry: bool = True) -> dict:
+@dataclass(frozen=True)
+class SwarmOptions:
+    """How ``run_swarm`` runs a swarm scenario.
+
+    seed : the world's, the units' and the wheel odometry's
+    units_n : only the scenario's first ``units_n`` units (``select_units``); None: all
+    duration_s : simulated seconds; None: the scenario's ``duration_s``
+    mode : "oracle" or "unit" (colloc.experiments.loop.make_units)
+    eval_hz : how often the estimates are scored against truth
+    particles : tracker particles per target (mode "unit")
+    odometry : the robots' wheel odometry drives the engine's prediction (motion "odometry");
+        off: constant velocity ("cv")
+    """
+
+    seed: int = 0
+    units_n: int | None = None
+    duration_s: float | None = None
+    mode: str = "oracle"
+    eval_hz: float = 1.0
+    particles: int = 1024
+    odometry: bool = True
+
+    def __post_init__(self):
+        if not self.eval_hz > 0:
+            raise ConfigError(f"eval_hz must be > 0, got {self.eval_hz}")
+
+
+# the counters of a unit and its rig that are faults (the summary's "faults")
+_FAULT_KEYS = ("lidar_errors", "servo_timeouts", "unmeasured", "lidar_bus_errors",
+               "camera_frozen", "absent", "camera_errors", "measure_failures", "frozen_frames")
+
+
+class _SwarmScore:
+    """What the swarm run counts: observations made, accepted and received per unit, and the
+    estimated units' position and heading errors against truth at each evaluation."""
+
+    def __init__(self, world: World, engine: FusionEngine, *, estimated: list[int],
+                 eval_hz: float):
+        self.world, self.engine, self.estimated = world, engine, estimated
+        self.period_s = 1.0 / eval_hz
+        self.next_eval_s = self.period_s
+        self.made = dict.fromkeys(world.unit_ids, 0)
+        self.of = dict.fromkeys(world.unit_ids, 0)
+        self.accepted = dict.fromkeys(world.unit_ids, 0)
+        self.pos_err: dict[int, list] = {u: [] for u in estimated}
+        self.head_err: dict[int, list] = {u: [] for u in estimated}
+        self.evaluations = 0
+
+    def observation(self, obs) -> None:
+        """Count ``obs`` and give it to the engine."""
+        self.made[obs.observer_id] += 1
+        self.of[obs.target_id] += 1
+        if self.engine.add_observation(obs):
+            self.accepted[obs.observer_id] += 1
+
+    def evaluate_if_due(self, t_s: float, t_us: int) -> None:
+        """At every ``1 / eval_hz``: each valid estimate's error against the world's truth
+        (the heading only once the engine knows it)."""
+        if t_s + 1e-9 < self.next_eval_s:
+            return
+        self.next_eval_s += self.period_s
+        self.evaluations += 1
+        ests = self.engine.estimates(t_us)
+        for uid in self.estimated:
+            est = ests.get(uid)
+            if est is None or not est.valid:
+                continue
+            truth = self.world.pose(uid, t_s)
+            self.pos_err[uid].append(math.hypot(est.pose.x_m - truth.x_m,
+                                                est.pose.y_m - truth.y_m))
+            if self.engine.heading_known(uid):
+                self.head_err[uid].append(wrap_angle(est.pose.phi_rad - truth.phi_rad))
+
+    def per_unit(self, units, rigs) -> dict[str, dict]:
+        """One row per unit: its counts, its errors (estimated units) and its fault counters
+        (units that measure)."""
+        out = {}
+        for uid in self.world.unit_ids:
+            row = {"anchor": self.world.units[uid].anchor,
+                   "observations_made": self.made[uid],
+                   "observations_accepted": self.accepted[uid],
+                   "observed_by_others": self.of[uid]}
+            if uid in self.pos_err:
+                row.update(position_rmse_m=_rmse(self.pos_err[uid]),
+                           heading_rmse_rad=_rmse(self.head_err[uid]),
+                           valid_share=len(self.pos_err[uid]) / max(1, self.evaluations))
+            if uid in units:
+                faults = dict(units[uid].counters)
+                faults.update(rigs[uid].counters)
+                row["counters"] = faults
+            out[str(uid)] = row
+        return out
+
+    def summary(self, per_unit: dict[str, dict], units) -> dict:
+        """The swarm's figures: RMSE over every estimated unit, counts and faults."""
+        all_pos = [e for u in self.estimated for e in self.pos_err[u]]
+        all_head = [e for u in self.estimated for e in self.head_err[u]]
+        faults = sum(v for uid in units for k, v in per_unit[str(uid)]["counters"].items()
+                     if k in _FAULT_KEYS)
+        return {"position_rmse_m": _rmse(all_pos), "heading_rmse_rad": _rmse(all_head),
+                "observations": sum(self.made.values()),
+                "observations_accepted": sum(self.accepted.values()),
+                "faults": faults, "evaluations": self.evaluations}
+
+
+def run_swarm(sc: Scenario, options: SwarmOptions | None = None, pose_out=None) -> dict:
     """The swarm: every unit measures every other; the FusionEngine (with the robots' wheel
-    odometry when ``odometry``) estimates the non-anchors; RMSE against truth at ``eval_hz``."""
-    sc = select_units(sc, units_n)
-    duration_s = sc.duration_s if duration_s is None else duration_s
-    world, clock = World(sc, seed), SimClock(stepped=True)
-    units, rigs = make_units(world, clock, seed, mode, particles=particles)
-    engine = _engine(world, sc, "odometry" if odometry else "cv")
-    odo = Odometry(world, seed) if odometry else None
+    odometry when ``options.odometry``) estimates the non-anchors; RMSE against truth at
+    ``options.eval_hz``. ``pose_out`` (``step(t_us, estimates)``), when given, gets the
+    estimated units' poses every tick."""
+    opts = SwarmOptions() if options is None else options
+    sc = select_units(sc, opts.units_n)
+    duration_s = sc.duration_s if opts.duration_s is None else opts.duration_s
+    world, clock = World(sc, opts.seed), SimClock(stepped=True)
+    units, rigs = make_units(world, clock, opts.seed, mode=opts.mode, particles=opts.particles)
+    engine = _engine(world, sc, "odometry" if opts.odometry else "cv")
+    odo = Odometry(world, opts.seed) if opts.odometry else None
     moving_anchors = [u.id for u in sc.units if u.anchor and not _static(u)]
     estimated = [u.id for u in sc.units if not u.anchor]
-    made = dict.fromkeys(world.unit_ids, 0)
-    of = dict.fromkeys(world.unit_ids, 0)
-    accepted = dict.fromkeys(world.unit_ids, 0)
-    pos_err = {u: [] for u in estimated}
-    head_err = {u: [] for u in estimated}
-    evals = {"n": 0}
-    next_eval = [1.0 / eval_hz]
-
-    def on_obs(obs):
-        made[obs.observer_id] += 1
-        of[obs.target_id] += 1
-        if engine.add_observation(obs):
-            accepted[obs.observer_id] += 1
+    score = _SwarmScore(world, engine, estimated=estimated, eval_hz=opts.eval_hz)
 
     def on_tick(t_s):
         t_us = clock.now_us()
@@ -113,56 +208,23 @@ def run_swarm(sc: Scenario, seed: int = 0, units_n: int | None = None,
         if pose_out is not None:  # every tick: the streams are paced on sim time
             ests = engine.estimates(t_us)
             pose_out.step(t_us, {u: e for u, e in ests.items() if u in estimated})
-        if t_s + 1e-9 < next_eval[0]:
-            return False
-        next_eval[0] += 1.0 / eval_hz
-        evals["n"] += 1
-        ests = engine.estimates(t_us)
-        for uid in estimated:
-            est = ests.get(uid)
-            if est is None or not est.valid:
-                continue
-            truth = world.pose(uid, t_s)
-            pos_err[uid].append(math.hypot(est.pose.x_m - truth.x_m, est.pose.y_m - truth.y_m))
-            if engine.heading_known(uid):
-                head_err[uid].append(wrap_angle(est.pose.phi_rad - truth.phi_rad))
+        score.evaluate_if_due(t_s, t_us)
         return False
 
     wall0 = time.perf_counter()
-    ticks = run_ticks(units, clock, 1.0 / sc.camera.fps, duration_s, on_obs, on_tick)
+    ticks = run_ticks(units, clock, dt_s=1.0 / sc.camera.fps, until_s=duration_s,
+                      on_obs=score.observation, on_tick=on_tick)
     wall = time.perf_counter() - wall0
-    per_unit = {}
-    for uid in world.unit_ids:
-        row = {"anchor": world.units[uid].anchor, "observations_made": made[uid],
-               "observations_accepted": accepted[uid], "observed_by_others": of[uid]}
-        if uid in pos_err:
-            row.update(position_rmse_m=_rmse(pos_err[uid]), heading_rmse_rad=_rmse(head_err[uid]),
-                       valid_share=len(pos_err[uid]) / max(1, evals["n"]))
-        if uid in units:
-            faults = dict(units[uid].counters)
-            faults.update(rigs[uid].counters)
-            row["counters"] = faults
-        per_unit[str(uid)] = row
-    all_pos = [e for u in estimated for e in pos_err[u]]
-    all_head = [e for u in estimated for e in head_err[u]]
-    fault_keys = ("lidar_errors", "servo_timeouts", "unmeasured", "lidar_bus_errors",
-                  "servo_timeouts", "camera_frozen", "absent", "camera_errors",
-                  "measure_failures", "frozen_frames")
-    faults_total = sum(v for uid in units for k, v in per_unit[str(uid)]["counters"].items()
-                       if k in fault_keys)
+    per_unit = score.per_unit(units, rigs)
     return {
-        "scenario": sc.name, "seed": seed, "mode": mode, "units": len(sc.units),
+        "scenario": sc.name, "seed": opts.seed, "mode": opts.mode, "units": len(sc.units),
         "duration_s": duration_s, "ticks": ticks, "wall_s": round(wall, 3),
-        "per_unit": per_unit,
-        "summary": {"position_rmse_m": _rmse(all_pos), "heading_rmse_rad": _rmse(all_head),
-                    "observations": sum(made.values()),
-                    "observations_accepted": sum(accepted.values()),
-                    "faults": faults_total, "evaluations": evals["n"]},
+        "per_unit": per_unit, "summary": score.summary(per_unit, units),
         "engine_counters": dict(engine.counters),
     }
 
 
-def run_track(sc: Scenario, seed: int = 0, duration_s: float | None = None,
+def run_track(sc: Scenario, *, seed: int = 0, duration_s: float | None = None,
               mode: str = "oracle", window_s: float | None = None, particles: int = 1024,
               pose_out=None) -> dict:
     """paper-zigzag: fixed units track a moving landmark; individual (eq. 3-7), collaborative
@@ -170,13 +232,13 @@ def run_track(sc: Scenario, seed: int = 0, duration_s: float | None = None,
     same frame's; at 0.1 m/s the target moves 3 mm a frame, as much as the errors) and
     FusionEngine tracks.
     The units' poses come from a survey first (colloc.experiments.survey), as in the paper."""
-    target = int(sc.evaluation.get("target", 0))
+    target = sc.evaluation.target
     duration_s = sc.duration_s if duration_s is None else duration_s
     window_s = 0.5 / sc.camera.fps if window_s is None else window_s
-    surveyed = survey_observers(sc, seed, target, mode, particles)
+    surveyed = survey_observers(sc, seed, target=target, mode=mode, particles=particles)
     world, clock = World(sc, seed), SimClock(stepped=True)
-    units, _ = make_units(world, clock, seed, mode, {u: [target] for u in world.unit_ids},
-                          particles=particles)
+    units, _ = make_units(world, clock, seed, mode=mode,
+                          targets={u: [target] for u in world.unit_ids}, particles=particles)
     engine = _engine(world, sc, surveyed=surveyed)
     observers = sorted(units)
     latest: dict[int, tuple] = {}
@@ -212,7 +274,8 @@ def run_track(sc: Scenario, seed: int = 0, duration_s: float | None = None,
             p = world.pose(target, t_s)
             points["truth"].append([t_s, p.x_m, p.y_m])
 
-    run_ticks(units, clock, 1.0 / sc.camera.fps, duration_s, on_obs, on_tick)
+    run_ticks(units, clock, dt_s=1.0 / sc.camera.fps, until_s=duration_s, on_obs=on_obs,
+              on_tick=on_tick)
     return {
         "scenario": sc.name, "seed": seed, "mode": mode, "observers": observers,
         "summary": {

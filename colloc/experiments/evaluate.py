@@ -84,12 +84,81 @@ from colloc.experiments.mrclam_sensors import (  # noqa: F401 - the characterisa
 )
 from colloc.fusion.combine import information_fusion
 from colloc.fusion.engine import FusionEngine
-from colloc.fusion.gaussian import polar_to_position
+from colloc.fusion.gaussian import ObserverPose, polar_to_position
 
 VICON_VAR = 1e-4  # Vicon ~1 cm: variance given to ground-truth anchor poses (m^2, rad^2)
 
 
-def robot_observations(ds: mrclam.Dataset, tables, landmarks: bool = False,
+@dataclasses.dataclass(frozen=True)
+class EvalOptions:
+    """How ``evaluate`` characterises and scores (each field is a ``colloc eval`` flag).
+
+    ``motion``: the tracking filters' motion model, "odometry" (the robot's wheel odometry) or
+    "cv" (constant velocity). ``hz``: the output grid. ``window_s``: the collaborative window.
+    ``anchors``: the robots known in the anchored mode. ``robots``: load only these.
+    ``holdout`` (default): characterise everything (latency, range model, noise, correlation,
+    odometry rates) from the first half of the recording only, and score every mode on the
+    second half only (the filters still run from the start). False: characterise and score
+    on the whole recording (in-sample, optimistic).
+    ``anchored_calibration``: how the anchored mode's estimated robots (all but ``anchors``)
+    are characterised, never from their own ground truth over the scored span:
+    ``"first-half"`` (held out only) from their landmark sightings and Vicon in the first
+    half, a calibration session before the scored half; ``"anchors"`` (the default, the only
+    choice in sample) from the anchors' sensors alone, the estimated robots' cameras given the
+    fleet model and the odometry rates of the anchors' Creates.
+    ``landmarks``: also run the filtered and anchored modes fusing the robots' measurements of
+    the fixed landmarks (static anchors) too, as the extra modes ``filtered_landmarks`` and
+    ``anchored_landmarks`` (the four robot-to-robot modes never use them).
+    ``correlated``: give the engine the error correlation characterised from the landmarks
+    (``characterise_correlation``); False treats successive measurements as independent.
+    ``calibrate_time``: correct the measurement stamps by ``characterise_latency`` first.
+    ``range_calibration``: correct every range by the per-observer ``RangeModel`` calibrated
+    from the landmark sightings (``characterise_range``); False uses the raw ranges.
+    ``odometry_lag``: shift the odometry stamps by ``characterise_odometry_lag`` (motion
+    "odometry" only; no ground truth used).
+    ``odometry_noise``: give the engine the odometry error rates of
+    ``characterise_odometry_noise`` (motion "odometry" only; False: the engine's defaults).
+    ``odometry_scale``: correct each robot's odometry speed and yaw rate by the scale factors
+    of ``characterise_odometry_scale`` (motion "odometry" only; off by default: on Dataset 6
+    it lowers the yaw-rate error rate but not the held-out filtered error, see the README).
+    ``smoothed``: also report ``filtered_smoothed``, the filtered mode as an offline two-filter
+    smoother (``reverse_dataset``, ``two_filter_smooth``): each grid time also gets the
+    measurements after it. Not causal, so never in the filtered row's place."""
+
+    motion: str = "odometry"
+    hz: float = 10.0
+    window_s: float = 0.25
+    anchors: tuple[int, ...] = (1, 2)
+    robots: tuple[int, ...] | None = None
+    holdout: bool = True
+    anchored_calibration: str = "anchors"
+    landmarks: bool = False
+    correlated: bool = True
+    calibrate_time: bool = False
+    range_calibration: bool = True
+    odometry_lag: bool = True
+    odometry_noise: bool = True
+    odometry_scale: bool = False
+    smoothed: bool = False
+
+    def __post_init__(self):
+        if self.motion not in ("odometry", "cv"):
+            raise ConfigError(f"motion must be 'odometry' or 'cv', got {self.motion!r}")
+        if self.anchored_calibration not in ("first-half", "anchors"):
+            raise ConfigError(f"anchored_calibration must be 'first-half' or 'anchors', got "
+                              f"{self.anchored_calibration!r}")
+        if self.anchored_calibration == "first-half" and not self.holdout:
+            raise ConfigError("in-sample scoring (no hold-out) would calibrate the anchored "
+                              "robots on their own scored ground truth: use 'anchors'")
+
+    def characterisation(self) -> dict:
+        """The keywords of ``characterise`` these options set."""
+        return {"motion": self.motion, "range_calibration": self.range_calibration,
+                "correlated": self.correlated, "odometry_noise": self.odometry_noise,
+                "odometry_scale": self.odometry_scale}
+
+
+def robot_observations(ds: mrclam.Dataset, tables, *, landmarks: bool = False,
                        range_model: RangeModel | None = None) -> list[Observation]:
     """Every robot-to-robot measurement (robot-to-landmark with ``landmarks``) as an
     Observation (noise from the tables; range corrected by ``range_model`` when given),
@@ -139,8 +208,9 @@ def individual(ds, obs: list[Observation]):
         txy, _, ok_t = ds.groundtruth[o.target_id].at([o.t_capture_us])
         if not (ok_o[0] and ok_t[0]):
             continue
-        xy, _ = polar_to_position(o.range_m, o.bearing_rad, o.var_range_m2, o.var_bearing_rad2,
-                                  oxy[0], ophi[0])
+        xy, _ = polar_to_position(o.range_m, o.bearing_rad, var_range_m2=o.var_range_m2,
+                                  var_bearing_rad2=o.var_bearing_rad2,
+                                  observer=ObserverPose(oxy[0], ophi[0]))
         errs.append(float(np.hypot(*(xy - txy[0]))))
         rngs.append(o.range_m)
         times.append(o.t_capture_us)
@@ -172,8 +242,9 @@ def collaborative(ds, obs: list[Observation], window_s: float):
             for o in cluster:
                 oxy, ophi, ins = ds.groundtruth[o.observer_id].at([o.t_capture_us])
                 ok &= bool(ins[0])
-                xy, cov = polar_to_position(o.range_m, o.bearing_rad, o.var_range_m2,
-                                            o.var_bearing_rad2, oxy[0], ophi[0])
+                xy, cov = polar_to_position(o.range_m, o.bearing_rad, var_range_m2=o.var_range_m2,
+                                            var_bearing_rad2=o.var_bearing_rad2,
+                                            observer=ObserverPose(oxy[0], ophi[0]))
                 means.append(xy)
                 covs.append(cov)
             t_mean = int(np.mean([o.t_capture_us for o in cluster]))
@@ -188,7 +259,7 @@ def collaborative(ds, obs: list[Observation], window_s: float):
     return np.array(errs), np.array(rngs), np.array(times, dtype=np.int64), np.array(tgts)
 
 
-def _point_coverage(ds, times, tgts, robots, hz, window_s, from_us: int = 0) -> float:
+def _point_coverage(ds, times, tgts, *, robots, hz, window_s, from_us: int = 0) -> float:
     """Share of grid times (of the given robots, from ``from_us`` on) within window_s of a
     scored estimate."""
     total = hit = 0
@@ -214,11 +285,12 @@ def _gt_pose(ds, rid: int, t_us: int) -> PoseEstimate | None:
                         np.eye(3) * VICON_VAR)
 
 
-def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[int], motion: str,
-               hz: float, landmark_obs: list[Observation] = (), config: dict | None = None,
-               grids: dict | None = None):
+def run_engine(ds, obs: list[Observation], *, anchors: set[int], estimated: list[int],
+               o: EvalOptions, landmark_obs: list[Observation] = (),
+               config: dict | None = None, grids: dict | None = None):
     """Replay observations (and odometry) through one FusionEngine in time order; query every
-    estimated robot on its grid. Anchor poses come from truth at each observation's time.
+    estimated robot on its grid (``o.hz``; ``o.motion``: the engine's motion model).
+    Anchor poses come from truth at each observation's time.
     ``landmark_obs`` (robot -> fixed landmark) are fused with the landmarks as static anchors.
     ``config``: further FusionEngine options (e.g. the characterised error correlation).
     ``grids``: {rid: increasing query times (M,)} instead of each robot's ``hz`` grid.
@@ -230,12 +302,12 @@ def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[in
         for lid, (x, y) in ds.landmarks.items():
             static[lid] = PoseEstimate(lid, 0, Pose2(x, y, 0.0), np.diag([VICON_VAR, VICON_VAR,
                                                                           0.0]))
-    eng = FusionEngine(tuple(ds.robots) + tuple(static), static, motion=motion, **(config or {}))
-    keep = [o for o in obs if o.target_id in estimated or o.observer_id in estimated]
-    keep += [o for o in landmark_obs if o.observer_id in estimated]
+    eng = FusionEngine(tuple(ds.robots) + tuple(static), static, motion=o.motion, **(config or {}))
+    keep = [ob for ob in obs if ob.target_id in estimated or ob.observer_id in estimated]
+    keep += [ob for ob in landmark_obs if ob.observer_id in estimated]
     # events: (t_us, order, kind, payload); order puts inputs before queries at equal times
-    events = [(o.t_capture_us, 0, 0, o) for o in keep]
-    if motion == "odometry":
+    events = [(ob.t_capture_us, 0, 0, ob) for ob in keep]
+    if o.motion == "odometry":
         for rid in estimated:
             od = ds.odometry.get(rid)
             if od is None:
@@ -246,7 +318,7 @@ def run_engine(ds, obs: list[Observation], anchors: set[int], estimated: list[in
     grids = dict(grids or {})
     for rid in estimated:
         if rid not in grids:
-            grids[rid], _ = _grid(ds, rid, hz)
+            grids[rid], _ = _grid(ds, rid, o.hz)
         events += [(t, 1, 2, (rid, i)) for i, t in enumerate(grids[rid].tolist())]
     events.sort(key=lambda e: (e[0], e[1], e[2]))
     out = {rid: (grids[rid], np.full((len(grids[rid]), 2), np.nan),
@@ -369,7 +441,7 @@ def consistency(ds, tracks: dict) -> dict:
     return {"nees_mean": round(float(n.mean()), 3),
             "within_95": round(float(np.mean(n <= 5.991)), 4)}
 
-def characterise(ds: mrclam.Dataset, until_us: int | None, motion: str = "odometry",
+def characterise(ds: mrclam.Dataset, until_us: int | None, *, motion: str = "odometry",
                  reference: tuple[int, ...] | None = None, range_calibration: bool = True,
                  correlated: bool = True, odometry_noise: bool = True,
                  odometry_scale: bool = False):
@@ -417,152 +489,155 @@ def characterise(ds: mrclam.Dataset, until_us: int | None, motion: str = "odomet
     return ds, rmodel, tables, per_observer, config, scales
 
 
-def evaluate(path, motion: str = "odometry", hz: float = 10.0, window_s: float = 0.25,
-             anchors=(1, 2), robots=None, landmarks: bool = False, correlated: bool = True,
-             calibrate_time: bool = False, range_calibration: bool = True,
-             holdout: bool = True, odometry_lag: bool = True, odometry_noise: bool = True,
-             anchored_calibration: str | None = None, odometry_scale: bool = False,
-             smoothed: bool = False):
-    """All four modes on one MRCLAM folder. Returns (summary dict, details for plots).
+@dataclasses.dataclass
+class _Characterised:
+    """A dataset as characterised for one set of robots: the (corrected) data, its sensor
+    models and the observations built with them."""
 
-    ``holdout`` (default): characterise everything (latency, range model, noise, correlation,
-    odometry rates) from the first half of the recording only, and score every mode on the
-    second half only (the filters still run from the start). False: characterise and score
-    on the whole recording (in-sample, optimistic).
-    ``anchored_calibration``: how the anchored mode's estimated robots (all but ``anchors``)
-    are characterised, never from their own ground truth over the scored span:
-    ``"first-half"`` (the held-out default) from their landmark sightings and Vicon in the
-    first half, a calibration session before the scored half; ``"anchors"`` (the in-sample
-    default, the only choice there) from the anchors' sensors alone, the estimated robots'
-    cameras given the fleet model and the odometry rates of the anchors' Creates.
-    ``landmarks``: also run the filtered and anchored modes fusing the robots' measurements of
-    the fixed landmarks (static anchors) too, as the extra modes ``filtered_landmarks`` and
-    ``anchored_landmarks`` (the four robot-to-robot modes never use them).
-    ``correlated``: give the engine the error correlation characterised from the landmarks
-    (``characterise_correlation``); False treats successive measurements as independent.
-    ``calibrate_time``: correct the measurement stamps by ``characterise_latency`` first.
-    ``range_calibration``: correct every range by the per-observer ``RangeModel`` calibrated
-    from the landmark sightings (``characterise_range``); False uses the raw ranges.
-    ``odometry_lag``: shift the odometry stamps by ``characterise_odometry_lag`` (motion
-    "odometry" only; no ground truth used).
-    ``odometry_scale``: correct each robot's odometry speed and yaw rate by the scale factors
-    of ``characterise_odometry_scale`` (motion "odometry" only; off by default: on Dataset 6
-    it lowers the yaw-rate error rate but not the held-out filtered error, see the README).
-    ``smoothed``: also report ``filtered_smoothed``, the filtered mode as an offline two-filter
-    smoother (``reverse_dataset``, ``two_filter_smooth``): each grid time also gets the
-    measurements after it. Not causal, so never in the filtered row's place.
-    ``odometry_noise``: give the engine the odometry error rates of
-    ``characterise_odometry_noise`` (motion "odometry" only; False: the engine's defaults)."""
-    if anchored_calibration is None:
-        anchored_calibration = "anchors"
-    if anchored_calibration not in ("first-half", "anchors"):
-        raise ConfigError(f"anchored_calibration must be 'first-half' or 'anchors', got "
-                          f"{anchored_calibration!r}")
-    if anchored_calibration == "first-half" and not holdout:
-        raise ConfigError("in-sample scoring (no hold-out) would calibrate the anchored "
-                          "robots on their own scored ground truth: use 'anchors'")
-    ds = mrclam.load(path, robots)
-    t_end = max(int(g.t_us[-1]) for g in ds.groundtruth.values())
-    until = t_end // 2 if holdout else None
-    anchor_set = {a for a in anchors if a in ds.robots}
-    if not anchor_set:
-        raise ConfigError(f"{path}: none of the anchors {tuple(anchors)} is in the dataset")
-    # the stamp latency compares with ground truth: from the anchors' alone when the anchored
-    # robots may not see theirs
-    lat_ref = ds if anchored_calibration == "first-half" else dataclasses.replace(
-        ds, robots=tuple(sorted(anchor_set)))
-    latency_us = characterise_latency(lat_ref, until_us=until) if calibrate_time else 0
-    ds = shift_measurements(ds, latency_us)
-    odo_lag_us = characterise_odometry_lag(ds, until_us=until) \
-        if odometry_lag and motion == "odometry" else 0
-    ds = shift_odometry(ds, odo_lag_us)
-    opts = {"motion": motion, "range_calibration": range_calibration,
-            "correlated": correlated, "odometry_noise": odometry_noise,
-            "odometry_scale": odometry_scale}
-    ds_in = ds
-    ds, rmodel, tables, per_observer, config, scales = characterise(ds_in, until, **opts)
+    ds: mrclam.Dataset
+    range_model: RangeModel | None
+    tables: tuple
+    per_observer: dict
+    config: dict
+    scales: dict
+    obs: list[Observation]
+    landmark_obs: list[Observation]
+
+
+def _characterised(ds_in, until, o: EvalOptions, *, reference=None) -> _Characterised:
+    ds, rmodel, tables, per_observer, config, scales = characterise(
+        ds_in, until, reference=reference, **o.characterisation())
     obs = robot_observations(ds, per_observer, range_model=rmodel)
     lm_obs = robot_observations(ds, per_observer, landmarks=True, range_model=rmodel) \
-        if landmarks else []
-    if not obs:
-        raise ConfigError(f"{path}: no robot-to-robot measurements")
-    ind = individual(ds, obs)
-    col = collaborative(ds, obs, window_s)
-    observed = sorted({o.target_id for o in obs})
-    t_from = 0 if until is None else until
-    ind_s, col_s = (tuple(a[r[2] >= t_from] for a in r) for r in (ind, col))
-    summary = {
-        "individual": _stats(ind_s[0], _point_coverage(ds, ind_s[2], ind_s[3], observed, hz,
-                                                       window_s, t_from)),
-        "collaborative": _stats(col_s[0], _point_coverage(ds, col_s[2], col_s[3], observed, hz,
-                                                          window_s, t_from)),
-    }
-    def filter_each(lm):
-        tracks, counters = {}, {}
-        for rid in observed:
-            others = set(ds.robots) - {rid}
-            tr, cnt = run_engine(ds, obs, others, [rid], motion, hz, lm, config)
-            tracks.update(tr)
-            for k, v in cnt.items():
-                counters[k] = counters.get(k, 0) + v
-        return tracks, counters
+        if o.landmarks else []
+    return _Characterised(ds, rmodel, tables, per_observer, config, scales, obs, lm_obs)
 
-    filtered, counters_f = filter_each(())
-    filtered_s = _from(filtered, t_from)
-    summary["filtered"] = _score_tracks(ds, filtered_s, False)
-    estimated = [r for r in ds.robots if r not in anchor_set]
-    if anchored_calibration == "anchors":
-        ds_a, rmodel_a, _, per_a, config_a, scales_a = characterise(
-            ds_in, until, reference=tuple(sorted(anchor_set)), **opts)
-        obs_a = robot_observations(ds_a, per_a, range_model=rmodel_a)
-        lm_a = robot_observations(ds_a, per_a, landmarks=True, range_model=rmodel_a) \
-            if landmarks else []
-    else:
-        ds_a, rmodel_a, config_a, obs_a, lm_a, scales_a = ds, rmodel, config, obs, lm_obs, \
-            scales
-    anchored, counters_a = run_engine(ds_a, obs_a, anchor_set, estimated, motion, hz, (),
-                                      config_a)
-    anchored_s = _from(anchored, t_from)
-    summary["anchored"] = _score_tracks(ds, anchored_s, True)
-    scored = {"filtered": filtered_s, "anchored": anchored_s}
-    counters = {"filtered": counters_f, "anchored": counters_a}
-    if smoothed:
-        ds_r, t_rev = reverse_dataset(ds)
-        obs_r = robot_observations(ds_r, per_observer, range_model=rmodel)
-        bwd, counters["filtered_backward"] = {}, {}
-        for rid in observed:
-            tr, cnt = run_engine(ds_r, obs_r, set(ds.robots) - {rid}, [rid], motion, hz, (),
-                                 config, grids={rid: t_rev - filtered[rid][0][::-1]})
-            bwd.update(tr)
-            for k, v in cnt.items():
-                counters["filtered_backward"][k] = counters["filtered_backward"].get(k, 0) + v
-        scored["filtered_smoothed"] = _from(two_filter_smooth(filtered, bwd, t_rev), t_from)
-        summary["filtered_smoothed"] = _score_tracks(ds, scored["filtered_smoothed"], False)
-    if landmarks:
-        tr_fl, counters["filtered_landmarks"] = filter_each(lm_obs)
-        tr_al, counters["anchored_landmarks"] = run_engine(ds_a, obs_a, anchor_set, estimated,
-                                                           motion, hz, lm_a, config_a)
-        scored["filtered_landmarks"] = _from(tr_fl, t_from)
-        scored["anchored_landmarks"] = _from(tr_al, t_from)
-        summary["filtered_landmarks"] = _score_tracks(ds, scored["filtered_landmarks"], False)
-        summary["anchored_landmarks"] = _score_tracks(ds, scored["anchored_landmarks"], True)
+
+def _load_aligned(path, o: EvalOptions):
+    """The recording with its stamps aligned (``calibrate_time``, ``odometry_lag``) and the
+    hold-out split. Returns (ds, until_us or None, anchors present, latency_us, lag_us)."""
+    ds = mrclam.load(path, o.robots)
+    t_end = max(int(g.t_us[-1]) for g in ds.groundtruth.values())
+    until = t_end // 2 if o.holdout else None
+    anchor_set = {a for a in o.anchors if a in ds.robots}
+    if not anchor_set:
+        raise ConfigError(f"{path}: none of the anchors {tuple(o.anchors)} is in the dataset")
+    # the stamp latency compares with ground truth: from the anchors' alone when the anchored
+    # robots may not see theirs
+    lat_ref = ds if o.anchored_calibration == "first-half" else dataclasses.replace(
+        ds, robots=tuple(sorted(anchor_set)))
+    latency_us = characterise_latency(lat_ref, until_us=until) if o.calibrate_time else 0
+    ds = shift_measurements(ds, latency_us)
+    odo_lag_us = characterise_odometry_lag(ds, until_us=until) \
+        if o.odometry_lag and o.motion == "odometry" else 0
+    return shift_odometry(ds, odo_lag_us), until, anchor_set, latency_us, odo_lag_us
+
+
+def _point_modes(ds, obs, o: EvalOptions, *, t_from: int):
+    """The individual and collaborative modes: (their details, their scored summary rows)."""
+    ind = individual(ds, obs)
+    col = collaborative(ds, obs, o.window_s)
+    observed = sorted({ob.target_id for ob in obs})
+    ind_s, col_s = (tuple(a[r[2] >= t_from] for a in r) for r in (ind, col))
+    rows = {
+        "individual": _stats(ind_s[0], _point_coverage(
+            ds, ind_s[2], ind_s[3], robots=observed, hz=o.hz, window_s=o.window_s,
+            from_us=t_from)),
+        "collaborative": _stats(col_s[0], _point_coverage(
+            ds, col_s[2], col_s[3], robots=observed, hz=o.hz, window_s=o.window_s,
+            from_us=t_from)),
+    }
+    return ind, col, rows
+
+
+def _add_counters(total: dict, counters: dict) -> None:
+    for k, v in counters.items():
+        total[k] = total.get(k, 0) + v
+
+
+def _filter_each(c: _Characterised, observed, o: EvalOptions, *, landmark_obs=()):
+    """The filtered mode: one engine per observed robot, every other robot an anchor."""
+    tracks, counters = {}, {}
+    for rid in observed:
+        others = set(c.ds.robots) - {rid}
+        tr, cnt = run_engine(c.ds, c.obs, anchors=others, estimated=[rid], o=o,
+                             landmark_obs=landmark_obs, config=c.config)
+        tracks.update(tr)
+        _add_counters(counters, cnt)
+    return tracks, counters
+
+
+def _smooth(c: _Characterised, filtered: dict, observed, *, o: EvalOptions):
+    """The filtered mode's backward pass on the reversed recording, fused with the forward."""
+    ds_r, t_rev = reverse_dataset(c.ds)
+    obs_r = robot_observations(ds_r, c.per_observer, range_model=c.range_model)
+    bwd, counters = {}, {}
+    for rid in observed:
+        tr, cnt = run_engine(ds_r, obs_r, anchors=set(c.ds.robots) - {rid}, estimated=[rid],
+                             o=o, config=c.config, grids={rid: t_rev - filtered[rid][0][::-1]})
+        bwd.update(tr)
+        _add_counters(counters, cnt)
+    return two_filter_smooth(filtered, bwd, t_rev), counters
+
+
+def _add_consistency(summary: dict, ds, scored: dict) -> dict:
+    """NEES per mode into ``summary`` (and per robot); returns {mode: consistency}."""
     cons = {mode: consistency(ds, tracks) for mode, tracks in scored.items()}
     for mode, tracks in scored.items():
         summary[mode]["nees_mean"] = cons[mode]["nees_mean"]
         summary[mode]["per_robot"] = {
-            str(rid): {**_score_tracks(ds, {rid: tr}, False),
-                       **{k: v for k, v in consistency(ds, {rid: tr}).items()}}
+            str(rid): {**_score_tracks(ds, {rid: tr}, False), **consistency(ds, {rid: tr})}
             for rid, tr in sorted(tracks.items())}
-    summary["setup"] = {"holdout": bool(holdout), "scored_from_s": round(t_from / 1e6, 1),
-                        "anchors": sorted(anchor_set), "anchored_calibration":
-                        anchored_calibration}
-    details = {"ds": ds, "tables": tables, "consistency": cons,
-               "config": config, "latency_us": latency_us,
-               "range_model": rmodel, "scored_from_us": t_from, "odometry_lag_us": odo_lag_us,
-               "individual": ind, "collaborative": col, "filtered": filtered, "anchored": anchored,
-               "anchored_calibration": anchored_calibration, "anchored_range_model": rmodel_a,
-               "anchored_config": config_a, "odometry_scales": scales,
-               "anchored_odometry_scales": scales_a,
+    return cons
+
+
+def evaluate(path, options: EvalOptions = EvalOptions(), **overrides):
+    """All modes on one MRCLAM folder, as ``options`` say (``overrides``: some of its fields,
+    e.g. ``evaluate(path, hz=2.0, holdout=False)``). Returns (summary dict, details for the
+    report and plots)."""
+    o = dataclasses.replace(options, **overrides) if overrides else options
+    ds_in, until, anchor_set, latency_us, odo_lag_us = _load_aligned(path, o)
+    main_c = _characterised(ds_in, until, o)
+    ds, obs = main_c.ds, main_c.obs
+    if not obs:
+        raise ConfigError(f"{path}: no robot-to-robot measurements")
+    t_from = 0 if until is None else until
+    ind, col, summary = _point_modes(ds, obs, o, t_from=t_from)
+    observed = sorted({ob.target_id for ob in obs})
+
+    filtered, counters_f = _filter_each(main_c, observed, o)
+    estimated = [r for r in ds.robots if r not in anchor_set]
+    anch_c = main_c if o.anchored_calibration == "first-half" else _characterised(
+        ds_in, until, o, reference=tuple(sorted(anchor_set)))
+    anchored, counters_a = run_engine(anch_c.ds, anch_c.obs, anchors=anchor_set,
+                                      estimated=estimated, o=o, config=anch_c.config)
+    scored = {"filtered": _from(filtered, t_from), "anchored": _from(anchored, t_from)}
+    counters = {"filtered": counters_f, "anchored": counters_a}
+    if o.smoothed:
+        smoothed, counters["filtered_backward"] = _smooth(main_c, filtered, observed, o=o)
+        scored["filtered_smoothed"] = _from(smoothed, t_from)
+    if o.landmarks:
+        tr_fl, counters["filtered_landmarks"] = _filter_each(main_c, observed, o,
+                                                             landmark_obs=main_c.landmark_obs)
+        tr_al, counters["anchored_landmarks"] = run_engine(
+            anch_c.ds, anch_c.obs, anchors=anchor_set, estimated=estimated, o=o,
+            landmark_obs=anch_c.landmark_obs, config=anch_c.config)
+        scored["filtered_landmarks"] = _from(tr_fl, t_from)
+        scored["anchored_landmarks"] = _from(tr_al, t_from)
+    for mode, tracks in scored.items():
+        summary[mode] = _score_tracks(ds, tracks, mode.startswith("anchored"))
+    cons = _add_consistency(summary, ds, scored)
+    summary["setup"] = {"holdout": bool(o.holdout), "scored_from_s": round(t_from / 1e6, 1),
+                        "anchors": sorted(anchor_set),
+                        "anchored_calibration": o.anchored_calibration}
+    details = {"ds": ds, "tables": main_c.tables, "consistency": cons,
+               "config": main_c.config, "latency_us": latency_us,
+               "range_model": main_c.range_model, "scored_from_us": t_from,
+               "odometry_lag_us": odo_lag_us, "individual": ind, "collaborative": col,
+               "filtered": filtered, "anchored": anchored,
+               "anchored_calibration": o.anchored_calibration,
+               "anchored_range_model": anch_c.range_model, "anchored_config": anch_c.config,
+               "odometry_scales": main_c.scales, "anchored_odometry_scales": anch_c.scales,
                "counters": counters}
     return summary, details
 
@@ -649,9 +724,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="characterise and score on the whole recording (optimistic: the "
                              "sensors are characterised on the scored span)")
     parser.add_argument("--anchored-calibration", choices=["first-half", "anchors"],
-                        help="anchored mode: characterise the estimated robots on the first "
-                             "half (held-out default) or from the anchors' sensors alone "
-                             "(fleet camera model; the in-sample default)")
+                        help="anchored mode: characterise the estimated robots from the "
+                             "anchors' sensors alone (fleet camera model; the default, and the "
+                             "only choice in sample) or on their own first half (held out only)")
     parser.add_argument("--landmarks", action="store_true",
                         help="also report filtered_landmarks and anchored_landmarks: the "
                              "filters also fusing the robots' sightings of the fixed landmarks "
@@ -666,15 +741,14 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--holdout and --in-sample exclude each other")
     if args.plots is not None and args.plots.exists() and not args.plots.is_dir():
         raise ConfigError(f"--plots {args.plots}: exists and is not a folder")
-    summary, details = evaluate(args.dir, args.motion, args.grid_hz, args.window,
-                                tuple(args.anchors), landmarks=args.landmarks,
-                                correlated=not args.white, calibrate_time=args.calibrate_time,
-                                range_calibration=not args.raw_range,
-                                holdout=not args.in_sample,
-                                anchored_calibration=args.anchored_calibration,
-                                odometry_lag=not args.raw_odometry_time,
-                                odometry_noise=not args.default_odometry_noise,
-                                odometry_scale=args.odometry_scale, smoothed=args.smoothed)
+    options = EvalOptions(
+        motion=args.motion, hz=args.grid_hz, window_s=args.window, anchors=tuple(args.anchors),
+        landmarks=args.landmarks, correlated=not args.white,
+        calibrate_time=args.calibrate_time, range_calibration=not args.raw_range,
+        holdout=not args.in_sample, anchored_calibration=args.anchored_calibration or "anchors",
+        odometry_lag=not args.raw_odometry_time, odometry_noise=not args.default_odometry_noise,
+        odometry_scale=args.odometry_scale, smoothed=args.smoothed)
+    summary, details = evaluate(args.dir, options)
     if args.plots:
         for p in _plots(details, args.plots):
             print(f"wrote {p}", file=sys.stderr)

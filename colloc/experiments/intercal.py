@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from colloc.base import progress
 from colloc.base.errors import ConfigError, EstimationError
 from colloc.base.types import PoseEstimate, wrap_angle
 from colloc.experiments.dynamic import ANCHOR_COV
@@ -31,23 +32,23 @@ def _rms(v):
     return float(math.sqrt(np.mean(np.square(v)))) if len(v) else None
 
 
-def run_intercal(sc: Scenario, seed: int = 0, trials: int | None = None,
+def run_intercal(sc: Scenario, *, seed: int = 0, trials: int | None = None,
                  samples: int | None = None, mode: str = "oracle", particles: int = 1024) -> dict:
     ev = sc.evaluation
-    target = int(ev.get("target", 0))
-    trials = int(ev.get("trials", 16) if trials is None else trials)
+    target = int(ev.target)
+    trials = int(ev.trials if trials is None else trials)
     known_ids = [u.id for u in sc.units if u.anchor]
     if target in known_ids or not known_ids:
         raise ConfigError(f"{sc.path}: evaluation.target must be a non-anchor unit, with anchors")
     world, clock = World(sc, seed), SimClock(stepped=True)
-    units, _ = make_units(world, clock, seed, mode, samples=samples, particles=particles)
+    units, _ = make_units(world, clock, seed, mode=mode, samples=samples, particles=particles)
     truth = world.pose(target, 0.0)
     known = {i: PoseEstimate(i, 0, world.pose(i, 0.0), ANCHOR_COV) for i in known_ids}
     pairs = {(i, target) for i in known_ids} | {(target, i) for i in known_ids}
     res = {k: {"pos": [], "head": [], "pos_sd": [], "head_sd": []}
            for k in ("position_only", "eq10_12", "refined")}
     incomplete = 0
-    for _ in range(trials):
+    for k in range(trials):
         got: dict[tuple[int, int], object] = {}
 
         def on_obs(obs, got=got):
@@ -56,7 +57,9 @@ def run_intercal(sc: Scenario, seed: int = 0, trials: int | None = None,
                 got[key] = obs
             return len(got) == len(pairs)
 
-        run_ticks(units, clock, 1.0 / sc.camera.fps, clock.now_s() + 60.0, on_obs=on_obs)
+        with progress.part(k, trials):
+            run_ticks(units, clock, dt_s=1.0 / sc.camera.fps, until_s=clock.now_s() + 60.0,
+                      on_obs=on_obs)
         obs = list(got.values())
         if len(got) < len(pairs):
             incomplete += 1  # some unit did not measure some peer within a minute

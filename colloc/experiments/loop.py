@@ -19,7 +19,7 @@ from colloc.sim.world import World
 MEASURE_MODES = ("oracle", "unit")
 
 
-def make_units(world: World, clock: SimClock, seed: int, mode: str = "oracle",
+def make_units(world: World, clock: SimClock, seed: int, *, mode: str = "oracle",
                targets: dict[int, list[int]] | None = None, samples: int | None = None,
                particles: int = 1024, tables=None):
     """{unit_id: measurer} for every non-passive unit; ``targets`` limits who measures whom."""
@@ -33,37 +33,42 @@ def make_units(world: World, clock: SimClock, seed: int, mode: str = "oracle",
     for uid, rig in rigs.items():
         tg = [t for t in (targets or {}).get(uid, everyone) if t != uid]
         if mode == "oracle":
-            units[uid] = OracleUnit(world, rig, tg, clock, samples,
+            units[uid] = OracleUnit(world, rig, tg, clock=clock, samples=samples,
                                     rng=np.random.default_rng([seed, uid, 0x0AC1E]))
         else:
-            units[uid] = _controller(world, rig, tg, clock, seed, particles, samples)
+            units[uid] = _controller(world, rig, targets=tg, clock=clock, seed=seed,
+                                     particles=particles, samples=samples)
     return units, rigs
 
 
-def _controller(world, rig, targets, clock, seed, particles, samples):
+def _controller(world, rig, *, targets, clock, seed, particles, samples):
     """colloc.unit.runtime.UnitController on this rig: the C tracker over the rendered frames."""
-    from colloc.unit.loop import UnitController, build_tracker
+    from colloc.unit.loop import UnitCalibration, UnitController, UnitDevices, build_tracker
+    from colloc.unit.params import UnitParams
 
     sc = world.scenario
     peers = {t: (world.units[t].top, world.units[t].bottom) for t in targets}
-    tracker = build_tracker(list(peers.values()), particles, "c", seed * 1000 + rig.unit_id)
+    tracker = build_tracker(list(peers.values()), particles, backend="c",
+                            seed=seed * 1000 + rig.unit_id)
     # height of the landmarks' colour transition above this camera: lets the unit check that a
     # detection sits on the image row a landmark at the measured range would
     transition_dz_m = sc.landmark.base_m + sc.landmark.height_m / 2 - sc.camera.height_m
     intrinsics = rig.intrinsics if rig.intrinsics is not None else rig.camera.intrinsics
-    return UnitController(rig.unit_id, tracker, rig.servo, rig.lidar, rig.camera, targets=peers,
-                          intrinsics=intrinsics, range_table=rig.range_table,
-                          bearing_table=rig.bearing_table, clock=clock,
-                          landmark_radius_m=sc.landmark.radius_m, lidar_samples=samples,
-                          transition_dz_m=transition_dz_m)
+    return UnitController(
+        rig.unit_id, tracker, UnitDevices(rig.servo, rig.lidar, rig.camera, clock),
+        targets=peers,
+        calibration=UnitCalibration(intrinsics, rig.range_table, rig.bearing_table),
+        params=UnitParams.of(landmark_radius_m=sc.landmark.radius_m, lidar_samples=samples,
+                             transition_dz_m=transition_dz_m))
 
 
-def run_ticks(units: dict, clock: SimClock, dt_s: float, until_s: float, on_obs=None,
+def run_ticks(units: dict, clock: SimClock, *, dt_s: float, until_s: float, on_obs=None,
               on_tick=None) -> int:
     """Step every unit once per tick of ``dt_s`` until the clock reaches ``until_s``.
     Calls ``on_obs(obs)`` for each observation and ``on_tick(t_s)`` after each tick; either
     may return True to stop early. Returns the number of ticks."""
     ticks = 0
+    start_s = clock.now_s()
     while clock.now_s() < until_s - 1e-9:
         stop = False
         for uid in sorted(units):
@@ -72,7 +77,8 @@ def run_ticks(units: dict, clock: SimClock, dt_s: float, until_s: float, on_obs=
                     stop = True
         clock.advance(dt_s)
         ticks += 1
-        progress.update(clock.now_s(), until_s)  # a bar only under the colloc CLI on a TTY
+        # a bar only under the colloc CLI on a TTY; a caller's progress.part maps it
+        progress.update(clock.now_s() - start_s, until_s - start_s)
         if on_tick is not None and on_tick(clock.now_s()):
             stop = True
         if stop:

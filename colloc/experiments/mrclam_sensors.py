@@ -19,7 +19,7 @@ from colloc.base.types import wrap_angle
 from colloc.experiments import mrclam
 
 
-def _landmark_residual_frame(ds: mrclam.Dataset, rid: int, until_us: int | None = None,
+def _landmark_residual_frame(ds: mrclam.Dataset, rid: int, until_us: int | None = None, *,
                              range_model: RangeModel | None = None):
     """The robot's landmark measurements with the landmark's true position in the robot's
     frame (observer pose from truth): (range (N,), bearing (N,), local (N, 2)). Only sightings
@@ -136,7 +136,7 @@ def fleet_model(model: RangeModel, robot: int) -> RangeModel:
                       dict.fromkeys(ids, model.bearing_offset_rad.get(robot, 0.0)))
 
 
-def characterise_latency(ds: mrclam.Dataset, span_s: float = 0.3, step_s: float = 0.01,
+def characterise_latency(ds: mrclam.Dataset, *, span_s: float = 0.3, step_s: float = 0.01,
                          until_us: int | None = None) -> int:
     """The measurements' time-stamp offset (us), from the landmark measurements (before
     ``until_us``): the shift of their stamps that minimises the robust spread (MAD) of the
@@ -166,7 +166,7 @@ def characterise_latency(ds: mrclam.Dataset, span_s: float = 0.3, step_s: float 
     return best[1]
 
 
-def characterise_odometry_lag(ds: mrclam.Dataset, span_s: float = 0.5, step_s: float = 0.01,
+def characterise_odometry_lag(ds: mrclam.Dataset, *, span_s: float = 0.5, step_s: float = 0.01,
                               until_us: int | None = None) -> int:
     """How late the wheel odometry acts against the camera's stamps (us), from the robots' own
     sensors alone: between two sightings of one fixed landmark less than 0.5 s apart, the
@@ -214,7 +214,7 @@ def characterise_odometry_lag(ds: mrclam.Dataset, span_s: float = 0.5, step_s: f
     return best[1]
 
 
-def characterise_odometry_noise(ds: mrclam.Dataset, until_us: int | None = None,
+def characterise_odometry_noise(ds: mrclam.Dataset, until_us: int | None = None, *,
                                 window_s: float = 1.0, substeps: int = 40) -> dict[str, float]:
     """The wheel odometry's error rates, the paper's way (IV.C: the sensor against a known
     reference): over windows of ``window_s`` (the engine's odometry correlation time, so the
@@ -261,7 +261,7 @@ def characterise_odometry_noise(ds: mrclam.Dataset, until_us: int | None = None,
     return out
 
 
-def characterise_odometry_scale(ds: mrclam.Dataset, until_us: int | None = None,
+def characterise_odometry_scale(ds: mrclam.Dataset, until_us: int | None = None, *,
                                 window_s: float = 1.0,
                                 reference: tuple[int, ...] | None = None) -> dict:
     """Each robot's wheel-odometry scale factors against its Vicon track, the way the camera
@@ -339,7 +339,7 @@ def shift_measurements(ds: mrclam.Dataset, shift_us: int) -> mrclam.Dataset:
     return dataclasses.replace(ds, measurements=meas)
 
 
-def characterise_noise(ds: mrclam.Dataset, bins: int = 6, until_us: int | None = None,
+def characterise_noise(ds: mrclam.Dataset, *, bins: int = 6, until_us: int | None = None,
                        range_model: RangeModel | None = None) -> tuple[NoiseTable, NoiseTable]:
     """Range and bearing noise tables from the measurements of the fixed landmarks (before
     ``until_us``; ranges corrected by ``range_model`` when given).
@@ -349,7 +349,7 @@ def characterise_noise(ds: mrclam.Dataset, bins: int = 6, until_us: int | None =
     mis-read barcodes), bias = median."""
     rng_true, res_r, res_b = [], [], []
     for rid in ds.robots:
-        r, b, local = _landmark_residual_frame(ds, rid, until_us, range_model)
+        r, b, local = _landmark_residual_frame(ds, rid, until_us, range_model=range_model)
         true_r = np.hypot(local[:, 0], local[:, 1])
         rng_true.append(true_r)
         res_r.append(r - true_r)
@@ -385,7 +385,7 @@ def characterise_noise_per_observer(ds: mrclam.Dataset, until_us: int | None = N
     return out
 
 
-def characterise_correlation(ds: mrclam.Dataset, max_lag: int = 8, until_us: int | None = None,
+def characterise_correlation(ds: mrclam.Dataset, *, max_lag: int = 8, until_us: int | None = None,
                              range_model: RangeModel | None = None) -> dict[str, float]:
     """Time correlation of the range and bearing errors, from the landmark measurements.
 

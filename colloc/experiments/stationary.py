@@ -18,12 +18,13 @@ import math
 
 import numpy as np
 
+from colloc.base import progress
 from colloc.base.errors import ConfigError
 from colloc.base.types import wrap_angle
 from colloc.experiments.loop import make_units, run_ticks
 from colloc.experiments.survey import marks_of, survey, with_survey_first
 from colloc.fusion.combine import information_fusion
-from colloc.fusion.gaussian import polar_to_position
+from colloc.fusion.gaussian import ObserverPose, polar_to_position
 from colloc.sim.scenario import Scenario
 from colloc.sim.sensors import SimClock
 from colloc.sim.world import World
@@ -32,20 +33,21 @@ from colloc.sim.world import World
 def individual_estimate(world: World, obs, t_s: float):
     """Eq. 3-7 from an observer whose pose is taken from the world's truth: (xy (2,), cov)."""
     me = world.pose(obs.observer_id, t_s)
-    return polar_to_position(obs.range_m, obs.bearing_rad, obs.var_range_m2,
-                             obs.var_bearing_rad2, (me.x_m, me.y_m), me.phi_rad)
+    return polar_to_position(obs.range_m, obs.bearing_rad, var_range_m2=obs.var_range_m2,
+                             var_bearing_rad2=obs.var_bearing_rad2,
+                             observer=ObserverPose((me.x_m, me.y_m), me.phi_rad))
 
 
 def _rms(e):
     return float(np.sqrt(np.mean(np.square(e)))) if len(e) else None
 
 
-def _nees(xy, cov, mark, place_var):
+def _nees(xy, cov, mark, *, place_var):
     e = np.asarray(xy) - mark
     return float(e @ np.linalg.solve(np.asarray(cov) + place_var * np.eye(2), e))
 
 
-def _collect(units, clock, target, need, fps, deadline_s):
+def _collect(units, clock, *, target, need, fps, deadline_s):
     got = {uid: [] for uid in units}
 
     def on_obs(obs):
@@ -53,11 +55,11 @@ def _collect(units, clock, target, need, fps, deadline_s):
             got[obs.observer_id].append((clock.now_s(), obs))
         return all(len(v) >= need for v in got.values())
 
-    run_ticks(units, clock, 1.0 / fps, deadline_s, on_obs=on_obs)
+    run_ticks(units, clock, dt_s=1.0 / fps, until_s=deadline_s, on_obs=on_obs)
     return got
 
 
-def _observation_residual(world, obs, t_s, surveyed):
+def _observation_residual(world, obs, *, t_s, surveyed):
     """(range error m, world bearing error rad, unit-frame bearing error rad, variances) of one
     observation: range centre to centre; world bearing through the surveyed heading (what
     fusion uses); unit-frame bearing against the true bearing from the unit's heading (it holds
@@ -86,15 +88,15 @@ def _observation_nees(rows, reliable_m):
     return float(np.mean(nr)), float(np.mean(nb))
 
 
-def run_stationary(sc: Scenario, seed: int = 0, trials: int | None = None,
+def run_stationary(sc: Scenario, *, seed: int = 0, trials: int | None = None,
                    samples: int | None = None, mode: str = "oracle", tables=None,
                    particles: int = 4096) -> dict:
     ev = sc.evaluation
-    if ev.get("kind") != "stationary":
+    if ev.kind != "stationary":
         raise ConfigError(f"{sc.path}: evaluation.kind must be 'stationary' for this runner")
-    target = int(ev.get("target", 0))
-    reliable_m = float(ev.get("reliable_m", 8.3))
-    trials = int(ev.get("trials", 16) if trials is None else trials)
+    target = int(ev.target)
+    reliable_m = float(ev.reliable_m)
+    trials = int(ev.trials if trials is None else trials)
     spec = sc.unit(target)
     if spec.trajectory["kind"] != "stations":
         raise ConfigError(f"{sc.path}: unit {target} needs trajectory.kind = 'stations'")
@@ -103,23 +105,28 @@ def run_stationary(sc: Scenario, seed: int = 0, trials: int | None = None,
     sc = with_survey_first(sc, target, survey_marks)
     world = World(sc, seed)
     clock = SimClock(stepped=True)
-    units, rigs = make_units(world, clock, seed, mode, {u: [target] for u in world.unit_ids},
-                             samples, particles, tables)
+    units, rigs = make_units(world, clock, seed, mode=mode,
+                             targets={u: [target] for u in world.unit_ids}, samples=samples,
+                             particles=particles, tables=tables)
     observers = sorted(units)
     fps = sc.camera.fps
-    surveyed = survey(units, clock, world, target, survey_marks, fps)
+    steps = 1 + len(marks)  # the survey, then each station: one progress bar over all
+    with progress.part(0, steps):
+        surveyed = survey(units, clock, world, target=target, marks=survey_marks, fps=fps)
     place_var = sc.landmark.placement_sigma_m ** 2
     positions, obs_nees = [], []
     k0 = len(survey_marks)
     for k, mark_xy in enumerate(marks):
         t0, t1 = world.station_window(target, k0 + k)
         clock.advance(max(0.0, t0 + 1e-3 - clock.now_s()))
-        got = _collect(units, clock, target, trials, fps, t1)
+        with progress.part(1 + k, steps):
+            got = _collect(units, clock, target=target, need=trials, fps=fps, deadline_s=t1)
         mark = np.array(mark_xy)
         me = [world.pose(u, t0) for u in observers]
         dist = [math.hypot(mark[0] - p.x_m, mark[1] - p.y_m) for p in me]
         for uid in observers:
-            obs_nees += [(uid, max(dist)) + _observation_residual(world, o, t, surveyed)
+            obs_nees += [(uid, max(dist)) + _observation_residual(world, o, t_s=t,
+                                                                  surveyed=surveyed)
                          for t, o in got[uid]]
         n = min(len(v) for v in got.values())
         ind = {uid: [surveyed[uid].estimate(o) for _, o in got[uid][:n]] for uid in observers}
@@ -138,16 +145,16 @@ def run_stationary(sc: Scenario, seed: int = 0, trials: int | None = None,
             "collaborative_error_m": _rms(e_col),
             "individual_xy_m": [ind[u][0][0].tolist() if n else None for u in observers],
             "collaborative_xy_m": col[0][0].tolist() if n else None,
-            "individual_nees": [[_nees(x, c, mark, place_var) for x, c in ind[u]]
+            "individual_nees": [[_nees(x, c, mark, place_var=place_var) for x, c in ind[u]]
                                 for u in observers],
-            "collaborative_nees": [_nees(x, c, mark, place_var) for x, c in col],
+            "collaborative_nees": [_nees(x, c, mark, place_var=place_var) for x, c in col],
         })
     return {"scenario": sc.name, "seed": seed, "mode": mode, "observers": observers,
             "trials": trials, "positions": positions,
             "survey": {str(u): {"pose": s.pose.tolist(), "cov": s.cov.tolist(), "marks": s.marks,
                                 "error": _survey_error(world, u, s)}
                        for u, s in surveyed.items()},
-            "summary": summarise(positions, observers, reliable_m, obs_nees),
+            "summary": summarise(positions, observers, reliable_m=reliable_m, obs_nees=obs_nees),
             # per observation: observer, distance of the farther unit, range and bearing error
             "residuals": [[u, round(d, 4), e_r, e_b] for u, d, e_r, e_b, *_ in obs_nees],
             "counters": {str(u): dict(units[u].counters) for u in observers}}
@@ -164,7 +171,7 @@ def _stats(values):
     return (max(v) if v else None), (float(np.mean(v)) if v else None)
 
 
-def summarise(positions, observers, reliable_m, obs_nees=()) -> dict:
+def summarise(positions, observers, *, reliable_m, obs_nees=()) -> dict:
     measured = [p for p in positions if p["placements"]]
     inside = [p for p in measured if max(p["distance_m"]) <= reliable_m]
     beyond = [p for p in measured if max(p["distance_m"]) > reliable_m]

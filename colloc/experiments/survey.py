@@ -15,17 +15,14 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from colloc.base.errors import ConfigError, EstimationError
+from colloc.base import progress
+from colloc.base.errors import EstimationError
 from colloc.experiments.loop import make_units, run_ticks
 from colloc.fusion.calibrate import calibrate_pose
-from colloc.fusion.gaussian import polar_to_position
+from colloc.fusion.gaussian import ObserverPose, polar_to_position
 from colloc.sim.scenario import Scenario
 from colloc.sim.sensors import SimClock
 
-# Marks in front of two units at the hall's end (x along the hall): spread in range and
-# bearing (all within both cameras' view), so the fit is well conditioned, and kept apart
-# from the scored grid
-DEFAULT_MARKS_M = ((2.2, 0.0), (2.5, 1.6), (3.5, 0.6), (4.5, -0.4), (5.0, 2.0), (6.5, 0.6))
 SIGHTINGS_PER_MARK = 3
 # the operator waits at each mark until every unit has measured it
 SURVEY_DWELL_S = 8.0
@@ -42,17 +39,15 @@ class SurveyedPose:
 
     def estimate(self, obs):
         """Eq. 3-7 for one observation by this unit, with the full pose covariance."""
-        return polar_to_position(obs.range_m, obs.bearing_rad, obs.var_range_m2,
-                                 obs.var_bearing_rad2, self.pose[:2], self.pose[2],
-                                 observer_cov_pose=self.cov)
+        return polar_to_position(obs.range_m, obs.bearing_rad, var_range_m2=obs.var_range_m2,
+                                 var_bearing_rad2=obs.var_bearing_rad2,
+                                 observer=ObserverPose(self.pose[:2], self.pose[2],
+                                                       cov_pose=self.cov))
 
 
 def marks_of(sc: Scenario) -> list[tuple[float, float]]:
-    marks = sc.evaluation.get("survey_marks_m", DEFAULT_MARKS_M)
-    if not isinstance(marks, (list, tuple)) or len(marks) < 3 or not all(
-            isinstance(m, (list, tuple)) and len(m) == 2 for m in marks):
-        raise ConfigError(f"{sc.path}: evaluation.survey_marks_m must be >= 3 [x_m, y_m] pairs")
-    return [(float(m[0]), float(m[1])) for m in marks]
+    """The survey marks of ``sc``'s [evaluation] (checked when the file was read)."""
+    return [(float(m[0]), float(m[1])) for m in sc.evaluation.survey_marks_m]
 
 
 def with_survey_first(sc: Scenario, target: int, marks,
@@ -71,7 +66,7 @@ def with_survey_first(sc: Scenario, target: int, marks,
     return replace(sc, units=tuple(units))
 
 
-def survey(units: dict, clock, world, target: int, marks, fps: float,
+def survey(units: dict, clock, world, *, target: int, marks, fps: float,
            sightings: int = SIGHTINGS_PER_MARK) -> dict[int, SurveyedPose]:
     """Run the survey stations (the target's first ``len(marks)``) and fit every unit's pose."""
     rows = {uid: [] for uid in units}
@@ -86,7 +81,8 @@ def survey(units: dict, clock, world, target: int, marks, fps: float,
                 rows[obs.observer_id].append((mark, obs))
             return all(c >= sightings for c in count.values())
 
-        run_ticks(units, clock, 1.0 / fps, t1, on_obs=on_obs)
+        with progress.part(k, len(marks)):
+            run_ticks(units, clock, dt_s=1.0 / fps, until_s=t1, on_obs=on_obs)
     # The marks' placement error is noise the fit must know about. The n sightings of one
     # placement share it: n rows of variance (v + n p) weigh as their mean, v / n + p.
     place_var = world.scenario.landmark.placement_sigma_m ** 2
@@ -101,12 +97,12 @@ def survey(units: dict, clock, world, target: int, marks, fps: float,
         b = np.array([o.bearing_rad for _, o in got])
         vr = np.array([o.var_range_m2 for _, o in got]) + n * place_var
         vb = np.array([o.var_bearing_rad2 for _, o in got]) + n * place_var / r**2
-        pose, cov = calibrate_pose(xy, r, b, vr, vb)
+        pose, cov = calibrate_pose(xy, r, b, var_range_m2=vr, var_bearing_rad2=vb)
         out[uid] = SurveyedPose(uid, pose, cov, len({m for m, _ in got}))
     return out
 
 
-def survey_observers(sc: Scenario, seed: int, target: int, mode: str = "oracle",
+def survey_observers(sc: Scenario, seed: int, *, target: int, mode: str = "oracle",
                      particles: int = 4096, samples: int | None = None,
                      survey_dwell_s: float = SURVEY_DWELL_S) -> dict[int, SurveyedPose]:
     """The survey on its own, before an experiment whose target moves: the same units (the
@@ -123,6 +119,8 @@ def survey_observers(sc: Scenario, seed: int, target: int, mode: str = "oracle",
         units.append(u)
     survey_sc = replace(sc, units=tuple(units), faults=())
     world, clock = World(survey_sc, seed), SimClock(stepped=True)
-    measurers, _ = make_units(world, clock, seed, mode,
-                              {u: [target] for u in world.unit_ids}, samples, particles)
-    return survey(measurers, clock, world, target, marks, survey_sc.camera.fps)
+    measurers, _ = make_units(world, clock, seed, mode=mode,
+                              targets={u: [target] for u in world.unit_ids}, samples=samples,
+                              particles=particles)
+    return survey(measurers, clock, world, target=target, marks=marks,
+                  fps=survey_sc.camera.fps)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colloc.base import progress
 from colloc.base.types import wrap_angle
 from colloc.experiments.loop import make_units, run_ticks
 from colloc.sim.scenario import parse
@@ -49,14 +50,15 @@ def _scenario(distance_m: float, samples: int, seed: int):
     }, Path(f"<unit bearing {distance_m:g} m>"))
 
 
-def bearing_errors(distance_m: float, samples: int, seed: int = 0, particles: int = 4096,
+def bearing_errors(distance_m: float, samples: int, *, seed: int = 0, particles: int = 4096,
                    rigs_out: dict | None = None) -> np.ndarray:
     """Bearing errors (rad, measured - true) of the first observation at each of ``samples``
     placements at ``distance_m``; placements the unit did not measure within the dwell are
     left out (so the result may be shorter)."""
     sc = _scenario(distance_m, samples, seed)
     world, clock = World(sc, seed), SimClock(stepped=True)
-    units, rigs = make_units(world, clock, seed, "unit", {1: [2]}, None, particles)
+    units, rigs = make_units(world, clock, seed, mode="unit", targets={1: [2]},
+                             particles=particles)
     if rigs_out is not None:
         rigs_out.update(rigs)
     errors = []
@@ -71,18 +73,20 @@ def bearing_errors(distance_m: float, samples: int, seed: int = 0, particles: in
                 got.append(wrap_angle(obs.bearing_rad - truth))
             return True
 
-        run_ticks(units, clock, 1.0 / sc.camera.fps, t0 + DWELL_S, on_obs=on_obs)
+        with progress.part(k, samples):
+            run_ticks(units, clock, dt_s=1.0 / sc.camera.fps, until_s=t0 + DWELL_S,
+                      on_obs=on_obs)
         errors.extend(got)
     return np.array(errors)
 
 
-def collect_unit_bearings(distances_m, samples: int, seed: int = 0,
+def collect_unit_bearings(distances_m, samples: int, *, seed: int = 0,
                           particles: int = 4096) -> dict[float, tuple[np.ndarray, float]]:
     """{distance: (bearing errors, 0.0)}, the form ``table_from_samples`` reads: sigma is the
     errors' spread, bias their mean."""
     rows = {}
     for d in distances_m:
-        e = bearing_errors(float(d), samples, seed, particles)
+        e = bearing_errors(float(d), samples, seed=seed, particles=particles)
         if e.size < 2:
             raise RuntimeError(f"the simulated unit measured fewer than 2 placements at {d:g} m")
         rows[float(d)] = (e, 0.0)

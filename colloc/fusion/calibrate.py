@@ -8,6 +8,8 @@ the known ones); its covariance is (J^T W J)^-1.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from colloc.base.errors import EstimationError
@@ -16,7 +18,38 @@ from colloc.base.types import wrap_angle
 DEFAULT_MAX_CONDITION = 1e8
 
 
-def _inputs(landmark_xy, range_m, bearing_rad, var_range_m2, var_bearing_rad2):
+@dataclass(frozen=True)
+class CalibrationOptions:
+    """How ``calibrate_pose`` reads its measurements and fits.
+
+    landmark_radius_m : added to the ranges when they were read on the landmark's surface
+        (0: centre to centre); finite and >= 0
+    max_condition : refuse geometry whose (Jacobi-scaled) information matrix has a larger
+        condition number
+    max_iterations : Gauss-Newton's iteration cap
+    """
+
+    landmark_radius_m: float = 0.0
+    max_condition: float = DEFAULT_MAX_CONDITION
+    max_iterations: int = 50
+
+    def __post_init__(self):
+        if not (np.isfinite(self.landmark_radius_m) and self.landmark_radius_m >= 0.0):
+            raise EstimationError("landmark_radius_m must be finite and >= 0")
+
+
+@dataclass(frozen=True)
+class _Sightings:
+    """Validated measurements of the landmark at K known positions."""
+
+    landmark_xy: np.ndarray  # (K, 2)
+    range_m: np.ndarray  # (K,) centre to centre
+    bearing_rad: np.ndarray  # (K,)
+    sigma_range_m: np.ndarray  # (K,)
+    sigma_bearing_rad: np.ndarray  # (K,)
+
+
+def _inputs(landmark_xy, range_m, bearing_rad, *, var_range_m2, var_bearing_rad2):
     p = np.asarray(landmark_xy, dtype=float)
     if p.ndim != 2 or p.shape[1] != 2:
         raise EstimationError(f"landmark_xy must have shape (K, 2), got {p.shape}")
@@ -45,7 +78,7 @@ def _inputs(landmark_xy, range_m, bearing_rad, var_range_m2, var_bearing_rad2):
     return p, r, b, vr, vb
 
 
-def _closed_form(p, r, b, w):
+def _closed_form(p, r, b, *, w):
     """Rigid 2-D alignment of the unit-frame points r (cos b, sin b) onto p (weights w)."""
     q = r[:, None] * np.column_stack([np.cos(b), np.sin(b)])
     pc = p - np.average(p, axis=0, weights=w)
@@ -58,7 +91,10 @@ def _closed_form(p, r, b, w):
     return np.array([s[0], s[1], phi])
 
 
-def _residuals(x, p, r, b, sr, sb):
+def _residuals(x, seen: _Sightings):
+    """Whitened residuals (2K,) and their Jacobian (2K, 3) at pose ``x``."""
+    p, r, b = seen.landmark_xy, seen.range_m, seen.bearing_rad
+    sr, sb = seen.sigma_range_m, seen.sigma_bearing_rad
     d = p - x[:2]
     q = np.maximum(np.sum(d * d, axis=1), 1e-18)
     rh = np.sqrt(q)
@@ -69,17 +105,65 @@ def _residuals(x, p, r, b, sr, sb):
     return e, np.vstack([j_r, j_b])
 
 
+def _start(initial, seen: _Sightings, weights: np.ndarray) -> np.ndarray:
+    """The caller's (u, v, phi), else the closed-form rigid alignment."""
+    if initial is None:
+        return _closed_form(seen.landmark_xy, seen.range_m, seen.bearing_rad, w=weights)
+    x = np.asarray(initial, dtype=float)
+    if x.shape != (3,) or not np.all(np.isfinite(x)):
+        raise EstimationError("initial must be 3 finite numbers (u, v, phi)")
+    return x
+
+
+def _gauss_newton(x: np.ndarray, seen: _Sightings, max_iterations: int):
+    """Levenberg-damped Gauss-Newton from ``x``; (pose, Jacobian at the pose)."""
+    e, jac = _residuals(x, seen)
+    cost, lam = float(e @ e), 1e-6
+    for _ in range(max_iterations):
+        h = jac.T @ jac
+        step = -np.linalg.lstsq(h + lam * np.diag(np.diag(h)), jac.T @ e, rcond=None)[0]
+        trial = x + step
+        trial[2] = wrap_angle(trial[2])
+        e_t, j_t = _residuals(trial, seen)
+        c_t = float(e_t @ e_t)
+        if c_t <= cost:
+            done = np.max(np.abs(step)) < 1e-12 or cost - c_t <= 1e-14 * max(cost, 1e-30)
+            x, e, jac, cost, lam = trial, e_t, j_t, c_t, max(lam * 0.1, 1e-12)
+            if done:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e10:
+                break
+    return x, jac
+
+
+def _covariance(jac: np.ndarray, max_condition: float) -> np.ndarray:
+    """(J^T W J)^-1, refusing geometry that does not (or barely) constrain the pose."""
+    h = jac.T @ jac
+    d = np.sqrt(np.diag(h))
+    if np.any(d <= 0.0):
+        raise EstimationError("calibration geometry does not constrain the pose")
+    # Jacobi scaling makes the test independent of metres vs radians
+    cond = np.linalg.cond(h / np.outer(d, d))
+    if not np.isfinite(cond) or cond > max_condition:
+        raise EstimationError(
+            f"calibration geometry is ill-conditioned (condition number {cond:.3g} > "
+            f"{max_condition:.3g}): spread the landmark positions out"
+        )
+    cov = np.linalg.inv(h)
+    return 0.5 * (cov + cov.T)
+
+
 def calibrate_pose(
     landmark_xy,
     range_m,
     bearing_rad,
+    *,
     var_range_m2,
     var_bearing_rad2,
     initial=None,
-    *,
-    landmark_radius_m: float = 0.0,
-    max_condition: float = DEFAULT_MAX_CONDITION,
-    max_iterations: int = 50,
+    options: CalibrationOptions | None = None,
 ):
     """Unit pose from range/bearing to a landmark at K known positions.
 
@@ -88,16 +172,14 @@ def calibrate_pose(
     landmark_xy : array_like, shape (K, 2)
         Known landmark positions (m), K >= 2.
     range_m, bearing_rad : array_like, shape (K,)
-        Measured range (centre to centre unless ``landmark_radius_m`` > 0) and bearing
-        relative to the unit's heading.
+        Measured range (centre to centre unless ``options.landmark_radius_m`` > 0) and
+        bearing relative to the unit's heading.
     var_range_m2, var_bearing_rad2 : float or array_like, shape (K,)
         Measurement variances, > 0.
     initial : array_like, shape (3,), optional
         Starting (u, v, phi); default the closed-form rigid alignment.
-    landmark_radius_m : float
-        Added to the ranges when they were read on the landmark's surface.
-    max_condition : float
-        Refuse geometry whose (Jacobi-scaled) information matrix has a larger condition number.
+    options : CalibrationOptions, optional
+        Landmark radius, the condition number refused, the iteration cap.
 
     Returns
     -------
@@ -111,45 +193,9 @@ def calibrate_pose(
     EstimationError
         Fewer than two positions, ill-conditioned geometry, or bad input.
     """
-    p, r, b, vr, vb = _inputs(landmark_xy, range_m, bearing_rad, var_range_m2, var_bearing_rad2)
-    if not (np.isfinite(landmark_radius_m) and landmark_radius_m >= 0.0):
-        raise EstimationError("landmark_radius_m must be finite and >= 0")
-    r = r + landmark_radius_m
-    sr, sb = np.sqrt(vr), np.sqrt(vb)
-    if initial is None:
-        x = _closed_form(p, r, b, 1.0 / vr)
-    else:
-        x = np.asarray(initial, dtype=float)
-        if x.shape != (3,) or not np.all(np.isfinite(x)):
-            raise EstimationError("initial must be 3 finite numbers (u, v, phi)")
-    e, jac = _residuals(x, p, r, b, sr, sb)
-    cost, lam = float(e @ e), 1e-6
-    for _ in range(max_iterations):
-        h = jac.T @ jac
-        step = -np.linalg.lstsq(h + lam * np.diag(np.diag(h)), jac.T @ e, rcond=None)[0]
-        trial = x + step
-        trial[2] = wrap_angle(trial[2])
-        e_t, j_t = _residuals(trial, p, r, b, sr, sb)
-        c_t = float(e_t @ e_t)
-        if c_t <= cost:
-            done = np.max(np.abs(step)) < 1e-12 or cost - c_t <= 1e-14 * max(cost, 1e-30)
-            x, e, jac, cost, lam = trial, e_t, j_t, c_t, max(lam * 0.1, 1e-12)
-            if done:
-                break
-        else:
-            lam *= 10.0
-            if lam > 1e10:
-                break
-    h = jac.T @ jac
-    d = np.sqrt(np.diag(h))
-    if np.any(d <= 0.0):
-        raise EstimationError("calibration geometry does not constrain the pose")
-    # Jacobi scaling makes the test independent of metres vs radians
-    cond = np.linalg.cond(h / np.outer(d, d))
-    if not np.isfinite(cond) or cond > max_condition:
-        raise EstimationError(
-            f"calibration geometry is ill-conditioned (condition number {cond:.3g} > "
-            f"{max_condition:.3g}): spread the landmark positions out"
-        )
-    cov = np.linalg.inv(h)
-    return x, 0.5 * (cov + cov.T)
+    opts = options or CalibrationOptions()
+    p, r, b, vr, vb = _inputs(landmark_xy, range_m, bearing_rad, var_range_m2=var_range_m2,
+                              var_bearing_rad2=var_bearing_rad2)
+    seen = _Sightings(p, r + opts.landmark_radius_m, b, np.sqrt(vr), np.sqrt(vb))
+    x, jac = _gauss_newton(_start(initial, seen, 1.0 / vr), seen, opts.max_iterations)
+    return x, _covariance(jac, opts.max_condition)

@@ -90,6 +90,12 @@ MAX_RANGE_M = 1e4
 MAX_ABS_BEARING_RAD = 1e3
 MAX_VARIANCE = 1e6
 
+# one range/bearing measurement as it is fused (variances after the AR(1) de-weighting):
+# (range_m, bearing_rad, var_range_m2, var_bearing_rad2); a plain tuple, as building a NamedTuple
+# per observation costs ~2% of the fusion rate
+_Sighting = tuple[float, float, float, float]
+
+
 _COUNTERS = (
     "accepted", "initialised", "heading_initialised", "gated", "resets", "uninitialised",
     "rejected_nonfinite", "rejected_negative_range", "rejected_range", "rejected_variance",
@@ -111,7 +117,7 @@ class _AnchorHistory:
         self.phi: list[float] = []
         self.cov: list[tuple] = []
 
-    def add(self, t_us, x, y, phi, cov3) -> bool:
+    def add(self, t_us, x, y, *, phi, cov3) -> bool:
         if self.t and t_us < self.t[-1]:
             return False
         self.t.append(t_us)
@@ -206,12 +212,14 @@ class FusionEngine:
         for uid in self.unit_ids:
             odo = None
             if cfg["motion"] == "odometry":
-                odo = tk.OdometryLog(cfg["odo_k_v"], cfg["odo_v0_mps"], cfg["odo_k_w"],
-                                     cfg["odo_w0_radps"], tau_s=cfg["odo_tau_s"],
+                odo = tk.OdometryLog(k_v=cfg["odo_k_v"], v0_mps=cfg["odo_v0_mps"],
+                                     k_w=cfg["odo_k_w"], w0_radps=cfg["odo_w0_radps"],
+                                     tau_s=cfg["odo_tau_s"],
                                      hold_s=cfg["odo_hold_s"], k_sys=cfg["odo_k_sys"])
                 self._odo[uid] = odo
-            self._tracks[uid] = tk.Track(cfg["q_acc"], cfg["q_phi"], self._gate, cfg["loss_s"],
-                                         int(cfg["jump_count"]), cfg["init_speed_var"], odo)
+            self._tracks[uid] = tk.Track(q_acc=cfg["q_acc"], q_phi=cfg["q_phi"], gate=self._gate,
+                                         loss_s=cfg["loss_s"], jump_count=int(cfg["jump_count"]),
+                                         init_speed_var=cfg["init_speed_var"], odometry=odo)
         self._corr = (float(cfg["range_corr"]), max(float(cfg["range_corr_s"]), 1e-9) * 1e6,
                       float(cfg["bearing_corr"]), max(float(cfg["bearing_corr_s"]), 1e-9) * 1e6)
         if not (self._corr[0] < 1.0 and self._corr[2] < 1.0):
@@ -234,8 +242,8 @@ class FusionEngine:
         if not _finite(p.x_m, p.y_m, p.phi_rad):
             raise ConfigError(f"anchor {uid}: non-finite pose")
         hist = self._anchors.setdefault(uid, _AnchorHistory())
-        if not hist.add(int(est.t_us), float(p.x_m), float(p.y_m), tk.wrap(float(p.phi_rad)),
-                        _cov3(est)):
+        if not hist.add(int(est.t_us), float(p.x_m), float(p.y_m), phi=tk.wrap(float(p.phi_rad)),
+                        cov3=_cov3(est)):
             self.counters["rejected_out_of_order"] += 1
             return False
         return True
@@ -344,12 +352,12 @@ class FusionEngine:
             vr *= (1.0 + rho) / (1.0 - rho)
             rho = cb * math.exp(-dt / tb)
             vb *= (1.0 + rho) / (1.0 - rho)
-        ok = self._fuse_one(t_us, o, t, rng, brg, vr, vb)
+        ok = self._fuse_one(t_us, o, t, (rng, brg, vr, vb))
         if ok:
             self._last_pair[pair] = t_us
         return ok
 
-    def _fuse_one(self, t_us, o, t, rng, brg, vr, vb) -> bool:
+    def _fuse_one(self, t_us, o, t, meas: _Sighting) -> bool:
         c = self.counters
         o_known, t_known = o in self._anchors, t in self._anchors
         if o_known and t_known:
@@ -360,24 +368,24 @@ class FusionEngine:
             if a is None:
                 c["rejected_anchor_stale"] += 1
                 return False
-            return self._target_update(self._tracks[t], t_us, a, rng, brg, vr, vb, ci=False,
-                                       obs_id=o)
+            return self._target_update(self._tracks[t], t_us, a, meas, ci=False, obs_id=o)
         if t_known:
             a = self._anchor_at(t, t_us)
             if a is None:
                 c["rejected_anchor_stale"] += 1
                 return False
-            return self._observer_update(self._tracks[o], t_us, a, rng, brg, vr, vb, ci=False,
-                                         tgt_id=t, obs_id=o)
-        return self._mutual_update(t_us, o, t, rng, brg, vr, vb)
+            return self._observer_update(self._tracks[o], t_us, a, meas, ci=False, tgt_id=t,
+                                         obs_id=o)
+        return self._mutual_update(t_us, o, t, meas)
 
     def _resets(self, trk: tk.Track, before: int) -> None:
         self.counters["resets"] += trk.reset_counter - before
 
-    def _target_update(self, trk: tk.Track, t_us, obs_pose, rng, brg, vr, vb, *, ci: bool,
+    def _target_update(self, trk: tk.Track, t_us, obs_pose, meas: _Sighting, *, ci: bool,
                        obs_id: int | None = None) -> bool:
         """The observer's pose (x, y, phi, cov3) is given; update the target's track."""
         c = self.counters
+        rng, brg, vr, vb = meas
         if trk.t_us is not None and t_us < trk.t_us:
             c["rejected_out_of_order"] += 1
             return False
@@ -391,7 +399,7 @@ class FusionEngine:
         if trk.t_us is not None and not trk.lost(t_us):
             trk.advance(t_us)  # the restart test below is on the covariance at t_us
         if trk.t_us is None or trk.lost(t_us) or _major_var(trk.P) > self._reinit_var:
-            trk.initialise(t_us, fx, fy, ((cxx, cxy), (cxy, cyy)), source=obs_id)
+            trk.initialise(t_us, fx, fy, cov_xy=((cxx, cxy), (cxy, cyy)), source=obs_id)
             self._resets(trk, before)
             c["initialised"] += 1
             return True
@@ -402,12 +410,12 @@ class FusionEngine:
             c["gated"] += 1
             return False
         # measurement noise: the sensor's plus the observer's pose uncertainty mapped through h
-        r00, r01, r11 = _fold3(h_obs, oc, vr, vb)
+        r_cov = _fold3(h_obs, oc, vr, vb)
         h = ((h_tgt[0][0], h_tgt[0][1], 0.0), (h_tgt[1][0], h_tgt[1][1], 0.0))
         nu1 = tk.wrap(brg - (direction - ophi))
         fix = (fx, fy, cxx + cyy)
         # a fix relayed by an estimated unit neither confirms a start nor signals a jump
-        ok = trk.fuse(t_us, rng - r, nu1, h, r00, r01, r11, fix=None if ci else fix,
+        ok = trk.fuse(t_us, (rng - r, nu1), h, r_cov, fix=None if ci else fix,
                       source=None if ci else obs_id, ci=ci)
         self._resets(trk, before)
         if ok:
@@ -416,11 +424,12 @@ class FusionEngine:
             c["gated"] += 1
         return ok
 
-    def _observer_update(self, trk: tk.Track, t_us, tgt_pose, rng, brg, vr, vb, *, ci: bool,
+    def _observer_update(self, trk: tk.Track, t_us, tgt_pose, meas: _Sighting, *, ci: bool,
                          tgt_id: int | None = None, obs_id: int | None = None) -> bool:
         """The target's position is given (x, y, _, cov3); update the observer's track,
         position and heading (the unit's own bearing to a known unit fixes its heading)."""
         c = self.counters
+        rng, brg, vr, vb = meas
         running = trk.t_us is not None and not trk.lost(t_us)
         if running:
             if t_us < trk.t_us:
@@ -430,8 +439,8 @@ class FusionEngine:
         if not running or _major_var(trk.P) > self._reinit_var:
             # unplaced, lost, or too uncertain to linearise about: place it afresh if it has
             # now seen two known units; one range/bearing alone only says "on this circle"
-            if obs_id is not None and self._resect(trk, obs_id, t_us, tgt_id, tgt_pose, rng, brg,
-                                                   vr, vb):
+            if obs_id is not None and self._resect(trk, obs_id, t_us, tgt_id=tgt_id,
+                                                   tgt_pose=tgt_pose, meas=meas):
                 return True
             if not running:
                 c["uninitialised"] += 1
@@ -451,12 +460,12 @@ class FusionEngine:
             trk.set_heading(direction - brg, var_phi, (gx, gy))
             c["heading_initialised"] += 1
             return True
-        r00, r01, r11 = _fold2(h_tgt, tc, vr, vb)
+        r_cov = _fold2(h_tgt, tc, vr, vb)
         before = trk.reset_counter
         # the unit's own sighting never confirms a (re)start: its heading was derived from its
         # own sightings about the (possibly mis-read) start position, so a bearing agrees by
         # construction and only the range is tested (a mis-read "confirmed" itself that way)
-        ok = trk.fuse(t_us, rng - r, tk.wrap(brg - (direction - s[2])), h_obs, r00, r01, r11,
+        ok = trk.fuse(t_us, (rng - r, tk.wrap(brg - (direction - s[2]))), h_obs, r_cov,
                       source=None, ci=ci)
         self._resets(trk, before)
         if ok:
@@ -465,11 +474,13 @@ class FusionEngine:
             c["gated"] += 1
         return ok
 
-    def _resect(self, trk: tk.Track, uid: int, t_us, tgt_id, tgt_pose, rng, brg, vr, vb) -> bool:
+    def _resect(self, trk: tk.Track, uid: int, t_us, *, tgt_id, tgt_pose,
+                meas: _Sighting) -> bool:
         """Place an unplaced unit from its sightings of two different known units within
         ``resect_window_s``: the rigid motion taking the two points as seen in the unit's frame
         onto their known positions gives (x, y, phi). False (sighting kept) if no pair yet."""
         tx, ty, _, tc = tgt_pose
+        rng, brg, vr, vb = meas
         mine = (t_us, tgt_id, tx, ty, tc[0][0] + tc[1][1], rng, brg, vr, vb)
         pend = [e for e in self._pending.get(uid, ()) if t_us - e[0] <= self._resect_us]
         other = next((e for e in reversed(pend) if e[1] != tgt_id), None)
@@ -501,14 +512,14 @@ class FusionEngine:
         # error along -0.5 dR/dphi (l_a + l_b) is correlated with the heading's
         mx, my = 0.5 * (lax + lbx), 0.5 * (lay + lby)
         cross = ((s * mx + c * my) * var_phi, (s * my - c * mx) * var_phi)
-        trk.initialise(t_us, px, py, ((var_p, 0.0), (0.0, var_p)), phi, var_phi, (ida, idb),
-                       cross)
+        trk.initialise(t_us, px, py, cov_xy=((var_p, 0.0), (0.0, var_p)), phi=phi,
+                       var_phi=var_phi, source=(ida, idb), cov_xy_phi=cross)
         self._resets(trk, before)
         self._pending.pop(uid, None)
         self.counters["initialised"] += 1
         return True
 
-    def _mutual_update(self, t_us, o_id: int, t_id: int, rng, brg, vr, vb) -> bool:
+    def _mutual_update(self, t_us, o_id: int, t_id: int, meas: _Sighting) -> bool:
         c = self.counters
         to, tt = self._tracks[o_id], self._tracks[t_id]
         o_ok = to.t_us is not None and not to.lost(t_us)
@@ -522,17 +533,16 @@ class FusionEngine:
         so, po = to.predicted(t_us)
         obs_pose = (so[0], so[1], so[2], tuple(tuple(po[i][:3]) for i in range(3)))
         if not t_ok:
-            return self._target_update(tt, t_us, obs_pose, rng, brg, vr, vb, ci=True,
-                                       obs_id=o_id)
+            return self._target_update(tt, t_us, obs_pose, meas, ci=True, obs_id=o_id)
         st, pt = tt.predicted(t_us)
         tgt_pose = (st[0], st[1], st[2], tuple(tuple(pt[i][:3]) for i in range(3)))
         # both tracks take the measurement by covariance intersection: their correlation
         # (they may have been placed by the same anchors) is unknown
         n_acc = c["accepted"]
-        if not self._target_update(tt, t_us, obs_pose, rng, brg, vr, vb, ci=True, obs_id=o_id):
+        if not self._target_update(tt, t_us, obs_pose, meas, ci=True, obs_id=o_id):
             return False
         c["accepted"] = n_acc  # count the pair once
-        return self._observer_update(to, t_us, tgt_pose, rng, brg, vr, vb, ci=True)
+        return self._observer_update(to, t_us, tgt_pose, meas, ci=True)
 
     # --- outputs ------------------------------------------------------------------------------
     def estimate(self, unit_id: int, t_us: int) -> PoseEstimate | None:

@@ -14,7 +14,7 @@ import numpy as np
 from colloc.base.errors import EstimationError
 from colloc.base.types import Observation, Pose2, PoseEstimate, wrap_angle
 from colloc.fusion.combine import information_fusion
-from colloc.fusion.gaussian import polar_to_position
+from colloc.fusion.gaussian import ObserverPose, polar_to_position
 from colloc.fusion.joint import solve_swarm
 
 
@@ -31,7 +31,7 @@ def _arrays(*pairs):
 
 
 def orientation_from_mutual(
-    phi_i_rad, var_phi_i_rad2, theta_ic_rad, var_theta_ic_rad2, theta_ci_rad, var_theta_ci_rad2
+    phi_i_rad, var_phi_i_rad2, *, theta_ic_rad, var_theta_ic_rad2, theta_ci_rad, var_theta_ci_rad2
 ):
     """Eq. 10: heading of unit C from unit i's heading and the two mutual bearings.
 
@@ -89,7 +89,7 @@ def fuse_orientations(phis_rad, vars_rad2) -> tuple[float, float]:
     return float(wrap_angle(fused)), float(1.0 / w.sum())
 
 
-def fuse_mutual_range(rho_ij_m, var_ij_m2, rho_ji_m, var_ji_m2):
+def fuse_mutual_range(rho_ij_m, var_ij_m2, *, rho_ji_m, var_ji_m2):
     """Eq. 11-12 (corrected): fuse the two units' ranges of the same baseline.
 
     rho = (rho_ij / s_ij^2 + rho_ji / s_ji^2) / (1 / s_ij^2 + 1 / s_ji^2),
@@ -164,14 +164,16 @@ def intercalibrate(
         rho, v_rho, th_ic, v_ic = _direction_mean(in_c[i])
         if out_c[i]:
             rho_ci, v_ci, th_ci, vb_ci = _direction_mean(out_c[i])
-            rho, v_rho = fuse_mutual_range(rho, v_rho, rho_ci, v_ci)
-            phi, vphi = orientation_from_mutual(s[2], cov_s[2, 2], th_ic, v_ic, th_ci, vb_ci)
+            rho, v_rho = fuse_mutual_range(rho, v_rho, rho_ji_m=rho_ci, var_ji_m2=v_ci)
+            phi, vphi = orientation_from_mutual(s[2], cov_s[2, 2], theta_ic_rad=th_ic,
+                                                var_theta_ic_rad2=v_ic, theta_ci_rad=th_ci,
+                                                var_theta_ci_rad2=vb_ci)
             phis.append(phi)
             phi_vars.append(vphi)
         # the known unit's full pose covariance: a calibrated pose's position-heading cross
         # terms change the cross-range spread (eq. 7 with J_s P_s J_s^T)
-        xy, cxy = polar_to_position(rho, th_ic, v_rho, v_ic, s[:2], s[2],
-                                    observer_cov_pose=cov_s)
+        xy, cxy = polar_to_position(rho, th_ic, var_range_m2=v_rho, var_bearing_rad2=v_ic,
+                                    observer=ObserverPose(s[:2], s[2], cov_pose=cov_s))
         means.append(xy)
         covs.append(cxy)
     if not refine and not (means and phis):

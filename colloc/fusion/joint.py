@@ -20,7 +20,7 @@ relative to that unit. The units are assumed static over the window; choose the 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import scipy.linalg
@@ -138,7 +138,23 @@ def _check_anchor(uid: int, est: PoseEstimate) -> tuple[np.ndarray, np.ndarray]:
     return mean, cov
 
 
-def _obs_arrays(observations: Sequence[Observation]):
+@dataclass(frozen=True)
+class _Observations:
+    """A window's observations as arrays, shape (M,) each, in input order."""
+
+    observer: np.ndarray  # int64 unit id
+    target: np.ndarray  # int64 unit id
+    range_m: np.ndarray
+    bearing_rad: np.ndarray
+    var_range_m2: np.ndarray
+    var_bearing_rad2: np.ndarray
+    t_us: np.ndarray  # int64 capture time
+
+    def subset(self, keep: np.ndarray) -> _Observations:
+        return _Observations(*(getattr(self, f.name)[keep] for f in fields(self)))
+
+
+def _obs_arrays(observations: Sequence[Observation]) -> _Observations:
     if len(observations) == 0:
         raise EstimationError("no observations to solve from")
     try:
@@ -153,34 +169,34 @@ def _obs_arrays(observations: Sequence[Observation]):
     if not np.all(np.isfinite(ids)) or np.any(ids != np.round(ids)):
         raise EstimationError("observation unit ids must be integers")
     ids = ids.astype(np.int64)
-    return ids[:, 0], ids[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5], t_us
+    return _Observations(ids[:, 0], ids[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5], t_us)
 
 
-def _build(obs_i, obs_j, range_m, bearing_rad, var_r, var_b, anchors, anchor_mode, unit_ids,
-           gauge_pose):
-    """Validate and index one problem; returns (_Problem, fixed poses, gauge id)."""
-    if anchor_mode not in ("prior", "fixed"):
-        raise EstimationError(f"anchor_mode must be 'prior' or 'fixed', got {anchor_mode!r}")
-    arrays = (range_m, bearing_rad, var_r, var_b)
+def _check_observations(obs: _Observations) -> None:
+    arrays = (obs.range_m, obs.bearing_rad, obs.var_range_m2, obs.var_bearing_rad2)
     if not all(np.all(np.isfinite(a)) for a in arrays):
         raise EstimationError("observations hold a non-finite value")
-    if np.any(range_m < 0.0):
+    if np.any(obs.range_m < 0.0):
         raise EstimationError("observation ranges must be >= 0")
-    if np.any(var_r <= 0.0) or np.any(var_b <= 0.0):
+    if np.any(obs.var_range_m2 <= 0.0) or np.any(obs.var_bearing_rad2 <= 0.0):
         raise EstimationError("observation variances must be > 0")
-    if np.any(obs_i == obs_j):
+    if np.any(obs.observer == obs.target):
         raise EstimationError("a unit cannot observe itself")
-    anchors = dict(anchors or {})
-    seen = set(np.unique(np.concatenate([obs_i, obs_j])).tolist()) | set(anchors)
+
+
+def _units(obs: _Observations, anchors: dict, unit_ids) -> list[int]:
+    """Sorted ids of every unit the observations or anchors name (all within ``unit_ids``)."""
+    seen = set(np.unique(np.concatenate([obs.observer, obs.target])).tolist()) | set(anchors)
     if unit_ids is not None:
         known = {int(u) for u in unit_ids}
         unknown = sorted(seen - known)
         if unknown:
             raise EstimationError(f"unknown unit id(s) {unknown}: not in unit_ids")
-    ids = sorted(int(u) for u in seen)
-    index = {u: k for k, u in enumerate(ids)}
-    n = len(ids)
-    col = np.full((n, 3), -1, dtype=np.int64)
+    return sorted(int(u) for u in seen)
+
+
+def _split_anchors(anchors: dict, index: dict[int, int], anchor_mode: str):
+    """Anchors held fixed ({unit index: (mean, cov)}) and priors (unit indices, means, infos)."""
     fixed = {}
     prior_k, prior_mean, prior_info = [], [], []
     for uid, est in anchors.items():
@@ -191,23 +207,60 @@ def _build(obs_i, obs_j, range_m, bearing_rad, var_r, var_b, anchors, anchor_mod
             prior_info.append(np.linalg.inv(cov))
         else:
             fixed[index[uid]] = (mean, cov)
+    return fixed, prior_k, prior_mean, prior_info
+
+
+def _build(obs: _Observations, anchors, *, anchor_mode: str, unit_ids, gauge_pose):
+    """Validate and index one problem; returns (_Problem, fixed poses, gauge id).
+
+    Without anchors the lowest id is the gauge, held fixed at ``gauge_pose(id)``.
+    """
+    if anchor_mode not in ("prior", "fixed"):
+        raise EstimationError(f"anchor_mode must be 'prior' or 'fixed', got {anchor_mode!r}")
+    _check_observations(obs)
+    anchors = dict(anchors or {})
+    ids = _units(obs, anchors, unit_ids)
+    n = len(ids)
+    fixed, prior_k, prior_mean, prior_info = _split_anchors(
+        anchors, {u: k for k, u in enumerate(ids)}, anchor_mode)
     gauge = None
     if not anchors:
         gauge = ids[0]
         fixed[0] = (np.asarray(gauge_pose(gauge), dtype=float), np.zeros((3, 3)))
+    col = np.full((n, 3), -1, dtype=np.int64)
     k = 0
     for u in range(n):
         if u not in fixed:
             col[u] = (k, k + 1, k + 2)
             k += 3
     ida = np.asarray(ids)
-    oi, oj = np.searchsorted(ida, obs_i), np.searchsorted(ida, obs_j)
+    oi, oj = np.searchsorted(ida, obs.observer), np.searchsorted(ida, obs.target)
     prob = _Problem(
-        ids, oi, oj, range_m, bearing_rad, 1.0 / np.sqrt(var_r), 1.0 / np.sqrt(var_b), col,
-        prior_k, np.array(prior_mean).reshape(-1, 3), np.array(prior_info).reshape(-1, 3, 3),
+        ids, oi, oj, obs.range_m, obs.bearing_rad, 1.0 / np.sqrt(obs.var_range_m2),
+        1.0 / np.sqrt(obs.var_bearing_rad2), col, prior_k, np.array(prior_mean).reshape(-1, 3),
+        np.array(prior_info).reshape(-1, 3, 3),
     )
     prob.n_params = k
     return prob, fixed, gauge
+
+
+def _hold_unobserved_headings(prob: _Problem, observed: Mapping[int, bool]) -> list[int]:
+    """Hold fixed each free heading no observation constrains; the unit indices held."""
+    held = []
+    for k, u in enumerate(prob.ids):
+        if not observed[u] and prob.col[k, 2] >= 0:
+            prob.col[k, 2] = -1
+            held.append(k)
+    return held
+
+
+def _renumber_free(prob: _Problem) -> None:
+    """Number the parameters still free 0.. in order, after some were held fixed."""
+    free = np.sort(prob.col[prob.col >= 0])
+    remap = np.full(max(prob.n_params, 1), -1)
+    remap[free] = np.arange(free.size)
+    prob.col = np.where(prob.col >= 0, remap[np.maximum(prob.col, 0)], -1)
+    prob.n_params = int(free.size)
 
 
 def _structure(prob: _Problem, sparse: bool) -> None:
@@ -226,9 +279,10 @@ def _structure(prob: _Problem, sparse: bool) -> None:
     prob.flat = flat[prob.mask]
 
 
-def _moving_anchors(prob, anchors, anchor_at, obs_i, obs_j, t_us) -> None:
+def _moving_anchors(prob, anchors, *, anchor_at, obs: _Observations) -> None:
     """Per-observation poses of the anchors at capture time, (M, 3) with NaN elsewhere."""
-    for side, ids_side in (("at_i", obs_i), ("at_j", obs_j)):
+    t_us = obs.t_us
+    for side, ids_side in (("at_i", obs.observer), ("at_j", obs.target)):
         out = np.full((ids_side.size, 3), np.nan)
         for uid in anchors:
             sel = np.flatnonzero(ids_side == uid)
@@ -285,26 +339,26 @@ def _prior_terms(prob: _Problem, poses: np.ndarray):
     return d, float(np.einsum("ai,aij,aj->", d, prob.prior_info, d))
 
 
-def _cost(prob, poses, loss, c):
+def _cost(prob, poses, *, loss, c):
     e_r, e_b = _residuals(prob, poses, jacobian=False)
     rho, _ = _robust(e_r * e_r + e_b * e_b, loss, c)
     return 0.5 * (float(rho.sum()) + _prior_terms(prob, poses)[1])
 
 
-def _normal_equations(prob, poses, loss, c, sparse: bool):
+def _normal_equations(prob, poses, *, loss, c, sparse: bool):
     """H = J^T W J (+ priors), g = J^T W e and the cost at ``poses``, with IRLS weights."""
     e_r, e_b, j_r, j_b = _residuals(prob, poses, jacobian=True)
     rho, w = _robust(e_r * e_r + e_b * e_b, loss, c)
     d, prior_cost = _prior_terms(prob, poses)
     cost = 0.5 * (float(rho.sum()) + prior_cost)
     if sparse:
-        h, g = _assemble_sparse(prob, w, e_r, e_b, j_r, j_b, d)
+        h, g = _assemble_sparse(prob, w, e_r=e_r, e_b=e_b, j_r=j_r, j_b=j_b, d=d)
     else:
-        h, g = _assemble_dense(prob, w, e_r, e_b, j_r, j_b, d)
+        h, g = _assemble_dense(prob, w, e_r=e_r, e_b=e_b, j_r=j_r, j_b=j_b, d=d)
     return h, g, cost, w
 
 
-def _assemble_dense(prob, w, e_r, e_b, j_r, j_b, d):
+def _assemble_dense(prob, w, *, e_r, e_b, j_r, j_b, d):
     # sum the per-observation 5x5 blocks into per-unit 3x3 blocks with one bincount per
     # entry (observer-observer, target-target, observer-target), then drop fixed columns
     n_u = len(prob.ids)
@@ -344,7 +398,7 @@ def _assemble_dense(prob, w, e_r, e_b, j_r, j_b, d):
     return h, gf.ravel()[free]
 
 
-def _assemble_sparse(prob, w, e_r, e_b, j_r, j_b, d):
+def _assemble_sparse(prob, w, *, e_r, e_b, j_r, j_b, d):
     n = prob.n_params
     outer = j_r[:, :, None] * j_r[:, None, :] + j_b[:, :, None] * j_b[:, None, :]
     vals = (w[:, None, None] * outer)[prob.mask]
@@ -373,7 +427,7 @@ def _apply(prob, poses, delta):
     return out
 
 
-def _solve_step(h, g, lam, sparse):
+def _solve_step(h, g, lam, *, sparse):
     if sparse:
         diag = h.diagonal()
         a = (h + scipy.sparse.diags(lam * np.maximum(diag, 1e-12))).tocsc()
@@ -432,20 +486,20 @@ def _conditioned(prob, blocks: np.ndarray) -> None:
         )
 
 
-def _levenberg_marquardt(prob, poses, loss, c, sparse, max_iterations, tol):
+def _levenberg_marquardt(prob, poses, *, loss, c, sparse, max_iterations, tol):
     """Damped Gauss-Newton from ``poses``; returns (poses, H, cost, weights, iters, converged)."""
     lam, it, converged = 1e-6, 0, False
-    h, g, cost, w = _normal_equations(prob, poses, loss, c, sparse)
+    h, g, cost, w = _normal_equations(prob, poses, loss=loss, c=c, sparse=sparse)
     while it < max_iterations:
         it += 1
-        delta = _solve_step(h, g, lam, sparse)
+        delta = _solve_step(h, g, lam, sparse=sparse)
         trial = _apply(prob, poses, delta)
-        new_cost = _cost(prob, trial, loss, c)
+        new_cost = _cost(prob, trial, loss=loss, c=c)
         if new_cost <= cost:
             small = np.max(np.abs(delta)) < 1e-9 or (cost - new_cost) <= tol * max(cost, 1e-30)
             poses = trial
             lam = max(lam * 0.1, 1e-12)
-            h, g, cost, w = _normal_equations(prob, poses, loss, c, sparse)
+            h, g, cost, w = _normal_equations(prob, poses, loss=loss, c=c, sparse=sparse)
             if small:
                 converged = True
                 break
@@ -455,6 +509,92 @@ def _levenberg_marquardt(prob, poses, loss, c, sparse, max_iterations, tol):
                 converged = True  # no descent direction left: at a minimum to precision
                 break
     return poses, h, cost, w, it, converged
+
+
+@dataclass(frozen=True)
+class _Placed:
+    """A problem whose every unit has a starting pose (see ``_place``)."""
+
+    prob: _Problem
+    fixed: dict  # unit index -> (mean, cov) held fixed
+    gauge: int | None
+    guesses: dict  # unit id -> (3,) starting pose
+    observed: dict  # unit id -> whether anything constrains its heading
+    obs: _Observations  # the observations kept
+    kept: np.ndarray  # their indices in the input
+    undetermined: list[int]
+
+
+def _place(obs: _Observations, anchors, initial: dict, *, opts: SolveOptions,
+           unit_ids) -> _Placed:
+    """Build the problem and a starting pose for every unit, from the anchors outward.
+
+    With ``opts.partial`` the units no chain of observations connects to the anchors/gauge
+    are left out with their observations (listed in ``undetermined``); otherwise they raise.
+    """
+
+    def gauge_pose(uid):
+        return initial[uid].as_array() if uid in initial else np.zeros(3)
+
+    kept = np.arange(obs.observer.size)
+    undetermined: list[int] = []
+    while True:
+        prob, fixed, gauge = _build(obs, anchors, anchor_mode=opts.anchor_mode, unit_ids=unit_ids,
+                                    gauge_pose=gauge_pose)
+        known = {prob.ids[k]: m for k, (m, _) in fixed.items()}
+        known.update({prob.ids[k]: prob.prior_mean[a] for a, k in enumerate(prob.prior_k)})
+        try:
+            guesses, observed = initial_poses(
+                prob.ids, obs.observer, obs.target, range_m=obs.range_m,
+                bearing_rad=obs.bearing_rad, known=known,
+                initial={u: p.as_array() for u, p in initial.items()},
+            )
+            return _Placed(prob, fixed, gauge, guesses, observed, obs, kept, undetermined)
+        except UnplacedUnits as exc:
+            if not opts.partial or undetermined:
+                raise
+            # placing never depends on an unplaced unit, so one pass removes them all
+            undetermined = sorted(exc.units)
+            keep = ~(np.isin(obs.observer, undetermined) | np.isin(obs.target, undetermined))
+            if not keep.any():
+                raise EstimationError(
+                    f"no unit can be placed: {undetermined} are not connected to the anchors"
+                ) from exc
+            obs = obs.subset(keep)
+            kept = kept[keep]
+
+
+def _graduated(prob: _Problem, poses: np.ndarray, opts: SolveOptions, *, sparse: bool):
+    """Levenberg-Marquardt through the loss stages; (poses, H, cost, weights, iters, converged).
+
+    Robust losses are not convex: graduate from L2 through wide knees down to ``loss_scale``,
+    so that a gross outlier in the initial guess does not pick the basin.
+    """
+    stages = [("l2", 1.0)]
+    if opts.loss != "l2":
+        c = opts.loss_scale
+        stages += [(opts.loss, c * 16.0), (opts.loss, c * 4.0), (opts.loss, c)]
+    it, converged = 0, False
+    for stage_loss, scale in stages:
+        poses, h, cost, w, used, converged = _levenberg_marquardt(
+            prob, poses, loss=stage_loss, c=scale, sparse=sparse,
+            max_iterations=opts.max_iterations, tol=opts.tol)
+        it += used
+    return poses, h, cost, w, it, converged
+
+
+def _covariances(prob: _Problem, fixed: dict, blocks: np.ndarray, *,
+                 observed: Mapping[int, bool]) -> dict[int, np.ndarray]:
+    """Unit id -> symmetric 3x3 covariance: the marginal block, the fixed one, and an
+    unconstrained heading reported as UNOBSERVED_HEADING_VAR_RAD2."""
+    out = {}
+    for k, u in enumerate(prob.ids):
+        cov = fixed[k][1].copy() if k in fixed else blocks[k].copy()
+        if not observed[u]:
+            cov[2, :] = cov[:, 2] = 0.0
+            cov[2, 2] = UNOBSERVED_HEADING_VAR_RAD2
+        out[u] = 0.5 * (cov + cov.T)
+    return out
 
 
 def solve_swarm(
@@ -506,93 +646,41 @@ def solve_swarm(
     """
     opts = replace(options or SolveOptions(), **option_overrides)
     opts.validate()
-    anchor_mode, loss, loss_scale = opts.anchor_mode, opts.loss, opts.loss_scale
-    solver = opts.solver
     initial = dict(initial or {})
-    obs_i, obs_j, r, b, vr, vb, t_us = _obs_arrays(observations)
-    if anchor_at is not None and anchor_mode != "fixed":
+    obs = _obs_arrays(observations)
+    if anchor_at is not None and opts.anchor_mode != "fixed":
         raise EstimationError("anchor_at needs anchor_mode='fixed'")
-
-    def gauge_pose(uid):
-        return initial[uid].as_array() if uid in initial else np.zeros(3)
-
-    kept = np.arange(obs_i.size)
-    undetermined: list[int] = []
-    while True:
-        prob, fixed, gauge = _build(obs_i, obs_j, r, b, vr, vb, anchors, anchor_mode, unit_ids,
-                                    gauge_pose)
-        known = {prob.ids[k]: m for k, (m, _) in fixed.items()}
-        known.update({prob.ids[k]: prob.prior_mean[a] for a, k in enumerate(prob.prior_k)})
-        try:
-            guesses, observed = initial_poses(
-                prob.ids, obs_i, obs_j, r, b, known,
-                {u: p.as_array() for u, p in initial.items()},
-            )
-            break
-        except UnplacedUnits as exc:
-            if not opts.partial or undetermined:
-                raise
-            # placing never depends on an unplaced unit, so one pass removes them all
-            undetermined = sorted(exc.units)
-            keep = ~(np.isin(obs_i, undetermined) | np.isin(obs_j, undetermined))
-            if not keep.any():
-                raise EstimationError(
-                    f"no unit can be placed: {undetermined} are not connected to the anchors"
-                ) from exc
-            obs_i, obs_j, r, b, vr, vb, t_us = (a[keep] for a in (obs_i, obs_j, r, b, vr, vb,
-                                                                   t_us))
-            kept = kept[keep]
-    poses = np.array([guesses[u] for u in prob.ids], dtype=float)
+    placed = _place(obs, anchors, initial, opts=opts, unit_ids=unit_ids)
+    prob = placed.prob
+    poses = np.array([placed.guesses[u] for u in prob.ids], dtype=float)
     # a heading no observation constrains is held at 0 and reported as unobserved
-    for k, u in enumerate(prob.ids):
-        if not observed[u] and prob.col[k, 2] >= 0:
-            prob.col[k, 2] = -1
-            poses[k, 2] = 0.0
-    free = np.sort(prob.col[prob.col >= 0])
-    remap = np.full(max(prob.n_params, 1), -1)
-    remap[free] = np.arange(free.size)
-    prob.col = np.where(prob.col >= 0, remap[np.maximum(prob.col, 0)], -1)
-    prob.n_params = int(free.size)
+    poses[_hold_unobserved_headings(prob, placed.observed), 2] = 0.0
+    _renumber_free(prob)
     if prob.n_params == 0:
         raise EstimationError("nothing to estimate: every unit is fixed")
+    solver = opts.solver
     sparse = solver == "sparse" or (solver == "auto" and prob.n_params > _DENSE_MAX_PARAMS)
     _structure(prob, sparse)
     if anchor_at is not None:
-        _moving_anchors(prob, anchors, anchor_at, obs_i, obs_j, t_us)
-
-    # robust losses are not convex: graduate from L2 through wide knees down to loss_scale,
-    # so that a gross outlier in the initial guess does not pick the basin
-    stages = [("l2", 1.0)]
-    if loss != "l2":
-        stages += [(loss, loss_scale * 16.0), (loss, loss_scale * 4.0), (loss, loss_scale)]
-    it, converged = 0, False
-    for stage_loss, scale in stages:
-        poses, h, cost, w, used, converged = _levenberg_marquardt(
-            prob, poses, stage_loss, scale, sparse, opts.max_iterations, opts.tol)
-        it += used
+        _moving_anchors(prob, anchors, anchor_at=anchor_at, obs=placed.obs)
+    poses, h, cost, w, it, converged = _graduated(prob, poses, opts, sparse=sparse)
     blocks = _marginals(prob, h, sparse)
     _conditioned(prob, blocks)
-    poses_out, covs_out, head_out = {}, {}, {}
-    for k, u in enumerate(prob.ids):
-        cov = fixed[k][1].copy() if k in fixed else blocks[k].copy()
-        if not observed[u]:
-            cov[2, :] = cov[:, 2] = 0.0
-            cov[2, 2] = UNOBSERVED_HEADING_VAR_RAD2
-        poses_out[u] = poses[k].copy()
-        covs_out[u] = 0.5 * (cov + cov.T)
-        head_out[u] = bool(observed[u])
     weights = np.zeros(len(observations))
-    weights[kept] = w
-    return JointSolution(poses_out, covs_out, it, float(cost), converged, gauge, head_out,
-                         weights, undetermined)
+    weights[placed.kept] = w
+    return JointSolution(
+        {u: poses[k].copy() for k, u in enumerate(prob.ids)},
+        _covariances(prob, placed.fixed, blocks, observed=placed.observed), it, float(cost),
+        converged, placed.gauge, {u: bool(placed.observed[u]) for u in prob.ids}, weights,
+        placed.undetermined)
 
 
 def crlb(
     poses: Mapping[int, Pose2 | Sequence[float]],
     pairs: Sequence[tuple[int, int]],
     noise: tuple,
-    anchors: Mapping[int, PoseEstimate] | None = None,
     *,
+    anchors: Mapping[int, PoseEstimate] | None = None,
     anchor_mode: str = "prior",
 ) -> dict[int, np.ndarray]:
     """Cramer-Rao bound of the joint problem: marginal blocks of the inverse Fisher information.
@@ -637,29 +725,18 @@ def crlb(
     d = np.array([truth[j][:2] - truth[i][:2] for i, j in pr])
     r = np.hypot(d[:, 0], d[:, 1])
     b = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - np.array([truth[i][2] for i in pr[:, 0]]))
-    prob, fixed, _ = _build(pr[:, 0], pr[:, 1], r, np.atleast_1d(b), var_r, var_b, anchors,
-                            anchor_mode, None, lambda u: truth[u])
+    obs = _Observations(pr[:, 0], pr[:, 1], r, np.atleast_1d(b), var_r, var_b,
+                        np.zeros(m, dtype=np.int64))
+    prob, fixed, _ = _build(obs, anchors, anchor_mode=anchor_mode, unit_ids=None,
+                            gauge_pose=lambda u: truth[u])
     observed = {u: (k in fixed) or (u in (anchors or {})) or bool(np.any(prob.oi == k))
                 for k, u in enumerate(prob.ids)}
-    for k, u in enumerate(prob.ids):
-        if not observed[u] and prob.col[k, 2] >= 0:
-            prob.col[k, 2] = -1
-    free = np.sort(prob.col[prob.col >= 0])
-    remap = np.full(max(prob.n_params, 1), -1)
-    remap[free] = np.arange(free.size)
-    prob.col = np.where(prob.col >= 0, remap[np.maximum(prob.col, 0)], -1)
-    prob.n_params = int(free.size)
+    _hold_unobserved_headings(prob, observed)
+    _renumber_free(prob)
     sparse = prob.n_params > _DENSE_MAX_PARAMS
     _structure(prob, sparse)
     p_true = np.array([truth[u] for u in prob.ids])
-    h, _, _, _ = _normal_equations(prob, p_true, "l2", 1.0, sparse)
+    h, _, _, _ = _normal_equations(prob, p_true, loss="l2", c=1.0, sparse=sparse)
     blocks = _marginals(prob, h, sparse)
     _conditioned(prob, blocks)
-    out = {}
-    for k, u in enumerate(prob.ids):
-        cov = fixed[k][1].copy() if k in fixed else blocks[k].copy()
-        if not observed[u]:
-            cov[2, :] = cov[:, 2] = 0.0
-            cov[2, 2] = UNOBSERVED_HEADING_VAR_RAD2
-        out[u] = 0.5 * (cov + cov.T)
-    return out
+    return _covariances(prob, fixed, blocks, observed=observed)

@@ -23,7 +23,7 @@ def all_pairs(ids) -> list[tuple[int, int]]:
     return [(i, j) for i in ids for j in ids if i != j]
 
 
-def observe(rng: np.random.Generator, poses: dict, pairs, var_range_m2,
+def observe(rng: np.random.Generator, poses: dict, pairs, *, var_range_m2,
             var_bearing_rad2, t_capture_us: int = 0) -> list[Observation]:
     """Noisy range/bearing Observations for ``pairs`` between true ``poses`` {id: (3,)}.
 
@@ -42,7 +42,7 @@ def observe(rng: np.random.Generator, poses: dict, pairs, var_range_m2,
     return obs
 
 
-def noisy_anchor(rng: np.random.Generator, uid: int, pose: np.ndarray,
+def noisy_anchor(rng: np.random.Generator, uid: int, pose: np.ndarray, *,
                  cov: np.ndarray) -> PoseEstimate:
     """A PoseEstimate whose mean is the true pose plus a draw from ``cov`` (3x3)."""
     m = pose + rng.multivariate_normal(np.zeros(3), cov)

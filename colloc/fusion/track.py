@@ -83,15 +83,18 @@ def predict_cv(s, P, dt_s: float, q_acc: float, q_phi: float):
     return s, P
 
 
-def predict_odometry(s, P, dx_local_m, dy_local_m, dphi_rad, v_end_mps, q_xy_m2, q_phi_rad2,
-                     q_v_m2s2, heading_known: bool = True, blind_path_m: float = 0.0):
+def predict_odometry(s, P, d_local, v_end_mps: float, q, *, heading_known: bool = True,
+                     blind_path_m: float = 0.0):
     """Apply a composed odometry increment (in place; returns s, P).
 
-    The increment ``(dx_local_m, dy_local_m, dphi_rad)`` is the motion in the unit's own frame
-    at the start of the interval; ``v_end_mps`` the forward speed at its end (velocity states
-    are derived from it and the heading). ``q_*`` are the process variances accumulated over
-    the interval. Without a known heading the increment's direction is unknown: its length is
-    added to the position variance instead (a conservative bound) and phi is not propagated."""
+    ``d_local = (dx_m, dy_m, dphi_rad)`` is the motion in the unit's own frame at the start of
+    the interval; ``v_end_mps`` the forward speed at its end (velocity states are derived from
+    it and the heading). ``q = (q_xy_m2, q_phi_rad2, q_v_m2s2)`` are the process variances
+    accumulated over the interval. Without a known heading the increment's direction is
+    unknown: its length is added to the position variance instead (a conservative bound) and
+    phi is not propagated."""
+    dx_local_m, dy_local_m, dphi_rad = d_local
+    q_xy_m2, q_phi_rad2, q_v_m2s2 = q
     phi = s[2]
     c, sn = math.cos(phi), math.sin(phi)
     dxg = c * dx_local_m - sn * dy_local_m
@@ -151,12 +154,15 @@ def rb_jacobian(ox, oy, tx, ty):
     return r, math.atan2(dy, dx), h_obs, h_tgt
 
 
-def update_rb(s, P, nu0, nu1, h, r00, r01, r11, gate):
-    """Kalman update with a 2-D innovation ``(nu0, nu1)`` whose Jacobian ``h`` (2 rows of 3)
-    acts on state indices 0-2; measurement covariance ``[[r00, r01], [r01, r11]]``.
+def update_rb(s, P, nu, h, r_cov, gate):
+    """Kalman update with a 2-D innovation ``nu = (nu0, nu1)`` whose Jacobian ``h`` (2 rows
+    of 3) acts on state indices 0-2; measurement covariance ``[[r00, r01], [r01, r11]]`` given
+    as ``r_cov = (r00, r01, r11)``.
 
     Returns the squared Mahalanobis distance d2. When ``d2 > gate`` nothing is changed (the
     caller counts the rejection); otherwise s and P are updated in place."""
+    nu0, nu1 = nu
+    r00, r01, r11 = r_cov
     h0, h1 = h
     pht = []
     for row in P:
@@ -191,7 +197,7 @@ class OdometryLog:
     ``increment(t0_us, t1_us)`` integrates it (midpoint heading per segment) into the motion
     in the frame at t0 and the process variances of that motion."""
 
-    def __init__(self, k_v=0.1, v0_mps=0.01, k_w=0.1, w0_radps=0.01, tau_s=1.0, hold_s=1.0,
+    def __init__(self, *, k_v=0.1, v0_mps=0.01, k_w=0.1, w0_radps=0.01, tau_s=1.0, hold_s=1.0,
                  k_sys=0.0):
         self.k_v, self.v0, self.k_w, self.w0 = k_v, v0_mps, k_w, w0_radps
         self.k_sys = k_sys  # systematic position error per metre of path (used by Track)
@@ -274,7 +280,7 @@ class Track:
         When given, the unicycle odometry model replaces constant velocity.
     """
 
-    def __init__(self, q_acc=0.05, q_phi=0.01, gate=CHI2_2DOF_999, loss_s=10.0, jump_count=4,
+    def __init__(self, *, q_acc=0.05, q_phi=0.01, gate=CHI2_2DOF_999, loss_s=10.0, jump_count=4,
                  init_speed_var=0.25, odometry: OdometryLog | None = None):
         self.q_acc, self.q_phi, self.gate = q_acc, q_phi, gate
         self.loss_us = int(loss_s * 1e6)
@@ -302,7 +308,7 @@ class Track:
     def initialised(self) -> bool:
         return self.t_us is not None
 
-    def initialise(self, t_us: int, x: float, y: float, cov_xy: Sequence[Sequence[float]],
+    def initialise(self, t_us: int, x: float, y: float, *, cov_xy: Sequence[Sequence[float]],
                    phi: float | None = None, var_phi: float = HEADING_UNKNOWN_VAR,
                    source: int | tuple[int, ...] | None = None,
                    cov_xy_phi: Sequence[float] = (0.0, 0.0)) -> None:
@@ -363,8 +369,8 @@ class Track:
             self.coast_path_m += d
             if not self.heading_known:
                 self.blind_path_m += d
-        return predict_odometry(s, P, dx, dy, dphi, v_end, q_xy, q_phi, q_v, self.heading_known,
-                                blind)
+        return predict_odometry(s, P, (dx, dy, dphi), v_end, (q_xy, q_phi, q_v),
+                                heading_known=self.heading_known, blind_path_m=blind)
 
     def advance(self, t_us: int) -> None:
         """Predict the state forward to ``t_us`` in place (never backwards)."""
@@ -397,10 +403,11 @@ class Track:
         return self.t_update_us is None or t_us - self.t_update_us > self.loss_us
 
     # --- updates ------------------------------------------------------------------------------
-    def fuse(self, t_us: int, nu0: float, nu1: float, h, r00: float, r01: float, r11: float, *,
+    def fuse(self, t_us: int, nu: tuple[float, float], h, r_cov: tuple[float, float, float], *,
              fix: tuple[float, float, float] | None = None, source: int | None = None,
              ci: bool = False) -> bool:
-        """Advance to ``t_us`` and apply one range/bearing update (see ``update_rb``).
+        """Advance to ``t_us`` and apply one range/bearing update: innovation ``nu``, Jacobian
+        ``h`` and measurement covariance ``r_cov = (r00, r01, r11)`` as in ``update_rb``.
 
         ``ci``: the measurement noise includes another estimated unit's covariance whose
         correlation with this track is unknown: fuse by covariance intersection instead.
@@ -412,9 +419,9 @@ class Track:
         Returns True when the update was accepted."""
         self.advance(t_us)
         if ci:
-            d2 = _ci_update(self, nu0, nu1, h, r00, r01, r11)
+            d2 = _ci_update(self, nu, h, r_cov)
         else:
-            d2 = update_rb(self.s, self.P, nu0, nu1, h, r00, r01, r11, self.gate)
+            d2 = update_rb(self.s, self.P, nu, h, r_cov, self.gate)
         if d2 <= self.gate:
             self.accepted += 1
             self.agreed += 1
@@ -434,7 +441,7 @@ class Track:
         if fix is not None:
             if self.confirmed == 0:
                 # an unconfirmed start disagrees with the next fix: it was likely the outlier
-                self.initialise(t_us, fix[0], fix[1], ((fix[2], 0.0), (0.0, fix[2])),
+                self.initialise(t_us, fix[0], fix[1], cov_xy=((fix[2], 0.0), (0.0, fix[2])),
                                 source=source)
                 return False
             self._note_rejected(t_us, fix)
@@ -453,28 +460,29 @@ class Track:
             if math.hypot(xb - xa, yb - ya) > allow:
                 return
         t, x, y, var = rej[-1]
-        self.initialise(t, x, y, ((var, 0.0), (0.0, var)))
+        self.initialise(t, x, y, cov_xy=((var, 0.0), (0.0, var)))
 
 
 _CI_OMEGAS = (0.2, 0.35, 0.5, 0.65, 0.8)
 
 
-def _ci_update(trk: Track, nu0, nu1, h, r00, r01, r11) -> float:
+def _ci_update(trk: Track, nu, h, r_cov) -> float:
     """Covariance intersection of the track with one measurement of unknown correlation:
     P^-1 = w P^-1 + (1 - w) H^T R^-1 H, i.e. the Kalman update of the prior P / w with the
     noise R / (1 - w); w from a small grid (and w = 1, the prior itself), minimising the
     position determinant, so the track never ends up less certain than before. The gate is
     tested on the plain innovation. Returns d2 (state changed only when d2 <= gate)."""
     s0, p0 = trk.s, trk.P
-    d2 = update_rb(list(s0), [list(r) for r in p0], nu0, nu1, h, r00, r01, r11, -1.0)
+    d2 = update_rb(list(s0), [list(r) for r in p0], nu, h, r_cov, -1.0)
     if d2 > trk.gate:
         return d2
+    r00, r01, r11 = r_cov
     best = (p0[0][0] * p0[1][1] - p0[0][1] * p0[1][0], s0, p0)  # w = 1: keep the prior
     for w in _CI_OMEGAS:
         s = list(s0)
         P = [[v / w for v in row] for row in p0]
         f = 1.0 / (1.0 - w)
-        update_rb(s, P, nu0, nu1, h, r00 * f, r01 * f, r11 * f, math.inf)
+        update_rb(s, P, nu, h, (r00 * f, r01 * f, r11 * f), math.inf)
         det = P[0][0] * P[1][1] - P[0][1] * P[1][0]
         if det < best[0]:
             best = (det, s, P)

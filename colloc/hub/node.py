@@ -27,18 +27,17 @@ from collections import deque
 from pathlib import Path
 
 from colloc.base.errors import CollocError
-from colloc.base.types import Observation, PoseEstimate
+from colloc.base.types import Observation, PoseEstimate, TrackState
 from colloc.hub import swarm
 from colloc.mavlink import dialect
 from colloc.mavlink.signing import FUTURE_TOLERANCE_S
 from colloc.mavlink.tlog import TlogWriter, fresh_path
-from colloc.transport.bus import DROP_NAMES, ObservationListener, pack
+from colloc.transport.bus import DROP_NAMES, ListenerConfig, ObservationListener, UnitStatus, pack
 from colloc.transport.pose_out import PoseStreamer
 
 HUB_SYSTEM_ID = 245  # records of the hub's own estimates in the tlog
 HUB_COMPONENT_ID = 191
 NO_ESTIMATE = 2  # COLLOC_FUSED_POSE.valid when the engine had no estimate yet
-_STATE_NAMES = {0: "idle", 1: "search", 2: "track", 3: "lost", 4: "FAULT"}
 # capture times accepted around the hub's clock (units are NTP-synchronised: milliseconds
 # apart); older input would be rejected by fusion as out of order, newer would hold up the
 # reorder buffer and every later observation behind it
@@ -47,13 +46,19 @@ CAPTURE_FUTURE_S = 2.0
 POLL_BUDGET_S = 0.005  # at most about this much receiving per turn
 
 
+def state_name(state: TrackState) -> str:
+    """A unit's TrackState as status lines and diagnostics show it: the enum's name in lower
+    case, but FAULT in capitals, so that it stands out."""
+    return state.name if state is TrackState.FAULT else state.name.lower()
+
+
 def _hub_types() -> frozenset[int]:
     mod = dialect.load()
     return frozenset({mod.MAVLINK_MSG_ID_COLLOC_OBSERVATION, mod.MAVLINK_MSG_ID_COLLOC_UNIT_STATUS,
                       mod.MAVLINK_MSG_ID_COLLOC_ODOMETRY})
 
 
-def fused_pose_message(mav, uid: int, t_us: int, est: PoseEstimate | None):
+def fused_pose_message(mav, uid: int, t_us: int, *, est: PoseEstimate | None):
     if est is None:
         nan = math.nan
         return mav.colloc_fused_pose_encode(t_us, t_us, nan, nan, nan, [nan] * 6, nan, nan, uid,
@@ -121,9 +126,11 @@ class Hub:
         # observations cost the engine a few ms (256 took longer than a 30 Hz period)
         try:
             self.listener = ObservationListener(
-                cfg.listen, key, tlog=self.tlog, max_datagrams=32, accept_types=_hub_types(),
-                capture_window_s=(CAPTURE_PAST_S, CAPTURE_FUTURE_S), clock_us=self.clock_us,
-                signing_state=signing_state, future_tolerance_s=FUTURE_TOLERANCE_S)
+                cfg.listen, key, ListenerConfig(
+                    max_datagrams=32, accept_types=_hub_types(),
+                    capture_window_s=(CAPTURE_PAST_S, CAPTURE_FUTURE_S),
+                    future_tolerance_s=FUTURE_TOLERANCE_S),
+                tlog=self.tlog, clock_us=self.clock_us, signing_state=signing_state)
         except CollocError:
             if self.tlog is not None:
                 self.tlog.close()
@@ -135,11 +142,9 @@ class Hub:
         for u in cfg.units:
             if u.autopilot:
                 self.streamers[u.unit_id] = PoseStreamer(
-                    u.autopilot, u.unit_id, rate_hz=u.rate_hz, messages=u.messages,
-                    key=key if u.sign_autopilot else None, mount_offset_m=u.mount_offset_m,
-                    mount_yaw_rad=u.mount_yaw_rad, z_m=u.z_m, source=self._source(u.unit_id),
+                    u.autopilot, u.unit_id, u.pose_config(),
+                    key=key if u.sign_autopilot else None, source=self._source(u.unit_id),
                     clock_us=self.clock_us, tlog=self.tlog,
-                    autopilot_type=u.autopilot_type, origin_lla=u.origin_lla,
                 )
         self.last_fix_us: dict[int, int] = {}
         self.last_est: dict[int, PoseEstimate | None] = {}
@@ -148,7 +153,7 @@ class Hub:
         self.rejected = 0
         self._next_status = time.monotonic()
         self._status_lines = 0
-        self.unit_status: dict[int, object] = {}  # latest COLLOC_UNIT_STATUS per unit
+        self.unit_status: dict[int, UnitStatus] = {}  # latest COLLOC_UNIT_STATUS per unit
         self._pose_rate = {uid: _Rate() for uid in self.streamers}
 
     def _source(self, uid: int):
@@ -158,7 +163,7 @@ class Hub:
         """The engine's estimate, recorded in the tlog (replay makes the same call)."""
         est = self.engine.estimate(uid, t_us)
         if self.tlog is not None:
-            self.tlog.write(pack(self._mav, fused_pose_message(self._mav, uid, t_us, est)))
+            self.tlog.write(pack(self._mav, fused_pose_message(self._mav, uid, t_us, est=est)))
         self.last_est[uid] = est
         return est
 
@@ -214,7 +219,7 @@ class Hub:
     def _message(self, msg) -> None:
         kind, sender = msg.get_type(), msg.get_srcSystem()
         if kind == "COLLOC_UNIT_STATUS" and msg.unit_id == sender:
-            self.unit_status[msg.unit_id] = msg
+            self.unit_status[msg.unit_id] = UnitStatus.from_message(msg)
         elif kind == "COLLOC_ODOMETRY" and msg.unit_id == sender:
             try:
                 feed_odometry(self.engine, msg)
@@ -241,7 +246,7 @@ class Hub:
                     f"obs {self._obs_rate[uid].rate(now):6.1f}/s  pose out {out}")
             st = self.unit_status.get(uid)
             if st is not None:
-                line += (f"  [{_STATE_NAMES.get(st.state, st.state)} {st.frame_rate_hz:4.1f} fps"
+                line += (f"  [{state_name(st.state)} {st.frame_rate_hz:4.1f} fps"
                          f" faults lidar {st.lidar_faults} servo {st.servo_faults}"
                          f" camera {st.camera_faults}]")
             lines.append(line)

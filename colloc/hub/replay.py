@@ -83,10 +83,11 @@ class _PoseCheck:
         self._streamers, self._encoders = {}, {}
         for uid, spec in record.get("streams", {}).items():
             u = int(uid)
-            self._streamers[u] = pose_out.PoseStreamer(
-                "", u, messages=tuple(spec["messages"]), mount_offset_m=spec["mount_offset_m"],
-                mount_yaw_rad=spec.get("mount_yaw_rad", 0.0), z_m=spec["z_m"], link=_NullLink(),
+            config = pose_out.PoseOutConfig(
+                messages=tuple(spec["messages"]), mount_offset_m=spec["mount_offset_m"],
+                mount_yaw_rad=spec.get("mount_yaw_rad", 0.0), z_m=spec["z_m"],
                 autopilot_type=spec.get("autopilot_type", "generic"))
+            self._streamers[u] = pose_out.PoseStreamer("", u, config, link=_NullLink())
             self._encoders[u] = mod.MAVLink(None, srcSystem=u, srcComponent=self._component)
         self._last: dict = {}
         self._pending: dict = {u: deque() for u in self._streamers}
@@ -177,7 +178,7 @@ def replay(log: str | Path, record: dict, engine_factory=None) -> ReplayResult:
             est = engine.estimate(msg.unit_id, msg.t_request_us)
             # through the same encoder and decoder as the hub's record: doubles stay exact
             again = _fields(codec.decode(pack(encoder, fused_pose_message(
-                encoder, msg.unit_id, msg.t_request_us, est))))
+                encoder, msg.unit_id, msg.t_request_us, est=est))))
             res.outputs += 1
             poses.estimate(msg.unit_id, est)
             if not _same(recorded, again):

@@ -53,7 +53,7 @@ from colloc.base.config import (
 from colloc.base.errors import ConfigError
 from colloc.base.types import Pose2, PoseEstimate
 from colloc.transport.bus import DEFAULT_BIND
-from colloc.transport.pose_out import AUTOPILOT_TYPES, MESSAGES
+from colloc.transport.pose_out import AUTOPILOT_TYPES, MESSAGES, PoseOutConfig
 
 # UDP delivers observations from several units slightly out of capture order: a short reorder
 # buffer puts them back in order instead of rejecting them (saved with the tlog, so replay agrees).
@@ -74,6 +74,13 @@ class UnitOut:
     autopilot_type: str = "generic"  # pose_out.PROFILES: message set, frames, time base
     origin_lla: tuple[float, float, float] | None = None  # EKF origin for an ArduPilot
 
+    def pose_config(self) -> PoseOutConfig:
+        """The settings of this robot's pose stream to its autopilot."""
+        return PoseOutConfig(rate_hz=self.rate_hz, autopilot_type=self.autopilot_type,
+                             messages=self.messages, mount_offset_m=self.mount_offset_m,
+                             mount_yaw_rad=self.mount_yaw_rad, z_m=self.z_m,
+                             origin_lla=self.origin_lla)
+
 
 @dataclass
 class SwarmConfig:
@@ -90,7 +97,7 @@ class SwarmConfig:
         return sorted({u.unit_id for u in self.units} | set(self.anchors))
 
 
-def anchor_estimate(uid: int, x_m: float, y_m: float, phi_rad: float, sigma_xy_m: float,
+def anchor_estimate(uid: int, x_m: float, y_m: float, *, phi_rad: float, sigma_xy_m: float,
                     sigma_phi_rad: float) -> PoseEstimate:
     cov = np.diag([sigma_xy_m**2, sigma_xy_m**2, sigma_phi_rad**2])
     return PoseEstimate(uid, 0, Pose2(x_m, y_m, phi_rad), cov)
@@ -190,8 +197,10 @@ def _pose_cov(table: Table) -> np.ndarray:
 def _anchor(t: Table) -> PoseEstimate:
     t.only(_KEYS["anchor"])
     uid = _unit_id(t)
-    est = anchor_estimate(uid, t.get("x_m", float), t.get("y_m", float), t.get("phi_rad", float),
-                          t.get("sigma_xy_m", float, 0.01), t.get("sigma_phi_rad", float, 0.005))
+    est = anchor_estimate(uid, t.get("x_m", float), t.get("y_m", float),
+                          phi_rad=t.get("phi_rad", float),
+                          sigma_xy_m=t.get("sigma_xy_m", float, 0.01),
+                          sigma_phi_rad=t.get("sigma_phi_rad", float, 0.005))
     if "cov" in t.data:  # the full 3x3 (colloc calibrate-pose): position-heading cross terms
         est = PoseEstimate(uid, 0, est.pose, _pose_cov(t))
     t.finish()

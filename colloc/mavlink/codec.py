@@ -45,11 +45,12 @@ class ImplausibleObservation(PacketError):
 
 def observation_problem(obs: Observation) -> tuple[str, str] | None:
     """(reason, message) if ``obs`` is outside what a unit can measure, else None."""
-    return values_problem(obs.observer_id, obs.target_id, obs.range_m, obs.bearing_rad,
-                          obs.var_range_m2, obs.var_bearing_rad2)
+    return values_problem(obs.observer_id, obs.target_id, range_m=obs.range_m,
+                          bearing_rad=obs.bearing_rad, var_range_m2=obs.var_range_m2,
+                          var_bearing_rad2=obs.var_bearing_rad2)
 
 
-def values_problem(observer: int, target: int, range_m: float, bearing_rad: float,
+def values_problem(observer: int, target: int, *, range_m: float, bearing_rad: float,
                    var_range_m2: float, var_bearing_rad2: float) -> tuple[str, str] | None:
     """The checks of :func:`observation_problem` on raw field values."""
     values = (range_m, bearing_rad, var_range_m2, var_bearing_rad2)
@@ -153,8 +154,9 @@ def observation_from_message(msg, source_system: int) -> Observation:
         raise PacketError(
             f"observation claims observer {msg.observer} but came from system {source_system}"
         )
-    problem = values_problem(msg.observer, msg.target, msg.range_m, msg.bearing_rad,
-                             msg.var_range_m2, msg.var_bearing_rad2)
+    problem = values_problem(msg.observer, msg.target, range_m=msg.range_m,
+                             bearing_rad=msg.bearing_rad, var_range_m2=msg.var_range_m2,
+                             var_bearing_rad2=msg.var_bearing_rad2)
     if problem is not None:
         raise ImplausibleObservation(*problem)
     try:

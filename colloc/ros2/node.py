@@ -291,7 +291,8 @@ class Ros2Bridge:
     def publish_diagnostics(self, t_us: int) -> None:
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
-        from colloc.hub.node import _STATE_NAMES
+        from colloc.base.types import TrackState
+        from colloc.hub.node import state_name
 
         statuses = []
         for uid in self.hub.cfg.unit_ids:
@@ -309,12 +310,11 @@ class Ros2Bridge:
             if st is None:
                 level, message = max(level, DiagnosticStatus.WARN), "no unit status received"
             else:
-                state = _STATE_NAMES.get(st.state, str(st.state))
-                values.update(state=state, fps=f"{st.frame_rate_hz:.1f}",
+                values.update(state=state_name(st.state), fps=f"{st.frame_rate_hz:.1f}",
                               lidar_faults=str(st.lidar_faults),
                               servo_faults=str(st.servo_faults),
                               camera_faults=str(st.camera_faults))
-                if state == "FAULT":
+                if st.state is TrackState.FAULT:
                     level, message = DiagnosticStatus.ERROR, "unit reports a fault"
             statuses.append(DiagnosticStatus(
                 level=level, name=f"colloc: unit {uid}", message=message,

@@ -24,7 +24,7 @@ class OracleUnit:
     """One unit cycling over its targets: aim (servo), then ``samples`` lidar readings and
     bearing samples, emitted as one Observation (eq. 1-2 mean and variance)."""
 
-    def __init__(self, world: World, rig: SimRig, targets, clock, samples: int = 10,
+    def __init__(self, world: World, rig: SimRig, targets, *, clock, samples: int = 10,
                  max_range_m: float = 12.0, aim_tol_rad: float = 0.004,
                  rng: np.random.Generator | None = None):
         self.world, self.rig, self.clock = world, rig, clock

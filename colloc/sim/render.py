@@ -98,7 +98,7 @@ class Renderer:
     """
 
     def __init__(self, camera: CameraSpec, landmark: LandmarkSpec,
-                 colours: dict[int, tuple[str, str]], seed: int = 0):
+                 colours: dict[int, tuple[str, str]], *, seed: int = 0):
         self.cam, self.lm = camera, landmark
         self.k = CameraIntrinsics.from_spec(camera)
         self.colours = {uid: (colour_bgr(t), colour_bgr(b)) for uid, (t, b) in colours.items()}
@@ -143,7 +143,7 @@ class Renderer:
             return self.pano[:, p0:p0 + w].copy()
         return np.concatenate([self.pano[:, p0:], self.pano[:, :p0 + w - self.pano_w]], axis=1)
 
-    def _cylinder(self, img, cF, cL, radius, bands, light_fl):
+    def _cylinder(self, img, cF, cL, *, radius, bands, light_fl):
         """Draw a vertical cylinder centred (cF forward, cL left) with colour ``bands``:
         list of (z_low_m, z_high_m, bgr)."""
         k, h, w = self.k, img.shape[0], img.shape[1]
@@ -185,7 +185,7 @@ class Renderer:
                 colour = np.clip(shade[:, None] * bgr[None, :], 0, 255).astype(np.uint8)
                 np.copyto(region, colour[None], where=mask[:, :, None])
 
-    def render(self, world, observer_id: int, pan_rad: float, t_s: float,
+    def render(self, world, observer_id: int, pan_rad: float, *, t_s: float,
                rng: np.random.Generator | None = None) -> np.ndarray:
         """BGR image (H, W, 3) uint8 seen by ``observer_id`` at pan angle ``pan_rad``."""
         me = world.pose(observer_id, t_s)
@@ -202,13 +202,15 @@ class Renderer:
             cF, cL = self._camera_frame((me.x_m, me.y_m), yaw, (p.x_m, p.y_m))
             others.append((math.hypot(cF, cL), uid, cF, cL))
         for _, uid, cF, cL in sorted(others, reverse=True):  # far first: near ones occlude
-            self._cylinder(img, cF, cL, lm.body_radius_m, [(0.0, lm.base_m, self.body)], lf)
+            self._cylinder(img, cF, cL, radius=lm.body_radius_m,
+                           bands=[(0.0, lm.base_m, self.body)], light_fl=lf)
             if uid in self.colours:
                 top, bottom = self.colours[uid]
                 mid = lm.base_m + lm.height_m / 2
-                self._cylinder(img, cF, cL, lm.radius_m,
-                               [(lm.base_m, mid, bottom), (mid, lm.base_m + lm.height_m, top)],
-                               lf)
+                self._cylinder(img, cF, cL, radius=lm.radius_m,
+                               bands=[(lm.base_m, mid, bottom),
+                                      (mid, lm.base_m + lm.height_m, top)],
+                               light_fl=lf)
         if self.cam.blur_sigma_px > 0:  # the lens' spread: edges fall over a pixel or two
             img = cv2.GaussianBlur(img, (0, 0), self.cam.blur_sigma_px)
         if abs(gain - 1.0) > 1e-3:

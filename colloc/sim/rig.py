@@ -19,7 +19,7 @@ import numpy as np
 
 from colloc.base.noise import PAPER_BEARING, PAPER_RANGE, NoiseTable
 from colloc.sim.scenario import Scenario
-from colloc.sim.sensors import SimCamera, SimClock, SimLidar, SimServo
+from colloc.sim.sensors import SimCamera, SimClock, SimLidar, SimMount, SimServo
 from colloc.sim.world import World
 
 TABLE_DIR = Path(__file__).with_name("tables")
@@ -52,7 +52,7 @@ def make_renderer(scenario: Scenario, seed: int):
     from colloc.sim.render import Renderer
 
     colours = {u.id: (u.top, u.bottom) for u in scenario.units}
-    return Renderer(scenario.camera, scenario.landmark, colours, seed)
+    return Renderer(scenario.camera, scenario.landmark, colours, seed=seed)
 
 
 @lru_cache(maxsize=1)
@@ -70,9 +70,8 @@ def characterise_range(lidar: SimLidar, seed: int,
     readings of a flat panel at each distance; sigma and bias per distance."""
     from colloc.base.noise import table_from_samples
 
-    bench = SimLidar(lidar.world, lidar.unit_id, lidar.servo, lidar.clock, lidar.table,
-                     lidar.spec, np.random.default_rng([seed, lidar.unit_id, 0xBE7C4]),
-                     bias_m=lidar.bias_m)
+    bench = SimLidar(lidar.mount, lidar.table, lidar.spec,
+                     rng=np.random.default_rng([seed, lidar.unit_id, 0xBE7C4]), bias_m=lidar.bias_m)
     data = {d: (np.array([bench.noisy(d) for _ in range(samples)]), d) for d in distances_m}
     return table_from_samples("range", data, sensor=f"sim-unit-{lidar.unit_id}")
 
@@ -102,15 +101,17 @@ def build_rigs(world: World, clock: SimClock, seed: int, cameras: bool = True,
             continue
         faults = tuple(f for f in sc.faults if f.unit == u.id)
         rng = np.random.default_rng([seed, u.id, 0xC0110C])
-        servo = SimServo(clock, sc.servo, 0.0, faults, np.random.default_rng(rng.integers(2**63)))
+        servo = SimServo(clock, sc.servo, initial_rad=0.0, faults=faults,
+                         rng=np.random.default_rng(rng.integers(2**63)))
         lidar_rng = np.random.default_rng(rng.integers(2**63))
+        mount = SimMount(world, u.id, servo, clock)
         override = (tables or {}).get(u.id)
         k = renderer.k if renderer is not None else None
         if override is not None:
             rt, bt = override
             # a lidar that follows the given table: no register steps either
-            lidar = SimLidar(world, u.id, servo, clock, rt, replace(sc.lidar, resolution_m=0.0),
-                             lidar_rng, faults)
+            lidar = SimLidar(mount, rt, replace(sc.lidar, resolution_m=0.0), rng=lidar_rng,
+                             faults=faults)
             believed, offset = (None if k is None else (k.fx_px, k.fy_px, k.cx_px, k.cy_px)), 0.0
         else:
             draw = _budget_draws(sc, seed, u.id)
@@ -121,17 +122,16 @@ def build_rigs(world: World, clock: SimClock, seed: int, cameras: bool = True,
             # The laser was aligned on what the image centre shows (paper IV.A), so it points
             # along that column, give or take the boresight residual.
             offset = math.atan2(draw["cx_error_px"], focal)
-            lidar = SimLidar(world, u.id, servo, clock, PAPER_RANGE[u.sensor], sc.lidar,
-                             lidar_rng, faults, bias_m=draw["bias_m"],
-                             boresight_rad=draw["boresight_rad"] - offset)
+            lidar = SimLidar(mount, PAPER_RANGE[u.sensor], sc.lidar, rng=lidar_rng, faults=faults,
+                             bias_m=draw["bias_m"], boresight_rad=draw["boresight_rad"] - offset)
             rt, bt = characterise_range(lidar, seed), unit_bearing_table()
             believed = None if k is None else (
                 k.fx_px * draw["fx_scale"], k.fy_px * draw["fx_scale"],
                 k.cx_px + draw["cx_error_px"], k.cy_px)
         camera = None
         if cameras:
-            camera = SimCamera(world, u.id, servo, clock, renderer, sc.camera.fps,
-                               np.random.default_rng(rng.integers(2**63)), faults)
+            camera = SimCamera(mount, renderer, fps=sc.camera.fps,
+                               rng=np.random.default_rng(rng.integers(2**63)), faults=faults)
         rigs[u.id] = SimRig(u.id, servo, lidar, camera, rt, bt, believed, offset)
     return rigs
 

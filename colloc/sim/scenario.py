@@ -13,12 +13,14 @@ reads any file. Every error is a ConfigError naming the file, the line and the k
     [servo]     max_speed_rad_s, counts_per_rev
     [[unit]]    id, top, bottom, sensor (1|2), anchor, passive, trajectory = {kind = ..., ...}
     [[fault]]   kind, unit, rate | t_s = [start, end]
-    [evaluation] kind = "stationary" | "track" | "intercal" | "swarm", ...
+    [evaluation] kind = "stationary" | "track" | "intercal" | "swarm", and that kind's keys
+                 (EVALUATION_KEYS): target, trials, reliable_m, survey_marks_m
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +32,16 @@ TRAJECTORY_KINDS = ("static", "zigzag", "waypoints", "scripted", "stations", "ex
 FAULT_KINDS = ("lidar_bus_error", "lidar_no_signal", "servo_timeout", "camera_freeze",
                "unit_absent")
 EVALUATION_KINDS = ("stationary", "track", "intercal", "swarm")
+# the keys each kind of [evaluation] reads besides ``kind`` (any other is refused)
+EVALUATION_KEYS = {"stationary": ("target", "trials", "reliable_m", "survey_marks_m"),
+                   "track": ("target", "survey_marks_m"),
+                   "intercal": ("target", "trials"),
+                   "swarm": ()}
+# Marks in front of two units at the hall's end (x along the hall): spread in range and
+# bearing (all within both cameras' view), so the survey's fit is well conditioned, and kept
+# apart from the scored grid
+DEFAULT_SURVEY_MARKS_M = ((2.2, 0.0), (2.5, 1.6), (3.5, 0.6), (4.5, -0.4), (5.0, 2.0),
+                          (6.5, 0.6))
 
 
 @dataclass(frozen=True)
@@ -113,6 +125,21 @@ class FaultSpec:
 
 
 @dataclass(frozen=True)
+class EvaluationSpec:
+    """``[evaluation]``: which runner scores the scenario, and its settings. A kind reads only
+    its own keys (EVALUATION_KEYS); the others keep these defaults."""
+
+    kind: str = "swarm"  # one of EVALUATION_KINDS
+    # the unit measured (stationary, track) or whose pose is found (intercal): a [[unit]] id
+    target: int = 0
+    # stationary: observations per unit at each position; intercal: repetitions
+    trials: int = 16
+    reliable_m: float = 8.3  # stationary: the summary's "within" range (the paper's 8.3 m)
+    # stationary, track: where the target stands while the observers survey their own poses
+    survey_marks_m: tuple[tuple[float, float], ...] = DEFAULT_SURVEY_MARKS_M
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     path: Path
@@ -125,7 +152,7 @@ class Scenario:
     servo: ServoSpec
     units: tuple[UnitSpec, ...]
     faults: tuple[FaultSpec, ...] = ()
-    evaluation: dict = field(default_factory=dict)
+    evaluation: EvaluationSpec = field(default_factory=EvaluationSpec)
     description: str = ""
 
     def unit(self, unit_id: int) -> UnitSpec:
@@ -274,6 +301,35 @@ def _parse_fault(r: Table, unit_ids) -> FaultSpec:
     return FaultSpec(kind=kind, unit=unit, rate=rate, t_s=(float(t_s[0]), float(t_s[1])))
 
 
+def _marks(v):
+    def point(m):
+        return isinstance(m, (list, tuple)) and len(m) == 2 and all(
+            isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a)
+            for a in m)
+
+    return None if len(v) >= 3 and all(point(m) for m in v) else "must be >= 3 [x_m, y_m] pairs"
+
+
+def _parse_evaluation(r: Table, unit_ids) -> EvaluationSpec:
+    """``[evaluation]``: its kind, then only that kind's keys, each checked."""
+    kind = r.get("kind", str, "swarm", lambda k: None if k in EVALUATION_KINDS
+                 else f"must be one of {EVALUATION_KINDS}")
+    keys = EVALUATION_KEYS[kind]
+    r.only({"kind", *keys})
+    rules = {"trials": (_positive, ""), "reliable_m": (_positive, ""),
+             "survey_marks_m": (_marks, "")}
+    values = read_fields(r, EvaluationSpec, rules,
+                         skip=[f.name for f in dataclasses.fields(EvaluationSpec)
+                               if f.name not in keys])
+    if "target" in keys and values["target"] not in unit_ids:
+        raise r.error("target", f"must be a [[unit]] id (one of {sorted(unit_ids)}), got "
+                                f"{values['target']!r}")
+    if "survey_marks_m" in keys:
+        values["survey_marks_m"] = tuple((float(m[0]), float(m[1]))
+                                         for m in values["survey_marks_m"])
+    return EvaluationSpec(kind=kind, **values)
+
+
 def parse(data: dict, path: Path, text: str | None = None) -> Scenario:
     """Build a Scenario from a parsed TOML dict (``path`` names it in errors, ``text``, the
     file's text, lets them name the line)."""
@@ -296,10 +352,7 @@ def parse(data: dict, path: Path, text: str | None = None) -> Scenario:
     if len(set(pairs)) != len(pairs):
         raise r.error("unit", "colour pairs (top, bottom) must be unique")
     faults = tuple(_parse_fault(f, set(ids)) for f in r.array("fault"))
-    ev = r.sub("evaluation")
-    ev_kind = ev.get("kind", str, "swarm", lambda k: None if k in EVALUATION_KINDS
-                     else f"must be one of {EVALUATION_KINDS}")
-    evaluation = dict(ev.data, kind=ev_kind)  # the evaluation's own options: read by it
+    evaluation = _parse_evaluation(r.sub("evaluation"), set(ids))
     return Scenario(
         name=r.get("name", str, Path(path).stem), path=Path(path),
         duration_s=r.get("duration_s", float, 60.0, _positive),

@@ -1,7 +1,8 @@
 """Simulated servo, lidar and camera behind the drivers' interfaces (colloc.drivers.interfaces).
 
 All three read one shared ``SimClock``: stepped (the scenario runner advances it; nothing waits)
-or real time (``colloc-unit --sim``: the camera paces itself at its frame rate). Faults from the
+or real time (``colloc-unit --sim``: the camera paces itself at its frame rate). The lidar and
+the camera sit on a ``SimMount``: the world, their unit, its servo, that clock. Faults from the
 scenario (``[[fault]]``) are injected here: lidar bus errors and lost signals, lost servo replies,
 a frozen camera; a unit that is absent is neither rendered nor hit by a beam (colloc.sim.world).
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -83,7 +85,7 @@ class SimServo:
     """A pan servo in position mode: constant-speed moves, encoder quantised to
     ``counts_per_rev``, range [-pi, pi] (no wrap through the back: position mode has none)."""
 
-    def __init__(self, clock: SimClock, spec: ServoSpec | None = None, initial_rad: float = 0.0,
+    def __init__(self, clock: SimClock, spec: ServoSpec | None = None, *, initial_rad: float = 0.0,
                  faults: tuple[FaultSpec, ...] = (), rng: np.random.Generator | None = None):
         self.clock, self.spec = clock, spec if spec is not None else ServoSpec()
         self._t0, self._a0, self._goal = clock.now_s(), float(initial_rad), float(initial_rad)
@@ -131,6 +133,17 @@ class SimServo:
         return abs(self.true_angle() - self._goal) > 1e-12
 
 
+@dataclass(frozen=True)
+class SimMount:
+    """Where a simulated lidar or camera sits: on unit ``unit_id`` of ``world``
+    (colloc.sim.world.World), turned by ``servo``, stamping with ``clock``."""
+
+    world: object
+    unit_id: int
+    servo: SimServo
+    clock: SimClock
+
+
 class SimLidar:
     """A LIDAR-Lite along the pan servo's current angle.
 
@@ -143,16 +156,17 @@ class SimLidar:
     nothing within ``max_range_m``: MeasurementError.
     """
 
-    def __init__(self, world, unit_id: int, servo: SimServo, clock: SimClock,
-                 table: NoiseTable, spec: LidarSpec | None = None,
+    def __init__(self, mount: SimMount, table: NoiseTable, spec: LidarSpec | None = None, *,
                  rng: np.random.Generator | None = None, faults: tuple[FaultSpec, ...] = (),
                  bias_m: float = 0.0, boresight_rad: float = 0.0):
         if table.kind != "range":
             raise ValueError(f"SimLidar needs a range noise table, got {table.kind!r}")
-        self.world, self.unit_id, self.servo, self.clock = world, unit_id, servo, clock
+        self.mount = mount
+        self.world, self.unit_id, self.servo, self.clock = (mount.world, mount.unit_id,
+                                                            mount.servo, mount.clock)
         self.table, self.faults = table, faults
         self.spec = spec if spec is not None else LidarSpec()
-        self.rng = rng if rng is not None else np.random.default_rng(unit_id)
+        self.rng = rng if rng is not None else np.random.default_rng(self.unit_id)
         self.bias_m, self.boresight_rad = float(bias_m), float(boresight_rad)
         self.counters = {"bus_errors": 0, "no_signal": 0, "background": 0}
 
@@ -212,17 +226,18 @@ class SimCamera:
     a fresh index and time stamp, as a stuck sensor pipeline does).
     """
 
-    def __init__(self, world, unit_id: int, servo: SimServo, clock: SimClock, renderer,
-                 fps: float = 30.0, rng: np.random.Generator | None = None,
-                 faults: tuple[FaultSpec, ...] = ()):
-        self.world, self.unit_id, self.servo, self.clock = world, unit_id, servo, clock
+    def __init__(self, mount: SimMount, renderer, *, fps: float = 30.0,
+                 rng: np.random.Generator | None = None, faults: tuple[FaultSpec, ...] = ()):
+        self.mount = mount
+        self.world, self.unit_id, self.servo, self.clock = (mount.world, mount.unit_id,
+                                                            mount.servo, mount.clock)
         self.renderer, self.fps, self.faults = renderer, fps, faults
-        self.rng = rng if rng is not None else np.random.default_rng(unit_id)
+        self.rng = rng if rng is not None else np.random.default_rng(self.unit_id)
         self.intrinsics = renderer.k
         self.index = 0
         self._last = None
         self._closed = False
-        self._next_s = clock.now_s()
+        self._next_s = self.clock.now_s()
         self.counters = {"frozen": 0}
 
     def read(self) -> Frame:
@@ -238,8 +253,8 @@ class SimCamera:
             self.counters["frozen"] += 1
             image = self._last
         else:
-            image = self.renderer.render(self.world, self.unit_id, self.servo.true_angle(t), t,
-                                         self.rng)
+            image = self.renderer.render(self.world, self.unit_id, self.servo.true_angle(t), t_s=t,
+                                         rng=self.rng)
             self._last = image
         self.index += 1
         return Frame(image, self.clock.now_us(), self.index)

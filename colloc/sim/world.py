@@ -31,7 +31,7 @@ def _lerp_angle(a, b, f):
 class _Polyline:
     """Drive along waypoints at a fixed speed, turning in place at each corner."""
 
-    def __init__(self, points, speed_mps, turn_rate_rad_s, pause_s, initial_phi=None):
+    def __init__(self, points, speed_mps, *, turn_rate_rad_s, pause_s, initial_phi=None):
         self.points = [np.asarray(p, dtype=float) for p in points]
         self.speed, self.turn, self.pause = speed_mps, turn_rate_rad_s, pause_s
         self.initial_phi = initial_phi
@@ -148,7 +148,8 @@ class _Trajectory:
                 pts = [(x0 if i % 2 == 0 else x1, y0 + (y1 - y0) * i / legs)
                        for i in range(legs + 1)]
             # ping-pong so the path goes on for as long as the scenario runs
-            self.poly = _Polyline(pts + pts[-2::-1], t["speed_mps"], 0.5, 0.0)
+            self.poly = _Polyline(pts + pts[-2::-1], t["speed_mps"], turn_rate_rad_s=0.5,
+                                  pause_s=0.0)
             self.poly.extend(len(self.poly.points))
             self.period = self.poly.t_end
         elif self.kind == "waypoints":
@@ -160,9 +161,10 @@ class _Trajectory:
                 raise ConfigError(f"{scenario.path}: unit {spec.id}: margin_m leaves no area")
             start = t.get("start")
             first = (np.array(start[:2], float) if start is not None else self._waypoint(0))
-            self.poly = _Polyline([first], t["speed_mps"], t.get("turn_rate_rad_s", 1.0),
-                                  t.get("pause_s", 0.0),
-                                  None if start is None else float(start[2]))
+            self.poly = _Polyline([first], t["speed_mps"],
+                                  turn_rate_rad_s=t.get("turn_rate_rad_s", 1.0),
+                                  pause_s=t.get("pause_s", 0.0),
+                                  initial_phi=None if start is None else float(start[2]))
         elif self.kind == "scripted":
             k = np.asarray(t["keyframes"], dtype=float)
             self.kt, self.kxy, self.kphi = k[:, 0], k[:, 1:3], k[:, 3]

@@ -19,7 +19,7 @@ class TrackerBackend(Protocol):
     """A tracker backend as ``Tracker`` uses it: ``native.NativeBackend`` ("c"),
     ``reference.NumpyBackend`` ("numpy"), ``warp.WarpBackend`` ("warp").
 
-    Built as ``cls(targets, particles, seed=0, params=None, device=None)``; ``init`` sizes it
+    Built as ``cls(targets, particles, seed=0, *, params=None, device=None)``; ``init`` sizes it
     for a frame, ``step`` runs one frame for every target and returns a (T, 9) float64 array
     of detections in ``params.DET_FIELDS`` order. Every backend draws the same random numbers
     (``rng``), so their outputs can be compared draw for draw.
@@ -34,7 +34,7 @@ class TrackerBackend(Protocol):
 
     def init(self, width: int, height: int) -> None: ...
 
-    def step(self, frame_bgr, lut, top_mask, bottom_mask, frame_index: int) -> np.ndarray: ...
+    def step(self, frame_bgr, lut, *, top_mask, bottom_mask, frame_index: int) -> np.ndarray: ...
 
     @property
     def state(self) -> np.ndarray:
@@ -84,7 +84,7 @@ class StateAccess:
         """Hook for backends whose working copy lives elsewhere (a device)."""
 
 
-def checked_step_inputs(backend, frame_bgr, lut, top_mask, bottom_mask):
+def checked_step_inputs(backend, frame_bgr, lut, *, top_mask, bottom_mask):
     """(frame, lut, top_mask, bottom_mask) as the kernels want them, or ValueError/RuntimeError."""
     if backend.width == 0:
         raise RuntimeError("call init(width, height) before step()")

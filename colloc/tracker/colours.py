@@ -11,7 +11,6 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from colloc.base.errors import ConfigError
@@ -118,6 +117,8 @@ def build_lut(colours: list[HsvRange]) -> np.ndarray:
     colours = list(colours)
     if not 1 <= len(colours) <= MAX_COLOURS:
         raise ConfigError(f"need 1..{MAX_COLOURS} colours, got {len(colours)}")
+    import cv2  # here, not at the top: reading a unit.toml's colours needs no OpenCV
+
     hsv = cv2.cvtColor(cell_centres_bgr().reshape(1, LUT_SIZE, 3), cv2.COLOR_BGR2HSV)[0]
     lut = np.zeros(LUT_SIZE, dtype=np.uint16)
     for bit, colour in enumerate(colours):
@@ -127,5 +128,7 @@ def build_lut(colours: list[HsvRange]) -> np.ndarray:
 
 def classify_exact(bgr: np.ndarray, colour: HsvRange) -> np.ndarray:
     """Per-pixel classification through cv2.cvtColor, the LUT's ground truth (for tests)."""
+    import cv2
+
     bgr = np.ascontiguousarray(bgr, dtype=np.uint8).reshape(1, -1, 3)
     return colour.contains(cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)[0])

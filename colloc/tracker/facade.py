@@ -148,7 +148,8 @@ class Tracker:
             self.size = size
         if self.backend_name == "warp" and not frame.flags.c_contiguous:
             frame = np.ascontiguousarray(frame)
-        rows = self.backend.step(frame, self.lut, self.top_mask, self.bottom_mask,
-                                 self.frame_index).tolist()  # one conversion, not one per row
+        rows = self.backend.step(  # .tolist(): one conversion, not one per row
+            frame, self.lut, top_mask=self.top_mask, bottom_mask=self.bottom_mask,
+            frame_index=self.frame_index).tolist()
         self.frame_index += 1
         return [Detection.from_row(pair, row) for pair, row in zip(self.pairs, rows, strict=True)]

@@ -80,7 +80,7 @@ class NativeBackend(StateAccess):
 
     name = "c"
 
-    def __init__(self, targets: int, particles: int, seed: int = 0,
+    def __init__(self, targets: int, particles: int, seed: int = 0, *,
                  params: PFParams | None = None, device=None):
         if device not in (None, "cpu"):
             raise ValueError(f"the C backend runs on the CPU only, not device={device!r}")
@@ -156,7 +156,7 @@ class NativeBackend(StateAccess):
         if frame.strides[1:] != (3, 1) or frame.strides[0] < 3 * self.width:
             raise ValueError("frame pixels must be contiguous within a row (strides (*, 3, 1))")
 
-    def step(self, frame_bgr, lut, top_mask, bottom_mask, frame_index: int) -> np.ndarray:
+    def step(self, frame_bgr, lut, *, top_mask, bottom_mask, frame_index: int) -> np.ndarray:
         """One frame for every target; returns a (T, 9) float64 copy (params.DET_FIELDS)."""
         frame = frame_bgr
         # the common case, a contiguous frame of the set size, in a few attribute reads

@@ -37,7 +37,7 @@ class NumpyBackend(StateAccess):
 
     name = "numpy"
 
-    def __init__(self, targets: int, particles: int, seed: int = 0,
+    def __init__(self, targets: int, particles: int, seed: int = 0, *,
                  params: PFParams | None = None, device=None):
         if device not in (None, "cpu"):
             raise ValueError(f"numpy backend runs on the CPU only, not device={device!r}")
@@ -117,21 +117,21 @@ class NumpyBackend(StateAccess):
             self._config = (lut, key, tables)
         return tables
 
-    def _search(self, frame, lut, top_mask, bottom_mask, fkey, frame_index: int) -> None:
+    def _search(self, frame, lut, *, top_mask, bottom_mask, fkey, frame_index: int) -> None:
         """Spec "Search": a lost target's first K particles re-drawn around candidates."""
         if self.params.search_fraction <= 0 or not self._lost.any():
             return
         tables = self._class_tables(lut, top_mask, bottom_mask)
         for t in np.flatnonzero(self._lost):
-            got = search_mod.search(frame, tables[t], self.params, fkey, int(t), self.particles,
-                                    frame_index)
+            got = search_mod.search(frame, tables[t], self.params, fkey=fkey, t=int(t),
+                                    particles=self.particles, frame_index=frame_index)
             if got is not None:
                 k = got[0].size
                 self._state[t, 0, :k], self._state[t, 1, :k] = got[0], got[1]
                 self._state[t, 2:4, :k] = 0.0
                 self._state[t, 4, :k] = got[2]
 
-    def _hits(self, frame, lut, top_mask, bottom_mask) -> np.ndarray:
+    def _hits(self, frame, lut, *, top_mask, bottom_mask) -> np.ndarray:
         """(T, N) bool: every above pixel carries the top bit and every below pixel the bottom."""
         x, y, s = self._state[:, 0], self._state[:, 1], self._state[:, 4]
         hit = np.ones(x.shape, dtype=bool)
@@ -177,7 +177,7 @@ class NumpyBackend(StateAccess):
         return np.stack([u, v, spread, scale, hit_fraction, detected.astype(np.float64),
                          cxx, cxy, cyy], axis=1)
 
-    def step(self, frame_bgr, lut, top_mask, bottom_mask, frame_index: int) -> np.ndarray:
+    def step(self, frame_bgr, lut, *, top_mask, bottom_mask, frame_index: int) -> np.ndarray:
         """Predict, weight, resample and estimate every target on one frame.
 
         Returns
@@ -185,12 +185,13 @@ class NumpyBackend(StateAccess):
         (T, 9) float64, columns ``params.DET_FIELDS``.
         """
         frame, lut, top_mask, bottom_mask = checked_step_inputs(
-            self, frame_bgr, lut, top_mask, bottom_mask)
+            self, frame_bgr, lut, top_mask=top_mask, bottom_mask=bottom_mask)
         fkey = rng.frame_key(self.seed, int(frame_index))
         keys = rng.particle_key(fkey, self._g)
         self._predict(keys)
-        self._search(frame, lut, top_mask, bottom_mask, fkey, int(frame_index))
-        hit = self._hits(frame, lut, top_mask, bottom_mask)
+        self._search(frame, lut, top_mask=top_mask, bottom_mask=bottom_mask, fkey=fkey,
+                     frame_index=int(frame_index))
+        hit = self._hits(frame, lut, top_mask=top_mask, bottom_mask=bottom_mask)
         p = self.params
         weights = np.where(hit, np.uint32(p.weight_hi), np.uint32(p.weight_lo))
         src = self._resample(weights, fkey)

@@ -12,6 +12,8 @@ same candidates and seeds bit for bit; the Warp backend uses either on the host.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from colloc.tracker import rng
@@ -72,8 +74,18 @@ def candidates(cls: np.ndarray, cap: int, parity: int = 0) -> np.ndarray:
     return ((jj << 18) | (ii << 4) | h).astype(np.uint32)
 
 
-def seeds(packed: np.ndarray, step: int, k_seeds: int, fkey, g0: int, width: int,
-          height: int, s_min: float, s_max: float):
+@dataclass(frozen=True)
+class SeedSpace:
+    """Where a target's seeds may land: the search grid's pitch, the image, the scale range."""
+
+    step_px: int  # grid pitch: candidate (i, j) is pixel (i, j) * step + step // 2
+    width: int  # image size (seeds are clamped to [0, width - 1] x [0, height - 1])
+    height: int
+    scale_min_px: float  # the filter's scale range (PFParams.scale_min_px, scale_max_px)
+    scale_max_px: float
+
+
+def seeds(packed: np.ndarray, space: SeedSpace, k_seeds: int, *, fkey, g0: int):
     """(x, y, s) float32 of the first ``k_seeds`` particles of the target whose first global
     index is ``g0``; None without candidates."""
     m = packed.size
@@ -85,18 +97,19 @@ def seeds(packed: np.ndarray, step: int, k_seeds: int, fkey, g0: int, width: int
     h, gi, gj = c & 0xF, (c >> 4) & 0x3FFF, c >> 18
     keys = rng.particle_key(fkey, (np.uint64(g0) + i).astype(np.uint32))
     u9, u10, u11 = (rng.uniform(rng.draw(keys, k)) for k in (9, 10, 11))
+    step = space.step_px
     fs = F32(step)
     x = (gi * step + step // 2).astype(np.float32) + (u9 - F32(0.5)) * fs
     y = (gj * step + step // 2).astype(np.float32) + u10 * fs
-    s_lo, s_top = F32(s_min), F32(s_max)
+    s_lo, s_top = F32(space.scale_min_px), F32(space.scale_max_px)
     s_hi = np.minimum(((h + 1) * step).astype(np.float32) / F32(0.75), s_top)
     s = s_lo + u11 * np.maximum(s_hi - s_lo, F32(0.0))
-    x = np.minimum(np.maximum(x, F32(0.0)), F32(width - 1))
-    y = np.minimum(np.maximum(y, F32(0.0)), F32(height - 1))
+    x = np.minimum(np.maximum(x, F32(0.0)), F32(space.width - 1))
+    y = np.minimum(np.maximum(y, F32(0.0)), F32(space.height - 1))
     return x, y, s
 
 
-def search(frame: np.ndarray, classes: np.ndarray, params, fkey, t: int, particles: int,
+def search(frame: np.ndarray, classes: np.ndarray, params, *, fkey, t: int, particles: int,
            frame_index: int):
     """Seeds (x, y, s) for target ``t`` on frame ``frame_index`` (``classes``: its class table,
     the LUT index -> bit 0 top | bit 1 bottom), or None (search off, grid too small, no
@@ -108,8 +121,8 @@ def search(frame: np.ndarray, classes: np.ndarray, params, fkey, t: int, particl
     if k_seeds == 0 or ys.size < 2 or xs.size == 0 or max(xs.size, ys.size) > MAX_SIDE:
         return None
     packed = candidates(class_grid(frame, classes, step), 2 * particles, frame_index & 1)
-    return seeds(packed, step, k_seeds, fkey, t * particles, w, h,
-                 params.scale_min_px, params.scale_max_px)
+    space = SeedSpace(step, w, h, params.scale_min_px, params.scale_max_px)
+    return seeds(packed, space, k_seeds, fkey=fkey, g0=t * particles)
 
 
 def class_table(lut: np.ndarray, top_mask: int, bottom_mask: int) -> np.ndarray:
@@ -125,7 +138,7 @@ class HostSearch:
     particles [0, K) of each target; count 0 where nothing is re-drawn). Uses the C kernel's
     colloc_pf_search where it is built, else this module's NumPy (the same numbers)."""
 
-    def __init__(self, targets: int, particles: int, params, use_c: bool | None = None):
+    def __init__(self, targets: int, particles: int, params, *, use_c: bool | None = None):
         self.targets, self.particles, self.params = int(targets), int(particles), params
         self.k_seeds = seed_count(params.search_fraction, self.particles)
         self.counts = np.zeros(self.targets, dtype=np.int32)
@@ -173,7 +186,7 @@ class HostSearch:
             self._config = (lut, key, tables)
         return tables
 
-    def run(self, frame, lut, top_mask, bottom_mask, seed: int, frame_index: int, lost):
+    def run(self, frame, lut, *, top_mask, bottom_mask, seed: int, frame_index: int, lost):
         self.counts[:] = 0
         if self.k_seeds == 0 or not np.any(lost):
             return
@@ -182,16 +195,16 @@ class HostSearch:
         for t in np.flatnonzero(lost):
             t = int(t)
             if self._lib is not None:
-                got = self._run_c(frame, tables[t], seed, frame_index, t)
+                got = self._run_c(frame, tables[t], seed=seed, frame_index=frame_index, t=t)
             else:
-                got = search(frame, tables[t], self.params, fkey, t, self.particles,
-                             frame_index)
+                got = search(frame, tables[t], self.params, fkey=fkey, t=t,
+                             particles=self.particles, frame_index=frame_index)
             if got is not None:
                 k = got[0].size
                 self.seeds[t, 0, :k], self.seeds[t, 1, :k], self.seeds[t, 2, :k] = got
                 self.counts[t] = k
 
-    def _run_c(self, frame, table, seed, frame_index, t):
+    def _run_c(self, frame, table, *, seed, frame_index, t):
         ffi, lib, ptr = self._ffi, self._lib, self._native._ptr
         frame = np.ascontiguousarray(frame)
         img = self._image

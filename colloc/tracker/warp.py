@@ -12,11 +12,13 @@ host copy into pinned memory, one graph launch and one synchronise. Buffers are 
 Float arithmetic follows the spec's operation order with FMA contraction off (the kernels'
 module, warp_kernels.py, sets ``fuse_fp=False``), so states match the C and NumPy backends to
 float rounding and random draws match bit for bit. Warp is imported lazily: this module imports
-without it.
+without it, and the modules that hold the Warp code (warp_kernels.py, warp_rng.py) load only
+through ``kernels()``.
 """
 
-
+import functools
 import math
+import types
 
 import numpy as np
 
@@ -24,7 +26,6 @@ from colloc.tracker import rng
 from colloc.tracker.backend import checked_step_inputs
 from colloc.tracker.params import INIT_FRAME, LUT_SIZE, PATTERN, PFParams
 from colloc.tracker.search import HostSearch
-from colloc.tracker.warp_kernels import import_warp, kernels
 
 # Resample + reduce: threads per block and outputs per thread (a block owns block*per_thread
 # contiguous outputs). Warp runs CPU blocks as one thread (block_dim 1): long runs there.
@@ -35,6 +36,26 @@ _CUDA_THREADS = 256
 _CUDA_PER_THREAD = ((1 << 17, 4), (1 << 21, 8), (1 << 62, 16))  # (N up to, outputs/thread)
 _CPU_PER_THREAD = 1024
 _PARTIALS = 7  # per block: sum x, sum y, sum xx, sum xy, sum yy, sum s, hits
+
+
+def import_warp():
+    """The warp module, with a clear error when the gpu extra is absent."""
+    try:
+        import warp as wp
+    except ImportError as exc:  # the gpu extra is optional
+        raise ImportError("the Warp backend needs warp-lang: pip install 'colloc[gpu]'") from exc
+    if wp.config.log_level <= wp.LOG_INFO:  # keep stdout clean (``colloc track --jsonl``)
+        wp.config.log_level = wp.LOG_WARNING
+    return wp
+
+
+@functools.cache
+def kernels() -> types.ModuleType:
+    """The module of the Warp kernels (warp_kernels.py), imported on first use: its functions
+    and kernels are defined once per process and compiled as one Warp module."""
+    import_warp()  # the clear error first, before the kernel modules' own ``import warp``
+    from colloc.tracker import warp_kernels
+    return warp_kernels
 
 
 def _cuda_per_thread(n: int) -> int:
@@ -53,7 +74,7 @@ def available_devices() -> list[str]:
     return [str(d) for d in wp.get_devices()]
 
 
-def rng_fill(seed: int, frame: int, g0: int, count: int, k: int, device=None):
+def rng_fill(seed: int, frame: int, g0: int, *, count: int, k: int, device=None):
     """Warp twin of C's ``colloc_rng_fill``: (raw uint32, uniform float32, normal float32) draws
     ``draw(particle_key(frame_key(seed, frame), g0 + i), k)`` for i in [0, count)."""
     wp = import_warp()
@@ -117,8 +138,8 @@ class WarpBackend:
 
     name = "warp"
 
-    def __init__(self, targets: int, particles: int, seed: int = 0,
-                 params: PFParams | None = None, device=None, *, graph: bool | None = None,
+    def __init__(self, targets: int, particles: int, seed: int = 0, *,
+                 params: PFParams | None = None, device=None, graph: bool | None = None,
                  classify_frame: bool | None = None, blocking: tuple[int, int] | None = None):
         if int(targets) < 1 or int(particles) < 1:
             raise ValueError("need targets >= 1 and particles >= 1")
@@ -275,16 +296,11 @@ class WarpBackend:
             wp.launch(k.k_classify, dim=self.width * self.height, device=d,
                       inputs=[self._frame, self._lut, self._bits_img, self.width])
             mark("classify")
-        f32 = np.float32
         wp.launch(k.k_predict_weight, dim=t * n, device=d, inputs=[
             self._state_b, self._state_a, self._weight, self._hit, self._lost, self._ctrl,
             self._frame, self._lut, self._bits_img, int(self.classify_frame),
-            self._top, self._bottom, self._pattern, n, self.width, self.height,
-            float(f32(p.sigma_pos_px)), float(f32(p.sigma_pos_lost_px)),
-            float(f32(p.sigma_vel_px)), float(f32(p.velocity_damping)),
-            float(f32(p.sigma_scale_rel)), float(f32(p.scale_min_px)),
-            float(f32(p.scale_max_px)), float(f32(p.reseed_fraction)),
-            int(p.weight_hi), int(p.weight_lo), self._seeds, self._seed_count])
+            self._top, self._bottom, self._pattern, k.filter_params(p), self._seeds,
+            self._seed_count])
         mark("predict_weight")
         wp.utils.array_scan(self._weight, self._cum, inclusive=True)
         mark("scan")
@@ -293,7 +309,7 @@ class WarpBackend:
                   inputs=[self._cum, self._ctrl, n, self._chunk, self._bounds])
         mark("block_bounds")
         wp.launch(k.k_resample_reduce, dim=(t, self._nblocks, bd), block_dim=bd, device=d,
-                  inputs=[self._state_a, self._state_b, self._cum, self._hit, self._ctrl, n,
+                  inputs=[self._state_a, self._state_b, self._cum, self._hit, self._ctrl,
                           self._chunk, self._bounds, self._partials])
         mark("resample_reduce")
         wp.launch(k.k_finalise, dim=(t, bd), block_dim=bd, device=d,
@@ -322,7 +338,7 @@ class WarpBackend:
         else:
             self._stages()
 
-    def step(self, frame_bgr, lut, top_mask, bottom_mask, frame_index: int) -> np.ndarray:
+    def step(self, frame_bgr, lut, *, top_mask, bottom_mask, frame_index: int) -> np.ndarray:
         """Predict, weight, resample and estimate every target on one frame.
 
         Returns
@@ -330,13 +346,14 @@ class WarpBackend:
         (T, 9) float64, columns ``params.DET_FIELDS``.
         """
         frame, lut, top_mask, bottom_mask = checked_step_inputs(
-            self, frame_bgr, lut, top_mask, bottom_mask)
+            self, frame_bgr, lut, top_mask=top_mask, bottom_mask=bottom_mask)
         self._upload_config(lut, top_mask, bottom_mask)
         # The one per-frame host copy: into pinned memory (CUDA) or the device array (CPU).
         np.copyto(self._frame_np, frame)
         self._ctrl_np[0] = rng.frame_key(self.seed, int(frame_index))
         srch = self._search
-        srch.run(frame, lut, top_mask, bottom_mask, self.seed, int(frame_index), self._lost_np)
+        srch.run(frame, lut, top_mask=top_mask, bottom_mask=bottom_mask, seed=self.seed,
+                 frame_index=int(frame_index), lost=self._lost_np)
         np.copyto(self._seed_count_np, srch.counts)
         for t in np.flatnonzero(srch.counts):
             self._seeds_np[t] = srch.seeds[t]

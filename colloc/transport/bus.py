@@ -18,6 +18,7 @@ receive buffer) are read by :meth:`ObservationListener.kernel_drops`.
 from __future__ import annotations
 
 import math
+import operator
 import os
 import select
 import socket
@@ -25,11 +26,12 @@ import sys
 import time
 from collections import Counter
 from collections.abc import Callable
+from dataclasses import dataclass
 
 from colloc.base.config import Endpoint
 from colloc.base.config import parse_endpoint as _parse_endpoint
 from colloc.base.errors import ConfigError, PacketError
-from colloc.base.types import Observation
+from colloc.base.types import Observation, TrackState
 from colloc.mavlink import codec, dialect
 from colloc.mavlink.signing import SignatureVerifier, Verdict, bump_timestamp, setup_signing
 
@@ -39,14 +41,69 @@ DEFAULT_BIND = f"udpin:0.0.0.0:{DEFAULT_PORT}"
 COMPONENT_ID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 DEFAULT_LINK_ID = 1
 # accepted: observations returned; other: genuine messages of another accepted type; the rest
-# are drops by reason (signing; framing; values no unit can measure; capture time outside the
-# window around receive time; a type this listener does not take; frames beyond the per-datagram
-# cap, counted once per datagram)
+# are drops by reason (signing; framing; values no unit can measure; a unit status whose state
+# is no COLLOC_TRACK_STATE; capture time outside the window around receive time; a type this
+# listener does not take; frames beyond the per-datagram cap, counted once per datagram)
 COUNTER_NAMES = ("accepted", "other", "unsigned", "bad_signature", "replayed",
                  "future_timestamp", "malformed", "nonfinite", "bad_range", "bad_bearing",
-                 "bad_variance", "bad_unit_id", "capture_future", "capture_stale", "ignored_type",
-                 "oversize")
+                 "bad_variance", "bad_unit_id", "bad_state", "capture_future", "capture_stale",
+                 "ignored_type", "oversize")
 DROP_NAMES = COUNTER_NAMES[2:]
+_TRACK_STATES = frozenset(int(s) for s in TrackState)
+_COUNTER_CAP = 2**32 - 1  # COLLOC_UNIT_STATUS counters are uint32
+
+
+def track_state(value) -> TrackState:
+    """A COLLOC_UNIT_STATUS ``state`` as the TrackState it names; PacketError for a value the
+    dialect's COLLOC_TRACK_STATE does not have."""
+    try:
+        v = operator.index(value)  # an int, IntEnum or numpy integer; not a float
+    except TypeError:
+        v = None
+    if v in _TRACK_STATES:
+        return TrackState(v)
+    names = ", ".join(f"{s.value} {s.name}" for s in TrackState)
+    raise PacketError(f"unit status state must be a COLLOC_TRACK_STATE ({names}), got {value!r}")
+
+
+@dataclass(frozen=True)
+class UnitStatus:
+    """A unit's health as COLLOC_UNIT_STATUS carries it (sent at 1 Hz; the hub keeps the latest
+    per unit). ``state`` is a TrackState (an int naming one is converted; any other value is a
+    PacketError). ``time_us`` None: stamped when sent. ``unit_id`` is the sender's: None on the
+    sending side, where the publisher's system id goes out."""
+
+    state: TrackState = TrackState.IDLE
+    frames: int = 0
+    observations: int = 0
+    lidar_faults: int = 0
+    servo_faults: int = 0
+    camera_faults: int = 0
+    rejected: int = 0
+    frame_rate_hz: float = 0.0
+    obs_rate_hz: float = 0.0
+    targets_tracked: int = 0
+    time_us: int | None = None
+    unit_id: int | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "state", track_state(self.state))
+
+    @classmethod
+    def from_message(cls, msg) -> UnitStatus:
+        """A received COLLOC_UNIT_STATUS; PacketError when its state is unknown."""
+        return cls(state=msg.state, frames=msg.frames,
+                   observations=msg.observations, lidar_faults=msg.lidar_faults,
+                   servo_faults=msg.servo_faults, camera_faults=msg.camera_faults,
+                   rejected=msg.rejected, frame_rate_hz=msg.frame_rate_hz,
+                   obs_rate_hz=msg.obs_rate_hz, targets_tracked=msg.targets_tracked,
+                   time_us=msg.time_us, unit_id=msg.unit_id)
+
+    def counters(self) -> tuple[int, ...]:
+        """The six uint32 counters in wire order, saturated at 2**32 - 1."""
+        return tuple(min(int(v), _COUNTER_CAP) for v in (
+            self.frames, self.observations, self.lidar_faults, self.servo_faults,
+            self.camera_faults, self.rejected))
 
 
 BUS_KINDS = ("udpout", "udpbcast", "mcast", "udpin")
@@ -155,33 +212,17 @@ class ObservationPublisher:
                                                self._mav.srcSystem)
         self._send_frame(pack(self._mav, msg))
 
-    def send_status(
-        self,
-        *,
-        time_us: int | None = None,
-        frames: int = 0,
-        observations: int = 0,
-        lidar_faults: int = 0,
-        servo_faults: int = 0,
-        camera_faults: int = 0,
-        rejected: int = 0,
-        frame_rate_hz: float = 0.0,
-        obs_rate_hz: float = 0.0,
-        state: int = 0,
-        targets_tracked: int = 0,
-    ) -> None:
-        """Send COLLOC_UNIT_STATUS (counters saturate at 2**32 - 1)."""
-        cap = 2**32 - 1
-        t = time.time_ns() // 1000 if time_us is None else time_us
+    def send_status(self, status: UnitStatus) -> None:
+        """Send COLLOC_UNIT_STATUS from this unit (counters saturate at 2**32 - 1)."""
+        t = time.time_ns() // 1000 if status.time_us is None else status.time_us
         msg = self._mav.colloc_unit_status_encode(
             t,
-            *(min(int(v), cap) for v in (frames, observations, lidar_faults, servo_faults,
-                                         camera_faults, rejected)),
-            float(frame_rate_hz),
-            float(obs_rate_hz),
+            *status.counters(),
+            float(status.frame_rate_hz),
+            float(status.obs_rate_hz),
             self.system_id,
-            int(state),
-            int(targets_tracked),
+            int(status.state),
+            int(status.targets_tracked),
         )
         self._send_frame(pack(self._mav, msg))
 
@@ -217,72 +258,122 @@ def _proc_udp_drops(inode: int) -> int | None:
     return None
 
 
+def _bound_socket(bind: str) -> socket.socket:
+    """A UDP socket bound to a listener endpoint (``udpin:HOST:PORT``, or ``mcast:G:PORT``
+    joined); ConfigError when the endpoint is not one or cannot be bound."""
+    ep = parse_endpoint(bind)
+    if ep.kind not in ("udpin", "mcast"):
+        raise ConfigError(f"listener endpoint {bind!r}: use udpin:HOST:PORT or mcast:G:PORT")
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    # several fusion nodes on one host share the broadcast port
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        if ep.kind == "mcast":
+            sock.bind(("", ep.port))
+            group = socket.inet_aton(ep.host) + socket.inet_aton("0.0.0.0")
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, group)
+        else:
+            sock.bind((ep.host, ep.port))
+    except OSError as exc:
+        sock.close()
+        raise ConfigError(f"cannot listen on {bind!r}: {exc.strerror or exc} (is the "
+                          f"address one of this host's, and the port free?)") from None
+    return sock
+
+
+@dataclass(frozen=True)
+class ListenerConfig:
+    """What an :class:`ObservationListener` takes and how much work one poll may do.
+
+    Parameters
+    ----------
+    max_datagrams : int
+        Datagrams read per poll at most (a flood costs bounded time per poll).
+    max_frames_per_datagram : int
+        Frames parsed per datagram at most (a unit sends one); beyond, counted ``oversize``.
+    rcvbuf_bytes : int
+        The socket's receive buffer asked for (beyond net.core.rmem_max if privileged).
+    accept_types : frozenset of message ids, optional
+        Other types are dropped and counted (``ignored_type``) before any HMAC; None takes all.
+    capture_window_s : (past_s, future_s), optional
+        Observations (and COLLOC_ODOMETRY) captured outside this window around ``clock_us()``
+        are dropped (``capture_stale``, ``capture_future``); None: no window.
+    future_tolerance_s : float, optional
+        A signing timestamp further ahead of the clock is refused (``future_timestamp``); the
+        peers' clocks must be synchronised: the hub's units are; an autopilot's may not be, so
+        the default is no bound.
+    """
+
+    max_datagrams: int = 4096
+    max_frames_per_datagram: int = 64
+    rcvbuf_bytes: int = 4 << 20
+    accept_types: frozenset[int] | None = None
+    capture_window_s: tuple[float, float] | None = None
+    future_tolerance_s: float | None = None
+
+    def __post_init__(self):
+        for name in ("max_datagrams", "max_frames_per_datagram", "rcvbuf_bytes"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {v!r}")
+        if self.accept_types is not None:
+            object.__setattr__(self, "accept_types", frozenset(self.accept_types))
+        if self.capture_window_s is not None:
+            window = tuple(float(v) for v in self.capture_window_s)
+            if len(window) != 2 or not all(math.isfinite(v) and v >= 0.0 for v in window):
+                raise ConfigError(f"capture_window_s is (past_s, future_s), two finite numbers "
+                                  f">= 0, got {self.capture_window_s!r}")
+            object.__setattr__(self, "capture_window_s", window)
+
+
 class ObservationListener:
     """Receives observations from every unit; drops and counts anything not genuine.
 
     ``poll`` returns only observations whose frame was signed with ``key`` (any frame with a
     valid CRC when ``key`` is None), not replayed, well formed, with values a unit can measure
     (:func:`colloc.mavlink.codec.observation_problem`), whose observer equals the frame's system
-    id and, with ``capture_window_s = (past_s, future_s)``, whose capture time is within that
-    window around ``clock_us()``. Genuine non-observation messages (unit status...) go to
-    ``messages``; with ``accept_types`` (message ids), other types are dropped and counted
-    before any HMAC. With ``future_tolerance_s``, a signing timestamp further ahead of the
-    clock is refused (the peers' clocks must be synchronised: the hub's units are; an
-    autopilot's may not be, so the default is no bound). Only what passes every check is
-    written to ``tlog``.
+    id and, with ``config.capture_window_s``, whose capture time is within that window around
+    ``clock_us()``. Genuine non-observation messages (unit status...) go to ``messages``; a
+    COLLOC_UNIT_STATUS whose state is no COLLOC_TRACK_STATE is dropped (``bad_state``). What
+    else is taken, and how much one poll reads: ``config`` (:class:`ListenerConfig`). ``clock``
+    (Unix seconds) checks signing timestamps; ``signing_state`` is the file the replay state is
+    kept in across restarts. Only what passes every check is written to ``tlog``.
     """
 
     def __init__(
         self,
         bind: str = DEFAULT_BIND,
         key: bytes | None = None,
+        config: ListenerConfig | None = None,
         *,
-        max_datagrams: int = 4096,
-        max_frames_per_datagram: int = 64,
-        rcvbuf_bytes: int = 4 << 20,
         tlog=None,
         clock=time.time,
-        accept_types: frozenset[int] | None = None,
-        capture_window_s: tuple[float, float] | None = None,
         clock_us: Callable[[], int] | None = None,
         signing_state: str | None = None,
-        future_tolerance_s: float | None = None,
     ):
-        ep = parse_endpoint(bind)
-        if ep.kind not in ("udpin", "mcast"):
-            raise ConfigError(f"listener endpoint {bind!r}: use udpin:HOST:PORT or mcast:G:PORT")
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        # several fusion nodes on one host share the broadcast port
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.rcvbuf_requested = rcvbuf_bytes
-        self.rcvbuf_bytes = self._size_rcvbuf(rcvbuf_bytes)
-        try:
-            if ep.kind == "mcast":
-                self._sock.bind(("", ep.port))
-                group = socket.inet_aton(ep.host) + socket.inet_aton("0.0.0.0")
-                self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, group)
-            else:
-                self._sock.bind((ep.host, ep.port))
-        except OSError as exc:
-            self._sock.close()
-            raise ConfigError(f"cannot listen on {bind!r}: {exc.strerror or exc} (is the "
-                              f"address one of this host's, and the port free?)") from None
+        config = ListenerConfig() if config is None else config
+        self.config = config
+        self._sock = _bound_socket(bind)
+        self.rcvbuf_requested = config.rcvbuf_bytes
+        self.rcvbuf_bytes = self._size_rcvbuf(config.rcvbuf_bytes)
         self._sock.setblocking(False)
         self.port = self._sock.getsockname()[1]
         self._inode = os.fstat(self._sock.fileno()).st_ino
         self._verifier = SignatureVerifier(key, clock, state_path=signing_state,
-                                           future_tolerance_s=future_tolerance_s) \
+                                           future_tolerance_s=config.future_tolerance_s) \
             if key is not None else None
-        self._max = max_datagrams
-        self._max_frames = max_frames_per_datagram
+        self._max = config.max_datagrams
+        self._max_frames = config.max_frames_per_datagram
         self._tlog = tlog
-        self._accept = accept_types
-        self._window_us = None if capture_window_s is None else (
-            int(capture_window_s[0] * 1e6), int(capture_window_s[1] * 1e6))
+        self._accept = config.accept_types
+        window = config.capture_window_s
+        self._window_us = None if window is None else (int(window[0] * 1e6),
+                                                       int(window[1] * 1e6))
         self._clock_us = clock_us or (lambda: time.time_ns() // 1000)
         mod = dialect.load()
         self._obs_id = mod.MAVLINK_MSG_ID_COLLOC_OBSERVATION
         self._odo_id = mod.MAVLINK_MSG_ID_COLLOC_ODOMETRY
+        self._status_id = mod.MAVLINK_MSG_ID_COLLOC_UNIT_STATUS
         self.counters: Counter = Counter({name: 0 for name in COUNTER_NAMES})
         self.messages: list = []  # genuine non-observation messages since the last poll
         self.arrivals: list = []  # observations and those messages, in arrival (= tlog) order
@@ -315,6 +406,14 @@ class ObservationListener:
             return "capture_stale"
         return None
 
+    def _message_drop(self, mid: int, msg) -> str | None:
+        """Why a genuine message other than an observation is dropped, or None."""
+        if mid == self._odo_id:
+            return self._window_drop(msg.t_us)
+        if mid == self._status_id and msg.state not in _TRACK_STATES:
+            return "bad_state"  # no consumer could name it: counted, never passed on
+        return None
+
     def _handle(self, frame: bytes, out: list[Observation]) -> None:
         v2 = frame[0] == codec.MAGIC_V2
         if self._accept is not None:
@@ -335,18 +434,18 @@ class ObservationListener:
             mid = msg.get_msgId()
             if mid == self._obs_id:
                 obs = codec.observation_from_message(msg, sysid)
-                late = self._window_drop(obs.t_capture_us)
+                drop = self._window_drop(obs.t_capture_us)
             else:
                 obs = None
-                late = self._window_drop(msg.t_us) if mid == self._odo_id else None
+                drop = self._message_drop(mid, msg)
         except codec.ImplausibleObservation as exc:
             self.counters[exc.reason] += 1
             return
         except PacketError:
             self.counters["malformed"] += 1
             return
-        if late is not None:
-            self.counters[late] += 1
+        if drop is not None:
+            self.counters[drop] += 1
             return
         if self._tlog is not None:
             self._tlog.write(frame)

@@ -22,7 +22,7 @@ from collections.abc import Callable
 from colloc.base.errors import ConfigError
 from colloc.base.types import unix_us
 from colloc.mavlink import dialect
-from colloc.transport.bus import ObservationListener
+from colloc.transport.bus import ListenerConfig, ObservationListener
 
 BODY_FRAMES = (8, 12)  # MAV_FRAME_BODY_NED (velocities: = FRD), MAV_FRAME_BODY_FRD
 COUNTERS = ("accepted", "wrong_source", "not_body_frame", "nonfinite", "stale")
@@ -41,7 +41,7 @@ class MavlinkWheelOdometry:
             raise ConfigError(f"odometry system_id must be 1..255, got {system_id}")
         if not (max_age_s > 0 and math.isfinite(max_age_s)):
             raise ConfigError(f"odometry max_age_s must be > 0, got {max_age_s}")
-        self._listener = ObservationListener(url, key, max_datagrams=64)
+        self._listener = ObservationListener(url, key, ListenerConfig(max_datagrams=64))
         self.port = self._listener.port
         self.system_id = int(system_id)
         self.component_id = component_id

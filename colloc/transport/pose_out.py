@@ -118,7 +118,127 @@ def profile(autopilot_type: str) -> AutopilotProfile:
                           f"got {autopilot_type!r}") from None
 
 
-def enu_to_ned(x_m, y_m, z_m, phi_rad):
+@dataclass(frozen=True)
+class PoseOutConfig:
+    """The autopilot-facing settings of one robot's pose stream (swarm.toml's ``[[unit]]``).
+
+    Parameters
+    ----------
+    rate_hz : float
+        Pose message rate; deadlines are t0 + k / rate_hz, so there is no drift.
+    autopilot_type : {"generic", "ardupilot", "px4"}
+        The profile (module docstring): frames, velocity, unknown yaw, quality, time base.
+    messages : tuple of {"odometry", "vision_position_estimate"}, optional
+        Default: the profile's (ODOMETRY).
+    mount_offset_m : (3,) forward, left, up of the sensor axis on the robot [m].
+    mount_yaw_rad : float
+        The sensor's zero direction relative to the robot's forward axis (CCW) [rad].
+    z_m : float
+        Height of the robot's reference point (up) in the local frame [m]; sent as down = -z_m.
+    var_z_m2, var_tilt_rad2 : float
+        Variances for the unmeasured z and roll/pitch of a ground robot (small, never 9999:
+        ArduPilot folds them into its horizontal trust).
+    frame : str, optional
+        "local_ned", "vision_ned" or "local_frd"; default the profile's; the profile limits it.
+    send_velocity : bool, optional
+        ODOMETRY velocity (default: the profile's; NaN when off).
+    origin_lla : (lat_deg, lon_deg, alt_m), optional
+        Sent as SET_GPS_GLOBAL_ORIGIN (ardupilot profile) until the autopilot reports an origin.
+    coast_max_sigma_m : float
+        ardupilot/px4: a withdrawn (coasted) estimate up to this horizontal sigma still goes out,
+        with quality 1.
+    unknown_yaw_sigma_rad : float
+        ardupilot/px4: a heading sigma above this is "unknown" and goes out as NaN.
+    jump_m : float
+        A sent position jumping by more than this between two sends bumps reset_counter.
+    quality_scale_m : float
+        The horizontal sigma at which quality falls to 100 / e (:func:`quality_from_sigma`).
+    component_id, link_id : int
+        Our MAVLink component id, and the signing link id when the link is signed.
+    """
+
+    rate_hz: float = 30.0
+    autopilot_type: str = "generic"
+    messages: tuple[str, ...] | None = None
+    mount_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    mount_yaw_rad: float = 0.0
+    z_m: float = 0.0
+    var_z_m2: float = 1e-4
+    var_tilt_rad2: float = 1e-4
+    frame: str | None = None
+    send_velocity: bool | None = None
+    origin_lla: tuple[float, float, float] | None = None
+    coast_max_sigma_m: float = 1.0
+    unknown_yaw_sigma_rad: float = 1.0
+    jump_m: float = 0.5
+    quality_scale_m: float = 0.5
+    component_id: int = COMPONENT_ID
+    link_id: int = 0
+
+    def __post_init__(self):
+        prof = self.profile
+        if not self.rate_hz > 0.0 or not math.isfinite(self.rate_hz):
+            raise ConfigError(f"rate_hz must be > 0, got {self.rate_hz}")
+        if self.messages is not None:
+            self._set("messages", tuple(self.messages))
+        messages = self.resolved_messages
+        if set(messages) - set(MESSAGES) or not messages:
+            raise ConfigError(f"messages must be a non-empty subset of {MESSAGES}, got {messages}")
+        frame = self.resolved_frame
+        if frame not in FRAMES:
+            raise ConfigError(f"frame must be one of {sorted(FRAMES)}, got {frame!r}")
+        if frame not in prof.frames_allowed:
+            raise ConfigError(f"autopilot_type {prof.name!r} takes frame "
+                              f"{' or '.join(prof.frames_allowed)}, not {frame!r}")
+        if len(self.mount_offset_m) != 3:
+            raise ConfigError("mount_offset_m is (forward, left, up) in metres")
+        self._set("mount_offset_m", tuple(float(v) for v in self.mount_offset_m))
+        if self.origin_lla is not None:
+            self._set("origin_lla", _checked_origin(self.origin_lla))
+        for name in ("coast_max_sigma_m", "unknown_yaw_sigma_rad"):
+            v = getattr(self, name)
+            if not v > 0.0 or not math.isfinite(v):
+                raise ConfigError(f"{name} must be > 0, got {v}")
+        if not math.isfinite(self.mount_yaw_rad):
+            raise ConfigError(f"mount_yaw_rad must be finite, got {self.mount_yaw_rad}")
+        for name in ("mount_yaw_rad", "z_m", "var_z_m2", "var_tilt_rad2", "coast_max_sigma_m",
+                     "unknown_yaw_sigma_rad", "jump_m", "quality_scale_m"):
+            self._set(name, float(getattr(self, name)))
+
+    def _set(self, name: str, value) -> None:
+        object.__setattr__(self, name, value)  # normalising a frozen instance once, at birth
+
+    @property
+    def profile(self) -> AutopilotProfile:
+        return profile(self.autopilot_type)
+
+    @property
+    def resolved_messages(self) -> tuple[str, ...]:
+        """The messages sent: as given, else the profile's."""
+        return self.profile.messages if self.messages is None else self.messages
+
+    @property
+    def resolved_frame(self) -> str:
+        """The FRAMES key of ODOMETRY's frame_id: as given, else the profile's."""
+        return self.profile.frame if self.frame is None else self.frame
+
+    @property
+    def resolved_send_velocity(self) -> bool:
+        """ODOMETRY velocity sent: as given, else the profile's."""
+        given = self.send_velocity
+        return self.profile.send_velocity if given is None else bool(given)
+
+
+def _checked_origin(origin_lla) -> tuple[float, float, float]:
+    origin = tuple(float(v) for v in origin_lla)
+    if (len(origin) != 3 or not all(math.isfinite(v) for v in origin)
+            or not -90.0 <= origin[0] <= 90.0 or not -180.0 <= origin[1] <= 180.0
+            or origin[:2] == (0.0, 0.0)):
+        raise ConfigError(f"origin_lla is [lat_deg, lon_deg, alt_m] (not 0, 0), got {origin}")
+    return origin
+
+
+def enu_to_ned(x_m, y_m, z_m, *, phi_rad):
     """colloc world (x east, y north, z up, phi CCW from east) -> MAVLink local NED.
 
     Returns (north_m, east_m, down_m, yaw_rad) with north = y, east = x, down = -z and
@@ -320,125 +440,57 @@ class PoseStreamer:
         ``udpout:HOST:PORT``, ``tcp:HOST:PORT`` or ``serial:/dev/ttyTHS1:921600``.
     system_id : int
         The robot's MAVLink system id (= its colloc unit id).
-    rate_hz : float
-        Pose message rate; deadlines are t0 + k / rate_hz, so there is no drift.
-    autopilot_type : {"generic", "ardupilot", "px4"}
-        The profile (module docstring): frames, velocity, unknown yaw, quality, time base.
-    messages : tuple of {"odometry", "vision_position_estimate"}, optional
-        Default: the profile's (ODOMETRY).
+    config : PoseOutConfig, optional
+        The autopilot-facing settings (rate, profile, messages, mount, frame ...); default
+        ``PoseOutConfig()``.
     key : bytes or None
         Signs the autopilot link when set (the autopilot must hold the same key).
-    mount_offset_m : (3,) forward, left, up of the sensor axis on the robot [m].
-    mount_yaw_rad : float
-        The sensor's zero direction relative to the robot's forward axis (CCW) [rad].
-    z_m : float
-        Height of the robot's reference point (up) in the local frame [m]; sent as down = -z_m.
-    var_z_m2, var_tilt_rad2 : float
-        Variances for the unmeasured z and roll/pitch of a ground robot (small, never 9999:
-        ArduPilot folds them into its horizontal trust).
-    frame : str, optional
-        "local_ned", "vision_ned" or "local_frd"; default the profile's; the profile limits it.
-    send_velocity : bool, optional
-        ODOMETRY velocity (default: the profile's; NaN when off).
-    origin_lla : (lat_deg, lon_deg, alt_m), optional
-        Sent as SET_GPS_GLOBAL_ORIGIN (ardupilot profile) until the autopilot reports an origin.
-    coast_max_sigma_m : float
-        ardupilot/px4: a withdrawn (coasted) estimate up to this horizontal sigma still goes out,
-        with quality 1.
-    unknown_yaw_sigma_rad : float
-        ardupilot/px4: a heading sigma above this is "unknown" and goes out as NaN.
     source : callable(t_us) -> PoseEstimate | None, optional
         Asked for the estimate at each send (the fusion engine's ``estimate``).
     clock_us : callable() -> int
         Time base of the estimates (UNIX us by default; the simulator passes its own).
-    jump_m : float
-        A sent position jumping by more than this between two sends bumps reset_counter.
+    tlog : TlogWriter, optional
+        Every frame sent is also written there.
+    link : object with ``write(frame) -> bool``, optional
+        Replaces the link ``url`` names (tests, a link shared by several streamers).
     """
 
     def __init__(
         self,
         url: str,
         system_id: int,
+        config: PoseOutConfig | None = None,
         *,
-        rate_hz: float = 30.0,
-        autopilot_type: str = "generic",
-        messages=None,
         key: bytes | None = None,
-        mount_offset_m=(0.0, 0.0, 0.0),
-        mount_yaw_rad: float = 0.0,
-        z_m: float = 0.0,
-        var_z_m2: float = 1e-4,
-        var_tilt_rad2: float = 1e-4,
-        frame: str | None = None,
-        send_velocity: bool | None = None,
-        origin_lla=None,
-        coast_max_sigma_m: float = 1.0,
-        unknown_yaw_sigma_rad: float = 1.0,
         source: Callable[[int], PoseEstimate | None] | None = None,
         clock_us: Callable[[], int] | None = None,
-        component_id: int = COMPONENT_ID,
-        link_id: int = 0,
-        jump_m: float = 0.5,
-        quality_scale_m: float = 0.5,
         tlog=None,
         link=None,
     ):
-        prof = profile(autopilot_type)
-        self.profile = prof
-        if not rate_hz > 0.0 or not math.isfinite(rate_hz):
-            raise ConfigError(f"rate_hz must be > 0, got {rate_hz}")
-        messages = prof.messages if messages is None else tuple(messages)
-        unknown = set(messages) - set(MESSAGES)
-        if unknown or not messages:
-            raise ConfigError(f"messages must be a non-empty subset of {MESSAGES}, got {messages}")
-        frame = prof.frame if frame is None else frame
-        if frame not in FRAMES:
-            raise ConfigError(f"frame must be one of {sorted(FRAMES)}, got {frame!r}")
-        if frame not in prof.frames_allowed:
-            raise ConfigError(f"autopilot_type {prof.name!r} takes frame "
-                              f"{' or '.join(prof.frames_allowed)}, not {frame!r}")
+        config = PoseOutConfig() if config is None else config
         if not 0 < system_id < 256:
             raise ConfigError(f"system_id must be 1..255, got {system_id}")
-        if len(mount_offset_m) != 3:
-            raise ConfigError("mount_offset_m is (forward, left, up) in metres")
-        if origin_lla is not None:
-            origin_lla = tuple(float(v) for v in origin_lla)
-            if (len(origin_lla) != 3 or not all(math.isfinite(v) for v in origin_lla)
-                    or not -90.0 <= origin_lla[0] <= 90.0 or not -180.0 <= origin_lla[1] <= 180.0
-                    or origin_lla[:2] == (0.0, 0.0)):
-                raise ConfigError(f"origin_lla is [lat_deg, lon_deg, alt_m] (not 0, 0), "
-                                  f"got {origin_lla}")
-        for name, v in (("coast_max_sigma_m", coast_max_sigma_m),
-                        ("unknown_yaw_sigma_rad", unknown_yaw_sigma_rad)):
-            if not v > 0.0 or not math.isfinite(v):
-                raise ConfigError(f"{name} must be > 0, got {v}")
-        mod = dialect.load()
-        self._mod = mod
-        self._mav = mod.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-        if key is not None:
-            setup_signing(self._mav, key, link_id)
-        self._rx = mod.MAVLink(None)  # parser of what the autopilot sends back
-        self._rx.robust_parsing = True
+        self.config = config
+        self.profile = config.profile
+        self._open_mavlink(system_id, key)
         self._link = link if link is not None else _Link(url)
         self.system_id = system_id
-        self.period_s = 1.0 / rate_hz
-        self.messages = tuple(messages)
-        self.mount_offset_m = tuple(float(v) for v in mount_offset_m)
-        if not math.isfinite(mount_yaw_rad):
-            raise ConfigError(f"mount_yaw_rad must be finite, got {mount_yaw_rad}")
-        self.mount_yaw_rad = float(mount_yaw_rad)
-        self.z_m = float(z_m)
-        self.var_z_m2 = float(var_z_m2)
-        self.var_tilt_rad2 = float(var_tilt_rad2)
-        self.frame_id = FRAMES[frame]
-        self.send_velocity = prof.send_velocity if send_velocity is None else bool(send_velocity)
-        self.origin_lla = origin_lla
-        self.coast_max_sigma_m = float(coast_max_sigma_m)
-        self.unknown_yaw_var = float(unknown_yaw_sigma_rad) ** 2
+        self.period_s = 1.0 / config.rate_hz
+        self.messages = config.resolved_messages
+        self.mount_offset_m = config.mount_offset_m
+        self.mount_yaw_rad = config.mount_yaw_rad
+        self.z_m = config.z_m
+        self.var_z_m2 = config.var_z_m2
+        self.var_tilt_rad2 = config.var_tilt_rad2
+        self.frame_id = FRAMES[config.resolved_frame]
+        self.send_velocity = config.resolved_send_velocity
+        self.origin_lla = config.origin_lla
+        self.coast_max_sigma_m = config.coast_max_sigma_m
+        self.unknown_yaw_var = config.unknown_yaw_sigma_rad ** 2
         self._source = source
         self._clock_us = clock_us or (lambda: time.time_ns() // 1000)
-        self.jump_m = float(jump_m)
-        self.quality_scale_m = float(quality_scale_m)
+        self.jump_m = config.jump_m
+        self.quality_scale_m = config.quality_scale_m
         self._tlog = tlog
         self._last: PoseEstimate | None = None
         self._lock = threading.Lock()
@@ -466,6 +518,17 @@ class PoseStreamer:
         self.keep_lateness = False
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+
+    def _open_mavlink(self, system_id: int, key: bytes | None) -> None:
+        """The encoder of what we send (signed with ``key``) and the parser of what the
+        autopilot sends back."""
+        mod = dialect.load()
+        self._mod = mod
+        self._mav = mod.MAVLink(None, srcSystem=system_id, srcComponent=self.config.component_id)
+        if key is not None:
+            setup_signing(self._mav, key, self.config.link_id)
+        self._rx = mod.MAVLink(None)
+        self._rx.robust_parsing = True
 
     # -- input ------------------------------------------------------------------------------
     def update(self, est: PoseEstimate) -> None:
@@ -497,7 +560,7 @@ class PoseStreamer:
         """The pose messages for one estimate (pure apart from the reset counter and quality
         state). ``stamp_us`` replaces ``est.t_us`` as time_usec (the autopilot's time base)."""
         pose, cov3 = robot_pose_from_sensor(est, self.mount_offset_m, self.mount_yaw_rad)
-        north, east, down, yaw = enu_to_ned(pose.x_m, pose.y_m, self.z_m, pose.phi_rad)
+        north, east, down, yaw = enu_to_ned(pose.x_m, pose.y_m, self.z_m, phi_rad=pose.phi_rad)
         cov_ne_yaw = planar_cov_to_ned(cov3)
         cov6 = np.zeros((6, 6))
         idx = [0, 1, 5]  # x(north), y(east), yaw in (x, y, z, roll, pitch, yaw)
@@ -510,9 +573,9 @@ class PoseStreamer:
         # a heading the engine has not observed (or lost): NaN keeps position, skips yaw
         # (NavEKF3_core::writeExtNavData; PX4 EKF2 checks the quaternion's finiteness)
         yaw_unknown = self.profile.nan_unknown_yaw and not cov3[2, 2] <= self.unknown_yaw_var
-        if not _sendable(north, east, down, None if yaw_unknown else yaw,
-                         est.vel_mps if self.send_velocity else (0.0, 0.0),
-                         est.t_us if stamp_us is None else stamp_us):
+        if not _sendable(north, east, down, yaw=None if yaw_unknown else yaw,
+                         vel=est.vel_mps if self.send_velocity else (0.0, 0.0),
+                         t_us=est.t_us if stamp_us is None else stamp_us):
             # the last guard: a NaN or absurd pose never reaches an autopilot (state untouched)
             self.withheld += 1
             return []
@@ -734,7 +797,7 @@ class PoseStreamer:
 MAX_ABS_POSITION_M = 1e6  # a ground robot's local frame; beyond, the estimate has diverged
 
 
-def _sendable(north, east, down, yaw, vel, t_us) -> bool:
+def _sendable(north, east, down, *, yaw, vel, t_us) -> bool:
     """Position (and yaw, velocity where sent) finite and in range, time_usec a uint64."""
     values = (north, east, down, *vel) + (() if yaw is None else (yaw,))
     return (all(math.isfinite(v) for v in values)

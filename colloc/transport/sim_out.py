@@ -8,7 +8,7 @@ with the simulation: a real autopilot (SITL or hardware) fuses at its own real-t
 cannot follow 60 s of poses sent in 1.4 s. A simulation slower than real time is not slowed
 further (its lag is counted in ``behind_s``).
 
-    out = SimPoseOut("udpout:127.0.0.1:14550", unit_ids=[2, 3])
+    out = SimPoseOut("udpout:127.0.0.1:14550", [2, 3], PoseOutConfig(rate_hz=30.0))
     for t_us, estimates in run:          # estimates: {unit_id: PoseEstimate}
         out.step(t_us, estimates)
     out.close()
@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 
 from colloc.base.types import PoseEstimate
-from colloc.transport.pose_out import PoseStreamer, _Link
+from colloc.transport.pose_out import PoseOutConfig, PoseStreamer, _Link
 
 
 class _SharedLink:
@@ -37,11 +37,12 @@ class _SharedLink:
 class SimPoseOut:
     """PoseStreamers for every simulated robot, driven by simulation time."""
 
-    def __init__(self, url: str, unit_ids: Iterable[int], *, rate_hz: float = 30.0,
-                 messages=("odometry",), key: bytes | None = None, z_m: float = 0.0,
-                 tlog=None, realtime: bool = False, autopilot_type: str = "generic",
+    def __init__(self, url: str, unit_ids: Iterable[int], config: PoseOutConfig | None = None, *,
+                 key: bytes | None = None, tlog=None, realtime: bool = False,
                  sleep: Callable[[float], None] = time.sleep,
                  monotonic: Callable[[], float] = time.monotonic):
+        """``config`` applies to every robot's stream (default ``PoseOutConfig()``: 30 Hz
+        ODOMETRY, generic profile); ``sleep`` and ``monotonic`` pace a ``realtime`` run."""
         self._link = _Link(url)
         self._t_us = 0
         self.realtime = bool(realtime)
@@ -50,9 +51,8 @@ class SimPoseOut:
         self.behind_s = 0.0  # the most the simulation ran behind the wall clock
         shared = _SharedLink(self._link)
         self.streamers = {
-            uid: PoseStreamer(url, uid, rate_hz=rate_hz, messages=messages, key=key, z_m=z_m,
-                              clock_us=lambda: self._t_us, link=shared, tlog=tlog,
-                              autopilot_type=autopilot_type)
+            uid: PoseStreamer(url, uid, config, key=key, clock_us=lambda: self._t_us,
+                              link=shared, tlog=tlog)
             for uid in unit_ids
         }
 
@@ -86,6 +86,7 @@ class SimPoseOut:
         self._link.close()
 
 
-def open_sim_out(url: str, unit_ids: Iterable[int], **kwargs) -> SimPoseOut:
-    """What ``colloc sim SCENARIO --mavlink-out URL`` calls."""
-    return SimPoseOut(url, unit_ids, **kwargs)
+def open_sim_out(url: str, unit_ids: Iterable[int], config: PoseOutConfig | None = None,
+                 **kwargs) -> SimPoseOut:
+    """What ``colloc sim SCENARIO --mavlink-out URL`` calls (SimPoseOut's arguments)."""
+    return SimPoseOut(url, unit_ids, config, **kwargs)

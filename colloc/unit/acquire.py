@@ -30,7 +30,7 @@ class Screen:
     """Screens one frame's detections and remembers where each believed target was seen."""
 
     def __init__(self, params: ScreenParams, targets: dict[int, TargetState], order: list[int],
-                 encoder: Encoder, counters: dict):
+                 *, encoder: Encoder, counters: dict):
         self.params = params
         self.targets, self.order = targets, order
         self.encoder = encoder
@@ -78,7 +78,7 @@ class Screen:
                     ambiguous.update((ta, tb))
         return false, ambiguous
 
-    def silhouette(self, tracker, image, tid: int, det) -> tuple[float, float | None]:
+    def silhouette(self, tracker, image, tid: int, *, det) -> tuple[float, float | None]:
         """(column of the landmark's axis, silhouette width in px or None). The particles
         settle anywhere along the colour transition of a near landmark (a flat ridge of the
         likelihood), so their mean can sit off the axis by up to half the landmark's width;
@@ -115,7 +115,7 @@ class Screen:
         agree = len(widths) == 2 and abs(widths[0] - widths[1]) <= max(2, 0.3 * max(widths))
         return axis, float(np.mean(widths)) if agree else math.nan
 
-    def locate(self, tracker, detections, angle, fresh: bool, t_us: int, image=None):
+    def locate(self, tracker, detections, angle, *, fresh: bool, t_us: int, image=None):
         """(plausible detections, ambiguous ids, pixel offset angles) of this frame; remembers
         where each unambiguous target was seen."""
         detected = {tid: det for tid, det in zip(self.order, detections, strict=True)
@@ -127,7 +127,7 @@ class Screen:
         offsets = {}
         self.widths = {}
         for tid, det in detected.items():
-            axis_u, self.widths[tid] = self.silhouette(tracker, image, tid, det)
+            axis_u, self.widths[tid] = self.silhouette(tracker, image, tid, det=det)
             offsets[tid] = self.encoder.offset_rad(axis_u)
         for tid in offsets:
             if fresh and tid not in ambiguous:

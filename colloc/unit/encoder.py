@@ -30,7 +30,7 @@ class Encoder:
     """Encoder readings (t_us, angle_rad) kept for interpolation; the bearing of a detection
     is the angle at the frame's capture time plus the pixel's angle off the axis."""
 
-    def __init__(self, params: EncoderParams, port: ServoPort, fx_px: float, cx_px: float):
+    def __init__(self, params: EncoderParams, port: ServoPort, *, fx_px: float, cx_px: float):
         self.params = params
         self.port = port
         self.fx_px, self.cx_px = fx_px, cx_px

@@ -14,6 +14,8 @@ object (colloc.unit.params): ``scheduler`` (colloc.unit.targets: which target, t
 ``screen`` and ``search`` (colloc.unit.acquire: which detections are believed, the sweep),
 ``aim`` and its ``ServoPort`` (colloc.unit.aim), ``ranging`` (colloc.unit.ranging: lidar
 readings -> validated range) and ``encoder`` (colloc.unit.encoder: bearing from the encoder).
+It is built from three objects: ``UnitDevices`` (what it drives, and the clock),
+``UnitCalibration`` (intrinsics, noise tables) and ``UnitParams`` (one per part).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import dataclasses
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 
 from colloc.base.errors import CameraError
 from colloc.base.noise import PAPER_BEARING, PAPER_RANGE, NoiseTable
@@ -31,31 +34,47 @@ from colloc.drivers.interfaces import FrameSource, PanServo, Rangefinder
 from colloc.unit.acquire import Screen, Search
 from colloc.unit.aim import Aim, ServoPort
 from colloc.unit.encoder import Encoder, pinhole
-from colloc.unit.params import DEFAULT_CONTROL as _CTL
-from colloc.unit.params import (
-    AimParams,
-    CameraParams,
-    EncoderParams,
-    RangeParams,
-    SchedulerParams,
-    ScreenParams,
-    SearchParams,
-)
+from colloc.unit.params import DEFAULT_UNIT, ScreenParams, UnitParams
 from colloc.unit.ranging import Ranged, RangeValidator
 from colloc.unit.targets import TargetScheduler, TargetState
 
-__all__ = ["REJECTIONS_TO_IGNORE", "TargetState", "TrackState", "UnitController",
-           "build_tracker", "unit_pf_params"]
+__all__ = ["REJECTIONS_TO_IGNORE", "TargetState", "TrackState", "UnitCalibration",
+           "UnitController", "UnitDevices", "UnitParams", "build_tracker", "unit_pf_params"]
 
 REJECTIONS_TO_IGNORE = ScreenParams.rejections_to_ignore
-_SCH, _SCR, _RNG, _ENC, _CAM = (SchedulerParams, ScreenParams, RangeParams, EncoderParams,
-                                CameraParams)
 _COUNTERS = (
     "frames", "frozen_frames", "camera_frozen", "camera_errors", "camera_reopened",
     "servo_timeouts", "servo_errors", "lidar_bus_errors", "lidar_no_signal",
     "lidar_timeouts", "measure_failures", "false_detections", "ambiguous",
     "range_mismatch", "size_mismatch", "unconfirmed", "lidar_outliers", "mixed_returns",
     "switches", "visits", "visits_failed", "targets_lost", "observations")
+
+
+@dataclass
+class UnitDevices:
+    """What the unit drives (real drivers or the simulator's), and the clock they stamp with."""
+
+    servo: PanServo
+    lidar: Rangefinder
+    camera: FrameSource
+    clock: Callable[[], int] = unix_us  # microseconds
+    # reopens a failed camera, at most once per CameraParams.reopen_interval_s
+    camera_factory: Callable[[], FrameSource] | None = None
+
+
+@dataclass(frozen=True)
+class UnitCalibration:
+    """What the unit knows of its own sensors: the camera's intrinsics, ``(fx, fy, cx, cy)`` in
+    pixels or an object with those fields, and the characterisation tables (paper Figs. 5-6:
+    sigma at distance, in m and rad)."""
+
+    intrinsics: object
+    range_table: NoiseTable = PAPER_RANGE[1]
+    bearing_table: NoiseTable = PAPER_BEARING[1]
+
+    def __post_init__(self):
+        if self.range_table.kind != "range" or self.bearing_table.kind != "bearing":
+            raise ValueError("need a range table and a bearing table")
 
 
 class UnitController:
@@ -68,72 +87,33 @@ class UnitController:
     tracker : object
         ``step(image_bgr) -> list[Detection]``, one detection per entry of ``targets`` in order
         (``detected``, ``u``, ``v`` pixels); ``colloc.tracker.Tracker`` built with those pairs.
-    servo, lidar, camera : PanServo, Rangefinder, FrameSource
+    devices : UnitDevices
+        The servo, lidar and camera, the clock they stamp with, and what reopens the camera.
     targets : mapping of int to (str, str)
         Peer unit id -> (top, bottom) colour pair, in the tracker's pair order.
-    intrinsics : (fx, fy, cx, cy) or object
-        Camera intrinsics in pixels.
-    range_table, bearing_table : NoiseTable
-        Characterisation tables (paper Figs. 5-6): sigma at distance, in m and rad.
-    clock : callable -> int
-        Microseconds on the clock the devices stamp with.
+    calibration : UnitCalibration
+        Camera intrinsics and the range and bearing characterisation tables.
+    params : UnitParams
+        Every part's parameters (colloc.unit.params documents each, with its default);
+        ``UnitParams.of(lidar_samples=3, ...)`` sets single fields.
     uncertainty : callable(target_id) -> float or None, optional
         How uncertain the fused estimate of a target is (e.g. covariance trace, m^2); the
         scheduler visits uncertain targets sooner.
-    camera_factory : callable -> FrameSource, optional
-        Reopens a failed camera, at most once per ``reopen_interval_s``.
-
-    The other keywords are the parts' parameters (colloc.unit.params documents each, with its
-    default): ``SchedulerParams`` (visits, memory, uncertainty weight, opportunity),
-    ``ScreenParams`` (bearing jump/rate, reacquire_after_s), ``SearchParams`` (sweep),
-    ``AimParams`` (centre tolerance), ``RangeParams`` (landmark radius, lidar samples,
-    transition_dz_m), ``EncoderParams`` (dither_rad) and ``CameraParams`` (frozen limit,
-    reopen interval).
     """
 
-    # The keywords are the public constructor (runtime, experiments, apps and tests build with
-    # them, unit.toml's [control] passes ControlParams' fields by name); __init__ only sorts
-    # them into the parts' parameter objects, whose fields hold the defaults.
-    def __init__(self, unit_id: int, tracker, servo: PanServo, lidar: Rangefinder,
-                 camera: FrameSource, *, targets: Mapping[int, tuple[str, str]], intrinsics,
-                 range_table: NoiseTable = PAPER_RANGE[1],
-                 bearing_table: NoiseTable = PAPER_BEARING[1],
-                 clock: Callable[[], int] = unix_us,
-                 landmark_radius_m: float = _RNG.landmark_radius_m,
-                 centre_tolerance_rad: float = _CTL.centre_tolerance_rad,
-                 sweep_step_rad: float = _CTL.sweep_step_rad,
-                 settle_frames: int = _CTL.settle_frames,
-                 first_look_frames: int = _CTL.first_look_frames,
-                 measurements_per_visit: int = _CTL.measurements_per_visit,
-                 max_attempts_per_visit: int = _CTL.max_attempts_per_visit,
-                 visit_timeout_s: float = _CTL.visit_timeout_s,
-                 retry_lost_after_s: float = _CTL.retry_lost_after_s,
-                 memory_s: float = _CTL.memory_s, frozen_limit: int = _CTL.frozen_limit,
-                 lidar_samples: int = _RNG.lidar_samples,
-                 uncertainty: Callable[[int], float | None] | None = None,
-                 uncertainty_weight: float = _SCH.uncertainty_weight,
-                 max_bearing_jump_rad: float = _CTL.max_bearing_jump_rad,
-                 max_bearing_rate_rad_s: float = _CTL.max_bearing_rate_rad_s,
-                 opportunity_s: float = _SCH.opportunity_s,
-                 transition_dz_m: float | None = _RNG.transition_dz_m,
-                 camera_factory: Callable[[], FrameSource] | None = None,
-                 reopen_interval_s: float = _CAM.reopen_interval_s,
-                 dither_rad: float = _ENC.dither_rad,
-                 reacquire_after_s: float = _SCR.reacquire_after_s):
+    def __init__(self, unit_id: int, tracker, devices: UnitDevices, *,
+                 targets: Mapping[int, tuple[str, str]], calibration: UnitCalibration,
+                 params: UnitParams = DEFAULT_UNIT,
+                 uncertainty: Callable[[int], float | None] | None = None):
         if not targets:
             raise ValueError("a unit needs at least one target")
         if unit_id in targets:
             raise ValueError(f"unit {unit_id} cannot target itself")
-        if range_table.kind != "range" or bearing_table.kind != "bearing":
-            raise ValueError("need a range table and a bearing table")
-        if landmark_radius_m < 0 or centre_tolerance_rad <= 0 or lidar_samples < 1:
-            raise ValueError("landmark_radius_m >= 0, centre_tolerance_rad > 0, "
-                             "lidar_samples >= 1 required")
         self.unit_id = unit_id
-        self.tracker, self.lidar, self.camera = tracker, lidar, camera
-        self.fx, self.fy, self.cx, self.cy = pinhole(intrinsics)
-        self.range_table, self.bearing_table = range_table, bearing_table
-        self.clock = clock
+        self.tracker, self.lidar, self.camera = tracker, devices.lidar, devices.camera
+        self.fx, self.fy, self.cx, self.cy = pinhole(calibration.intrinsics)
+        self.range_table, self.bearing_table = calibration.range_table, calibration.bearing_table
+        self.clock = devices.clock
         self.counters: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
         self.latencies_us: deque[int] = deque(maxlen=100_000)
         self.events: deque[tuple[int, int, str]] = deque(maxlen=1000)  # (t_us, target, why)
@@ -142,35 +122,27 @@ class UnitController:
         # where it is wired (the simulator's; on hardware the robot base's, not colloc's sensors)
         self.wheel_odometry: Callable[[], tuple[int, float, float] | None] | None = None
         self.odometry_in = None  # on hardware: the MAVLink input behind it (counters, close)
-
-        self.port = ServoPort(servo, self.counters)
-        self.scheduler = TargetScheduler(targets, SchedulerParams(
-            measurements_per_visit=measurements_per_visit,
-            max_attempts_per_visit=max_attempts_per_visit, visit_timeout_s=visit_timeout_s,
-            retry_lost_after_s=retry_lost_after_s, memory_s=memory_s,
-            uncertainty_weight=uncertainty_weight, opportunity_s=opportunity_s), uncertainty)
-        self.encoder = Encoder(EncoderParams(dither_rad=dither_rad), self.port, self.fx, self.cx)
-        self.screen = Screen(ScreenParams(
-            max_bearing_jump_rad=max_bearing_jump_rad,
-            max_bearing_rate_rad_s=max_bearing_rate_rad_s, reacquire_after_s=reacquire_after_s),
-            self.scheduler.targets, self.scheduler.order, self.encoder, self.counters)
-        self.search = Search(SearchParams(sweep_step_rad=sweep_step_rad,
-                                          settle_frames=settle_frames,
-                                          first_look_frames=first_look_frames), self.port)
-        self.aim = Aim(AimParams(centre_tolerance_rad=centre_tolerance_rad), self.port,
-                       landmark_radius_m)
-        self.ranging = RangeValidator(
-            RangeParams(landmark_radius_m=landmark_radius_m, lidar_samples=lidar_samples,
-                        transition_dz_m=transition_dz_m),
-            range_table, self.counters, fx_px=self.fx, fy_px=self.fy, cy_px=self.cy)
-        self.camera_params = CameraParams(frozen_limit=frozen_limit,
-                                          reopen_interval_s=reopen_interval_s)
-        self.camera_factory = camera_factory
-        self.reopen_interval_us = int(reopen_interval_s * 1e6)
+        self.port = ServoPort(devices.servo, self.counters)
+        self._build_parts(targets, params, uncertainty)
+        self.camera_params = params.camera
+        self.camera_factory = devices.camera_factory
+        self.reopen_interval_us = int(params.camera.reopen_interval_s * 1e6)
         self._next_reopen_us = 0
         self.monitor = FrameMonitor()
         self._frozen_episode = False
         self._reset_visit(0)
+
+    def _build_parts(self, targets: Mapping[int, tuple[str, str]], params: UnitParams,
+                     uncertainty: Callable[[int], float | None] | None) -> None:
+        """The parts, each over its own parameter object; they share ``counters``."""
+        self.scheduler = TargetScheduler(targets, params.scheduler, uncertainty)
+        self.encoder = Encoder(params.encoder, self.port, fx_px=self.fx, cx_px=self.cx)
+        self.screen = Screen(params.screen, self.scheduler.targets, self.scheduler.order,
+                             encoder=self.encoder, counters=self.counters)
+        self.search = Search(params.search, self.port)
+        self.aim = Aim(params.aim, self.port, params.ranging.landmark_radius_m)
+        self.ranging = RangeValidator(params.ranging, self.range_table, self.counters,
+                                      fx_px=self.fx, fy_px=self.fy, cy_px=self.cy)
 
     # -- the parts' state, under the names the loop has always exposed -----------------------
 
@@ -257,7 +229,7 @@ class UnitController:
         self.screen.rejected_rad = []
 
     def _end_visit(self, now_us: int, success: bool, why: str = "") -> None:
-        self.scheduler.end_visit(now_us, success, why, self.counters, self.events)
+        self.scheduler.end_visit(now_us, success, why, counters=self.counters, events=self.events)
         self._reset_visit(now_us)
 
     # -- one frame --------------------------------------------------------------------------
@@ -277,7 +249,8 @@ class UnitController:
         detections = self.tracker.step(frame.image_bgr)
         angle, fresh = self.encoder.angle_at(t_us)
         detected, ambiguous, offsets = self.screen.locate(self.tracker, detections, angle,
-                                                          fresh, t_us, frame.image_bgr)
+                                                          fresh=fresh, t_us=t_us,
+                                                          image=frame.image_bgr)
         if self.current is None:
             self.current = self.scheduler.choose(t_us)
             self._reset_visit(t_us)
@@ -292,10 +265,10 @@ class UnitController:
             self.mode = TrackState.TRACK
             if angle is None:
                 return []
-            return self._aim_and_measure(state, detected, ambiguous, offsets[self.current],
-                                         angle, fresh, t_us)
+            return self._aim_and_measure(state, detected, ambiguous, alpha=offsets[self.current],
+                                         angle=angle, fresh=fresh, t_us=t_us)
         self.mode = TrackState.SEARCH
-        other = self.scheduler.opportunity(offsets, ambiguous, fresh, t_us)
+        other = self.scheduler.opportunity(offsets, ambiguous, fresh=fresh, t_us=t_us)
         if other is not None:  # searching, and another due target is in view: measure it
             self.counters["switches"] += 1
             self.current = other
@@ -308,7 +281,7 @@ class UnitController:
             self.mode = TrackState.LOST
         return []
 
-    def _aim_and_measure(self, state: TargetState, detected: dict, ambiguous: set,
+    def _aim_and_measure(self, state: TargetState, detected: dict, ambiguous: set, *,
                          alpha: float, angle: float, fresh: bool, t_us: int):
         """Turn towards the current target; once centred, measure it."""
         if not self.aim.centred(alpha, angle, state.last_range_m):
@@ -323,8 +296,9 @@ class UnitController:
             if give_up:
                 self._end_visit(t_us, False, "ambiguous: another pair in the same column")
             return []
-        obs = self._measure(state, angle + alpha, t_us, float(detected[self.current].v),
-                            rivals_v, self.screen.widths.get(self.current), alpha)
+        obs = self._measure(state, angle + alpha, t_us, v_px=float(detected[self.current].v),
+                            rivals_v=rivals_v, width_px=self.screen.widths.get(self.current),
+                            aim_offset_rad=alpha)
         if obs is None:
             if give_up:
                 self._end_visit(t_us, False, "lidar gave no valid range")
@@ -335,7 +309,7 @@ class UnitController:
             self._end_visit(t_us, True)
         return [obs]
 
-    def _measure(self, state: TargetState, bearing_rad: float, t_capture_us: int,
+    def _measure(self, state: TargetState, bearing_rad: float, t_capture_us: int, *,
                  v_px: float | None = None, rivals_v: list[float] = (),
                  width_px: float | None = None, aim_offset_rad: float = 0.0):
         """An Observation of ``state``'s target at ``bearing_rad``, or None (counted why)."""
@@ -361,7 +335,7 @@ class UnitController:
     # -- health and shutdown ----------------------------------------------------------------
 
     def status(self) -> dict:
-        """Health in COLLOC_UNIT_STATUS terms (``ObservationPublisher.send_status`` keywords)."""
+        """Health in COLLOC_UNIT_STATUS terms (``colloc.transport.bus.UnitStatus`` fields)."""
         c = self.counters
         return {
             "frames": c["frames"], "observations": c["observations"],
@@ -369,7 +343,7 @@ class UnitController:
             "servo_faults": c["servo_timeouts"] + c["servo_errors"],
             "camera_faults": c["camera_errors"] + c["camera_frozen"],
             "rejected": c["range_mismatch"] + c["ambiguous"] + c["false_detections"],
-            "state": int(self.mode), "targets_tracked": self.scheduler.tracked(self.clock()),
+            "state": self.mode, "targets_tracked": self.scheduler.tracked(self.clock()),
         }
 
     def target_status(self) -> dict[int, dict]:
@@ -413,7 +387,7 @@ def unit_pf_params():
                     reseed_fraction=0.6, search_fraction=0.25, search_step_px=4)
 
 
-def build_tracker(pairs: list[tuple[str, str]], particles: int, backend: str, seed: int,
+def build_tracker(pairs: list[tuple[str, str]], particles: int, *, backend: str, seed: int,
                   colours=None):
     """One batched ``colloc.tracker.Tracker`` over every pair, with the unit's tunables;
     ``colours`` overrides or adds named HSV ranges (unit.toml's [colours])."""

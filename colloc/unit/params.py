@@ -3,15 +3,16 @@
 One small parameter object per part of the loop (``colloc.unit.loop``): the target scheduler
 (``SchedulerParams``), screening and the search sweep (``ScreenParams``, ``SearchParams``), aim
 (``AimParams``), range validation (``RangeParams``), the encoder/bearing model
-(``EncoderParams``) and the camera watch (``CameraParams``). ``ControlParams`` is the subset that
-``unit.toml`` ``[control]`` sets (colloc.unit.config reads it); its defaults are the parts'
-defaults, and ``UnitController`` takes its fields as keywords with those defaults. No heavy
+(``EncoderParams``) and the camera watch (``CameraParams``); ``UnitParams`` bundles one of each
+and is what ``UnitController`` takes. ``ControlParams`` is the subset that ``unit.toml``
+``[control]`` sets (colloc.unit.config reads it); its defaults are the parts' defaults, and
+``UnitParams.of(**fields)`` sends each of its fields to the part it belongs to. No heavy
 imports, so validating a unit.toml stays cheap."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 
 @dataclass(frozen=True)
@@ -107,3 +108,40 @@ class ControlParams:
 
 
 DEFAULT_CONTROL = ControlParams()
+
+
+@dataclass(frozen=True)
+class UnitParams:
+    """Every part's parameters, one object each: what ``UnitController`` takes."""
+
+    scheduler: SchedulerParams = SchedulerParams()
+    screen: ScreenParams = ScreenParams()
+    search: SearchParams = SearchParams()
+    aim: AimParams = AimParams()
+    ranging: RangeParams = RangeParams()
+    encoder: EncoderParams = EncoderParams()
+    camera: CameraParams = CameraParams()
+
+    def __post_init__(self):
+        r = self.ranging
+        if r.landmark_radius_m < 0 or self.aim.centre_tolerance_rad <= 0 or r.lidar_samples < 1:
+            raise ValueError("landmark_radius_m >= 0, centre_tolerance_rad > 0, "
+                             "lidar_samples >= 1 required")
+
+    @classmethod
+    def of(cls, **settings) -> UnitParams:
+        """The defaults with each keyword (a field of one part: ``lidar_samples=3``,
+        ``**dataclasses.asdict(control)``) set in the part it belongs to; every field name is
+        unique across the parts."""
+        parts = {f.name: f.default for f in fields(cls)}
+        changes: dict[str, dict] = {}
+        for name, value in settings.items():
+            owner = next((part for part, p in parts.items()
+                          if name in {f.name for f in fields(p)}), None)
+            if owner is None:
+                raise TypeError(f"UnitParams.of() got an unexpected keyword {name!r}")
+            changes.setdefault(owner, {})[name] = value
+        return cls(**{part: replace(parts[part], **kw) for part, kw in changes.items()})
+
+
+DEFAULT_UNIT = UnitParams()

@@ -68,7 +68,7 @@ class RangeValidator:
         lateral_m = (max(0.0, surface_m) + r) * math.sin(min(abs(aim_offset_rad), math.pi / 2))
         return max(0.0, surface_m) + math.sqrt(max(0.0, r * r - lateral_m * lateral_m))
 
-    def consistency(self, range_m: float, v_px: float, width_px: float | None,
+    def consistency(self, range_m: float, v_px: float, width_px: float | None, *,
                     rivals_v: list[float]) -> str | None:
         """Why the range does not belong to this detection, or None. A landmark at range d
         looks 2 r fx / d wide, and its colour transition lies on row cy - fy * dz / d; a beam
@@ -106,7 +106,7 @@ class RangeValidator:
         mean_m -= float(self.range_table.bias_at(mean_m))
         range_m = self.centre_range_m(mean_m, aim_offset_rad)
         why = None if v_px is None or range_m <= 0 else \
-            self.consistency(range_m, v_px, width_px, list(rivals_v))
+            self.consistency(range_m, v_px, width_px, rivals_v=list(rivals_v))
         if why is not None:
             self.counters[why] += 1
             self.counters["measure_failures"] += 1

@@ -17,7 +17,15 @@ from collections.abc import Sequence
 from colloc.base.errors import CollocError
 from colloc.base.noise import PAPER_BEARING, PAPER_RANGE
 from colloc.drivers.camera import EndOfStream
-from colloc.unit.loop import UnitController, build_tracker, unit_pf_params
+from colloc.transport.bus import UnitStatus
+from colloc.unit.loop import (
+    UnitCalibration,
+    UnitController,
+    UnitDevices,
+    build_tracker,
+    unit_pf_params,
+)
+from colloc.unit.params import UnitParams
 
 __all__ = ["UnitController", "build_tracker", "unit_pf_params", "build_hardware_unit",
            "build_sim_unit", "build_local_fusion", "main"]
@@ -28,7 +36,12 @@ def build_hardware_unit(config, *, i2c_bus=None):
     ``UnitConfig`` already loaded from it) on real devices: the camera (V4L2, or a video file /
     image folder named as ``device``), the XL430 pan servo, the LIDAR-Lite (on ``i2c_bus`` if
     given: any SMBus-like object, e.g. a FakeLidarBus). ``controller.close()`` releases them."""
-    from colloc.drivers.camera import ImageFolderSource, VideoFileSource, open_device
+    from colloc.drivers.camera import (
+        CaptureSettings,
+        ImageFolderSource,
+        VideoFileSource,
+        open_device,
+    )
     from colloc.drivers.dynamixel import DynamixelPanServo
     from colloc.drivers.lidar_lite import LidarLite
     from colloc.mavlink.keys import load_key
@@ -49,10 +62,11 @@ def build_hardware_unit(config, *, i2c_bus=None):
             camera = ImageFolderSource(p, fps=cam.fps) if p.is_dir() else VideoFileSource(p)
         else:
             def reopen():
-                return open_device(device, width=cam.width, height=cam.height, fps=cam.fps,
-                                   lock_exposure=cam.lock_exposure, exposure=cam.exposure,
-                                   lock_white_balance=cam.lock_white_balance,
-                                   white_balance_k=cam.white_balance_k)
+                return open_device(device, CaptureSettings(
+                    width=cam.width, height=cam.height, fps=cam.fps,
+                    lock_exposure=cam.lock_exposure, exposure=cam.exposure,
+                    lock_white_balance=cam.lock_white_balance,
+                    white_balance_k=cam.white_balance_k))
 
             camera = reopen()
         opened.callback(camera.close)
@@ -73,13 +87,16 @@ def build_hardware_unit(config, *, i2c_bus=None):
                                          cfg.mavlink.system_id or cfg.unit_id)
         opened.callback(publisher.close)
         tracker = build_tracker(list(cfg.peers.values()), cfg.tracker.particles,
-                                cfg.tracker.backend, cfg.tracker.seed, colours=cfg.colours)
-        controller = UnitController(
-            cfg.unit_id, tracker, servo, lidar, camera, targets=cfg.peers,
-            intrinsics=cam.intrinsics, range_table=range_table, bearing_table=bearing_table,
+                                backend=cfg.tracker.backend, seed=cfg.tracker.seed,
+                                colours=cfg.colours)
+        params = UnitParams.of(
             landmark_radius_m=cfg.landmark_radius_m, lidar_samples=cfg.lidar.samples,
-            transition_dz_m=cfg.transition_above_camera_m, camera_factory=reopen,
-            **dataclasses.asdict(cfg.control))  # [control]: ControlParams, field for keyword
+            transition_dz_m=cfg.transition_above_camera_m,
+            **dataclasses.asdict(cfg.control))  # [control]: ControlParams, each to its part
+        controller = UnitController(
+            cfg.unit_id, tracker, UnitDevices(servo, lidar, camera, camera_factory=reopen),
+            targets=cfg.peers, params=params,
+            calibration=UnitCalibration(cam.intrinsics, range_table, bearing_table))
         odo = cfg.odometry
         if odo.endpoint:
             from colloc.transport.odometry_in import MavlinkWheelOdometry
@@ -93,23 +110,24 @@ def build_hardware_unit(config, *, i2c_bus=None):
     return controller, publisher
 
 
-# nine parameters: the scenario, the unit and the seed say what to build; the keywords are
-# the tracker's (particles, backend or a ready one), the clock's and the peers to measure
-def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, stepped: bool = False,
+def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, clock=None,
                    particles: int = 4096, backend: str = "c", tracker=None,
-                   targets: Sequence[int] | None = None, epoch_us: int | None = None):
+                   targets: Sequence[int] | None = None):
     """A UnitController on the simulator's sensors for ``unit_id`` of a scenario.
 
-    ``targets`` limits the peers measured (default: every other unit). Returns (controller,
-    clock); ``stepped=False`` runs in real time (``colloc-unit --sim``), world time = Unix time
-    since ``epoch_us`` (default: COLLOC_SIM_EPOCH_US, else this process's start).
+    ``targets`` limits the peers measured (default: every other unit); ``tracker`` is a ready
+    one, else one is built with ``particles`` and ``backend``. ``clock`` is the
+    ``colloc.sim.sensors.SimClock`` the sensors share: ``SimClock()`` is stepped (the caller
+    advances it); the default runs in real time (``colloc-unit --sim``), world time = Unix
+    time since its ``epoch_us`` (default: COLLOC_SIM_EPOCH_US, else this process's start).
+    Returns (controller, clock).
     """
     import numpy as np
 
     from colloc.base.errors import ConfigError
     from colloc.sim import scenario as scenario_mod
     from colloc.sim.render import Renderer
-    from colloc.sim.sensors import SimCamera, SimClock, SimLidar, SimServo
+    from colloc.sim.sensors import SimCamera, SimClock, SimLidar, SimMount, SimServo
     from colloc.sim.world import World
 
     scn = scenario_mod.load(scenario_name)
@@ -117,16 +135,15 @@ def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, stepped: 
     if spec.passive:
         raise ConfigError(f"{scn.path}: unit {unit_id} is passive (a landmark only)")
     world = World(scn, seed)
-    clock = SimClock(stepped=stepped, epoch_us=epoch_us)
+    clock = SimClock(stepped=False) if clock is None else clock
     faults = tuple(f for f in scn.faults if f.unit == unit_id)
     rng = np.random.default_rng([seed, unit_id])
     servo = SimServo(clock, scn.servo, faults=faults, rng=rng)
-    lidar = SimLidar(world, unit_id, servo, clock, PAPER_RANGE[spec.sensor], scn.lidar, rng=rng,
-                     faults=faults)
+    mount = SimMount(world, unit_id, servo, clock)
+    lidar = SimLidar(mount, PAPER_RANGE[spec.sensor], scn.lidar, rng=rng, faults=faults)
     colours = {u.id: (u.top, u.bottom) for u in scn.units}
-    renderer = Renderer(scn.camera, scn.landmark, colours, seed)
-    camera = SimCamera(world, unit_id, servo, clock, renderer, fps=scn.camera.fps, rng=rng,
-                       faults=faults)
+    renderer = Renderer(scn.camera, scn.landmark, colours, seed=seed)
+    camera = SimCamera(mount, renderer, fps=scn.camera.fps, rng=rng, faults=faults)
     lm = scn.landmark
     transition_dz = lm.base_m + lm.height_m / 2 - scn.camera.height_m
     peers = {u.id: (u.top, u.bottom) for u in scn.units
@@ -134,13 +151,13 @@ def build_sim_unit(scenario_name: str, unit_id: int, seed: int = 0, *, stepped: 
     if not peers:
         raise ConfigError(f"{scn.path}: unit {unit_id} has no peers to measure")
     if tracker is None:
-        tracker = build_tracker(list(peers.values()), particles, backend, seed)
-    controller = UnitController(unit_id, tracker, servo, lidar, camera, targets=peers,
-                                intrinsics=renderer.k, range_table=PAPER_RANGE[spec.sensor],
-                                bearing_table=PAPER_BEARING[spec.sensor], clock=clock,
-                                landmark_radius_m=scn.landmark.radius_m,
-                                lidar_samples=scn.lidar.samples,
-                                transition_dz_m=transition_dz)
+        tracker = build_tracker(list(peers.values()), particles, backend=backend, seed=seed)
+    params = UnitParams.of(landmark_radius_m=scn.landmark.radius_m,
+                           lidar_samples=scn.lidar.samples, transition_dz_m=transition_dz)
+    calibration = UnitCalibration(renderer.k, PAPER_RANGE[spec.sensor],
+                                  PAPER_BEARING[spec.sensor])
+    controller = UnitController(unit_id, tracker, UnitDevices(servo, lidar, camera, clock),
+                                targets=peers, calibration=calibration, params=params)
     controller.wheel_odometry = lambda: (clock(), *world.twist(unit_id, clock.now_s()))
     return controller, clock
 
@@ -154,7 +171,7 @@ def _summary(controller: UnitController) -> str:
     return text
 
 
-def build_local_fusion(unit_id: int, pose_out: str, fusion_path, key: bytes | None,
+def build_local_fusion(unit_id: int, pose_out: str, fusion_path, *, key: bytes | None,
                        mount_m=(0.0, 0.0, 0.0), mount_yaw_rad: float = 0.0,
                        autopilot_type: str = "generic", origin_lla=None):
     """A fusion node inside the unit (decentralised: no hub needed for this robot's pose).
@@ -218,9 +235,9 @@ def _build_from_config(path):
         m = cfg.mount
         fusion_node = build_local_fusion(
             cfg.unit_id, cfg.mavlink.pose_out, cfg.mavlink.fusion,
-            load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None,
-            (m.x_m, m.y_m, m.z_m), m.yaw_rad, cfg.mavlink.autopilot_type,
-            cfg.mavlink.origin_lla)
+            key=load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None,
+            mount_m=(m.x_m, m.y_m, m.z_m), mount_yaw_rad=m.yaw_rad,
+            autopilot_type=cfg.mavlink.autopilot_type, origin_lla=cfg.mavlink.origin_lla)
     return controller, publisher, fusion_node
 
 
@@ -230,25 +247,26 @@ def _build_sim(args, parser):
         parser.error("--sim needs --id")
     from colloc.mavlink.keys import load_key
     from colloc.sim import scenario as scenario_mod
+    from colloc.sim.sensors import SimClock
     from colloc.transport.bus import ObservationPublisher
 
     if scenario_mod.load(args.sim).unit(args.id).passive:
         print(f"unit {args.id}: passive in {args.sim} (a landmark only), nothing to do")
         return None
     controller, _ = build_sim_unit(args.sim, args.id, args.seed,
-                                   particles=args.particles, backend=args.backend,
-                                   epoch_us=args.epoch_us)
+                                   clock=SimClock(stepped=False, epoch_us=args.epoch_us),
+                                   particles=args.particles, backend=args.backend)
     key = load_key(args.key) if args.key else None
     publisher = ObservationPublisher(args.endpoint or None, key, args.id)
     fusion_node = None
     if args.pose_out:
         if not args.fusion:
             parser.error("--pose-out needs --fusion SWARM.toml")
-        fusion_node = build_local_fusion(args.id, args.pose_out, args.fusion, key)
+        fusion_node = build_local_fusion(args.id, args.pose_out, args.fusion, key=key)
     return controller, publisher, fusion_node
 
 
-def _serve(controller: UnitController, publisher, fusion_node, duration_s: float,
+def _serve(controller: UnitController, publisher, fusion_node, *, duration_s: float,
            status_every_s: float) -> None:
     """Step the unit until ``duration_s`` (0: until interrupted or the camera's stream ends),
     publishing its observations, odometry (20 Hz) and health (1 Hz)."""
@@ -273,9 +291,9 @@ def _serve(controller: UnitController, publisher, fusion_node, duration_s: float
         if now >= next_health:  # COLLOC_UNIT_STATUS at 1 Hz, with rates since the last
             health = controller.status()
             dt = max(1e-6, now - last[0])
-            publisher.send_status(frame_rate_hz=(health["frames"] - last[1]) / dt,
-                                  obs_rate_hz=(health["observations"] - last[2]) / dt,
-                                  **health)
+            publisher.send_status(UnitStatus(
+                frame_rate_hz=(health["frames"] - last[1]) / dt,
+                obs_rate_hz=(health["observations"] - last[2]) / dt, **health))
             next_health, last = now + 1.0, (now, health["frames"], health["observations"])
         ending = duration_s and time.monotonic() - start >= duration_s
         if status_every_s and time.monotonic() >= next_status and not ending:
@@ -299,7 +317,8 @@ def main(argv: list[str] | None = None) -> int:
 
     attach_from_env(controller, controller.unit_id)  # $COLLOC_VIEW_URL: camera in the live view
     try:
-        _serve(controller, publisher, fusion_node, args.duration, args.status_every)
+        _serve(controller, publisher, fusion_node, duration_s=args.duration,
+               status_every_s=args.status_every)
     except KeyboardInterrupt:
         pass
     finally:

@@ -87,7 +87,7 @@ class TargetScheduler:
         best = max(ready, key=lambda s: (self.score(s, now_us), -self.order.index(s.target_id)))
         return best.target_id
 
-    def opportunity(self, in_view, ambiguous: set, fresh: bool, t_us: int) -> int | None:
+    def opportunity(self, in_view, ambiguous: set, *, fresh: bool, t_us: int) -> int | None:
         """While the current target is searched for, a target in view that has not been
         measured for ``opportunity_s`` (or never) is worth measuring first: the sweep then
         pays for itself. The target searched for stays due."""
@@ -114,7 +114,7 @@ class TargetScheduler:
         self.visit.attempts += 1
         return self.visit.attempts >= self.params.max_attempts_per_visit
 
-    def end_visit(self, now_us: int, success: bool, why: str, counters: dict,
+    def end_visit(self, now_us: int, success: bool, why: str, *, counters: dict,
                   events) -> None:
         """Close the current visit; a failed one delays the target's next visit."""
         state = self.targets[self.current]

@@ -27,7 +27,7 @@ import os
 import sys
 import time
 import uuid
-from urllib.parse import quote
+from urllib.parse import quote, unquote
 
 import numpy as np
 
@@ -61,6 +61,12 @@ def viewer_url(web_port: int, grpc_url: str) -> str:
     return f"http://127.0.0.1:{web_port}/?url={quote(grpc_url, safe='')}"
 
 
+def served_grpc_url(viewer: str) -> str:
+    """The gRPC URL a ``viewer_url`` points the web viewer at (its path is Rerun's own:
+    /proxy up to 0.46, /relay since 0.47)."""
+    return unquote(viewer.split("?url=", 1)[1])
+
+
 def serve(web_port: int, recording_id: str, out=sys.stderr, cameras=()):
     """Rerun's gRPC server (on ``web_port + 1``) and web viewer (on ``web_port``) in this
     process. Returns (recording stream, gRPC URL other processes send to, viewer URL)."""
@@ -69,9 +75,10 @@ def serve(web_port: int, recording_id: str, out=sys.stderr, cameras=()):
     try:
         # the server keeps what was logged for viewers that connect later; bounded, since a
         # hub runs for hours (oldest data dropped first)
-        grpc_url = rr.serve_grpc(grpc_port=web_port + 1, recording=rec,
-                                 default_blueprint=blueprint(cameras),
-                                 server_memory_limit="256MiB")
+        serve_relay = getattr(rr, "serve_relay", None) or rr.serve_grpc  # renamed in 0.47
+        grpc_url = serve_relay(grpc_port=web_port + 1, recording=rec,
+                               default_blueprint=blueprint(cameras),
+                               server_memory_limit="256MiB")
         rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url)
     except Exception as exc:  # rerun raises plain exceptions for a port in use
         raise ConfigError(f"--view {web_port}: cannot serve the viewer there "
@@ -184,7 +191,7 @@ class LiveView:
             if target:
                 if not target.startswith(("rerun+http://", "rerun://", "rerun+https://")):
                     raise ConfigError(f"--view {target!r}: a port number or a Rerun URL "
-                                      "(rerun+http://HOST:PORT/proxy)")
+                                      "(as a Rerun server prints it: rerun+http://HOST:PORT/...)")
                 sinks.append(rr.GrpcSink(target))
         if args.record:
             from pathlib import Path
@@ -294,11 +301,12 @@ class LiveView:
             rr.log("map/world/rays", rr.Clear(recursive=False), recording=self.rec)
 
     def _log_status(self) -> None:
-        from colloc.hub.node import _STATE_NAMES
+        from colloc.base.types import TrackState
+        from colloc.hub.node import state_name
 
         for uid, st in self.hub.unit_status.items():
             faults = (st.lidar_faults, st.servo_faults, st.camera_faults)
-            state = _STATE_NAMES.get(st.state, str(st.state))
+            state = st.state
             seen = self._status_seen.get(uid)
             if seen is not None:
                 names = ("lidar", "servo", "camera")
@@ -306,9 +314,9 @@ class LiveView:
                     if after > before:
                         self._event(f"unit {uid}: {after - before} {name} fault(s) "
                                     f"(total {after})", "WARN")
-                if state != seen[1] and "FAULT" in (state, seen[1]):
-                    self._event(f"unit {uid}: {seen[1]} -> {state}",
-                                "ERROR" if state == "FAULT" else "INFO")
+                if state is not seen[1] and TrackState.FAULT in (state, seen[1]):
+                    self._event(f"unit {uid}: {state_name(seen[1])} -> {state_name(state)}",
+                                "ERROR" if state is TrackState.FAULT else "INFO")
             self._status_seen[uid] = (faults, state)
 
     def _event(self, text: str, level: str) -> None:

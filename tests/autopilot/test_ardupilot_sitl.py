@@ -27,7 +27,7 @@ from colloc.base.noise import PAPER_BEARING, PAPER_RANGE
 from colloc.base.types import Observation, wrap_angle
 from colloc.fusion.engine import FusionEngine
 from colloc.hub.swarm import anchor_estimate
-from colloc.transport.pose_out import PoseStreamer
+from colloc.transport.pose_out import PoseOutConfig, PoseStreamer
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(
     sitl_mod.binary() is None,
@@ -54,17 +54,19 @@ def unix_us() -> int:
 class Story:
     """Drives SITL + colloc and keeps what the tests look at."""
 
-    def __init__(self, s: sitl_mod.Sitl, **streamer_options):
+    def __init__(self, s: sitl_mod.Sitl, **config_options):
         self.s = s
         self.rng = np.random.default_rng(14)
-        anchors = {uid: anchor_estimate(uid, x, y, phi, 0.01, 0.005)
+        anchors = {uid: anchor_estimate(uid, x, y, phi_rad=phi, sigma_xy_m=0.01,
+                                        sigma_phi_rad=0.005)
                    for uid, (x, y, phi) in ANCHORS.items()}
         self.engine = FusionEngine([ROBOT, *ANCHORS], anchors)
         self.link = GateLink(f"tcp:127.0.0.1:{s.companion_port}")
+        config = PoseOutConfig(autopilot_type="ardupilot", origin_lla=sitl_mod.HOME_LLA,
+                               **config_options)
         self.streamer = PoseStreamer(
-            "", ROBOT, autopilot_type="ardupilot", origin_lla=sitl_mod.HOME_LLA,
-            source=lambda t_us: self.engine.estimate(ROBOT, t_us), link=self.link,
-            **streamer_options)
+            "", ROBOT, config, source=lambda t_us: self.engine.estimate(ROBOT, t_us),
+            link=self.link)
         self.observe = True
         self.rc = None
         self.k = 0

@@ -88,7 +88,8 @@ def test_pipeline_units_measure_a_fed_robot_in_real_time():
     observing a robot fed as SIMSTATE would: the engine places it (no SITL needed)."""
     units = demo.PipelineUnits(seed=5, fps=15.0, particles=256)
     engine = FusionEngine([demo.ROBOT, *demo.ANCHORS],
-                          {u: anchor_estimate(u, x, y, p, 0.01, 0.005)
+                          {u: anchor_estimate(u, x, y, phi_rad=p, sigma_xy_m=0.01,
+                                              sigma_phi_rad=0.005)
                            for u, (x, y, p) in demo.ANCHORS.items()},
                           reorder_lag_s=demo.REORDER_LAG_S)
     north, east, yaw = 2.0, 3.0, 0.4
@@ -127,12 +128,13 @@ def test_cross_track_is_the_distance_to_the_segment():
 
 def test_truth_units_measure_what_the_engine_turns_back_into_the_pose():
     units = demo.TruthUnits(seed=3)
-    anchors = {u: anchor_estimate(u, x, y, p, 0.01, 0.005) for u, (x, y, p) in
-               demo.ANCHORS.items()}
+    anchors = {u: anchor_estimate(u, x, y, phi_rad=p, sigma_xy_m=0.01, sigma_phi_rad=0.005)
+               for u, (x, y, p) in demo.ANCHORS.items()}
     engine = FusionEngine([demo.ROBOT, *demo.ANCHORS], anchors)
     north, east, yaw = 2.0, 3.0, 0.4  # NED truth: the robot faces 0.4 rad east of north
     for k in range(60):
-        engine.add_observation(units.measure(1_000_000 + 50_000 * k, north, east, yaw))
+        engine.add_observation(units.measure(1_000_000 + 50_000 * k, north_m=north, east_m=east,
+                                             yaw_rad=yaw))
     est = engine.estimate(demo.ROBOT, 1_000_000 + 50_000 * 60)
     assert est is not None and est.valid
     # a swapped axis or sign would be metres off
@@ -146,7 +148,7 @@ def test_summary_scores_the_square():
     leg += [(1, 4.0, e) for e in np.linspace(0, 4, 41)]
     rec = {"truth": [], "ekf": [(0, 1.0, 1.0, 1.0, 1.05)], "colloc": [(0, 0, 0, 0.02, 0)],
            "leg": leg, "colloc_yaw": [(0.01, 0.1), (0.03, 0.6)]}  # (error, sigma), rad
-    r = demo.summarise(rec, corners, [5.0, 10.0], 4)
+    r = demo.summarise(rec, corners, [5.0, 10.0], n_legs=4)
     assert r["corners_reached"] == 2 and r["lap_s"] is None
     assert r["autopilot_vs_truth"]["median_m"] == pytest.approx(0.05)
     assert r["cross_track_all"]["max_m"] == pytest.approx(0.1)
@@ -164,7 +166,8 @@ def test_rover_drives_the_square_on_colloc_alone(tmp_path, measure, odometry):
     """The headline: the unit pipeline (runs here: colloc p95 0.04 m, EKF3 p95 0.05 m,
     cross-track p95 0.16 m, ~30 fps per unit), with wheel odometry (heading p95 ~5 deg instead
     of ~90 deg after the pivots); the fast model for comparison."""
-    r = demo.run(tmp_path, side_m=5.0, log=print, measure=measure, odometry=odometry)
+    r = demo.run(tmp_path, demo.ClosedLoopOptions(side_m=5.0, measure=measure,
+                                                  odometry=odometry), log=print)
     print(demo.table(r))
     assert r["lap_s"] is not None, r["sitl_log_tail"]
     assert r["measurement"]["model"] == measure
@@ -177,8 +180,8 @@ def test_rover_drives_the_square_on_colloc_alone(tmp_path, measure, odometry):
         assert r["colloc_heading_vs_truth"]["p95_deg"] <= 15.0
 
 
-def test_odometry_needs_the_unit_pipeline(tmp_path):
+def test_odometry_needs_the_unit_pipeline():
     with pytest.raises(ConfigError, match="odometry"):
-        demo.run(tmp_path, measure="fast", odometry=True)
+        demo.ClosedLoopOptions(measure="fast", odometry=True)
     with pytest.raises(ConfigError, match="measure"):
-        demo.run(tmp_path, measure="oracle")
+        demo.ClosedLoopOptions(measure="oracle")

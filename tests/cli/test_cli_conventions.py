@@ -77,7 +77,7 @@ def test_hub_tlog_into_a_missing_folder(tmp_path):
 
     (tmp_path / "swarm.toml").write_text(demo._swarm_toml(
         __import__("colloc.sim.scenario", fromlist=["load"]).load(demo.DEMO_SCENARIO),
-        tmp_path / "k.key", 14550, 14551, tmp_path / "hub.tlog"))
+        tmp_path / "k.key", hub_port=14550, ap_port=14551, tlog=tmp_path / "hub.tlog"))
     (tmp_path / "k.key").write_text("00" * 32 + "\n")
     run = subprocess.run([sys.executable, "-m", "colloc.apps.hub", "--config",
                           str(tmp_path / "swarm.toml"), "--tlog", str(tmp_path / "no" / "h.tlog"),
@@ -146,6 +146,7 @@ def test_demo_validates_before_starting_processes(tmp_path, capsys, monkeypatch)
     out = str(tmp_path / "d")
     for argv, text in ((["--duration", "3"], "--duration"), (["--duration", "nan"], "--duration"),
                        (["--particles", "0"], "--particles"),
+                       (["--keep-view"], "needs --view"),
                        (["--scenario", "paper-stationary"], "swarm scenarios"),
                        (["--scenario", str(tmp_path / "none.toml")], "none.toml")):
         _clear_error(["demo", "--out", out, *argv], capsys, text)
@@ -155,7 +156,7 @@ def test_demo_validates_before_starting_processes(tmp_path, capsys, monkeypatch)
 def test_demo_json_is_the_only_thing_on_stdout(tmp_path, capsys, monkeypatch):
     from colloc.apps import demo
 
-    def fake_run(duration_s, out_dir, seed, particles, scenario_path, log=sys.stdout, **kw):
+    def fake_run(duration_s, out_dir, *, seed, particles, scenario_path, log=sys.stdout, **kw):
         print("  t= 10.0 s  poses received per robot: {}", file=log)
         out_dir.mkdir(parents=True, exist_ok=True)
         return {"robots": {1: {"anchor": True, "_rows": []}}, "plots": []}
@@ -260,7 +261,7 @@ def test_demo_heading_plot_sets_unknown_yaw_apart(tmp_path, monkeypatch):
     rows = [row(9.0, 3.0), row(10.0, 0.01)]  # first yaw unknown (sigma ~ pi), then known
     report = {"robots": {u.id: {"anchor": u.anchor, "_rows": rows if u.id == 3 else []}
                          for u in scn.units}}
-    paths = demo.write_plots(report, scn, 0, 0, tmp_path)
+    paths = demo.write_plots(report, scn, seed=0, epoch_us=0, out_dir=tmp_path)
     assert all(p.stat().st_size > 1000 for p in paths)
     assert labels.count("yaw unknown (sigma > 45 deg)") == 1
 

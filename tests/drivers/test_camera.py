@@ -10,6 +10,7 @@ import pytest
 
 from colloc.base.errors import CameraError
 from colloc.drivers.camera import (
+    CaptureSettings,
     DeviceSource,
     EndOfStream,
     FrameMonitor,
@@ -184,8 +185,8 @@ def test_opening_a_missing_device_is_a_camera_error(tmp_path):
 @pytest.mark.hardware
 def test_real_camera():
     device = os.environ.get("COLLOC_CAMERA", "0")
-    source = open_device(int(device) if device.isdigit() else device, width=640, height=480,
-                         fps=30)
+    source = open_device(int(device) if device.isdigit() else device,
+                         CaptureSettings(width=640, height=480, fps=30))
     try:
         frames = [source.read() for _ in range(30)]
     finally:
@@ -222,8 +223,8 @@ class _V4L2Capture:
 
 def test_open_device_locks_what_the_camera_allows(monkeypatch):
     monkeypatch.setattr("colloc.drivers.camera.cv2.VideoCapture", _V4L2Capture)
-    source = open_device("/dev/video7", width=640, height=480, fps=30, exposure=120,
-                         white_balance_k=4600)
+    source = open_device("/dev/video7", CaptureSettings(width=640, height=480, fps=30,
+                                                        exposure=120, white_balance_k=4600))
     cap = source.capture
     assert (cap.device, cap.backend) == ("/dev/video7", cv2.CAP_V4L2)
     assert cap.props[cv2.CAP_PROP_FOURCC] == cv2.VideoWriter_fourcc(*"MJPG")

@@ -8,7 +8,7 @@ import pytest
 from colloc.base.errors import BusError, ConfigError, DeviceTimeout, PacketError, ServoError
 from colloc.drivers.dxl_control_table import HardwareError, OperatingMode
 from colloc.drivers.dxl_protocol import ErrorCode
-from colloc.drivers.dynamixel import Dynamixel, DynamixelPanServo
+from colloc.drivers.dynamixel import Dynamixel, DynamixelPanServo, PanServoSetup
 from colloc.drivers.emulate import XL430Emulator
 from colloc.drivers.interfaces import PanServo
 
@@ -159,7 +159,7 @@ def test_hardware_alert_then_reboot(emu, bus):
 def test_pan_servo_position_mode(emu, bus):
     servo = DynamixelPanServo(bus, 1, zero_offset_counts=2048, direction=-1)
     assert isinstance(servo, PanServo)
-    servo.start(profile_velocity_rad_s=5.0)
+    servo.start(PanServoSetup(profile_velocity_rad_s=5.0))
     angle, t_us = servo.present_angle()
     assert angle == pytest.approx(0.0) and t_us > 0
     servo.set_goal_angle(math.pi / 2)  # CCW is negative counts with direction -1
@@ -176,7 +176,7 @@ def test_pan_servo_position_mode(emu, bus):
 
 def test_pan_servo_extended_mode_turns_the_short_way(emu, bus):
     servo = DynamixelPanServo(bus, 2, zero_offset_counts=0)
-    servo.start(mode=OperatingMode.EXTENDED_POSITION, profile_velocity_rad_s=6.0)
+    servo.start(PanServoSetup(mode=OperatingMode.EXTENDED_POSITION, profile_velocity_rad_s=6.0))
     assert servo.mode == OperatingMode.EXTENDED_POSITION
     # at count 2048 (angle pi); going to -pi + 0.1 rad is a short step forward, not a full turn
     goal = servo.goal_counts(-math.pi + 0.1)
@@ -192,7 +192,7 @@ def test_pan_servo_extended_mode_turns_the_short_way(emu, bus):
 
 def test_pan_servo_refuses_wrong_model_or_mode(bus):
     with pytest.raises(ConfigError, match="model"):
-        DynamixelPanServo(bus, 1).start(expect_model=1030)
+        DynamixelPanServo(bus, 1).start(PanServoSetup(expect_model=1030))
     bus.set_operating_mode(1, OperatingMode.VELOCITY)
     with pytest.raises(ConfigError, match="VELOCITY"):
         DynamixelPanServo(bus, 1).start()

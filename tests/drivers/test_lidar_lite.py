@@ -8,7 +8,7 @@ import threading
 import pytest
 
 from colloc.base.errors import BusError, DeviceTimeout, MeasurementError
-from colloc.drivers.fake_bus import FakeLidarBus
+from colloc.drivers.fake_bus import BusFaults, FakeLidarBus
 from colloc.drivers.lidar_lite import (
     CMD_MEASURE,
     CMD_MEASURE_BIAS,
@@ -20,6 +20,7 @@ from colloc.drivers.lidar_lite import (
     STATUS_SECONDARY_RETURN,
     STATUS_SIGNAL_OVERFLOW,
     LidarLite,
+    LidarTiming,
     decode_status,
 )
 
@@ -47,7 +48,7 @@ def test_register_address_and_data_are_separate_transactions():
 
 def test_busy_bit_is_polled_until_clear():
     bus = FakeLidarBus(lambda t: 2.0, acquisition_s=0.005)
-    lidar = LidarLite(bus, poll_interval_s=0.0005)
+    lidar = LidarLite(bus, timing=LidarTiming(poll_interval_s=0.0005))
     assert lidar.read().range_m == pytest.approx(2.0)
     status_reads = [e for e in bus.log if e == ("r", 0x01, 1)]
     assert len(status_reads) >= 2  # saw busy at least once
@@ -93,7 +94,7 @@ def test_decode_status_names_every_fault():
     (0, "unhealthy"),
 ])
 def test_status_faults_raise_measurement_error_then_recover(status, name):
-    bus = FakeLidarBus(lambda t: 6.0, status_faults={2: int(status)})
+    bus = FakeLidarBus(lambda t: 6.0, faults=BusFaults(status_faults={2: int(status)}))
     lidar = LidarLite(bus)
     assert lidar.read().range_m == pytest.approx(6.0)
     with pytest.raises(MeasurementError, match=name):
@@ -105,7 +106,7 @@ def test_status_faults_raise_measurement_error_then_recover(status, name):
 
 def test_benign_flags_are_counted_not_rejected():
     flags = int(STATUS_HEALTH | STATUS_SECONDARY_RETURN | STATUS_REFERENCE_OVERFLOW)
-    bus = FakeLidarBus(lambda t: 2.5, status_faults={1: flags})
+    bus = FakeLidarBus(lambda t: 2.5, faults=BusFaults(status_faults={1: flags}))
     lidar = LidarLite(bus)
     assert lidar.read().range_m == pytest.approx(2.5)
     assert lidar.counters["status_secondary_return"] == 1
@@ -119,8 +120,8 @@ def test_no_return_is_a_measurement_error():
 
 
 def test_fault_storm_every_tenth_transaction_fails():
-    bus = FakeLidarBus(lambda t: 7.5, fail_every=10)
-    lidar = LidarLite(bus, retries=2)
+    bus = FakeLidarBus(lambda t: 7.5, faults=BusFaults(fail_every=10))
+    lidar = LidarLite(bus, timing=LidarTiming(retries=2))
     done = threading.Event()
     readings = []
 
@@ -140,8 +141,8 @@ def test_fault_storm_every_tenth_transaction_fails():
 
 
 def test_persistent_bus_failure_raises_bus_error_after_bounded_retries():
-    bus = FakeLidarBus(absent=True)
-    lidar = LidarLite(bus, retries=3)
+    bus = FakeLidarBus(faults=BusFaults(absent=True))
+    lidar = LidarLite(bus, timing=LidarTiming(retries=3))
     with pytest.raises(BusError, match="4 attempts"):
         lidar.read()
     assert bus.transactions == 4
@@ -150,8 +151,8 @@ def test_persistent_bus_failure_raises_bus_error_after_bounded_retries():
 
 
 def test_stuck_busy_times_out():
-    bus = FakeLidarBus(stuck_busy=True)
-    lidar = LidarLite(bus, busy_timeout_s=0.02)
+    bus = FakeLidarBus(faults=BusFaults(stuck_busy=True))
+    lidar = LidarLite(bus, timing=LidarTiming(busy_timeout_s=0.02))
     with pytest.raises(DeviceTimeout, match="busy"):
         lidar.read()
     assert lidar.counters["timeouts"] == 1
@@ -160,7 +161,7 @@ def test_stuck_busy_times_out():
 def test_wrong_address_nacks_into_bus_error():
     bus = FakeLidarBus(address=0x63)
     with pytest.raises(BusError):
-        LidarLite(bus, address=DEFAULT_ADDRESS, retries=1).read()
+        LidarLite(bus, address=DEFAULT_ADDRESS, timing=LidarTiming(retries=1)).read()
 
 
 def test_range_function_over_time_follows_the_fake_clock():
@@ -179,6 +180,8 @@ def test_bad_arguments():
         LidarLite(FakeLidarBus(), address=0x80)
     with pytest.raises(ValueError):
         LidarLite(FakeLidarBus(), bias_every=0)
+    with pytest.raises(ValueError, match="retries must be >= 0"):
+        LidarTiming(retries=-1)
 
 
 @pytest.mark.hardware

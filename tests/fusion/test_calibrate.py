@@ -6,7 +6,7 @@ from scipy.stats import chi2
 
 from colloc.base.errors import EstimationError
 from colloc.base.types import wrap_angle
-from colloc.fusion.calibrate import calibrate_pose
+from colloc.fusion.calibrate import CalibrationOptions, calibrate_pose
 
 TRUE = np.array([1.5, -0.5, 0.7])
 GRID = np.array([[3.0, 1.0], [4.0, 3.0], [2.0, 4.0], [0.0, 3.5], [5.0, 0.0]])
@@ -25,20 +25,22 @@ def _measure(pose, pts, rng=None, radius=0.0):
 
 def test_noise_free_recovery_and_radius():
     r, b = _measure(TRUE, GRID, radius=0.053)
-    pose, cov = calibrate_pose(GRID, r, b, VR, VB, landmark_radius_m=0.053)
+    pose, cov = calibrate_pose(GRID, r, b, var_range_m2=VR, var_bearing_rad2=VB,
+                               options=CalibrationOptions(landmark_radius_m=0.053))
     np.testing.assert_allclose(pose, TRUE, atol=1e-9)
     assert cov.shape == (3, 3) and np.all(np.linalg.eigvalsh(cov) > 0)
 
 
 def test_converges_from_a_poor_initial_guess():
     r, b = _measure(TRUE, GRID)
-    pose, _ = calibrate_pose(GRID, r, b, VR, VB, initial=[0.0, 0.0, 0.0])
+    pose, _ = calibrate_pose(GRID, r, b, var_range_m2=VR, var_bearing_rad2=VB,
+                             initial=[0.0, 0.0, 0.0])
     np.testing.assert_allclose(pose, TRUE, atol=1e-8)
 
 
 def test_covariance_is_inverse_information():
     r, b = _measure(TRUE, GRID)
-    _, cov = calibrate_pose(GRID, r, b, VR, VB)
+    _, cov = calibrate_pose(GRID, r, b, var_range_m2=VR, var_bearing_rad2=VB)
     d = GRID - TRUE[:2]
     q = np.sum(d * d, axis=1)
     jr = np.column_stack([-d[:, 0], -d[:, 1], np.zeros(5)]) / np.sqrt(q)[:, None]
@@ -52,7 +54,7 @@ def test_monte_carlo_nees_in_95_band():
     trials, total = 500, 0.0
     for _ in range(trials):
         r, b = _measure(TRUE, GRID, rng)
-        pose, cov = calibrate_pose(GRID, r, b, VR, VB)
+        pose, cov = calibrate_pose(GRID, r, b, var_range_m2=VR, var_bearing_rad2=VB)
         e = pose - TRUE
         e[2] = wrap_angle(e[2])
         total += e @ np.linalg.solve(cov, e)
@@ -63,17 +65,18 @@ def test_monte_carlo_nees_in_95_band():
 def test_too_few_points_and_degenerate_geometry():
     r, b = _measure(TRUE, GRID)
     with pytest.raises(EstimationError, match=">= 2"):
-        calibrate_pose(GRID[:1], r[:1], b[:1], VR, VB)
+        calibrate_pose(GRID[:1], r[:1], b[:1], var_range_m2=VR, var_bearing_rad2=VB)
     # the landmark never moved: the unit could be anywhere on a circle around it
     same = np.repeat(GRID[:1], 4, axis=0)
     r1, b1 = _measure(TRUE, same)
     with pytest.raises(EstimationError, match="ill-conditioned"):
-        calibrate_pose(same, r1, b1, VR, VB)
+        calibrate_pose(same, r1, b1, var_range_m2=VR, var_bearing_rad2=VB)
     # moved by a millimetre: still refused
     near = same + np.array([[0, 0], [1e-3, 0], [0, 1e-3], [1e-3, 1e-3]])
     r2, b2 = _measure(TRUE, near)
     with pytest.raises(EstimationError, match="ill-conditioned"):
-        calibrate_pose(near, r2, b2, VR, VB, max_condition=1e5)
+        calibrate_pose(near, r2, b2, var_range_m2=VR, var_bearing_rad2=VB,
+                       options=CalibrationOptions(max_condition=1e5))
 
 
 @pytest.mark.parametrize(
@@ -94,3 +97,9 @@ def test_bad_input(mutate):
     mutate(args)
     with pytest.raises(EstimationError):
         calibrate_pose(**args)
+
+
+@pytest.mark.parametrize("radius_m", [-0.01, np.nan, np.inf])
+def test_bad_landmark_radius(radius_m):
+    with pytest.raises(EstimationError, match="landmark_radius_m"):
+        CalibrationOptions(landmark_radius_m=radius_m)

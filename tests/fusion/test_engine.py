@@ -366,7 +366,7 @@ def test_own_sightings_do_not_confirm_a_misread_start():
 def test_first_fix_uses_the_observers_full_pose_covariance():
     """A (re)start from one known unit's sighting is eq. 7 with that unit's full 3x3 pose
     covariance: a calibrated anchor's position-heading cross terms are kept."""
-    from colloc.fusion.gaussian import polar_to_position
+    from colloc.fusion.gaussian import ObserverPose, polar_to_position
 
     p_s = np.array([[1.0e-4, -1.1e-4, 5.4e-5], [-1.1e-4, 4.4e-4, -1.75e-4],
                     [5.4e-5, -1.75e-4, 7.4e-5]])  # as calibrate-pose gives (correlated)
@@ -375,8 +375,8 @@ def test_first_fix_uses_the_observers_full_pose_covariance():
         eng = FusionEngine([1, 4], {1: anchor})
         obs = Observation(1, 4, 0, 4.0, bearing, VAR_R, VAR_B)
         assert eng.add_observation(obs)
-        _, want = polar_to_position(4.0, bearing, VAR_R, VAR_B, [1.0, 2.0], 0.3,
-                                    observer_cov_pose=p_s)
+        _, want = polar_to_position(4.0, bearing, var_range_m2=VAR_R, var_bearing_rad2=VAR_B,
+                                    observer=ObserverPose([1.0, 2.0], 0.3, cov_pose=p_s))
         np.testing.assert_allclose(eng.estimate(4, 0).cov[:2, :2], want, rtol=1e-9)
 
 

@@ -19,13 +19,16 @@ VR, VB = 0.02**2, 0.008**2
 
 def test_eq10_geometry_and_variance_sum():
     # i at the origin facing +x sees C straight ahead; C, facing +y, sees i at +90 deg (left)
-    phi, var = orientation_from_mutual(0.0, 1e-4, 0.0, 2e-4, np.pi / 2, 3e-4)
+    phi, var = orientation_from_mutual(0.0, 1e-4, theta_ic_rad=0.0, var_theta_ic_rad2=2e-4,
+                                       theta_ci_rad=np.pi / 2, var_theta_ci_rad2=3e-4)
     assert phi == pytest.approx(np.pi / 2)
     assert var == pytest.approx(6e-4)
 
 
 def test_eq10_vectorised_and_wrapped():
-    phi, var = orientation_from_mutual(np.array([3.0, -3.0]), 0.0, 0.2, 1e-4, -0.1, 1e-4)
+    phi, var = orientation_from_mutual(np.array([3.0, -3.0]), 0.0, theta_ic_rad=0.2,
+                                       var_theta_ic_rad2=1e-4, theta_ci_rad=-0.1,
+                                       var_theta_ci_rad2=1e-4)
     assert np.all(np.abs(phi) <= np.pi)
     np.testing.assert_allclose(np.cos(phi), np.cos(np.pi + np.array([3.0, -3.0]) + 0.3))
     np.testing.assert_allclose(var, 2e-4)
@@ -43,10 +46,11 @@ def test_fused_orientation_across_pi():
 
 
 def test_eq11_12_uses_both_ranges():
-    rho, var = fuse_mutual_range(5.0, 1e-4, 5.3, 3e-4)
+    rho, var = fuse_mutual_range(5.0, 1e-4, rho_ji_m=5.3, var_ji_m2=3e-4)
     assert rho == pytest.approx((5.0 / 1e-4 + 5.3 / 3e-4) / (1 / 1e-4 + 1 / 3e-4))
     assert var == pytest.approx(1.0 / (1 / 1e-4 + 1 / 3e-4))
-    r, v = fuse_mutual_range(np.array([1.0, 2.0]), 1e-2, np.array([1.0, 2.2]), 1e-2)
+    r, v = fuse_mutual_range(np.array([1.0, 2.0]), 1e-2, rho_ji_m=np.array([1.0, 2.2]),
+                             var_ji_m2=1e-2)
     np.testing.assert_allclose(r, [1.0, 2.1])
     np.testing.assert_allclose(v, [5e-3, 5e-3])
 
@@ -54,15 +58,18 @@ def test_eq11_12_uses_both_ranges():
 @pytest.mark.parametrize(
     "call",
     [
-        lambda: fuse_mutual_range(-1.0, 1.0, 1.0, 1.0),
-        lambda: fuse_mutual_range(1.0, 0.0, 1.0, 1.0),
-        lambda: fuse_mutual_range(np.nan, 1.0, 1.0, 1.0),
+        lambda: fuse_mutual_range(-1.0, 1.0, rho_ji_m=1.0, var_ji_m2=1.0),
+        lambda: fuse_mutual_range(1.0, 0.0, rho_ji_m=1.0, var_ji_m2=1.0),
+        lambda: fuse_mutual_range(np.nan, 1.0, rho_ji_m=1.0, var_ji_m2=1.0),
         lambda: fuse_orientations([], []),
         lambda: fuse_orientations([0.1, 0.2], [1e-3]),
         lambda: fuse_orientations([0.1], [-1e-3]),
-        lambda: orientation_from_mutual(0.0, -1.0, 0.0, 1e-3, 0.0, 1e-3),
-        lambda: orientation_from_mutual(0.0, 0.0, np.inf, 1e-3, 0.0, 1e-3),
-        lambda: orientation_from_mutual(0.0, 0.0, 0.0, 0.0, 0.0, 1e-3),
+        lambda: orientation_from_mutual(0.0, -1.0, theta_ic_rad=0.0, var_theta_ic_rad2=1e-3,
+                                        theta_ci_rad=0.0, var_theta_ci_rad2=1e-3),
+        lambda: orientation_from_mutual(0.0, 0.0, theta_ic_rad=np.inf, var_theta_ic_rad2=1e-3,
+                                        theta_ci_rad=0.0, var_theta_ci_rad2=1e-3),
+        lambda: orientation_from_mutual(0.0, 0.0, theta_ic_rad=0.0, var_theta_ic_rad2=0.0,
+                                        theta_ci_rad=0.0, var_theta_ci_rad2=1e-3),
     ],
 )
 def test_bad_input(call):
@@ -78,7 +85,8 @@ def _scene(seed):
 
 def test_intercalibrate_unrefined_and_refined_agree_on_noise_free_data():
     _, poses = _scene(1)
-    obs = mc.observe(np.random.default_rng(0), poses, mc.all_pairs(poses), 1e-18, 1e-18)
+    obs = mc.observe(np.random.default_rng(0), poses, mc.all_pairs(poses), var_range_m2=1e-18,
+                     var_bearing_rad2=1e-18)
     obs = [Observation(o.observer_id, o.target_id, 7, o.range_m, o.bearing_rad, VR, VB)
            for o in obs]
     known = {u: PoseEstimate(u, 0, Pose2(*poses[u]), np.diag([1e-4, 1e-4, 1e-5]))
@@ -96,8 +104,9 @@ def test_intercalibrate_monte_carlo_nees():
     k_cov = np.diag([0.01**2, 0.01**2, 0.005**2])
     trials, nees = 400, 0.0
     for _ in range(trials):
-        known = {u: mc.noisy_anchor(rng, u, poses[u], k_cov) for u in (1, 2, 3)}
-        est = intercalibrate(4, mc.observe(rng, poses, pairs, VR, VB), known)
+        known = {u: mc.noisy_anchor(rng, u, poses[u], cov=k_cov) for u in (1, 2, 3)}
+        est = intercalibrate(4, mc.observe(rng, poses, pairs, var_range_m2=VR, var_bearing_rad2=VB),
+                             known)
         e = mc.pose_error(est.pose.as_array(), poses[4])
         nees += e @ np.linalg.solve(est.cov, e)
     lo, hi = chi2.ppf([0.025, 0.975], 3 * trials)
@@ -106,12 +115,14 @@ def test_intercalibrate_monte_carlo_nees():
 
 def test_intercalibrate_errors():
     _, poses = _scene(3)
-    obs = mc.observe(np.random.default_rng(0), poses, [(1, 2), (2, 1)], VR, VB)
+    obs = mc.observe(np.random.default_rng(0), poses, [(1, 2), (2, 1)], var_range_m2=VR,
+                     var_bearing_rad2=VB)
     known = {1: PoseEstimate(1, 0, Pose2(*poses[1]), np.zeros((3, 3)))}
     with pytest.raises(EstimationError):
         intercalibrate(4, obs, known)  # nothing links unit 4 to unit 1
     with pytest.raises(EstimationError):
         intercalibrate(1, obs, known)  # already known
-    only_in = mc.observe(np.random.default_rng(0), poses, [(1, 2)], VR, VB)
+    only_in = mc.observe(np.random.default_rng(0), poses, [(1, 2)], var_range_m2=VR,
+                         var_bearing_rad2=VB)
     with pytest.raises(EstimationError):
         intercalibrate(2, only_in, known, refine=False)  # no mutual pair for eq. 10

@@ -20,7 +20,8 @@ def _swarm(seed, n, side=8.0):
 
 def _exact(poses, pairs):
     # noise-free observations: a tiny variance keeps the weights meaningful
-    obs = mc.observe(np.random.default_rng(0), poses, pairs, 1e-18, 1e-18)
+    obs = mc.observe(np.random.default_rng(0), poses, pairs, var_range_m2=1e-18,
+                     var_bearing_rad2=1e-18)
     return [Observation(o.observer_id, o.target_id, 0, o.range_m, o.bearing_rad, VR, VB)
             for o in obs]
 
@@ -76,7 +77,7 @@ def test_unit_that_observes_nobody_has_unobserved_heading():
 
 def test_dense_and_sparse_solvers_agree():
     rng, poses = _swarm(5, 12)
-    obs = mc.observe(rng, poses, mc.all_pairs(poses), VR, VB)
+    obs = mc.observe(rng, poses, mc.all_pairs(poses), var_range_m2=VR, var_bearing_rad2=VB)
     anchors = {1: PoseEstimate(1, 0, Pose2(*poses[1]), np.diag([1e-4, 1e-4, 1e-5]))}
     a = solve_swarm(obs, anchors, solver="dense")
     b = solve_swarm(obs, anchors, solver="sparse")
@@ -87,7 +88,7 @@ def test_dense_and_sparse_solvers_agree():
 
 def test_solve_options_object_and_keyword_overrides_give_the_same_solve():
     rng, poses = _swarm(5, 6)
-    obs = mc.observe(rng, poses, mc.all_pairs(poses), VR, VB)
+    obs = mc.observe(rng, poses, mc.all_pairs(poses), var_range_m2=VR, var_bearing_rad2=VB)
     opts = SolveOptions(loss="huber", solver="dense", max_iterations=30)
     a = solve_swarm(obs, options=opts)
     b = solve_swarm(obs, loss="huber", solver="dense", max_iterations=30)
@@ -106,7 +107,7 @@ def test_covariance_equals_crlb_at_the_truth():
     pairs = mc.all_pairs(poses)
     anchors = {1: PoseEstimate(1, 0, Pose2(*poses[1]), np.diag([4e-4, 4e-4, 1e-4]))}
     sol = solve_swarm(_exact(poses, pairs), anchors)
-    bound = crlb(poses, pairs, (VR, VB), anchors)
+    bound = crlb(poses, pairs, (VR, VB), anchors=anchors)
     for u in poses:
         np.testing.assert_allclose(sol.covs[u], bound[u], rtol=1e-6, atol=1e-14)
 
@@ -115,13 +116,14 @@ def test_monte_carlo_nees_and_rmse_within_10pct_of_crlb():
     rng, poses = _swarm(7, 6)
     pairs = mc.all_pairs(poses)
     a_cov = np.diag([0.02**2, 0.02**2, 0.01**2])
-    bound = crlb(poses, pairs, (VR, VB), {1: PoseEstimate(1, 0, Pose2(0, 0, 0), a_cov),
-                                          2: PoseEstimate(2, 0, Pose2(0, 0, 0), a_cov)})
+    bound = crlb(poses, pairs, (VR, VB), anchors={1: PoseEstimate(1, 0, Pose2(0, 0, 0), a_cov),
+                                                  2: PoseEstimate(2, 0, Pose2(0, 0, 0), a_cov)})
     trials = 500
     nees, sq, hsq = ({u: 0.0 for u in poses} for _ in range(3))
     for _ in range(trials):
-        anchors = {u: mc.noisy_anchor(rng, u, poses[u], a_cov) for u in (1, 2)}
-        sol = solve_swarm(mc.observe(rng, poses, pairs, VR, VB), anchors)
+        anchors = {u: mc.noisy_anchor(rng, u, poses[u], cov=a_cov) for u in (1, 2)}
+        sol = solve_swarm(mc.observe(rng, poses, pairs, var_range_m2=VR, var_bearing_rad2=VB),
+                          anchors)
         for u, p in poses.items():
             e = mc.pose_error(sol.poses[u], p)
             nees[u] += e @ np.linalg.solve(sol.covs[u], e)
@@ -141,7 +143,7 @@ def test_monte_carlo_nees_and_rmse_within_10pct_of_crlb():
 
 def test_robust_loss_rejects_gross_outliers():
     rng, poses = _swarm(8, 7)
-    obs = mc.observe(rng, poses, mc.all_pairs(poses), VR, VB)
+    obs = mc.observe(rng, poses, mc.all_pairs(poses), var_range_m2=VR, var_bearing_rad2=VB)
     # three barcode mis-reads: the measurement is attributed to the wrong target
     for k in (3, 10, 20):
         o = obs[k]
@@ -163,7 +165,7 @@ def test_robust_loss_rejects_gross_outliers():
 
 def test_initial_guess_is_used_and_converges():
     rng, poses = _swarm(9, 5)
-    obs = mc.observe(rng, poses, mc.all_pairs(poses), VR, VB)
+    obs = mc.observe(rng, poses, mc.all_pairs(poses), var_range_m2=VR, var_bearing_rad2=VB)
     anchors = {1: _fixed(1, poses[1])}
     ref = solve_swarm(obs, anchors)
     guess = {u: Pose2(p[0] + 0.3, p[1] - 0.2, p[2] + 0.2) for u, p in poses.items() if u != 1}
@@ -243,7 +245,7 @@ def test_moving_anchors_through_anchor_at():
         now = {u: (at(u, [t_us])[0] if u in vel else p) for u, p in poses.items()}
         obs += [Observation(o.observer_id, o.target_id, t_us, o.range_m, o.bearing_rad, VR, VB)
                 for o in mc.observe(np.random.default_rng(0), now, mc.all_pairs(poses),
-                                    1e-18, 1e-18)]
+                                    var_range_m2=1e-18, var_bearing_rad2=1e-18)]
     anchors = {u: _fixed(u, at(u, [500_000])[0]) for u in vel}
     sol = solve_swarm(obs, anchors, anchor_mode="fixed", anchor_at=at)
     for u in (3, 4):
@@ -257,13 +259,14 @@ def test_moving_anchors_through_anchor_at():
 
 
 def test_crlb_single_observation_equals_eq7():
-    from colloc.fusion.gaussian import polar_to_position
+    from colloc.fusion.gaussian import ObserverPose, polar_to_position
 
     poses = {1: np.array([1.0, 2.0, 0.4]), 2: np.array([4.0, 6.0, -1.0])}
-    bound = crlb(poses, [(1, 2)], (VR, VB), {1: _fixed(1, poses[1])})
+    bound = crlb(poses, [(1, 2)], (VR, VB), anchors={1: _fixed(1, poses[1])})
     d = poses[2][:2] - poses[1][:2]
-    _, cov = polar_to_position(np.hypot(*d), np.arctan2(d[1], d[0]) - 0.4, VR, VB,
-                               poses[1][:2], 0.4)
+    _, cov = polar_to_position(np.hypot(*d), np.arctan2(d[1], d[0]) - 0.4, var_range_m2=VR,
+                               var_bearing_rad2=VB,
+                               observer=ObserverPose(poses[1][:2], 0.4))
     np.testing.assert_allclose(bound[2][:2, :2], cov, rtol=1e-9)
     assert bound[2][2, 2] == UNOBSERVED_HEADING_VAR_RAD2
     np.testing.assert_allclose(bound[1], 0.0)

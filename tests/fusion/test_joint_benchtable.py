@@ -23,7 +23,7 @@ def test_paper_estimates_cover_every_unknown_unit():
     p = mc.random_poses(rng, 4, min_sep_m=1.0)
     poses = {k + 1: p[k] for k in range(4)}
     anchors = {u: PoseEstimate(u, 0, Pose2(*poses[u]), np.zeros((3, 3))) for u in (1, 2)}
-    obs = mc.observe(rng, poses, mc.all_pairs(poses), 1e-6, 1e-8)
+    obs = mc.observe(rng, poses, mc.all_pairs(poses), var_range_m2=1e-6, var_bearing_rad2=1e-8)
     est = benchtable.paper_estimates(obs, anchors, [3, 4])
     for u in (3, 4):
         xy, cov, phi = est[u]

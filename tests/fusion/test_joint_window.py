@@ -25,7 +25,8 @@ def test_stream_solves_and_warm_starts():
     assert win.solve() is None
     iters = []
     for f in range(4):
-        for o in mc.observe(rng, poses, mc.all_pairs(poses), VR, VB, f * 400_000):
+        for o in mc.observe(rng, poses, mc.all_pairs(poses), var_range_m2=VR, var_bearing_rad2=VB,
+                            t_capture_us=f * 400_000):
             assert win.add(o)
         sol = win.solve()
         iters.append(sol.iterations)
@@ -38,8 +39,10 @@ def test_stream_solves_and_warm_starts():
 def test_window_drops_old_observations():
     rng, poses, anchors = _setup(2)
     win = SwarmWindow(0.5, anchors)
-    early = mc.observe(rng, poses, [(1, 2), (2, 1)], VR, VB, 0)
-    late = mc.observe(rng, poses, mc.all_pairs(poses), VR, VB, 2_000_000)
+    early = mc.observe(rng, poses, [(1, 2), (2, 1)], var_range_m2=VR, var_bearing_rad2=VB,
+                       t_capture_us=0)
+    late = mc.observe(rng, poses, mc.all_pairs(poses), var_range_m2=VR, var_bearing_rad2=VB,
+                      t_capture_us=2_000_000)
     for o in early + late:
         win.add(o)
     assert not win.add(early[0])  # now older than the window

@@ -420,12 +420,14 @@ def test_landmark_sightings_place_a_robot_nobody_sees():
         lm_obs.append(evaluate.Observation(
             1, lid, tk, float(np.hypot(dx, dy) + rng.normal(0, sr)),
             float(wrap_angle(np.arctan2(dy, dx) - pose[2] + rng.normal(0, sb))), sr**2, sb**2))
-    with_lm, _ = evaluate.run_engine(ds, [], {2}, [1], "cv", 2.0, lm_obs)
+    cv = evaluate.EvalOptions(motion="cv", hz=2.0)
+    with_lm, _ = evaluate.run_engine(ds, [], anchors={2}, estimated=[1], o=cv,
+                                     landmark_obs=lm_obs)
     grid, xy, _, valid, _ = with_lm[1]
     assert valid[grid >= 5_000_000].all()
     err = np.hypot(*(xy[valid] - pose[:2]).T)
     assert np.median(err) < 0.04 and err.max() < 0.1  # 2 cm / 10 mrad at 2-3 m, a CV filter
-    without, _ = evaluate.run_engine(ds, [], {2}, [1], "cv", 2.0, ())
+    without, _ = evaluate.run_engine(ds, [], anchors={2}, estimated=[1], o=cv)
     assert not without[1][3].any()
 
 

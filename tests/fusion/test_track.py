@@ -60,7 +60,7 @@ def test_predict_odometry_matches_numeric_jacobian():
     s0 = [1.0, -2.0, 0.7, 0.0, 0.0]
     d = (0.3, 0.05, 0.2)
     v_end, qxy, qphi, qv = 0.25, 1e-3, 2e-4, 1e-3
-    s, P = tk.predict_odometry(list(s0), _as_lists(P0), *d, v_end, qxy, qphi, qv)
+    s, P = tk.predict_odometry(list(s0), _as_lists(P0), d, v_end, (qxy, qphi, qv))
     # numeric Jacobian of (x, y, phi, vx, vy) over the state
     def f(st):
         xyphi = _motion(st[:3], d)
@@ -85,7 +85,8 @@ def test_unknown_heading_grows_with_the_blind_path_not_as_a_walk():
     s = [0.0] * 5
     blind = 0.0
     for _ in range(10):  # ten 0.1 m steps of unknown direction: bound 1 m, variance 1 m^2
-        tk.predict_odometry(s, P, 0.1, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, False, blind)
+        tk.predict_odometry(s, P, (0.1, 0.0, 0.0), 0.1, (0.0, 0.0, 0.0), heading_known=False,
+                            blind_path_m=blind)
         blind += 0.1
     assert P[0][0] == pytest.approx(1.0)
     assert P[1][1] == pytest.approx(1.0)
@@ -101,7 +102,7 @@ def test_update_rb_matches_kalman_formula():
     R = np.array([[0.02, 0.003], [0.003, 0.01]])
     nu = np.array([0.05, -0.02])
     s, P = list(s0), _as_lists(P0)
-    d2 = tk.update_rb(s, P, nu[0], nu[1], H3.tolist(), R[0, 0], R[0, 1], R[1, 1], 1e9)
+    d2 = tk.update_rb(s, P, (nu[0], nu[1]), H3.tolist(), (R[0, 0], R[0, 1], R[1, 1]), 1e9)
     S = H @ P0 @ H.T + R
     K = P0 @ H.T @ np.linalg.inv(S)
     expect_s = s0 + K @ nu
@@ -115,7 +116,7 @@ def test_update_rb_gated_leaves_state_alone():
     P0 = _as_lists(np.eye(5) * 0.01)
     s0 = [1.0, 2.0, 0.0, 0.0, 0.0]
     s, P = list(s0), [list(r) for r in P0]
-    d2 = tk.update_rb(s, P, 5.0, 0.0, ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)), 0.01, 0.0, 0.01,
+    d2 = tk.update_rb(s, P, (5.0, 0.0), ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)), (0.01, 0.0, 0.01),
                       tk.CHI2_2DOF_999)
     assert d2 > tk.CHI2_2DOF_999
     assert s == s0 and P == P0
@@ -132,13 +133,13 @@ def _fuse_xy(trk, t_us, x, y, var_r=1e-3, var_b=1e-4):
     r, direction, _, h_tgt = tk.rb_jacobian(0.0, 0.0, trk.s[0], trk.s[1])
     h = ((h_tgt[0][0], h_tgt[0][1], 0.0), (h_tgt[1][0], h_tgt[1][1], 0.0))
     var_fix = var_r + rng * rng * var_b
-    return trk.fuse(t_us, rng - r, tk.wrap(brg - direction), h, var_r, 0.0, var_b,
+    return trk.fuse(t_us, (rng - r, tk.wrap(brg - direction)), h, (var_r, 0.0, var_b),
                     fix=(x, y, var_fix))
 
 
 def test_outliers_are_gated_and_counted():
     trk = tk.Track()
-    trk.initialise(0, 3.0, 1.0, ((1e-3, 0.0), (0.0, 1e-3)))
+    trk.initialise(0, 3.0, 1.0, cov_xy=((1e-3, 0.0), (0.0, 1e-3)))
     for k in range(1, 20):
         assert _fuse_xy(trk, k * 100_000, 3.0, 1.0)
     assert trk.gated == 0
@@ -152,7 +153,7 @@ def test_outliers_are_gated_and_counted():
 
 def test_jump_reinitialises_and_bumps_reset_counter():
     trk = tk.Track(jump_count=4)
-    trk.initialise(0, 3.0, 1.0, ((1e-3, 0.0), (0.0, 1e-3)))
+    trk.initialise(0, 3.0, 1.0, cov_xy=((1e-3, 0.0), (0.0, 1e-3)))
     for k in range(1, 20):
         _fuse_xy(trk, k * 100_000, 3.0, 1.0)
     # the unit was picked up and put down 3 m away: consistent fixes that the gate refuses
@@ -165,7 +166,7 @@ def test_jump_reinitialises_and_bumps_reset_counter():
 
 def test_inconsistent_outliers_do_not_reset():
     trk = tk.Track(jump_count=3)
-    trk.initialise(0, 3.0, 1.0, ((1e-3, 0.0), (0.0, 1e-3)))
+    trk.initialise(0, 3.0, 1.0, cov_xy=((1e-3, 0.0), (0.0, 1e-3)))
     for k in range(1, 10):
         _fuse_xy(trk, k * 100_000, 3.0, 1.0)
     for k, (x, y) in enumerate([(6.0, 1.0), (3.0, 5.0), (0.5, -2.0), (7.0, 7.0)]):
@@ -175,7 +176,7 @@ def test_inconsistent_outliers_do_not_reset():
 
 def test_unconfirmed_start_is_replaced_by_the_next_fix():
     trk = tk.Track()
-    trk.initialise(0, 9.0, 9.0, ((1e-3, 0.0), (0.0, 1e-3)))  # started on a mis-read
+    trk.initialise(0, 9.0, 9.0, cov_xy=((1e-3, 0.0), (0.0, 1e-3)))  # started on a mis-read
     assert not _fuse_xy(trk, 100_000, 3.0, 1.0)
     assert trk.reset_counter == 1 and trk.confirmed == 0
     assert math.hypot(trk.s[0] - 3.0, trk.s[1] - 1.0) < 1e-9
@@ -184,14 +185,14 @@ def test_unconfirmed_start_is_replaced_by_the_next_fix():
 
 def test_lost_after_loss_time():
     trk = tk.Track(loss_s=2.0)
-    trk.initialise(0, 1.0, 1.0, ((1e-3, 0.0), (0.0, 1e-3)))
+    trk.initialise(0, 1.0, 1.0, cov_xy=((1e-3, 0.0), (0.0, 1e-3)))
     assert not trk.lost(1_900_000)
     assert trk.lost(2_100_000)
 
 
 def test_predicted_does_not_change_the_filter():
     trk = tk.Track()
-    trk.initialise(0, 1.0, 1.0, ((1e-3, 0.0), (0.0, 1e-3)))
+    trk.initialise(0, 1.0, 1.0, cov_xy=((1e-3, 0.0), (0.0, 1e-3)))
     trk.s[3] = 0.5
     s, P = trk.predicted(2_000_000)
     assert s[0] == pytest.approx(2.0)
@@ -249,13 +250,13 @@ def test_nees_in_95_percent_band_cv():
                 vp = rng_m**2 * var_b
                 cov = ((var_r * c * c + vp * s * s, (var_r - vp) * c * s),
                        ((var_r - vp) * c * s, var_r * s * s + vp * c * c))
-                trk.initialise(t_us, ox + rng_m * c, oy + rng_m * s, cov)
+                trk.initialise(t_us, ox + rng_m * c, oy + rng_m * s, cov_xy=cov)
             else:
                 trk.advance(t_us)
                 r, direction, _, h_tgt = tk.rb_jacobian(ox, oy, trk.s[0], trk.s[1])
                 h = ((h_tgt[0][0], h_tgt[0][1], 0.0), (h_tgt[1][0], h_tgt[1][1], 0.0))
-                trk.fuse(t_us, rng_m - r, tk.wrap(brg - (direction - ophi)), h, var_r, 0.0,
-                         var_b)
+                trk.fuse(t_us, (rng_m - r, tk.wrap(brg - (direction - ophi))), h,
+                         (var_r, 0.0, var_b))
             e = np.array([trk.s[0] - truth[k, 0], trk.s[1] - truth[k, 1]])
             P = np.array([trk.P[0][:2], trk.P[1][:2]])
             nees[m, k] = e @ np.linalg.solve(P, e)
@@ -270,13 +271,14 @@ def test_covariance_intersection_never_makes_the_heading_less_known_than_unknown
     # CI fuses P / w: whatever the measurement does not see (here the heading: a position fix)
     # is inflated by 1 / w each time; repeated, it must stop at "unknown", finite
     trk = tk.Track()
-    trk.initialise(0, 3.0, 1.0, ((1e-2, 0.0), (0.0, 1e-2)), phi=0.3, var_phi=0.5)
+    trk.initialise(0, 3.0, 1.0, cov_xy=((1e-2, 0.0), (0.0, 1e-2)), phi=0.3, var_phi=0.5)
     for k in range(1, 200):
         trk.advance(k * 10_000)
         r, direction, _, h_tgt = tk.rb_jacobian(0.0, 0.0, trk.s[0], trk.s[1])
         h = ((h_tgt[0][0], h_tgt[0][1], 0.0), (h_tgt[1][0], h_tgt[1][1], 0.0))
-        assert trk.fuse(k * 10_000, math.hypot(3.0, 1.0) - r,
-                        tk.wrap(math.atan2(1.0, 3.0) - direction), h, 1e-3, 0.0, 1e-4, ci=True)
+        assert trk.fuse(k * 10_000, (math.hypot(3.0, 1.0) - r,
+                                     tk.wrap(math.atan2(1.0, 3.0) - direction)), h,
+                        (1e-3, 0.0, 1e-4), ci=True)
         assert trk.P[2][2] <= tk.HEADING_UNKNOWN_VAR
     P = np.array(trk.P)
     assert np.all(np.isfinite(P)) and np.all(np.linalg.eigvalsh(P) > -1e-12)

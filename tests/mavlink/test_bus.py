@@ -8,10 +8,16 @@ import time
 import pytest
 
 from colloc.base.errors import ConfigError, PacketError
-from colloc.base.types import Observation
+from colloc.base.types import Observation, TrackState
 from colloc.mavlink import codec
 from colloc.mavlink.signing import SignatureVerifier, Verdict, signing_timestamp
-from colloc.transport.bus import ObservationListener, ObservationPublisher, parse_endpoint
+from colloc.transport.bus import (
+    ListenerConfig,
+    ObservationListener,
+    ObservationPublisher,
+    UnitStatus,
+    parse_endpoint,
+)
 
 
 def obs(i: int = 0, observer: int = 3, target: int = 4) -> Observation:
@@ -134,7 +140,7 @@ def test_observer_must_match_system_id(listener, key):
 
 
 def test_flood_of_forgeries_does_not_block_later_valid_frames(key, other_key):
-    lst = ObservationListener("udpin:127.0.0.1:0", key, max_datagrams=256)
+    lst = ObservationListener("udpin:127.0.0.1:0", key, ListenerConfig(max_datagrams=256))
     try:
         forged = ObservationPublisher([f"udpout:127.0.0.1:{lst.port}"], other_key, 3)
         good = ObservationPublisher([f"udpout:127.0.0.1:{lst.port}"], key, 3)
@@ -154,14 +160,46 @@ def test_flood_of_forgeries_does_not_block_later_valid_frames(key, other_key):
 
 def test_status_messages_are_collected_not_returned(listener, key):
     with publisher(listener, key) as pub:
-        pub.send_status(frames=10, observations=4, lidar_faults=2, state=2, targets_tracked=1,
-                        frame_rate_hz=29.5)
+        pub.send_status(UnitStatus(frames=10, observations=4, lidar_faults=2,
+                                   state=TrackState.TRACK, targets_tracked=1, frame_rate_hz=29.5))
         end = time.monotonic() + 2
         while not listener.messages and time.monotonic() < end:
             assert listener.poll(0.05) == []
     (msg,) = listener.messages
     assert (msg.unit_id, msg.frames, msg.lidar_faults, msg.state) == (3, 10, 2, 2)
     assert msg.frame_rate_hz == pytest.approx(29.5)
+    status = UnitStatus.from_message(msg)
+    assert status.state is TrackState.TRACK and status.unit_id == 3 and status.frames == 10
+
+
+def test_a_unit_status_with_an_unknown_state_is_a_counted_drop(listener, key):
+    with publisher(listener, key) as pub:
+        mav = pub.mav
+        bad = mav.colloc_unit_status_encode(1, 0, 0, 0, 0, 0, 0, 0.0, 0.0, 3, 7, 0)
+        pub.send_message(bad)  # state 7: no COLLOC_TRACK_STATE
+        pub.send_status(UnitStatus(state=TrackState.FAULT))
+        end = time.monotonic() + 2
+        while not listener.messages and time.monotonic() < end:
+            listener.poll(0.05)
+    assert [m.state for m in listener.messages] == [int(TrackState.FAULT)]
+    assert listener.counters["bad_state"] == 1 and listener.counters["other"] == 1
+
+
+def test_unit_status_takes_only_track_states_and_saturates_its_counters():
+    assert UnitStatus(state=2).state is TrackState.TRACK
+    with pytest.raises(PacketError, match="COLLOC_TRACK_STATE"):
+        UnitStatus(state=5)
+    with pytest.raises(PacketError, match="COLLOC_TRACK_STATE"):
+        UnitStatus(state=1.0)
+    assert UnitStatus(frames=2**40).counters()[0] == 2**32 - 1
+
+
+def test_listener_config_refuses_nonsense():
+    with pytest.raises(ConfigError, match="max_datagrams"):
+        ListenerConfig(max_datagrams=0)
+    with pytest.raises(ConfigError, match="capture_window_s"):
+        ListenerConfig(capture_window_s=(10.0,))
+    assert ListenerConfig(accept_types={1, 2}).accept_types == frozenset({1, 2})
 
 
 def test_unsigned_mode_accepts_unsigned_frames():

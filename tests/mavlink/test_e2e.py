@@ -32,7 +32,8 @@ def test_ned_positions_match_simulated_truth(key):
     anchors = {}
     for uid in ANCHORS:
         p = world.pose(uid, 0.0)
-        anchors[uid] = swarm.anchor_estimate(uid, p.x_m, p.y_m, p.phi_rad, 0.005, 0.002)
+        anchors[uid] = swarm.anchor_estimate(uid, p.x_m, p.y_m, phi_rad=p.phi_rad, sigma_xy_m=0.005,
+                                             sigma_phi_rad=0.002)
     cfg = swarm.SwarmConfig(
         units=[swarm.UnitOut(ROBOT, autopilot=f"udpout:127.0.0.1:{ap_port}", rate_hz=30.0,
                             sign_autopilot=True)],
@@ -71,7 +72,7 @@ def test_ned_positions_match_simulated_truth(key):
     errs = []
     for m in good:
         truth = world.pose(ROBOT, (m.time_usec - t0_us) * 1e-6)
-        n, e, d, yaw = enu_to_ned(truth.x_m, truth.y_m, 0.0, truth.phi_rad)
+        n, e, d, yaw = enu_to_ned(truth.x_m, truth.y_m, 0.0, phi_rad=truth.phi_rad)
         errs.append(math.hypot(m.x - n, m.y - e))
         assert m.z == pytest.approx(d)
         assert m.get_signed()

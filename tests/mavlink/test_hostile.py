@@ -22,7 +22,7 @@ from colloc.hub.node import Hub
 from colloc.mavlink import codec, dialect
 from colloc.mavlink.signing import setup_signing
 from colloc.transport.bus import ObservationListener, ObservationPublisher, pack
-from colloc.transport.pose_out import PoseStreamer
+from colloc.transport.pose_out import PoseOutConfig, PoseStreamer
 
 CONFIG = """
 [swarm]
@@ -168,7 +168,8 @@ def test_signed_bad_values_never_crash_the_hub_nor_reach_fusion(tmp_path, key):
 
 def test_engine_entry_refuses_zero_and_huge_ranges():
     """The engine is also fed directly (units' local fusion, replay): its own entry check."""
-    anchors = {1: swarm.anchor_estimate(1, 1.0, 1.0, 0.0, 0.01, 0.005)}
+    anchors = {1: swarm.anchor_estimate(1, 1.0, 1.0, phi_rad=0.0, sigma_xy_m=0.01,
+                                        sigma_phi_rad=0.005)}
     eng = FusionEngine([1, 2], anchors)
     t = 1_000_000
     for i in range(10):
@@ -256,8 +257,9 @@ def test_pose_streamer_withholds_a_non_finite_pose(pose, udp_port):
         calls.append(t_us)
         return bad if len(calls) == 2 else good
 
-    streamer = PoseStreamer(f"udpout:127.0.0.1:{udp_port}", 2, rate_hz=100.0,
-                            messages=("odometry", "vision_position_estimate"), source=source)
+    both = ("odometry", "vision_position_estimate")
+    streamer = PoseStreamer(f"udpout:127.0.0.1:{udp_port}", 2,
+                            PoseOutConfig(rate_hz=100.0, messages=both), source=source)
     try:
         t = 0.0
         for _ in range(3):
@@ -280,7 +282,7 @@ def test_pose_streamer_withholds_a_non_finite_pose(pose, udp_port):
 def test_nan_mount_offset_given_in_code_is_withheld_not_sent():
     """A caller bypassing swarm.toml (the check there is the first line) still sends no NaN."""
     sink = _Sink()
-    streamer = PoseStreamer("", 2, mount_offset_m=(math.nan, 0.0, 0.0), link=sink,
+    streamer = PoseStreamer("", 2, PoseOutConfig(mount_offset_m=(math.nan, 0.0, 0.0)), link=sink,
                             source=lambda t_us: PoseEstimate(2, t_us, Pose2(1.0, 2.0, 0.1),
                                                              np.diag([1e-4, 1e-4, 1e-4])))
     streamer.run_pending(0.0)

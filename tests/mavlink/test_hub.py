@@ -14,12 +14,12 @@ from mavhelpers import StandInEngine, free_udp_port
 
 from colloc.apps.hub import main as hub_main
 from colloc.base.errors import ConfigError
-from colloc.base.types import Observation
+from colloc.base.types import Observation, TrackState
 from colloc.hub import replay, swarm
 from colloc.hub.node import Hub
 from colloc.mavlink import codec
 from colloc.mavlink.tlog import read_tlog
-from colloc.transport.bus import ObservationListener, ObservationPublisher
+from colloc.transport.bus import ObservationListener, ObservationPublisher, UnitStatus
 
 CONFIG = """
 [swarm]
@@ -105,7 +105,7 @@ def test_hub_fuses_streams_logs_and_replays_bit_for_bit(setup, key):
     pub = ObservationPublisher([f"udpout:127.0.0.1:{ports['listen']}"], key, system_id=1)
     forger = ObservationPublisher([f"udpout:127.0.0.1:{ports['listen']}"], None, system_id=1)
     forger.send(Observation(1, 2, 1, 1.0, 0.0, 1e-4, 1e-5))  # unsigned: counted, never fused
-    pub.send_status(state=2, frame_rate_hz=29.0, lidar_faults=3)
+    pub.send_status(UnitStatus(state=TrackState.TRACK, frame_rate_hz=29.0, lidar_faults=3))
     try:
         msgs = run_hub(hub, pub, autopilot, 1.0)
     finally:
@@ -127,6 +127,7 @@ def test_hub_fuses_streams_logs_and_replays_bit_for_bit(setup, key):
     assert "unit   2" in text and "last fix" in text and "sigma" in text and "unsigned 1" in text
     assert "\x1b[" not in text  # not a tty: plain lines
     assert "[track 29.0 fps faults lidar 3" in text  # the unit's own COLLOC_UNIT_STATUS
+    assert hub.unit_status[1].state is TrackState.TRACK
     assert "pose out" in text
 
     # the tlog: observations in, poses out, fused-pose records; pymavlink-format records
@@ -244,3 +245,9 @@ def test_colloc_cli_dispatches_replay(setup, key, capsys):
     assert colloc_main(["replay", str(tmp / "hub.tlog"), "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["outputs"] == 1 and result["identical"]
+
+
+def test_state_names_come_from_the_track_state_enum():
+    from colloc.hub.node import state_name
+
+    assert [state_name(s) for s in TrackState] == ["idle", "search", "track", "lost", "FAULT"]

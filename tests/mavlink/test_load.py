@@ -15,7 +15,7 @@ from colloc.base.types import Observation
 from colloc.hub.node import _Rate
 from colloc.mavlink import codec
 from colloc.mavlink.signing import signing_timestamp
-from colloc.transport.bus import ObservationListener, ObservationPublisher
+from colloc.transport.bus import ListenerConfig, ObservationListener, ObservationPublisher
 
 
 def now_us() -> int:
@@ -25,7 +25,7 @@ def now_us() -> int:
 @pytest.mark.skipif(not os.path.exists("/proc/net/udp"), reason="kernel drop count needs Linux")
 def test_kernel_drops_are_reported(key):
     """Past the receive buffer the kernel drops datagrams; the listener says how many."""
-    lst = ObservationListener("udpin:127.0.0.1:0", key, rcvbuf_bytes=4096)
+    lst = ObservationListener("udpin:127.0.0.1:0", key, ListenerConfig(rcvbuf_bytes=4096))
     pub = ObservationPublisher([f"udpout:127.0.0.1:{lst.port}"], key, system_id=1)
     try:
         assert lst.kernel_drops() == 0
@@ -91,7 +91,8 @@ def test_far_future_fake_signed_frames_cost_no_hmac(key, monkeypatch):
     monkeypatch.setattr(signing.hashlib, "sha256", lambda b: calls.append(1) or real(b))
     mav = signed_mav(bytes(32))
     mav.signing.timestamp = signing_timestamp() + 10**10
-    lst = ObservationListener("udpin:127.0.0.1:0", key, future_tolerance_s=5.0)  # as the hub
+    lst = ObservationListener("udpin:127.0.0.1:0", key,
+                              ListenerConfig(future_tolerance_s=5.0))  # as the hub
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         for _ in range(50):
@@ -119,7 +120,8 @@ def test_rate_window_stays_bounded_without_status_lines():
 
 
 def test_receive_buffer_is_sized_and_reported():
-    lst = ObservationListener(f"udpin:127.0.0.1:{free_udp_port()}", None, rcvbuf_bytes=1 << 20)
+    lst = ObservationListener(f"udpin:127.0.0.1:{free_udp_port()}", None,
+                              ListenerConfig(rcvbuf_bytes=1 << 20))
     try:
         assert lst.rcvbuf_bytes >= 200_000  # granted (Linux reports twice what it keeps)
     finally:

@@ -16,7 +16,7 @@ import pytest
 from colloc.base.types import Observation, Pose2, PoseEstimate
 from colloc.mavlink import dialect
 from colloc.transport.bus import ObservationListener, ObservationPublisher
-from colloc.transport.pose_out import PoseStreamer
+from colloc.transport.pose_out import PoseOutConfig, PoseStreamer
 
 MAVPROXY = os.environ.get("COLLOC_MAVPROXY")
 pytestmark = pytest.mark.skipif(not MAVPROXY, reason="set COLLOC_MAVPROXY=<path to mavproxy.py>")
@@ -41,7 +41,7 @@ def test_mavproxy_routes_signed_observations_and_writes_a_readable_tlog(tmp_path
     )
     listener = ObservationListener(f"udpin:127.0.0.1:{p_out}", key)
     pub = ObservationPublisher([f"udpout:127.0.0.1:{p_in}"], key, system_id=3)
-    pose = PoseStreamer(f"udpout:127.0.0.1:{p_in}", 3, key=key, rate_hz=30.0,
+    pose = PoseStreamer(f"udpout:127.0.0.1:{p_in}", 3, PoseOutConfig(rate_hz=30.0), key=key,
                         source=lambda t: PoseEstimate(3, t, Pose2(1.0, 2.0, 0.3),
                                                       np.eye(3) * 0.01))
     sent, got = [], []

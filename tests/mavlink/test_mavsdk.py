@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from colloc.base.types import Pose2, PoseEstimate
-from colloc.transport.pose_out import PoseStreamer
+from colloc.transport.pose_out import PoseOutConfig, PoseStreamer
 
 mavsdk = pytest.importorskip("mavsdk")
 
@@ -35,8 +35,9 @@ def test_mavsdk_reads_odometry_position_quaternion_and_covariance(udp_port):
         m.add_any_connection(f"udpin://0.0.0.0:{udp_port}")
         # unit 7 in the default LOCAL_NED frame, unit 8 in VISION_NED
         for uid, frame in ((7, "local_ned"), (8, "vision_ned")):
-            s = PoseStreamer(f"udpout:127.0.0.1:{udp_port}", uid, rate_hz=30.0, frame=frame,
-                             z_m=0.4, source=lambda t, u=uid: PoseEstimate(u, t, truth[u], cov))
+            s = PoseStreamer(f"udpout:127.0.0.1:{udp_port}", uid,
+                             PoseOutConfig(rate_hz=30.0, frame=frame, z_m=0.4),
+                             source=lambda t, u=uid: PoseEstimate(u, t, truth[u], cov))
             s.start()
             streamers.append(s)
         assert _wait(lambda: len(m.get_systems()) == 2, 5.0), "MAVSDK discovered no stream"

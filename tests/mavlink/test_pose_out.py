@@ -13,7 +13,9 @@ from pymavlink import mavutil
 from colloc.base.errors import ConfigError
 from colloc.base.types import Pose2, PoseEstimate
 from colloc.transport import pose_out
-from colloc.transport.pose_out import PoseStreamer, enu_to_ned
+from colloc.transport.pose_out import PoseOutConfig, PoseStreamer, enu_to_ned
+
+BOTH = ("odometry", "vision_position_estimate")
 
 
 class ListLink:
@@ -45,7 +47,7 @@ def est(x=1.0, y=2.0, phi=0.3, t_us=1_000_000, cov=None, valid=True, reset=0, ve
      (3 * math.pi / 4, -math.pi / 4), (-3 * math.pi / 4, -3 * math.pi / 4)],
 )
 def test_enu_to_ned_heading(phi, yaw):
-    n, e, d, y = enu_to_ned(3.0, 4.0, 0.5, phi)
+    n, e, d, y = enu_to_ned(3.0, 4.0, 0.5, phi_rad=phi)
     assert (n, e, d) == (4.0, 3.0, -0.5)
     assert -math.pi < y <= math.pi
     assert math.isclose(math.remainder(y - yaw, 2 * math.pi), 0.0, abs_tol=1e-12)
@@ -53,9 +55,9 @@ def test_enu_to_ned_heading(phi, yaw):
 
 def test_enu_to_ned_facing_east_is_yaw_90_deg_clockwise_from_north():
     # phi = 0 faces +x = east; NED yaw is clockwise from north: +90 deg
-    assert enu_to_ned(0, 0, 0, 0.0)[3] == pytest.approx(math.pi / 2)
+    assert enu_to_ned(0, 0, 0, phi_rad=0.0)[3] == pytest.approx(math.pi / 2)
     # facing north-west (phi = 135 deg) is yaw -45 deg
-    assert enu_to_ned(0, 0, 0, 3 * math.pi / 4)[3] == pytest.approx(-math.pi / 4)
+    assert enu_to_ned(0, 0, 0, phi_rad=3 * math.pi / 4)[3] == pytest.approx(-math.pi / 4)
 
 
 def test_covariance_is_permuted_and_heading_sign_flipped():
@@ -69,7 +71,7 @@ def test_covariance_is_permuted_and_heading_sign_flipped():
 
 def test_odometry_fields_position_quaternion_and_21_float_covariance():
     link = ListLink()
-    s = PoseStreamer("", 2, link=link, z_m=0.2, messages=("odometry", "vision_position_estimate"))
+    s = PoseStreamer("", 2, PoseOutConfig(z_m=0.2, messages=BOTH), link=link)
     msgs = s.build_messages(est())
     odo, vpe = msgs
     assert odo.get_type() == "ODOMETRY" and vpe.get_type() == "VISION_POSITION_ESTIMATE"
@@ -101,7 +103,7 @@ def test_unknown_covariance_is_nan_in_first_element_only():
 
 
 def test_mount_offset_moves_the_reported_point_back_along_the_heading():
-    s = PoseStreamer("", 2, link=ListLink(), mount_offset_m=(0.5, 0.0, 0.3))
+    s = PoseStreamer("", 2, PoseOutConfig(mount_offset_m=(0.5, 0.0, 0.3)), link=ListLink())
     # sensor at (1, 2) facing north (phi = 90 deg); robot centre is 0.5 m south of it
     (odo,) = s.build_messages(est(x=1.0, y=2.0, phi=math.pi / 2))
     assert odo.x == pytest.approx(1.5) and odo.y == pytest.approx(1.0)
@@ -111,7 +113,8 @@ def test_mount_offset_moves_the_reported_point_back_along_the_heading():
 
 def test_mount_yaw_turns_the_sensor_heading_into_the_robot_heading():
     # the sensor's zero direction points 0.4 rad left of the robot's forward axis
-    s = PoseStreamer("", 2, link=ListLink(), mount_offset_m=(0.5, 0.0, 0.3), mount_yaw_rad=0.4)
+    s = PoseStreamer("", 2, PoseOutConfig(mount_offset_m=(0.5, 0.0, 0.3), mount_yaw_rad=0.4),
+                     link=ListLink())
     (odo,) = s.build_messages(est(x=1.0, y=2.0, phi=math.pi / 2 + 0.4))
     w, qx, qy, qz = odo.q
     yaw_ned = math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
@@ -119,18 +122,18 @@ def test_mount_yaw_turns_the_sensor_heading_into_the_robot_heading():
     # the lever arm is along the robot's forward axis, not the sensor's zero direction
     assert odo.x == pytest.approx(1.5) and odo.y == pytest.approx(1.0)
     with pytest.raises(ConfigError, match="mount_yaw_rad"):
-        PoseStreamer("", 2, link=ListLink(), mount_yaw_rad=math.nan)
+        PoseStreamer("", 2, PoseOutConfig(mount_yaw_rad=math.nan), link=ListLink())
 
 
 def test_quality_minus_one_when_lost_and_no_vision_estimate():
-    s = PoseStreamer("", 2, link=ListLink(), messages=("odometry", "vision_position_estimate"))
+    s = PoseStreamer("", 2, PoseOutConfig(messages=BOTH), link=ListLink())
     msgs = s.build_messages(est(valid=False))
     assert [m.get_type() for m in msgs] == ["ODOMETRY"]
     assert msgs[0].quality == -1
 
 
 def test_reset_counter_bumps_on_jumps_and_follows_the_engine():
-    s = PoseStreamer("", 2, link=ListLink(), jump_m=0.5)
+    s = PoseStreamer("", 2, PoseOutConfig(jump_m=0.5), link=ListLink())
     r0 = s.build_messages(est(x=1.0))[0].reset_counter
     r1 = s.build_messages(est(x=1.1))[0].reset_counter
     r2 = s.build_messages(est(x=3.0))[0].reset_counter  # 1.9 m jump
@@ -140,7 +143,7 @@ def test_reset_counter_bumps_on_jumps_and_follows_the_engine():
 
 def test_deadline_schedule_has_no_drift_and_heartbeat_is_1hz():
     link = ListLink()
-    s = PoseStreamer("", 2, link=link, rate_hz=30.0, source=lambda t: est(t_us=t),
+    s = PoseStreamer("", 2, PoseOutConfig(rate_hz=30.0), link=link, source=lambda t: est(t_us=t),
                      clock_us=lambda: 5)
     t0 = 100.0
     now, sends = t0, 0
@@ -155,7 +158,8 @@ def test_deadline_schedule_has_no_drift_and_heartbeat_is_1hz():
 
 
 def test_late_wakeup_skips_missed_deadlines_instead_of_bursting():
-    s = PoseStreamer("", 2, link=ListLink(), rate_hz=10.0, source=lambda t: est(t_us=t))
+    s = PoseStreamer("", 2, PoseOutConfig(rate_hz=10.0), link=ListLink(),
+                     source=lambda t: est(t_us=t))
     assert s.run_pending(0.0) == 1
     assert s.run_pending(1.0) == 1  # a second late: one send, nine deadlines counted missed
     assert s.missed_deadlines == 9
@@ -185,7 +189,7 @@ def test_update_extrapolates_between_fixes_at_constant_velocity():
                                 {"frame": "enu"}, {"mount_offset_m": (1, 2)}])
 def test_bad_configuration_raises(kw):
     with pytest.raises(ConfigError):
-        PoseStreamer("", 2, link=ListLink(), **kw)
+        PoseStreamer("", 2, PoseOutConfig(**kw), link=ListLink())
 
 
 def test_bad_url_raises():
@@ -215,7 +219,7 @@ def test_pymavlink_receiver_with_signing_gets_stream_and_wrong_key_sees_nothing(
 
     port2 = free_udp_port()
     good, bad = _receiver(udp_port, key), _receiver(port2, other_key)
-    streams = [PoseStreamer(f"udpout:127.0.0.1:{p}", 2, rate_hz=50.0, key=key,
+    streams = [PoseStreamer(f"udpout:127.0.0.1:{p}", 2, PoseOutConfig(rate_hz=50.0), key=key,
                             source=lambda t: est(t_us=t)) for p in (udp_port, port2)]
     try:
         for s in streams:
@@ -246,7 +250,8 @@ def test_serial_autopilot_link_on_a_pty():
     tty.setraw(slave)
     tty.setraw(master)
     name = os.ttyname(slave)
-    s = PoseStreamer(f"serial:{name}:921600", 2, rate_hz=10.0, source=lambda t: est(t_us=t))
+    s = PoseStreamer(f"serial:{name}:921600", 2, PoseOutConfig(rate_hz=10.0),
+                     source=lambda t: est(t_us=t))
     try:
         s.run_pending(0.0)
         s.run_pending(0.1)
@@ -270,7 +275,7 @@ def test_serial_autopilot_link_on_a_pty():
 # -- autopilot profiles (issue 14) -----------------------------------------------------------
 def test_ardupilot_profile_sends_what_handle_odometry_accepts():
     # GCS_MAVLINK::handle_odometry returns unless frame_id LOCAL_FRD and child BODY_FRD
-    s = PoseStreamer("", 2, link=ListLink(), autopilot_type="ardupilot")
+    s = PoseStreamer("", 2, PoseOutConfig(autopilot_type="ardupilot"), link=ListLink())
     (odo,) = s.build_messages(est(vel=(0.3, 0.4)))
     assert (odo.frame_id, odo.child_frame_id) == (20, 12)
     assert (odo.x, odo.y) == (2.0, 1.0)
@@ -278,28 +283,31 @@ def test_ardupilot_profile_sends_what_handle_odometry_accepts():
     assert all(math.isnan(v) for v in (odo.vx, odo.vy, odo.vz))
     assert 2 <= odo.quality <= 100
     assert not any(math.isnan(v) for v in odo.q)
-    s2 = PoseStreamer("", 2, link=ListLink(), autopilot_type="ardupilot", send_velocity=True)
+    s2 = PoseStreamer("", 2, PoseOutConfig(autopilot_type="ardupilot", send_velocity=True),
+                      link=ListLink())
     (odo2,) = s2.build_messages(est(vel=(0.3, 0.4), phi=0.0))
     assert odo2.vx == pytest.approx(0.3) and odo2.vy == pytest.approx(-0.4)
 
 
 def test_profiles_choose_and_limit_frames():
     assert PoseStreamer("", 2, link=ListLink()).frame_id == pose_out.MAV_FRAME_LOCAL_NED
-    assert PoseStreamer("", 2, link=ListLink(), autopilot_type="px4").frame_id == 20
-    px4_ned = PoseStreamer("", 2, link=ListLink(), autopilot_type="px4", frame="local_ned")
+    assert PoseStreamer("", 2, PoseOutConfig(autopilot_type="px4"), link=ListLink()).frame_id == 20
+    px4_ned = PoseStreamer("", 2, PoseOutConfig(autopilot_type="px4", frame="local_ned"),
+                           link=ListLink())
     assert px4_ned.frame_id == 1
     with pytest.raises(ConfigError, match="ardupilot.*local_frd"):
-        PoseStreamer("", 2, link=ListLink(), autopilot_type="ardupilot", frame="local_ned")
+        PoseStreamer("", 2, PoseOutConfig(autopilot_type="ardupilot", frame="local_ned"),
+                     link=ListLink())
     with pytest.raises(ConfigError, match="autopilot_type"):
-        PoseStreamer("", 2, link=ListLink(), autopilot_type="inav")
+        PoseStreamer("", 2, PoseOutConfig(autopilot_type="inav"), link=ListLink())
     with pytest.raises(ConfigError, match="origin_lla"):
-        PoseStreamer("", 2, link=ListLink(), autopilot_type="ardupilot", origin_lla=(0, 0, 5))
+        PoseStreamer("", 2, PoseOutConfig(autopilot_type="ardupilot", origin_lla=(0, 0, 5)),
+                     link=ListLink())
 
 
 @pytest.mark.parametrize("kind", ["ardupilot", "px4"])
 def test_unknown_heading_goes_out_as_nan_and_keeps_position(kind):
-    s = PoseStreamer("", 2, link=ListLink(), autopilot_type=kind,
-                     messages=("odometry", "vision_position_estimate"))
+    s = PoseStreamer("", 2, PoseOutConfig(autopilot_type=kind, messages=BOTH), link=ListLink())
     unknown = np.diag([0.01, 0.01, math.pi**2])  # the engine's placeholder heading
     odo, vpe = s.build_messages(est(phi=0.0, cov=unknown))
     assert all(math.isnan(v) for v in odo.q) and math.isnan(vpe.yaw)
@@ -311,8 +319,8 @@ def test_unknown_heading_goes_out_as_nan_and_keeps_position(kind):
 
 
 def test_coasting_quality_one_then_minus_one_and_only_after_a_valid_estimate():
-    s = PoseStreamer("", 2, link=ListLink(), autopilot_type="ardupilot",
-                     messages=("odometry", "vision_position_estimate"), coast_max_sigma_m=1.0)
+    s = PoseStreamer("", 2, PoseOutConfig(autopilot_type="ardupilot", messages=BOTH,
+                                          coast_max_sigma_m=1.0), link=ListLink())
     # withdrawn before it was ever valid (an unconfirmed track): nothing usable
     msgs = s.build_messages(est(valid=False))
     assert [m.get_type() for m in msgs] == ["ODOMETRY"] and msgs[0].quality == -1
@@ -362,9 +370,10 @@ def test_streamer_talks_timesync_and_sets_the_origin_with_a_udp_autopilot(udp_po
                                       source_system=1, source_component=1)
     boot = time.monotonic_ns()
     clock = {"us": 1_700_000_000_000_000}
-    s = PoseStreamer(f"udpout:127.0.0.1:{udp_port}", 2, autopilot_type="ardupilot",
-                     origin_lla=(-35.363262, 149.165237, 584.0), clock_us=lambda: clock["us"],
-                     source=lambda t: est(t_us=t))
+    s = PoseStreamer(f"udpout:127.0.0.1:{udp_port}", 2,
+                     PoseOutConfig(autopilot_type="ardupilot",
+                                   origin_lla=(-35.363262, 149.165237, 584.0)),
+                     clock_us=lambda: clock["us"], source=lambda t: est(t_us=t))
     got = {"origin": None, "answers": 0, "odometry": []}
     try:
         t_end = time.monotonic() + 20.0

@@ -12,6 +12,7 @@ from colloc.base.errors import PacketError
 from colloc.base.types import Pose2, PoseEstimate
 from colloc.mavlink import codec, dialect
 from colloc.mavlink.tlog import TlogWriter, read_tlog
+from colloc.transport.pose_out import PoseOutConfig
 from colloc.transport.sim_out import open_sim_out
 
 
@@ -20,7 +21,8 @@ def test_sim_out_streams_each_robot_on_sim_time(udp_port, tmp_path):
     rx.bind(("127.0.0.1", udp_port))
     rx.setblocking(False)
     tlog = TlogWriter(tmp_path / "sim.tlog")
-    out = open_sim_out(f"udpout:127.0.0.1:{udp_port}", [2, 3], rate_hz=20.0, tlog=tlog)
+    out = open_sim_out(f"udpout:127.0.0.1:{udp_port}", [2, 3], PoseOutConfig(rate_hz=20.0),
+                       tlog=tlog)
     frames = []
     try:
         # 2 simulated seconds in 10 ms steps, as fast as the loop goes

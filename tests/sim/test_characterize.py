@@ -99,7 +99,7 @@ def test_hardware_mode_prompts_and_reads(monkeypatch):
     class Args:
         i2c_bus = 1
 
-    data = characterize.collect_hardware("range", [1.0, 2.5], 5, Args(), input_fn=operator,
+    data = characterize.collect_hardware("range", [1.0, 2.5], 5, args=Args(), input_fn=operator,
                                          stream=io.StringIO())
     assert len(prompts) == 2 and "1 m" in prompts[0] and "2.5 m" in prompts[1]
     assert [v.size for v, _ in data.values()] == [5, 5]

@@ -34,7 +34,7 @@ def _errors(result):
 @pytest.fixture(scope="module")
 def both():
     sc = _small_paper_stationary()
-    sc = replace(sc, evaluation=dict(sc.evaluation, trials=6))
+    sc = replace(sc, evaluation=replace(sc.evaluation, trials=6))
     return {mode: run_stationary(sc, seed=3, mode=mode) for mode in ("oracle", "unit")}
 
 

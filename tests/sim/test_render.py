@@ -11,7 +11,7 @@ from colloc.sim.world import World
 
 
 def _renderer(sc, seed=0):
-    return Renderer(sc.camera, sc.landmark, {u.id: (u.top, u.bottom) for u in sc.units}, seed)
+    return Renderer(sc.camera, sc.landmark, {u.id: (u.top, u.bottom) for u in sc.units}, seed=seed)
 
 
 def _mask(img, name, r=None, yaw=0.0):
@@ -28,7 +28,7 @@ def _mask(img, name, r=None, yaw=0.0):
 def test_landmark_appears_where_the_pinhole_model_says(make_scenario):
     sc = make_scenario([static(1, 0, 0), static(2, 4.0, 0.7, top="magenta", bottom="blue")])
     w, r = World(sc), _renderer(sc)
-    img = r.render(w, 1, 0.1, 0.0)
+    img = r.render(w, 1, 0.1, t_s=0.0)
     lm = sc.landmark
     for name, z in (("magenta", lm.base_m + 0.75 * lm.height_m),
                     ("blue", lm.base_m + 0.25 * lm.height_m)):
@@ -47,28 +47,28 @@ def test_nearer_unit_occludes_the_farther_one(make_scenario):
     sc = make_scenario([static(1, 0, 0), static(2, 6.0, 0.0, top="magenta", bottom="blue"),
                         static(3, 3.0, 0.0, top="yellow", bottom="cyan")])
     r = _renderer(sc)
-    img = r.render(World(sc), 1, 0.0, 0.0)
+    img = r.render(World(sc), 1, 0.0, t_s=0.0)
     assert _mask(img, "yellow", r).sum() > 50
     assert _mask(img, "magenta", r).sum() == 0  # fully behind unit 3 (landmark and body)
     sc2 = make_scenario([static(1, 0, 0), static(2, 6.0, 0.0, top="magenta", bottom="blue"),
                          static(3, 3.0, 0.5, top="yellow", bottom="cyan")])
     r2 = _renderer(sc2)
-    assert _mask(r2.render(World(sc2), 1, 0.0, 0.0), "magenta", r2).sum() > 20
+    assert _mask(r2.render(World(sc2), 1, 0.0, t_s=0.0), "magenta", r2).sum() > 20
 
 
 def test_behind_the_camera_is_not_drawn(make_scenario):
     sc = make_scenario([static(1, 0, 0), static(2, -3.0, 0.0, top="magenta", bottom="blue")])
     r = _renderer(sc)
-    img = r.render(World(sc), 1, 0.0, 0.0)
+    img = r.render(World(sc), 1, 0.0, t_s=0.0)
     assert not np.any(img != r._background(0.0))
 
 
 def test_background_pans_with_the_bearing(make_scenario):
     sc = make_scenario([static(1, 0, 0)])
     r, w = _renderer(sc), World(sc)
-    a = r.render(w, 1, 0.0, 0.0).astype(int)
+    a = r.render(w, 1, 0.0, t_s=0.0).astype(int)
     shift = 40
-    b = r.render(w, 1, shift / r.k.fx_px, 0.0).astype(int)  # turn left: scene moves right
+    b = r.render(w, 1, shift / r.k.fx_px, t_s=0.0).astype(int)  # turn left: scene moves right
     assert np.abs(a[:, :-shift] - b[:, shift:]).mean() < 1.0
     assert np.abs(a - b).mean() > 5.0
 
@@ -80,8 +80,8 @@ def test_lighting_and_noise_change_the_frame(make_scenario):
     gains = [r.lighting(t)[0] for t in np.linspace(0, sc.camera.lighting_period_s, 50)]
     assert max(gains) - min(gains) == pytest.approx(0.6, abs=0.02)
     rng = np.random.default_rng(0)
-    a = r.render(w, 1, 0.0, 0.0, rng).astype(float)
-    b = r.render(w, 1, 0.0, 0.0, rng).astype(float)
+    a = r.render(w, 1, 0.0, t_s=0.0, rng=rng).astype(float)
+    b = r.render(w, 1, 0.0, t_s=0.0, rng=rng).astype(float)
     assert 1.0 < np.abs(a - b).mean() < 10.0
 
 

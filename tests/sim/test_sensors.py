@@ -11,7 +11,7 @@ from colloc.base.noise import PAPER_RANGE
 from colloc.drivers.interfaces import FrameSource, PanServo, Rangefinder
 from colloc.sim.render import Renderer
 from colloc.sim.scenario import FaultSpec, ServoSpec
-from colloc.sim.sensors import SimCamera, SimClock, SimLidar, SimServo
+from colloc.sim.sensors import SimCamera, SimClock, SimLidar, SimMount, SimServo
 from colloc.sim.world import World
 
 COUNT = 2 * math.pi / 4096
@@ -88,7 +88,8 @@ def _lidar_world(make_scenario, d, wall_x=15.0, lateral=0.0):
 
 def test_lidar_noise_follows_the_table(make_scenario):
     sc, w, clock, servo = _lidar_world(make_scenario, 4.0)
-    lidar = SimLidar(w, 1, servo, clock, PAPER_RANGE[1], sc.lidar, np.random.default_rng(2))
+    lidar = SimLidar(SimMount(w, 1, servo, clock), PAPER_RANGE[1], sc.lidar,
+                     rng=np.random.default_rng(2))
     assert isinstance(lidar, Rangefinder)
     r = np.array([lidar.read().range_m for _ in range(4000)])
     assert r.mean() == pytest.approx(4.0 - sc.landmark.radius_m, abs=0.002)  # the surface
@@ -100,7 +101,8 @@ def test_background_leaks_in_past_the_beam_width(make_scenario):
     shares = {}
     for d in (6.0, 8.0, 11.0, 14.0):
         sc, w, clock, servo = _lidar_world(make_scenario, d, wall_x=20.0)
-        lidar = SimLidar(w, 1, servo, clock, PAPER_RANGE[2], sc.lidar, np.random.default_rng(3))
+        lidar = SimLidar(SimMount(w, 1, servo, clock), PAPER_RANGE[2], sc.lidar,
+                         rng=np.random.default_rng(3))
         r = np.array([lidar.read().range_m for _ in range(3000)])
         shares[d] = np.mean(r > d + 1.0)  # readings from the wall at 20 m
         assert lidar.counters["background"] == int(np.sum(r > d + 1.0))
@@ -114,7 +116,8 @@ def test_background_leaks_in_past_the_beam_width(make_scenario):
 
 def test_aim_off_the_landmark_sees_the_wall(make_scenario):
     sc, w, clock, servo = _lidar_world(make_scenario, 5.0, wall_x=12.0, lateral=0.5)
-    lidar = SimLidar(w, 1, servo, clock, PAPER_RANGE[1], sc.lidar, np.random.default_rng(4))
+    lidar = SimLidar(SimMount(w, 1, servo, clock), PAPER_RANGE[1], sc.lidar,
+                     rng=np.random.default_rng(4))
     assert lidar.read().range_m == pytest.approx(12.0, abs=0.2)
     servo.set_goal_angle(math.atan2(0.5, 5.0))
     clock.advance(1.0)
@@ -123,14 +126,15 @@ def test_aim_off_the_landmark_sees_the_wall(make_scenario):
 
 def test_no_return_within_range_is_a_measurement_error(make_scenario):
     sc, w, clock, servo = _lidar_world(make_scenario, 5.0, wall_x=60.0, lateral=2.0)
-    lidar = SimLidar(w, 1, servo, clock, PAPER_RANGE[1], sc.lidar)
+    lidar = SimLidar(SimMount(w, 1, servo, clock), PAPER_RANGE[1], sc.lidar)
     with pytest.raises(MeasurementError):
         lidar.read()
 
 
 def test_lidar_bus_faults(make_scenario):
     sc, w, clock, servo = _lidar_world(make_scenario, 3.0)
-    lidar = SimLidar(w, 1, servo, clock, PAPER_RANGE[1], sc.lidar, np.random.default_rng(5),
+    lidar = SimLidar(SimMount(w, 1, servo, clock), PAPER_RANGE[1], sc.lidar,
+                     rng=np.random.default_rng(5),
                      faults=(FaultSpec("lidar_bus_error", 1, rate=0.1),))
     errors = 0
     for _ in range(1000):
@@ -147,7 +151,8 @@ def test_camera_renders_at_the_clock_time_and_freezes(make_scenario):
     w, clock = World(sc), SimClock()
     servo = SimServo(clock)
     r = Renderer(sc.camera, sc.landmark, {u.id: (u.top, u.bottom) for u in sc.units})
-    cam = SimCamera(w, 1, servo, clock, r, faults=(FaultSpec("camera_freeze", 1, t_s=(1.0, 2.0)),),
+    cam = SimCamera(SimMount(w, 1, servo, clock), r,
+                    faults=(FaultSpec("camera_freeze", 1, t_s=(1.0, 2.0)),),
                     rng=np.random.default_rng(0))
     assert isinstance(cam, FrameSource)
     f0 = cam.read()

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from colloc.experiments.dynamic import run_swarm, run_track
+from colloc.experiments.dynamic import SwarmOptions, run_swarm, run_track
 from colloc.experiments.intercal import run_intercal
 from colloc.experiments.stationary import run_stationary
 from colloc.sim.scenario import load
@@ -66,7 +66,7 @@ def test_intercalibration_finds_the_heading():
 
 
 def test_swarm_short_run_counts_faults():
-    r = run_swarm(load("swarm"), seed=0, units_n=8, duration_s=66.0)
+    r = run_swarm(load("swarm"), SwarmOptions(seed=0, units_n=8, duration_s=66.0))
     s = r["summary"]
     assert r["units"] == 8 and s["observations"] > 300
     assert s["position_rmse_m"] < 0.1 and s["heading_rmse_rad"] < 0.1

@@ -108,12 +108,12 @@ def test_native_backend_checks_and_status(scene):
     frame, lut = scene
     b = NativeBackend(1, 256)
     with pytest.raises(RuntimeError, match="init"):
-        b.step(frame, lut, [1], [2], 0)
+        b.step(frame, lut, top_mask=[1], bottom_mask=[2], frame_index=0)
     b.init(frame.shape[1], frame.shape[0])
     with pytest.raises(ValueError):
-        b.step(frame[:10], lut, [1], [2], 0)
+        b.step(frame[:10], lut, top_mask=[1], bottom_mask=[2], frame_index=0)
     with pytest.raises(ValueError):
-        b.step(frame, lut[:100], [1], [2], 0)
+        b.step(frame, lut[:100], top_mask=[1], bottom_mask=[2], frame_index=0)
     with pytest.raises(ValueError):
         b.set_state(np.zeros((1, 5, 3), np.float32))
     with pytest.raises(ValueError):
@@ -121,7 +121,7 @@ def test_native_backend_checks_and_status(scene):
     # a status from C surfaces as an exception, never as a silent result
     b._cp.weight_lo = 0
     with pytest.raises(NativeError, match="status 3"):
-        b.step(frame, lut, [1], [2], 0)
+        b.step(frame, lut, top_mask=[1], bottom_mask=[2], frame_index=0)
 
 
 @pytest.mark.parametrize("bad", [dict(weight_hi=2.5), dict(velocity_damping=float("nan")),
@@ -164,9 +164,10 @@ def test_native_class_tables_follow_the_configuration(scene):
         want = [1], [2]
         if f >= 6:
             want = [2], [1]
-        det = edited.step(frame, lut, top, bottom, f)
-        np.testing.assert_array_equal(det, fresh.step(frame, lut, *want, f))
-        upright = kept.step(frame, lut, [1], [2], f)
+        det = edited.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=f)
+        np.testing.assert_array_equal(det, fresh.step(frame, lut, top_mask=want[0],
+                                                      bottom_mask=want[1], frame_index=f))
+        upright = kept.step(frame, lut, top_mask=[1], bottom_mask=[2], frame_index=f)
     np.testing.assert_array_equal(edited.state, fresh.state)
     assert upright[0, 5] == 1.0 and det[0, 5] == 0.0  # the swap took effect
     fixed = [a.copy() for a in (lut, top, bottom)]

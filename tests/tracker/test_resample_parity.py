@@ -65,7 +65,8 @@ def test_exact_against_python_integers(n, whi):
 
 
 def run_both(frames, targets, n, params=None, simd=2, seed=3, n_frames=6):
-    nb, cb = NumpyBackend(targets, n, seed, params), NativeBackend(targets, n, seed, params)
+    nb, cb = (NumpyBackend(targets, n, seed, params=params),
+              NativeBackend(targets, n, seed, params=params))
     top, bottom = pair_masks(targets)
     had = lib.colloc_pf_simd(-1)
     lib.colloc_pf_simd(simd)
@@ -74,8 +75,8 @@ def run_both(frames, targets, n, params=None, simd=2, seed=3, n_frames=6):
             b.init(frames[0][0].shape[1], frames[0][0].shape[0])
         for f in range(n_frames):
             frame, lut = frames[f % len(frames)]
-            dn = nb.step(frame, lut, top, bottom, f)
-            dc = cb.step(frame, lut, top, bottom, f)
+            dn = nb.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=f)
+            dc = cb.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=f)
             np.testing.assert_array_equal(cb.state, nb.state, err_msg=f"frame {f}")
             np.testing.assert_array_equal(cb.lost, nb.lost)
             np.testing.assert_allclose(dc, dn, rtol=1e-9, atol=1e-6)
@@ -200,7 +201,7 @@ def test_pixel_zero_is_tested_like_any_other(simd):
             b.init(40, 30)
             b.set_state(state)
             b.set_lost([0])
-            dets.append(b.step(frame, lut, [1], [2], 0))
+            dets.append(b.step(frame, lut, top_mask=[1], bottom_mask=[2], frame_index=0))
     finally:
         lib.colloc_pf_simd(had)
     assert dets[0][0, 4] == 1.0 and dets[1][0, 4] == 1.0  # every particle hit
@@ -209,7 +210,7 @@ def test_pixel_zero_is_tested_like_any_other(simd):
     b.init(40, 30)
     b.set_state(state)
     b.set_lost([0])
-    assert b.step(frame, lut, [1], [2], 0)[0, 4] == 0.0
+    assert b.step(frame, lut, top_mask=[1], bottom_mask=[2], frame_index=0)[0, 4] == 0.0
 
 
 @pytest.mark.parametrize("simd", [0, 1, 2], ids=["portable", "avx2", "avx512"])
@@ -232,7 +233,8 @@ def test_last_lut_entry_is_read_like_any_other(simd):
         for b in backends:
             b.init(80, 60)
         for f in range(8):
-            dets = [b.step(frame, lut, [1], [2], f) for b in backends]
+            dets = [b.step(frame, lut, top_mask=[1], bottom_mask=[2], frame_index=f)
+                    for b in backends]
             np.testing.assert_array_equal(backends[0].state, backends[1].state)
     finally:
         lib.colloc_pf_simd(had)

@@ -75,8 +75,8 @@ def check_c_search_equals_numpy(n, frac, step, scene):
     found = 0
     for t, frame_index in ((0, 0), (3, 17), (1, 5), (2, 8)):  # both row parities
         got_c = c_search(frame, TABLE, params, 11, frame_index, t, n)
-        got_np = search.search(frame, TABLE, params, rng.frame_key(11, frame_index), t, n,
-                               frame_index)
+        got_np = search.search(frame, TABLE, params, fkey=rng.frame_key(11, frame_index), t=t,
+                               particles=n, frame_index=frame_index)
         assert (got_c is None) == (got_np is None)
         if got_np is None:
             continue
@@ -96,15 +96,17 @@ def test_search_finds_the_landmark_and_nothing_without_one():
     frame[64:70, 246:254] = (40, 200, 40)  # green over red, transition at row 70
     frame[70:76, 246:254] = (30, 30, 210)
     params = PFParams.for_particles(1024)
-    x, y, s = search.search(frame, TABLE, params, rng.frame_key(1, 2), 0, 1024, 2)
+    x, y, s = search.search(frame, TABLE, params, fkey=rng.frame_key(1, 2), t=0, particles=1024,
+                            frame_index=2)
     # grid columns 246 and 250 see it, row 66 green over row 70 red: seeds in those cells
     assert np.all((x >= 244) & (x < 252)) and np.all((y >= 66) & (y < 70))
     assert s.max() <= 2 * 4 / 0.75 + 1e-4  # bands one grid row tall: s bounded by the band
-    assert search.search(frame, search.class_table(LUT, 2, 1), params, 0, 0, 1024, 2) is None
+    assert search.search(frame, search.class_table(LUT, 2, 1), params, fkey=0, t=0, particles=1024,
+                         frame_index=2) is None
     # grid row 66 is even: on odd frames the other rows are scanned
-    assert search.search(frame, TABLE, params, 0, 0, 1024, 3) is None
+    assert search.search(frame, TABLE, params, fkey=0, t=0, particles=1024, frame_index=3) is None
     off = replace(params, search_fraction=0.0)
-    assert search.search(frame, TABLE, off, 0, 0, 1024, 2) is None
+    assert search.search(frame, TABLE, off, fkey=0, t=0, particles=1024, frame_index=2) is None
     assert c_search(frame, TABLE, off, 0, 0, 0, 1024) is None
     flat = np.zeros((1, 320, 3), dtype=np.uint8)  # under two grid rows: no search
     assert c_search(flat, TABLE, params, 0, 0, 0, 1024) is None

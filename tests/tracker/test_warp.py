@@ -71,7 +71,7 @@ def test_default_device_is_cuda_when_present():
 @pytest.mark.parametrize("seed, frame, g0, k", [
     (0, 0, 0, 0), (12345, 7, 1000, 4), (0xFFFFFFFF, INIT_FRAME, 0xFFFFFF00, 8), (99, 3, 5, 5)])
 def test_rng_bit_identical(device, seed, frame, g0, k):
-    raw, uni, nrm = rng_fill(seed, frame, g0, 512, k, device=device)
+    raw, uni, nrm = rng_fill(seed, frame, g0, count=512, k=k, device=device)
     g = (np.arange(512, dtype=np.uint64) + g0).astype(np.uint32)  # wraps like uint32 in C
     expected = rng.draw(rng.particle_key(rng.frame_key(seed, frame), g), k)
     np.testing.assert_array_equal(raw, expected)
@@ -145,8 +145,8 @@ def test_steps_match_reference(device, classify, scene):
     np.testing.assert_array_equal(wb.state, ref.state)
     detected = []
     for f in range(12):
-        d_ref = ref.step(frame, lut, top, bottom, f)
-        d_w = wb.step(frame, lut, top, bottom, f)
+        d_ref = ref.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=f)
+        d_w = wb.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=f)
         _assert_same(wb, ref, d_w, d_ref)
         detected.append(d_w[:, 5].copy())
     detected = np.array(detected)
@@ -167,8 +167,8 @@ def test_steps_match_c_backend(device, scene):
         b.init(640, 480)
     np.testing.assert_array_equal(wb.state, cb.state)
     for f in range(6):
-        _assert_same(wb, cb, wb.step(frame, lut, top, bottom, f),
-                     cb.step(frame, lut, top, bottom, f))
+        _assert_same(wb, cb, wb.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=f),
+                     cb.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=f))
 
 
 @needs_cpu
@@ -181,8 +181,10 @@ def test_graph_replay_equals_eager_launches(scene):
         b.init(640, 480)
     assert graph._graph is not None and eager._graph is None
     for f in range(5):
-        np.testing.assert_array_equal(graph.step(frame, lut, top, bottom, f),
-                                      eager.step(frame, lut, top, bottom, f))
+        np.testing.assert_array_equal(graph.step(frame, lut, top_mask=top, bottom_mask=bottom,
+                                                 frame_index=f),
+                                      eager.step(frame, lut, top_mask=top, bottom_mask=bottom,
+                                                 frame_index=f))
         np.testing.assert_array_equal(graph.state, eager.state)
 
 
@@ -202,8 +204,8 @@ def test_set_state_and_lost_round_trip(device, scene):
         b.set_lost(np.array([0, 1]))
     np.testing.assert_array_equal(wb.state, st)
     np.testing.assert_array_equal(wb.lost, [0, 1])
-    _assert_same(wb, ref, wb.step(frame, lut, top, bottom, 40),
-                 ref.step(frame, lut, top, bottom, 40))
+    _assert_same(wb, ref, wb.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=40),
+                 ref.step(frame, lut, top_mask=top, bottom_mask=bottom, frame_index=40))
 
 
 @needs_cpu
@@ -211,16 +213,17 @@ def test_bad_input_is_rejected(scene):
     frame, lut, top, bottom = scene
     wb = WarpBackend(1, 64, device="cpu")
     with pytest.raises(RuntimeError, match="init"):
-        wb.step(frame, lut, top[:1], bottom[:1], 0)
+        wb.step(frame, lut, top_mask=top[:1], bottom_mask=bottom[:1], frame_index=0)
     with pytest.raises(ValueError):
         wb.init(0, 480)
     wb.init(640, 480)
     with pytest.raises(ValueError, match="frame"):
-        wb.step(frame[:100], lut, top[:1], bottom[:1], 0)
+        wb.step(frame[:100], lut, top_mask=top[:1], bottom_mask=bottom[:1], frame_index=0)
     with pytest.raises(ValueError, match="frame"):
-        wb.step(frame.astype(np.float32), lut, top[:1], bottom[:1], 0)
+        wb.step(frame.astype(np.float32), lut, top_mask=top[:1], bottom_mask=bottom[:1],
+                frame_index=0)
     with pytest.raises(ValueError, match="lut"):
-        wb.step(frame, lut[:100], top[:1], bottom[:1], 0)
+        wb.step(frame, lut[:100], top_mask=top[:1], bottom_mask=bottom[:1], frame_index=0)
     with pytest.raises(ValueError, match="shape"):
         wb.set_state(np.zeros((1, 5, 63), np.float32))
     bad = wb.state

@@ -142,7 +142,8 @@ def test_colours_table_from_colloc_colours_calibrate(tmp_path):
                     'v_hi = 255 }\n')
     cfg = unit_config.load(path)
     assert cfg.colours["wine"].h_lo == 172 and cfg.colours["teal"].h_hi == 99
-    tracker = build_tracker(list(cfg.peers.values()), 256, "numpy", 0, colours=cfg.colours)
+    tracker = build_tracker(list(cfg.peers.values()), 256, backend="numpy", seed=0,
+                            colours=cfg.colours)
     assert [c.name for c in tracker.colours] == ["teal", "wine"]
     path.write_text(path.read_text().replace("teal = [86, 99]", "teal = [86, 999]"))
     with pytest.raises(ConfigError, match=r"unit.toml:12: \[colours\] teal"):
@@ -154,16 +155,26 @@ def test_colours_table_from_colloc_colours_calibrate(tmp_path):
 
 
 def test_control_defaults_are_written_once():
-    """unit.toml [control] and UnitController's keywords share ControlParams' defaults."""
+    """unit.toml [control] is ControlParams, whose defaults are the loop's parts' defaults."""
     import dataclasses
-    import inspect
 
     from colloc.unit import config as unit_config
-    from colloc.unit.loop import UnitController
-    from colloc.unit.params import ControlParams
+    from colloc.unit.params import ControlParams, UnitParams
 
     assert unit_config.ControlConfig is ControlParams
-    kw = inspect.signature(UnitController).parameters
-    for f in dataclasses.fields(ControlParams):
-        assert kw[f.name].default == f.default, f.name
-        assert kw[f.name].kind is inspect.Parameter.KEYWORD_ONLY
+    assert UnitParams.of(**dataclasses.asdict(ControlParams())) == UnitParams()
+
+
+def test_reading_the_config_files_loads_no_device_or_vision_library():
+    import subprocess
+    import sys
+
+    # a config check runs on a laptop or in CI with none of the robot's libraries in use
+    swarm_example = EXAMPLE.parent / "swarm.example.toml"
+    code = (f"import sys; from colloc.unit.config import load; load({str(EXAMPLE)!r}); "
+            f"from colloc.hub import swarm; swarm.load({str(swarm_example)!r}); "
+            "from colloc.sim import scenario; scenario.load('paper-stationary'); "
+            "heavy = {'cv2', 'smbus2', 'serial', 'cffi', 'dynamixel_sdk', 'warp'}; "
+            "loaded = heavy & {m.split('.')[0] for m in sys.modules}; "
+            "assert not loaded, sorted(loaded)")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

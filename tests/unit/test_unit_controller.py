@@ -11,7 +11,9 @@ from standin import Detection, StandinTracker
 
 from colloc.base.errors import CameraError, DeviceTimeout
 from colloc.base.noise import PAPER_BEARING, PAPER_RANGE
-from colloc.unit.loop import REJECTIONS_TO_IGNORE, UnitController
+from colloc.sim.sensors import SimClock
+from colloc.unit.loop import REJECTIONS_TO_IGNORE, UnitCalibration, UnitController, UnitDevices
+from colloc.unit.params import UnitParams
 from colloc.unit.runtime import build_sim_unit
 
 PAIRS = [("blue", "yellow"), ("magenta", "green")]
@@ -29,7 +31,7 @@ def _run(controller, clock, frames: int):
 
 
 def test_search_track_measure_gives_range_and_bearing(scene):
-    controller, clock = build_sim_unit(str(scene()), 1, stepped=True,
+    controller, clock = build_sim_unit(str(scene()), 1, clock=SimClock(),
                                        tracker=StandinTracker(PAIRS))
     obs = _run(controller, clock, 240)
     assert {o.target_id for o in obs} == {2, 3}
@@ -56,7 +58,7 @@ def test_search_track_measure_gives_range_and_bearing(scene):
 def test_landmark_radius_is_added_to_the_surface_range(scene):
     results = {}
     for radius in (0.0, 0.053):
-        controller, clock = build_sim_unit(str(scene()), 1, stepped=True,
+        controller, clock = build_sim_unit(str(scene()), 1, clock=SimClock(),
                                            tracker=StandinTracker(PAIRS))
         controller.landmark_radius_m = radius
         obs = _run(controller, clock, 60)
@@ -86,7 +88,7 @@ t_s = [2.0, 3.0]
 
 
 def test_faults_keep_the_loop_alive_and_are_counted(scene):
-    controller, clock = build_sim_unit(str(scene(FAULTS)), 1, stepped=True,
+    controller, clock = build_sim_unit(str(scene(FAULTS)), 1, clock=SimClock(),
                                        tracker=StandinTracker(PAIRS))
     obs = _run(controller, clock, 300)
     c = controller.counters
@@ -112,7 +114,7 @@ t_s = [0.0, 10.0]
 
 
 def test_a_vanished_target_is_marked_lost_then_recovered(scene):
-    controller, clock = build_sim_unit(str(scene(ABSENT)), 1, stepped=True,
+    controller, clock = build_sim_unit(str(scene(ABSENT)), 1, clock=SimClock(),
                                        tracker=StandinTracker(PAIRS))
     controller.scheduler.retry_lost_us = 1_000_000
     early = _run(controller, clock, 300)  # 10 s: unit 3 is gone
@@ -170,10 +172,12 @@ class _NoTracker:
         return [Detection(False, 0, 0, 0, 0, 0)] * self.k
 
 
-def _controller(targets, **kw):
-    return UnitController(1, _NoTracker(len(targets)), _Still(), None, _BlankCamera(),
-                          targets=targets, intrinsics=(100.0, 100.0, 4.0, 4.0),
-                          clock=lambda: 0, **kw)
+def _controller(targets, uncertainty=None, **settings):
+    """A controller on still devices; ``settings`` are the parts' fields (UnitParams.of)."""
+    return UnitController(1, _NoTracker(len(targets)),
+                          UnitDevices(_Still(), None, _BlankCamera(), clock=lambda: 0),
+                          targets=targets, calibration=UnitCalibration((100.0, 100.0, 4.0, 4.0)),
+                          params=UnitParams.of(**settings), uncertainty=uncertainty)
 
 
 def test_scheduler_prefers_never_measured_then_uncertain_then_stale():
@@ -271,8 +275,14 @@ def test_bad_construction():
     with pytest.raises(ValueError, match="target"):
         _controller({})
     with pytest.raises(ValueError, match="intrinsics"):
-        UnitController(1, _NoTracker(1), _Still(), None, _BlankCamera(), targets={2: ("a", "b")},
-                       intrinsics=(0.0, 1.0, 1.0, 1.0))
+        UnitController(1, _NoTracker(1), UnitDevices(_Still(), None, _BlankCamera()),
+                       targets={2: ("a", "b")}, calibration=UnitCalibration((0.0, 1.0, 1.0, 1.0)))
+    with pytest.raises(ValueError, match="range table and a bearing table"):
+        UnitCalibration((100.0, 100.0, 4.0, 4.0), PAPER_BEARING[1], PAPER_RANGE[1])
+    with pytest.raises(ValueError, match="lidar_samples >= 1"):
+        UnitParams.of(lidar_samples=0)
+    with pytest.raises(TypeError, match="unexpected keyword 'sweep_step'"):
+        UnitParams.of(sweep_step=0.5)
 
 
 class _Scripted:
@@ -302,10 +312,12 @@ class _FixedLidar:
 def _scripted_controller(range_m=3.0, dz=None):
     targets = {2: ("a", "b"), 3: ("c", "d")}
     tracker = _Scripted([2, 3])
-    ctl = UnitController(1, tracker, _Still(), _FixedLidar(range_m), _BlankCamera(),
-                         targets=targets, intrinsics=(500.0, 500.0, 320.0, 240.0),
-                         clock=lambda: 0, landmark_radius_m=0.0,
-                         transition_dz_m=dz, measurements_per_visit=100)
+    ctl = UnitController(1, tracker,
+                         UnitDevices(_Still(), _FixedLidar(range_m), _BlankCamera(), lambda: 0),
+                         targets=targets,
+                         calibration=UnitCalibration((500.0, 500.0, 320.0, 240.0)),
+                         params=UnitParams.of(landmark_radius_m=0.0, transition_dz_m=dz,
+                                              measurements_per_visit=100))
     ctl.current = 2
     return ctl, tracker
 
@@ -358,7 +370,7 @@ def test_detection_far_from_a_fresh_measurement_is_false():
 
 
 def test_status_summarises_health_for_the_unit_status_message(scene):
-    controller, clock = build_sim_unit(str(scene(FAULTS)), 1, stepped=True,
+    controller, clock = build_sim_unit(str(scene(FAULTS)), 1, clock=SimClock(),
                                        tracker=StandinTracker(PAIRS))
     assert controller.status()["state"] == 0  # idle before the first frame
     _run(controller, clock, 120)
@@ -403,18 +415,18 @@ def test_bearing_comes_from_the_landmarks_silhouette_not_the_particle_mean():
     image = np.zeros((120, 200, 3), np.uint8)
     cv2.rectangle(image, (100, 30), (139, 59), (200, 40, 0), -1)  # blue top half, x 100..139
     cv2.rectangle(image, (100, 60), (139, 89), (0, 220, 220), -1)  # yellow bottom half
-    ctl = UnitController(1, tracker, _Still(), None, _BlankCamera(),
+    ctl = UnitController(1, tracker, UnitDevices(_Still(), None, _BlankCamera(), lambda: 0),
                          targets={2: ("blue", "yellow")},
-                         intrinsics=(100.0, 100.0, 100.0, 60.0), clock=lambda: 0)
+                         calibration=UnitCalibration((100.0, 100.0, 100.0, 60.0)))
     off_axis = Detection(True, 108.3, 60.0, 1.0, 12.0, 0.2)  # particles settled left of centre
-    axis, width = ctl.screen.silhouette(tracker, image, 2, off_axis)
+    axis, width = ctl.screen.silhouette(tracker, image, 2, det=off_axis)
     assert axis == pytest.approx(120.0) and width == 40.0  # pixels [100, 140)
     nowhere = Detection(True, 20.0, 60.0, 1.0, 12.0, 0.2)  # no colour run there: keep u
-    axis, unconfirmed = ctl.screen.silhouette(tracker, image, 2, nowhere)
+    axis, unconfirmed = ctl.screen.silhouette(tracker, image, 2, det=nowhere)
     assert axis == pytest.approx(20.0) and math.isnan(unconfirmed)
     # 40 px wide at fx = 100 px: a 53 mm landmark 0.27 m away, not 3 m
-    assert ctl.ranging.consistency(0.27, 60.0, width, []) is None
-    assert ctl.ranging.consistency(3.0, 60.0, width, []) == "size_mismatch"
+    assert ctl.ranging.consistency(0.27, 60.0, width, rivals_v=[]) is None
+    assert ctl.ranging.consistency(3.0, 60.0, width, rivals_v=[]) == "size_mismatch"
 
 
 def test_searching_switches_to_a_due_target_in_view():
@@ -450,23 +462,25 @@ def test_track_state_is_the_dialects_enum():
 
 
 def test_each_part_gets_its_parameters_with_the_defaults_written_once():
-    """The facade's keywords default to the parts' dataclass fields, and reach those parts."""
-    import inspect
-
+    """UnitParams holds one default object per part, and each part gets its own object."""
     from colloc.unit import params
 
-    kw = inspect.signature(UnitController).parameters
-    parts = (params.SchedulerParams, params.ScreenParams, params.SearchParams,
-             params.AimParams, params.RangeParams, params.EncoderParams, params.CameraParams)
-    for cls in parts:
-        for f in dataclasses.fields(cls):
-            if f.name in kw:
-                assert kw[f.name].default == f.default, (cls.__name__, f.name)
+    parts = {"scheduler": params.SchedulerParams, "screen": params.ScreenParams,
+             "search": params.SearchParams, "aim": params.AimParams,
+             "ranging": params.RangeParams, "encoder": params.EncoderParams,
+             "camera": params.CameraParams}
+    assert {f.name: f.default for f in dataclasses.fields(UnitParams)} == \
+        {name: cls() for name, cls in parts.items()}
+    names = [f.name for cls in parts.values() for f in dataclasses.fields(cls)]
+    assert len(names) == len(set(names))  # UnitParams.of finds each field's one part
     ctl = _controller({2: ("a", "b")}, sweep_step_rad=0.25, lidar_samples=4, memory_s=1.5,
-                      centre_tolerance_rad=0.002, dither_rad=0.0, reacquire_after_s=2.0)
+                      centre_tolerance_rad=0.002, dither_rad=0.0, reacquire_after_s=2.0,
+                      history=8, rejections_to_ignore=2, frozen_limit=7)
     assert ctl.search.params.sweep_step_rad == 0.25
     assert ctl.ranging.params.lidar_samples == 4
     assert ctl.scheduler.memory_us == 1_500_000
     assert ctl.aim.tolerance(None) == 0.002
     assert ctl.encoder.params.dither_rad == 0.0
     assert ctl.screen.reacquire_us == 2_000_000
+    assert ctl.encoder.params.history == 8 and ctl.screen.params.rejections_to_ignore == 2
+    assert ctl.camera_params.frozen_limit == 7

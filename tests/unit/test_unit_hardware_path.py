@@ -13,7 +13,7 @@ import pytest
 
 from colloc.drivers.camera import EndOfStream
 from colloc.drivers.emulate import XL430Emulator
-from colloc.drivers.fake_bus import FakeLidarBus
+from colloc.drivers.fake_bus import BusFaults, FakeLidarBus
 from colloc.drivers.lidar_lite import Status
 from colloc.mavlink.keys import generate_key
 from colloc.sim import scenario as scenario_mod
@@ -57,7 +57,7 @@ def video(tmp_path):
                              (scn.camera.width_px, scn.camera.height_px))
     rng = np.random.default_rng(0)
     for k in range(60):
-        writer.write(renderer.render(world, 1, 0.0, k / 30, rng))
+        writer.write(renderer.render(world, 1, 0.0, t_s=k / 30, rng=rng))
     writer.release()
     assert cv2.VideoCapture(str(out)).get(cv2.CAP_PROP_FRAME_COUNT) == 60
     return out, renderer.k
@@ -97,8 +97,8 @@ endpoints = ["udpout:127.0.0.1:{listener.port}"]
 key_file = "swarm.key"
 ''', unit_extra="transition_above_camera_m = 0.15")
         # an I2C storm (every 10th transaction fails) and one reading without a valid signal
-        bus = FakeLidarBus(lambda t_s: SURFACE_M, fail_every=10,
-                           status_faults={2: int(Status.HEALTH | Status.INVALID_SIGNAL)})
+        bus = FakeLidarBus(lambda t_s: SURFACE_M, faults=BusFaults(
+            fail_every=10, status_faults={2: int(Status.HEALTH | Status.INVALID_SIGNAL)}))
         controller, publisher = build_hardware_unit(config, i2c_bus=bus)
         sent = []
         with pytest.raises(EndOfStream):

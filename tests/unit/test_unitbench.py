@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from colloc.bench.unit import main, ring_scenario, run
+from colloc.bench.unit import UnitBenchOptions, main, ring_scenario, run
 from colloc.sim import scenario as scenario_mod
 
 
@@ -14,7 +14,7 @@ def test_ring_scenario_has_the_peers_around_unit_1(tmp_path):
 
 
 def test_run_reports_rates_latency_and_counters(capsys):
-    result = run(frames=150, targets=8, particles=4096)
+    result = run(UnitBenchOptions(frames=150, targets=8, particles=4096))
     assert result["frames"] == 150 and result["loop_fps"] > 0 and result["unit_fps"] > 0
     assert result["observations"] > 0
     assert 0 < result["latency_median_ms"] <= result["latency_p99_ms"]

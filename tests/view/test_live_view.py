@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -51,7 +52,12 @@ def _pixels_near(image_bgr: np.ndarray, rgb, tol: int = 40) -> int:
     return int(np.sum(np.all(np.abs(image_bgr.astype(int) - bgr) <= tol, axis=2)))
 
 
-@pytest.mark.timeout(180)
+def _run_over(err_lines: list[str]) -> bool:
+    """The demo printed its report and keeps only the view up (--keep-view)."""
+    return any(ln.startswith("live view still at ") for ln in list(err_lines))
+
+
+@pytest.mark.timeout(300)
 def test_demo_view_shows_the_map_in_a_browser(tmp_path):
     web, _ = _free_tcp_ports()
     debug_port = _free_tcp_ports()[0]
@@ -59,7 +65,7 @@ def test_demo_view_shows_the_map_in_a_browser(tmp_path):
     ros = _RosListener() if _have_rclpy() else None
     demo = subprocess.Popen([sys.executable, "-m", "colloc", "demo", "--duration", "12",
                              "--particles", "256", "--out", str(tmp_path / "demo"), "--json",
-                             "--view", str(web), "--record", str(record),
+                             "--view", str(web), "--keep-view", "--record", str(record),
                              *(["--ros2"] if ros else [])],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=ros.env if ros else None)
@@ -73,14 +79,16 @@ def test_demo_view_shows_the_map_in_a_browser(tmp_path):
         url = next((ln.split("live view: ", 1)[1].strip() for ln in list(err_lines)
                     if ln.startswith("live view: ")), None)
         time.sleep(0.2)
-    assert url == live.viewer_url(web, f"rerun+http://127.0.0.1:{web + 1}/proxy"), err_lines
+    assert url is not None and url.startswith(f"http://127.0.0.1:{web}/?url="), err_lines
+    assert live.served_grpc_url(url).startswith(f"rerun+http://127.0.0.1:{web + 1}/"), url
     browser = Browser(url, debug_port, str(tmp_path / "chromium-profile"))
     robots = [live.robot_rgb(0), live.robot_rgb(1)]  # the demo's robots 3 and 4
     counts = [0, 0]
     try:
         # real time: the viewer's WebAssembly starts in seconds on a quiet machine, more on a
-        # loaded one; its data server keeps everything logged, so a late look sees the map
-        end = time.monotonic() + 90
+        # loaded one; the demo keeps its data server up after the run (--keep-view) and the
+        # server keeps everything logged, so a late look still sees the map
+        end = time.monotonic() + 150
         while time.monotonic() < end:
             if ros:
                 ros.spin(2.0)
@@ -92,10 +100,19 @@ def test_demo_view_shows_the_map_in_a_browser(tmp_path):
             if min(counts) >= 15:
                 break
         (tmp_path / "view.png").write_bytes(png)
-        while ros and not ros.complete() and demo.poll() is None:
-            ros.spin(1.0)
+        # until the run is over (SIGINT before would abort it) and ROS 2 has heard every unit
+        end = time.monotonic() + 120
+        while demo.poll() is None and time.monotonic() < end:
+            if ros and not ros.complete():
+                ros.spin(1.0)
+            elif _run_over(err_lines):
+                break
+            else:
+                time.sleep(0.5)
     finally:
         browser.close()
+        if demo.poll() is None:
+            demo.send_signal(signal.SIGINT)  # what a person does to close the view
         out, _ = demo.communicate(timeout=120)
         reader.join(timeout=5)
         if ros:
