@@ -142,11 +142,6 @@ def decode(frame: bytes):
         raise PacketError(f"bad MAVLink frame: {exc}") from None
 
 
-def header_ids(frame: bytes) -> tuple[int, int]:
-    """(system id, component id) of a v2 frame."""
-    return frame[5], frame[6]
-
-
 def observation_from_message(msg, source_system: int) -> Observation:
     """COLLOC_OBSERVATION -> Observation. Raises PacketError when it is not a usable one
     (:class:`ImplausibleObservation`, with its reason, for values no unit can measure)."""
