@@ -7,7 +7,9 @@ at known positions) from the robots' own measurements of the *fixed landmarks*
   axis (rho cos bearing; chosen over plain range because it explains the landmark residuals
   better), then per observer an offset and a scale, and a bearing (mounting yaw) offset. This
   is what a deployed unit does when it self-calibrates on landmarks of known position; it is
-  applied to every measurement before anything else (``--raw-range``: off);
+  applied to every measurement before anything else (``--raw-range``: off); a range to a robot
+  also loses the robot-target offset (a robot's barcode tube is not a landmark's), from the
+  first half's robot-to-robot sightings among the reference robots;
 - noise per observer and range bin, robust statistics (median / MAD), after that model;
 - the time correlation of the errors (rho(dt) = c exp(-dt / tau), given to the engine);
 - the odometry's lag behind the camera stamps (``characterise_odometry_lag``), from landmark
@@ -17,7 +19,8 @@ at known positions) from the robots' own measurements of the *fixed landmarks*
   ``--default-odometry-noise``: the engine's defaults instead);
 - with ``--calibrate-time``, the camera's stamp latency;
 - with ``--odometry-scale``, the odometry's speed and yaw-rate scale factors.
-The robot-to-robot measurements that are scored are not used for any of it. By default
+The robot-to-robot measurements that are scored (the second half's) are not used for any of
+it. By default
 (held out) everything is characterised on the first half of the recording only and every
 mode is scored on the second half only (the filters still run from the start), so no Vicon
 of the scored span reaches a sensor model; ``--in-sample`` characterises and scores on the
@@ -171,7 +174,8 @@ def robot_observations(ds: mrclam.Dataset, tables, *, landmarks: bool = False,
         m = ds.measurements[rid]
         rng, brg = m.range_m, m.bearing_rad
         if range_model is not None:
-            rng = range_model.correct(rid, m.range_m, m.bearing_rad)
+            rng = range_model.correct(rid, m.range_m, m.bearing_rad,
+                                      robot_target=np.isin(m.target, ds.robots))
             brg = range_model.correct_bearing(rid, m.bearing_rad)
         for t_us, tgt, r, b in zip(m.t_us.tolist(), m.target.tolist(), rng.tolist(),
                                    brg.tolist(), strict=True):
@@ -629,7 +633,10 @@ def evaluate(path, options: EvalOptions = EvalOptions(), **overrides):
     cons = _add_consistency(summary, ds, scored)
     summary["setup"] = {"holdout": bool(o.holdout), "scored_from_s": round(t_from / 1e6, 1),
                         "anchors": sorted(anchor_set),
-                        "anchored_calibration": o.anchored_calibration}
+                        "anchored_calibration": o.anchored_calibration,
+                        "robot_target_offset_m": {
+                            mode: getattr(c.range_model, "robot_target_offset_m", None)
+                            for mode, c in (("filtered", main_c), ("anchored", anch_c))}}
     details = {"ds": ds, "tables": main_c.tables, "consistency": cons,
                "config": main_c.config, "latency_us": latency_us,
                "range_model": main_c.range_model, "scored_from_us": t_from,
@@ -772,6 +779,11 @@ def print_report(summary: dict, details: dict, title: str) -> None:
         print(f"range model from landmarks: {kind}; per observer offset_m/scale/bearing_rad "
               + " ".join(f"{r}:{rm.offset_m[r]:+.3f}/{rm.scale[r]:.3f}/"
                          f"{rm.bearing_offset_rad[r]:+.4f}" for r in sorted(rm.offset_m)))
+        rma = details["anchored_range_model"]
+        print(f"robot targets range {rm.robot_target_offset_m * 100:+.1f} cm long (their barcode "
+              "tubes against the landmarks', from sightings among the reference robots; "
+              f"anchored, robots {summary['setup']['anchors']} only: "
+              f"{rma.robot_target_offset_m * 100:+.1f} cm)")
     if details["scored_from_us"]:
         print(f"hold-out: characterised before t = {details['scored_from_us'] / 1e6:.0f} s, "
               "scored after")

@@ -50,18 +50,28 @@ class RangeModel:
     the landmark residuals are better explained that way (chosen, not assumed). On top, per
     observer, ``reported = offset + scale * rho`` (lens focal-length and barcode-size errors:
     a scale; the cylinder radius and detection: an offset), fitted robustly. ``correct``
-    inverts it. Nothing here sees a robot-to-robot measurement."""
+    inverts it.
+
+    A robot is a different target from a landmark: its barcode tube is not a landmark's tube
+    and sits where it sits on the robot, not on the Vicon centre, so a landmark-calibrated range
+    to a robot reads long by ``robot_target_offset_m`` (Dataset 6: +2.8 cm, the same for every
+    target robot and flat in range). That one number is characterised from robot-to-robot
+    sightings *among the reference robots* before the hold-out split (never a scored one)."""
 
     depth: bool
     offset_m: dict
     scale: dict
     bearing_offset_rad: dict = dataclasses.field(default_factory=dict)
+    robot_target_offset_m: float = 0.0
 
-    def correct(self, observer: int, range_m, bearing_rad):
+    def correct(self, observer: int, range_m, bearing_rad, *, robot_target=False):
+        """The centre-to-centre range; ``robot_target`` (bool, or one per range): the target
+        is a robot, not a landmark."""
         r = np.asarray(range_m, dtype=float)
         if self.depth:
             r = r / np.maximum(np.cos(bearing_rad), 0.2)  # |bearing| < 1.37 rad always here
-        return (r - self.offset_m.get(observer, 0.0)) / self.scale.get(observer, 1.0)
+        r = (r - self.offset_m.get(observer, 0.0)) / self.scale.get(observer, 1.0)
+        return r - np.where(robot_target, self.robot_target_offset_m, 0.0)
 
     def correct_bearing(self, observer: int, bearing_rad):
         """The bearing less the camera's mounting yaw offset (median landmark residual)."""
@@ -123,8 +133,33 @@ def characterise_range(ds: mrclam.Dataset, until_us: int | None = None,
         for rid in others:
             fit[rid] = (a, k)
             boff[rid] = pooled_b
-    return RangeModel(bool(depth), {r: round(a, 4) for r, (a, _) in fit.items()},
-                      {r: round(k, 4) for r, (_, k) in fit.items()}, boff)
+    model = RangeModel(bool(depth), {r: round(a, 4) for r, (a, _) in fit.items()},
+                       {r: round(k, 4) for r, (_, k) in fit.items()}, boff)
+    return dataclasses.replace(model, robot_target_offset_m=_robot_target_offset(
+        ds, model, ref, until_us))
+
+
+def _robot_target_offset(ds: mrclam.Dataset, model: RangeModel, ref: tuple[int, ...],
+                         until_us: int | None, min_sightings: int = 30) -> float:
+    """Median of (landmark-corrected range - Vicon centre-to-centre range) over the sightings
+    of one reference robot by another before ``until_us``; 0 with fewer than
+    ``min_sightings``."""
+    res = []
+    for rid in ref:
+        m = ds.measurements[rid]
+        sel = np.isin(m.target, [r for r in ref if r != rid])
+        if until_us is not None:
+            sel &= m.t_us < until_us
+        t, tgt = m.t_us[sel], m.target[sel]
+        oxy, _, inside = ds.groundtruth[rid].at(t)
+        for target in np.unique(tgt).tolist():
+            s = tgt == target
+            txy, _, t_inside = ds.groundtruth[target].at(t[s])
+            ok = inside[s] & t_inside
+            r = model.correct(rid, m.range_m[sel][s], m.bearing_rad[sel][s])
+            res.append((r - np.hypot(*(txy - oxy[s]).T))[ok])
+    res = np.concatenate(res) if res else np.zeros(0)
+    return round(float(np.median(res)), 4) if len(res) >= min_sightings else 0.0
 
 
 def fleet_model(model: RangeModel, robot: int) -> RangeModel:
@@ -133,7 +168,8 @@ def fleet_model(model: RangeModel, robot: int) -> RangeModel:
     ids = set(model.offset_m) | set(model.scale) | set(model.bearing_offset_rad)
     return RangeModel(model.depth, dict.fromkeys(ids, model.offset_m.get(robot, 0.0)),
                       dict.fromkeys(ids, model.scale.get(robot, 1.0)),
-                      dict.fromkeys(ids, model.bearing_offset_rad.get(robot, 0.0)))
+                      dict.fromkeys(ids, model.bearing_offset_rad.get(robot, 0.0)),
+                      model.robot_target_offset_m)
 
 
 def characterise_latency(ds: mrclam.Dataset, *, span_s: float = 0.3, step_s: float = 0.01,

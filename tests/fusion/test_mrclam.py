@@ -115,7 +115,10 @@ def test_json_shape_and_plots(report):
     # robot-to-robot only: the landmark modes appear with --landmarks alone
     assert set(summary) == {"individual", "collaborative", "filtered", "anchored", "setup"}
     assert summary["setup"] == {"holdout": True, "scored_from_s": pytest.approx(450, abs=5),
-                                "anchors": [1, 2], "anchored_calibration": "anchors"}
+                                "anchors": [1, 2], "anchored_calibration": "anchors",
+                                "robot_target_offset_m": {
+                                    "filtered": pytest.approx(0.029, abs=0.005),
+                                    "anchored": pytest.approx(0.023, abs=0.005)}}
     for name in ("individual", "collaborative", "filtered", "anchored"):
         s = summary[name]
         assert KEYS <= set(s), name
@@ -188,6 +191,26 @@ def test_range_model_characterised_from_landmarks():
 
 
 @needs_data
+def test_robot_targets_range_long_by_one_offset():
+    """A landmark-calibrated range to a robot reads ~3 cm long (its barcode tube is not a
+    landmark's): one offset, from sightings among the reference robots before the split, the
+    same in the first quarter as in the first half, and removed from robot targets only."""
+    ds = mrclam.load(DATA)
+    half = int(ds.groundtruth[1].t_us[-1]) // 2
+    offsets = [evaluate.characterise_range(ds, until_us=u).robot_target_offset_m
+               for u in (half // 2, half)]
+    assert 0.02 < offsets[0] < 0.04 and abs(offsets[0] - offsets[1]) < 0.005
+    model = evaluate.characterise_range(ds, until_us=half)
+    raw = np.array([2.0, 3.0])
+    np.testing.assert_allclose(
+        model.correct(1, raw, np.zeros(2), robot_target=np.array([True, False])),
+        model.correct(1, raw, np.zeros(2)) - [model.robot_target_offset_m, 0.0])
+    # too few sightings among the reference robots: no offset rather than a guess
+    assert evaluate.characterise_range(ds, until_us=half, reference=(1,)) \
+        .robot_target_offset_m == 0.0
+
+
+@needs_data
 def test_anchored_characterisation_never_sees_the_estimated_robots_truth():
     """Leakage test: scramble robots 3-5's Vicon tracks; the anchored mode's sensor models
     (camera range model, noise tables, correlation, odometry rates) do not change."""
@@ -231,14 +254,12 @@ def test_filtered_gates_outliers_and_improves(report):
 
 def test_filtered_held_out_figures(report):
     """Targets: median <= 0.05 m, p95 <= 0.12 m, coverage >= 0.8, max <= 0.5 m. Held out,
-    Dataset 6 gives median 0.044, p95 0.125 (missed by 5 mm), coverage 0.80, max 0.25. The
-    tail is dead reckoning: ~3/4 of the errors above the p95 come 3-30 s after the robot's
-    last robot-to-robot sighting, 3/4 of them on robots 3 and 4, with honest covariances there
-    (NEES ~1.6-1.9), so the validity bound (std <= 0.125 m) trades that tail for coverage."""
+    Dataset 6 gives median 0.031, p95 0.117, coverage 0.80, max 0.24. The tail is dead
+    reckoning 3-30 s after the robot's last robot-to-robot sighting."""
     f = report[0]["filtered"]
     assert f["median_m"] <= 0.05 and f["coverage"] >= 0.8 and f["max_m"] <= 0.5
-    assert f["p95_m"] <= 0.13  # the honest figure; the 0.12 target is missed
-    assert 1.5 < f["nees_mean"] < 3.2  # second half's camera noise a bit above the first's
+    assert f["p95_m"] <= 0.12
+    assert 1.2 < f["nees_mean"] < 2.6  # 1.6: a little cautious once the range offset is out
 
 
 def test_filtered_in_sample_figures(in_sample):
@@ -250,7 +271,8 @@ def test_filtered_in_sample_figures(in_sample):
 def test_anchored_meets_target_without_its_own_vicon(report, in_sample):
     """Robots 3-5 from robots 1-2 and the observations alone, their cameras and odometry
     characterised from robots 1-2's sensors only (fleet model): target median <= 0.06 m with
-    NEES <= 3. Held out: 0.050 m, NEES 2.3; in-sample the same (their truth is used nowhere)."""
+    NEES <= 3. Held out: 0.043 m, NEES 2.0; in-sample about the same (their truth is used
+    nowhere)."""
     for s in (report[0], in_sample[0]):
         a = s["anchored"]
         assert a["median_m"] <= 0.06 and a["nees_mean"] <= 3.0
@@ -390,9 +412,10 @@ def test_consistency_is_nees_against_vicon():
 def test_filtered_covariance_is_about_honest_on_real_data(in_sample):
     for mode in ("filtered", "anchored"):
         c = in_sample[1]["consistency"][mode]
-        # measured: mean NEES 2.2 / 2.3, 93 / 91 % inside the 95 % bound (2 and 95 % when
-        # exactly honest)
-        assert 1.5 < c["nees_mean"] < 3.0 and c["within_95"] > 0.88, mode
+        # measured: mean NEES 1.4 / 2.1, 97 / 93 % inside the 95 % bound (2 and 95 % when
+        # exactly honest): the filtered mode errs on the cautious side, by about as much
+        # right after a sighting as 10-30 s after it (docs/lab-notebook.md)
+        assert 1.2 < c["nees_mean"] < 3.0 and c["within_95"] > 0.88, mode
 
 
 def test_in_sample_refuses_first_half_calibration():
