@@ -20,11 +20,10 @@ at known positions) from the robots' own measurements of the *fixed landmarks*
 - with ``--calibrate-time``, the camera's stamp latency;
 - with ``--odometry-scale``, the odometry's speed and yaw-rate scale factors.
 The robot-to-robot measurements that are scored (the second half's) are not used for any of
-it. By default
-(held out) everything is characterised on the first half of the recording only and every
-mode is scored on the second half only (the filters still run from the start), so no Vicon
-of the scored span reaches a sensor model; ``--in-sample`` characterises and scores on the
-whole recording (optimistic).
+it. By default (held out) everything is characterised on the first half of the recording
+only and every mode is scored on the second half only (the filters still run from the
+start), so no Vicon of the scored span reaches a sensor model; ``--in-sample``
+characterises and scores on the whole recording (optimistic).
 
 Modes, each scored against Vicon ground truth of the observed robot:
 - individual: each robot-to-robot measurement on its own (eq. 3-7), observer pose from truth.

@@ -54,7 +54,7 @@ class RangeModel:
 
     A robot is a different target from a landmark: its barcode tube is not a landmark's tube
     and sits where it sits on the robot, not on the Vicon centre, so a landmark-calibrated range
-    to a robot reads long by ``robot_target_offset_m`` (Dataset 6: +2.8 cm, the same for every
+    to a robot reads long by ``robot_target_offset_m`` (Dataset 6: +2.9 cm, the same for every
     target robot and flat in range). That one number is characterised from robot-to-robot
     sightings *among the reference robots* before the hold-out split (never a scored one)."""
 
