@@ -259,7 +259,7 @@ def test_filtered_held_out_figures(report):
     f = report[0]["filtered"]
     assert f["median_m"] <= 0.05 and f["coverage"] >= 0.8 and f["max_m"] <= 0.5
     assert f["p95_m"] <= 0.12
-    assert 1.2 < f["nees_mean"] < 2.6  # 1.6: a little cautious once the range offset is out
+    assert 1.4 < f["nees_mean"] < 2.6  # 1.62: a little cautious once the range offset is out
 
 
 def test_filtered_in_sample_figures(in_sample):
